@@ -44,6 +44,8 @@ pub fn run(command: Command) -> Result<(), Failure> {
             system,
             out,
         } => modes(basis, mirror, count, grid, &system, &out),
+        Command::Simulate(args) => crate::simulate_cmd::simulate(&args),
+        Command::PhaseScreen(args) => crate::simulate_cmd::phase_screen(&args),
         Command::StepResponse {
             params,
             frames,
@@ -374,7 +376,7 @@ fn stability_map(
 }
 
 /// The system named by `--config` or `--preset` (default: the `shaneao` preset), with its label.
-fn load_system(system: &SystemArgs) -> Result<(SystemConfig, String), Failure> {
+pub(crate) fn load_system(system: &SystemArgs) -> Result<(SystemConfig, String), Failure> {
     match (&system.config, &system.preset) {
         (Some(path), _) => Ok((SystemConfig::load(path)?, path.display().to_string())),
         (None, Some(name)) => Ok((presets::get(name)?, format!("preset {name}"))),

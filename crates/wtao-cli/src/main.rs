@@ -3,6 +3,8 @@
 mod commands;
 mod plot;
 mod presets_cmd;
+mod report;
+mod simulate_cmd;
 
 use std::process::ExitCode;
 
@@ -70,6 +72,11 @@ enum Command {
         #[arg(long, value_name = "FILE.fits")]
         out: std::path::PathBuf,
     },
+    /// Close the loop through frozen-flow turbulence: residual, Strehl, stroke use, the woofer's
+    /// share of the shared modes, fighting; a summary table (or --json) and a report folder.
+    Simulate(simulate_cmd::SimulateArgs),
+    /// Write one von Kármán phase screen (FFT with subharmonics) as a FITS image, radians at 500 nm.
+    PhaseScreen(simulate_cmd::PhaseScreenArgs),
     /// Time response of a shared mode to a step plus a sinusoid (the paper's Figure 3).
     StepResponse {
         #[command(flatten)]

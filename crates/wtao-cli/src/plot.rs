@@ -15,10 +15,10 @@ use wtao::stability_map::StabilityMap;
 use crate::Failure;
 
 const FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
-const TWEETER: RGBColor = RGBColor(31, 119, 180);
-const WOOFER: RGBColor = RGBColor(214, 39, 40);
-const RESIDUAL: RGBColor = RGBColor(30, 30, 30);
-const DISTURBANCE: RGBColor = RGBColor(170, 170, 170);
+pub(crate) const TWEETER: RGBColor = RGBColor(31, 119, 180);
+pub(crate) const WOOFER: RGBColor = RGBColor(214, 39, 40);
+pub(crate) const RESIDUAL: RGBColor = RGBColor(30, 30, 30);
+pub(crate) const DISTURBANCE: RGBColor = RGBColor(170, 170, 170);
 
 /// Registers the embedded DejaVu Sans as "sans-serif".
 pub fn register_font() {
@@ -26,13 +26,13 @@ pub fn register_font() {
     let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
 }
 
-type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
+pub(crate) type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
 /// One line of Figure 3: what to draw, its colour, width and legend.
 type Curve = (fn(&Frame) -> f64, RGBColor, u32, &'static str);
-type DrawResult = Result<(), Box<dyn std::error::Error>>;
+pub(crate) type DrawResult = Result<(), Box<dyn std::error::Error>>;
 
 /// Draws into a temporary PNG beside `path` and renames it into place only when drawing succeeded.
-fn render(
+pub(crate) fn render(
     path: &Path,
     size: (u32, u32),
     draw: impl FnOnce(&Area) -> DrawResult,
@@ -379,7 +379,7 @@ pub fn stability_map(path: &Path, base: &LoopParams, map: &StabilityMap) -> Resu
 }
 
 /// Diverging colour for a value in [−1, 1]: blue, white, red.
-fn diverging(v: f64) -> RGBColor {
+pub(crate) fn diverging(v: f64) -> RGBColor {
     let t = v.clamp(-1.0, 1.0);
     let (a, b) = if t < 0.0 {
         ((59.0, 76.0, 192.0), -t)

@@ -86,7 +86,77 @@ pub struct SystemConfig {
     /// The turbulence (needed by KL modes, the MAP reconstructor and simulations). Default: none.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub atmosphere: Option<AtmosphereConfig>,
+    /// How `wtao simulate` runs the closed loop. Default: see [`SimulationConfig`].
+    #[serde(default)]
+    pub simulation: SimulationConfig,
 }
+
+/// `[simulation]`: the closed-loop run of `wtao simulate` (each can be overridden by a flag).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimulationConfig {
+    /// Frames to run (1 to 10⁷). Default 5000.
+    #[serde(default = "default_frames")]
+    pub frames: usize,
+    /// Frames left out of the statistics while the loop closes (< frames). Default 200.
+    #[serde(default = "default_settle")]
+    pub settle_frames: usize,
+    /// `"woofer-tweeter"`, `"tweeter-only"`, `"naive-split"`, `"static-split"` or `"open-loop"`.
+    /// Default `"woofer-tweeter"`.
+    #[serde(default = "default_strategy")]
+    pub strategy: String,
+    /// Wavelength of the science image (Strehl, PSF), m, in (0, 10⁻⁴]. Default 1.65e-6 (H band).
+    #[serde(default = "default_science")]
+    pub science_wavelength_m: f64,
+    /// Add every n-th settled frame to the long-exposure PSF (≥ 1). Default 5.
+    #[serde(default = "default_psf_every")]
+    pub psf_every: usize,
+    /// Seed of the slope noise. Default 1.
+    #[serde(default = "one")]
+    pub seed: u64,
+}
+
+impl Default for SimulationConfig {
+    fn default() -> Self {
+        SimulationConfig {
+            frames: default_frames(),
+            settle_frames: default_settle(),
+            strategy: default_strategy(),
+            science_wavelength_m: default_science(),
+            psf_every: default_psf_every(),
+            seed: 1,
+        }
+    }
+}
+
+fn default_frames() -> usize {
+    5000
+}
+
+fn default_settle() -> usize {
+    200
+}
+
+fn default_strategy() -> String {
+    "woofer-tweeter".into()
+}
+
+fn default_science() -> f64 {
+    1.65e-6
+}
+
+fn default_psf_every() -> usize {
+    5
+}
+
+/// The strategies `[simulation].strategy` and `--strategy` accept.
+pub const STRATEGIES: [&str; 5] = [
+    "woofer-tweeter",
+    "tweeter-only",
+    "naive-split",
+    "static-split",
+    "open-loop",
+];
 
 /// `[telescope]`: the aperture.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -645,6 +715,30 @@ impl SystemConfig {
         self.validate_modes(&v)?;
         self.validate_reconstructor(&v)?;
         self.validate_control(&v)?;
+        let sim = &self.simulation;
+        v.int_range("simulation.frames", sim.frames, 1, 10_000_000)?;
+        if sim.settle_frames >= sim.frames {
+            return Err(v.err(
+                "simulation.settle_frames",
+                sim.settle_frames,
+                format!("must be smaller than simulation.frames = {}", sim.frames),
+            ));
+        }
+        if !STRATEGIES.contains(&sim.strategy.as_str()) {
+            return Err(v.err(
+                "simulation.strategy",
+                format!("\"{}\"", sim.strategy),
+                format!("must be one of {}", STRATEGIES.join(", ")),
+            ));
+        }
+        if !(sim.science_wavelength_m > 0.0 && sim.science_wavelength_m <= 1e-4) {
+            return Err(v.err(
+                "simulation.science_wavelength_m",
+                sim.science_wavelength_m,
+                "must be in (0, 1e-4] metres",
+            ));
+        }
+        v.int_range("simulation.psf_every", sim.psf_every, 1, 1_000_000)?;
         if let Some(a) = &self.atmosphere {
             validate_atmosphere(&v, a)?;
         }

@@ -17,6 +17,21 @@
 //! completely at steady state whatever g_w is. (Scaling it by g_w instead would leave the fraction
 //! (g_t − g_w)/g_w of a static shared mode on the tweeter.) The woofer's gain only sets how fast the
 //! woofer integrates.
+//!
+//! **Strategies.** [`Strategy`] names the ways of sharing the reconstructed modes between the two
+//! mirrors that the closed-loop simulation compares; all are this law with blocks switched off:
+//!
+//! ```text
+//! woofer-tweeter  the law above
+//! tweeter-only    u_k = 0: the woofer stays flat, the tweeter takes every mode
+//! naive-split     no hand-over (K = 0): both mirrors integrate the shared modes
+//! static-split    no hand-over, and the tweeter's reconstructor loses the shared modes:
+//!                 a_t,k = γ_t a_t,k-1 − g_t A_t (I − M_t C_wtᵀ M_w C_wt) c_k
+//! ```
+//!
+//! **Saturation.** [`Controller::clip_to_stroke`] clips the two integrators' states to the
+//! mirrors' strokes after a step (anti-windup: the integrator never runs past what the mirror can
+//! do) and counts the clipped actuators.
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, ColMut, ColRef, Mat, MatRef, Par};
@@ -238,6 +253,61 @@ impl Matrices {
     }
 }
 
+/// How the reconstructed modes are shared between the two mirrors; see the
+/// [module documentation](self).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Strategy {
+    /// The paper's law: woofer integrator, tweeter integrator and the low-pass hand-over.
+    #[default]
+    WooferTweeter,
+    /// One mirror: the tweeter takes every mode (with its own stroke), the woofer stays flat.
+    TweeterOnly,
+    /// Both mirrors integrate the shared modes, with no hand-over (shows the fighting mode).
+    NaiveSplit,
+    /// The shared modes go to the woofer only and the rest to the tweeter, with no hand-over.
+    StaticSplit,
+}
+
+impl Strategy {
+    /// Every strategy, in the order of the comparison table.
+    pub const ALL: [Strategy; 4] = [
+        Strategy::WooferTweeter,
+        Strategy::TweeterOnly,
+        Strategy::NaiveSplit,
+        Strategy::StaticSplit,
+    ];
+
+    /// The name used on the command line and in TOML.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Strategy::WooferTweeter => "woofer-tweeter",
+            Strategy::TweeterOnly => "tweeter-only",
+            Strategy::NaiveSplit => "naive-split",
+            Strategy::StaticSplit => "static-split",
+        }
+    }
+
+    /// The strategy called `name`; `key` names the flag or TOML key in the error.
+    pub fn parse(key: &str, name: &str) -> Result<Strategy> {
+        Strategy::ALL
+            .into_iter()
+            .find(|s| s.name() == name)
+            .ok_or_else(|| {
+                Error::invalid(
+                    key,
+                    format!("\"{name}\""),
+                    "must be one of woofer-tweeter, tweeter-only, naive-split, static-split",
+                )
+            })
+    }
+}
+
+impl std::fmt::Display for Strategy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// The commands of one frame, borrowed from the controller.
 #[derive(Clone, Copy, Debug)]
 pub struct Commands<'a> {
@@ -267,13 +337,32 @@ pub struct Controller {
 }
 
 impl Controller {
-    /// Folds the matrix products once and starts at rest. Shapes and gains are checked here, once.
+    /// The paper's law ([`Strategy::WooferTweeter`]): folds the matrix products once and starts at
+    /// rest. Shapes and gains are checked here, once.
     pub fn new(m: &Matrices, gains: Gains) -> Result<Self> {
+        Self::with_strategy(m, gains, Strategy::WooferTweeter)
+    }
+
+    /// The law with the blocks of `strategy` switched off (see the [module documentation](self)).
+    pub fn with_strategy(m: &Matrices, gains: Gains, strategy: Strategy) -> Result<Self> {
         gains.validate()?;
         let d = m.dims()?;
-        let p = &m.m_w * &m.c_wt * &m.recon;
-        let r_t = &m.a_t * &m.recon;
-        let k = &m.a_t * &m.m_t * m.c_wt.transpose();
+        let mut p = &m.m_w * &m.c_wt * &m.recon;
+        let mut r_t = &m.a_t * &m.recon;
+        let mut k = &m.a_t * &m.m_t * m.c_wt.transpose();
+        match strategy {
+            Strategy::WooferTweeter => {}
+            Strategy::TweeterOnly => {
+                p.fill(0.0);
+                k.fill(0.0);
+            }
+            Strategy::NaiveSplit => k.fill(0.0),
+            Strategy::StaticSplit => {
+                // A_t (I − M_t C_wtᵀ M_w C_wt) H_t† = R_t − K P
+                r_t -= &k * &p;
+                k.fill(0.0);
+            }
+        }
         Ok(Controller {
             gains,
             r_t,
@@ -341,6 +430,34 @@ impl Controller {
             tweeter: &self.a_t_state,
             woofer: &self.a_w_state,
         })
+    }
+
+    /// Clips the integrators' states (the commands just returned by [`Controller::step`]) to
+    /// ±stroke per actuator, in place, so the next frame integrates from what the mirrors can do
+    /// (anti-windup); a non-finite command becomes 0. Returns the clipped (tweeter, woofer) counts.
+    pub fn clip_to_stroke(
+        &mut self,
+        tweeter_stroke: &[f64],
+        woofer_stroke: &[f64],
+    ) -> Result<(usize, usize)> {
+        if tweeter_stroke.len() != self.a_t_state.len() {
+            return Err(Error::shape(
+                "tweeter strokes given to Controller::clip_to_stroke",
+                self.a_t_state.len(),
+                tweeter_stroke.len(),
+            ));
+        }
+        if woofer_stroke.len() != self.a_w_state.len() {
+            return Err(Error::shape(
+                "woofer strokes given to Controller::clip_to_stroke",
+                self.a_w_state.len(),
+                woofer_stroke.len(),
+            ));
+        }
+        Ok((
+            crate::mirror::clip_to(&mut self.a_t_state, tweeter_stroke),
+            crate::mirror::clip_to(&mut self.a_w_state, woofer_stroke),
+        ))
     }
 
     /// Returns to rest: all integrators and the crossover filter at zero.

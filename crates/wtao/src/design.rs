@@ -33,6 +33,17 @@ pub const R0_WAVELENGTH_M: f64 = 0.5e-6;
 /// Largest influence cube written to a design file, in values (2²⁵ values = 256 MiB of f64).
 pub const MAX_INFLUENCE_CUBE: usize = 1 << 25;
 
+/// The tweeter's mode space (what fits the woofer's modes and supplies the Gram–Schmidt
+/// candidates) keeps the natural modes whose eigenvalue is at least this fraction of the first.
+/// Weaker ones are actuator patterns the pupil barely sees (actuators outside or at its edge): a
+/// unit-RMS mode costs 1/√λ of command norm, so fitting with them buys a slightly smaller fit
+/// error with hundreds of times the stroke. On the shaneao preset the full space (down to 1e-12)
+/// gave woofer fit errors 0.016 median / 0.024 max but tweeter modes needing up to 3.8 mm of
+/// surface per metre RMS, which saturated the MEMS in closed loop (406 nm residual); at 1e-2 the
+/// fit errors are 0.023 / 0.058, the largest command per unit mode 8.7, and the loop reaches
+/// 81 nm without clipping.
+pub const TWEETER_SPACE_THRESHOLD: f64 = 1e-2;
+
 /// A woofer mode whose relative tweeter fit error exceeds this is reported as poorly fitted.
 pub const FIT_WARNING: f64 = 0.1;
 
@@ -116,7 +127,11 @@ impl Design {
 
         let r_t = tweeter.opd_influence().as_ref();
         let r_w = woofer.opd_influence().as_ref();
-        let t_space = modes::natural_modes(&r_t, pupil.weights(), Truncation::All)?;
+        let t_space = modes::natural_modes(
+            &r_t,
+            pupil.weights(),
+            Truncation::Relative(TWEETER_SPACE_THRESHOLD),
+        )?;
         let w_space = modes::natural_modes(&r_w, pupil.weights(), Truncation::All)?;
         let n_t_default = cfg
             .default_tweeter_modes(sensor.n_slopes())

@@ -384,18 +384,24 @@ impl Mirror {
                 commands.len(),
             ));
         }
-        let mut clipped = 0;
-        for (a, &s) in commands.iter_mut().zip(&self.stroke) {
-            if !a.is_finite() {
-                *a = 0.0;
-                clipped += 1;
-            } else if a.abs() > s {
-                *a = s.copysign(*a);
-                clipped += 1;
-            }
-        }
-        Ok(clipped)
+        Ok(clip_to(commands, &self.stroke))
     }
+}
+
+/// Clips each command to ±its stroke in place (a non-finite command becomes 0) and counts the
+/// clipped ones; shared by [`Mirror::clip`] and the controller's anti-windup.
+pub(crate) fn clip_to(commands: &mut [f64], stroke: &[f64]) -> usize {
+    let mut clipped = 0;
+    for (a, &s) in commands.iter_mut().zip(stroke) {
+        if !a.is_finite() {
+            *a = 0.0;
+            clipped += 1;
+        } else if a.abs() > s {
+            *a = s.copysign(*a);
+            clipped += 1;
+        }
+    }
+    clipped
 }
 
 /// CSC parts of R_opd, assembled column by column with sorted rows.

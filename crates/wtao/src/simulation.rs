@@ -1,0 +1,630 @@
+//! The closed loop through turbulence, frame by frame: what the paper claims happens on sky.
+//!
+//! One frame k (DESIGN.md's timing: the state before frame 0 is zero):
+//!
+//! ```text
+//! d_k  = atmosphere at t = kT                          (optical path, m, on the pupil points)
+//! e_k  = d_k − R_t a_t,applied − R_w ā_w,applied        the residual (R: OPD influence, ×2 inside)
+//! s_k  = G (−e_k) + n_k                                  slopes of the correction minus d_k
+//! a_t,k, a_w,k = law(s_k)                                one step of the chosen Strategy
+//! clip a_t,k, a_w,k to stroke, in the integrator state   anti-windup, counted per mirror
+//! plant: woofer lag β, d extra frames of delay           what is applied during frame k+1
+//! ```
+//!
+//! The sensor is the geometric Shack-Hartmann of the design with Gaussian slope noise of the
+//! configured RMS. Metrics are taken over the frames after `settle_frames`:
+//!
+//! - the residual wavefront RMS (piston removed) per frame, and its quadratic mean;
+//! - Strehl at the science wavelength, by Maréchal (exp(−σ²) of the mean residual variance) and
+//!   from the long-exposure PSF ([`crate::psf`]) of the residual;
+//! - the stroke each mirror uses, as a fraction of its limit: the peak over actuators and frames,
+//!   and the RMS over actuators and frames; clipped actuator-frames over all actuator-frames;
+//! - the shared modes (the woofer's modes): their coefficients on each mirror, c_w = A_w† ā_w
+//!   (the woofer as applied) and c_t = M_w C_wt A_t† a_t (the tweeter's share of the same modes);
+//!   the woofer's fraction of their variance Σ⟨c_w²⟩ / (Σ⟨c_w²⟩ + Σ⟨c_t²⟩); their temporal power
+//!   spectra on each mirror; and the **fighting** amplitude: the fighting mode (the paper's
+//!   eigenvector [−1, 1, 0, 1]) is slow (λ = γ), so both mirrors' shared-mode coefficients are
+//!   averaged over [`FIGHTING_AVERAGE_S`] (an exponential moving average, which removes the
+//!   tweeter's legitimate high-pass share above the crossover), and the fighting amplitude is the
+//!   RMS over shared modes of the part of the two averages that cancel, min(|c̄_w|, |c̄_t|) where
+//!   their signs differ. It stays near 0 under the paper's law (the hand-over leaves no slow
+//!   shared content on the tweeter) and grows under a naive split once a mirror clips.
+
+use std::time::Instant;
+
+use faer::Mat;
+use faer::linalg::matmul::matmul;
+use faer::{Accum, ColMut, ColRef, Par};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rustfft::FftPlanner;
+use rustfft::num_complex::Complex64;
+
+use crate::atmosphere::{Atmosphere, Layer, VonKarman};
+use crate::config::AtmosphereConfig;
+use crate::control::{Controller, Strategy};
+use crate::design::Design;
+use crate::plant::Plant;
+use crate::psf::Imager;
+use crate::{Error, Result};
+
+/// Outer scale used when the configuration asks for pure Kolmogorov turbulence (`l0_m = inf`):
+/// the infinite screens need a finite one; at 1 km it is Kolmogorov on any telescope.
+pub const KOLMOGOROV_OUTER_SCALE_M: f64 = 1e3;
+
+/// Averaging time of the shared-mode coefficients for the fighting amplitude, seconds (several
+/// periods of a crossover of tens of Hz).
+pub const FIGHTING_AVERAGE_S: f64 = 0.1;
+
+/// How a run is set up, besides the design and the atmosphere.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Options {
+    /// Frames to run (> settle_frames).
+    pub frames: usize,
+    /// Frames left out of the statistics while the loop closes.
+    pub settle_frames: usize,
+    /// How the two mirrors share the modes.
+    pub strategy: Strategy,
+    /// Leave the loop open (the mirrors stay flat): the uncorrected reference.
+    pub open_loop: bool,
+    /// Seed of the slope noise (the atmosphere has its own in [`AtmosphereConfig::seed`]).
+    pub seed: u64,
+    /// Additive slope noise, RMS per slope, radians.
+    pub slope_noise_rad: f64,
+    /// Wavelength of the science image (Strehl, PSF), metres.
+    pub science_wavelength_m: f64,
+    /// Add every n-th settled frame to the long-exposure PSF (≥ 1).
+    pub psf_every: usize,
+    /// PSF samples per λ/D (2 = Nyquist).
+    pub psf_oversampling: usize,
+}
+
+impl Options {
+    /// `frames` frames of the paper's law, 200 (or a tenth of the run) to settle, 1.65 µm science
+    /// image sampled at Nyquist from every 5th frame, no slope noise.
+    pub fn new(frames: usize) -> Options {
+        Options {
+            frames,
+            settle_frames: 200.min(frames / 10),
+            strategy: Strategy::WooferTweeter,
+            open_loop: false,
+            seed: 1,
+            slope_noise_rad: 0.0,
+            science_wavelength_m: 1.65e-6,
+            psf_every: 5,
+            psf_oversampling: 2,
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        if self.frames == 0 || self.settle_frames >= self.frames {
+            return Err(Error::invalid(
+                "frames",
+                self.frames,
+                format!(
+                    "must be more than the {} frames left to settle",
+                    self.settle_frames
+                ),
+            ));
+        }
+        if self.psf_every == 0 {
+            return Err(Error::invalid("psf_every", 0, "must be >= 1"));
+        }
+        if !(self.slope_noise_rad.is_finite() && self.slope_noise_rad >= 0.0) {
+            return Err(Error::invalid(
+                "slope noise",
+                self.slope_noise_rad,
+                "must be finite and >= 0 radians",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What one frame measured.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct FrameStats {
+    /// Residual wavefront RMS, piston removed, metres.
+    pub residual_rms_m: f64,
+    /// Uncorrected wavefront RMS, piston removed, metres.
+    pub open_loop_rms_m: f64,
+    /// Largest |command| / stroke over the tweeter's actuators.
+    pub tweeter_peak_fraction: f64,
+    /// Largest |command| / stroke over the woofer's actuators.
+    pub woofer_peak_fraction: f64,
+    /// RMS of command / stroke over the tweeter's actuators.
+    pub tweeter_rms_fraction: f64,
+    /// RMS of command / stroke over the woofer's actuators.
+    pub woofer_rms_fraction: f64,
+    /// Tweeter actuators clipped this frame.
+    pub tweeter_clipped: usize,
+    /// Woofer actuators clipped this frame.
+    pub woofer_clipped: usize,
+    /// Fighting amplitude on the shared modes, metres RMS of optical path.
+    pub fighting_m: f64,
+}
+
+/// The frame just run, borrowed from the simulation (for telemetry).
+#[derive(Clone, Copy, Debug)]
+pub struct FrameView<'a> {
+    /// Frame index k.
+    pub frame: usize,
+    /// The slopes s_k given to the controller (radians).
+    pub slopes: &'a [f64],
+    /// The tweeter commands after the step and the clip (surface metres).
+    pub tweeter: &'a [f64],
+    /// The woofer commands after the step and the clip (surface metres).
+    pub woofer: &'a [f64],
+    /// The frame's measurements.
+    pub stats: FrameStats,
+}
+
+/// The whole run's figures, over the settled frames.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Summary {
+    /// Strategy run ("open-loop" when the loop was open).
+    pub strategy: String,
+    /// Frames run.
+    pub frames: usize,
+    /// Frames left out of the statistics.
+    pub settle_frames: usize,
+    /// Quadratic mean of the residual RMS, nm.
+    pub residual_rms_nm: f64,
+    /// Quadratic mean of the uncorrected RMS, nm.
+    pub open_loop_rms_nm: f64,
+    /// Science wavelength, metres.
+    pub science_wavelength_m: f64,
+    /// Strehl by Maréchal, exp(−(2π σ/λ)²).
+    pub strehl_marechal: f64,
+    /// Strehl as the long-exposure PSF's peak over the diffraction-limited peak.
+    pub strehl_psf: f64,
+    /// FWHM of the long-exposure PSF, radians.
+    pub psf_fwhm_rad: f64,
+    /// Peak tweeter stroke used, fraction of its limit.
+    pub tweeter_stroke_peak_fraction: f64,
+    /// RMS tweeter stroke used, fraction of its limit.
+    pub tweeter_stroke_rms_fraction: f64,
+    /// Peak woofer stroke used, fraction of its limit.
+    pub woofer_stroke_peak_fraction: f64,
+    /// RMS woofer stroke used, fraction of its limit.
+    pub woofer_stroke_rms_fraction: f64,
+    /// Clipped tweeter actuator-frames over all tweeter actuator-frames.
+    pub tweeter_clipped_fraction: f64,
+    /// Clipped woofer actuator-frames over all woofer actuator-frames.
+    pub woofer_clipped_fraction: f64,
+    /// Woofer's fraction of the shared modes' variance.
+    pub woofer_shared_variance_fraction: f64,
+    /// RMS fighting amplitude, nm; and its largest value.
+    pub fighting_rms_nm: f64,
+    /// Largest fighting amplitude, nm.
+    pub fighting_peak_nm: f64,
+    /// Frames per second of the loop (all work included), wall clock.
+    pub frames_per_second: f64,
+}
+
+/// The shared modes' temporal power spectra on each mirror, summed over the modes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SharedSpectra {
+    /// Frequencies, Hz (from 1/segment to the Nyquist rate).
+    pub frequency_hz: Vec<f64>,
+    /// One-sided PSD of the woofer's shared-mode coefficients, m²/Hz.
+    pub woofer: Vec<f64>,
+    /// One-sided PSD of the tweeter's shared-mode coefficients, m²/Hz.
+    pub tweeter: Vec<f64>,
+}
+
+/// Everything a run produced.
+#[derive(Debug)]
+pub struct Outcome {
+    /// The figures.
+    pub summary: Summary,
+    /// Every frame's measurements.
+    pub frames: Vec<FrameStats>,
+    /// Shared-mode spectra.
+    pub spectra: SharedSpectra,
+    /// Long-exposure PSF (M×M, peak normalised to the diffraction limit) and its pixel, radians.
+    pub psf: Vec<f64>,
+    /// Diffraction-limited PSF on the same pixels.
+    pub psf_diffraction: Vec<f64>,
+    /// PSF pixel, radians.
+    pub psf_pixel_rad: f64,
+    /// The last frame's tweeter and woofer commands (surface metres).
+    pub last_tweeter: Vec<f64>,
+    /// The last frame's woofer commands.
+    pub last_woofer: Vec<f64>,
+}
+
+/// A closed-loop run in progress; see the [module documentation](self).
+pub struct Simulation<'d> {
+    design: &'d Design,
+    options: Options,
+    atmosphere: Atmosphere,
+    controller: Controller,
+    plant: Plant,
+    imager: Imager,
+    rng: ChaCha8Rng,
+    period: f64,
+    /// M_w C_wt A_t† (woofer modes × tweeter actuators): the tweeter's share of the shared modes.
+    tweeter_shared: Mat<f64>,
+    k: usize,
+    disturbance: Vec<f64>,
+    residual: Vec<f64>,
+    sensed: Vec<f64>,
+    slopes: Vec<f64>,
+    tweeter: Vec<f64>,
+    woofer: Vec<f64>,
+    c_w: Vec<f64>,
+    c_t: Vec<f64>,
+    /// Moving averages of c_w and c_t over FIGHTING_AVERAGE_S, and the average's weight per frame.
+    slow_w: Vec<f64>,
+    slow_t: Vec<f64>,
+    smoothing: f64,
+    /// Shared-mode coefficients per settled frame, mode-major: [mode][frame].
+    history_w: Vec<Vec<f64>>,
+    history_t: Vec<Vec<f64>>,
+}
+
+impl std::fmt::Debug for Simulation<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Simulation")
+            .field("options", &self.options)
+            .field("frame", &self.k)
+            .finish()
+    }
+}
+
+impl<'d> Simulation<'d> {
+    /// Sets up a run of `design` through `atmosphere` (r0, L0, layers, seed; an infinite L0 is
+    /// taken as [`KOLMOGOROV_OUTER_SCALE_M`]).
+    pub fn new(
+        design: &'d Design,
+        atmosphere: &AtmosphereConfig,
+        options: Options,
+    ) -> Result<Simulation<'d>> {
+        options.validate()?;
+        let l0 = if atmosphere.l0_m.is_finite() {
+            atmosphere.l0_m
+        } else {
+            KOLMOGOROV_OUTER_SCALE_M
+        };
+        let turbulence = VonKarman::new(atmosphere.r0_m, l0)?;
+        let layers: Vec<Layer> = atmosphere
+            .layers
+            .iter()
+            .map(|l| Layer {
+                fraction: l.weight,
+                speed: l.wind_speed_mps,
+                direction: l.direction_deg.to_radians(),
+            })
+            .collect();
+        let pupil = &design.pupil;
+        let atmosphere = Atmosphere::new(turbulence, &layers, pupil, atmosphere.seed)?;
+        let m = &design.matrices;
+        let d = m.dims()?;
+        let p = &design.params;
+        let controller = Controller::with_strategy(m, p.gains, options.strategy)?;
+        let plant = Plant::new(d.tweeter_actuators, d.woofer_actuators, p.beta, p.delay)?;
+        let imager = Imager::new(
+            pupil,
+            options.science_wavelength_m,
+            options.psf_oversampling,
+        )?;
+        let tweeter_shared = &m.m_w * &m.c_wt * design.tweeter_modes.a_pinv();
+        let n = pupil.n_valid();
+        let settled = options.frames - options.settle_frames;
+        Ok(Simulation {
+            design,
+            options,
+            atmosphere,
+            controller,
+            plant,
+            imager,
+            rng: ChaCha8Rng::seed_from_u64(options.seed),
+            period: 1.0 / p.rate_hz,
+            tweeter_shared,
+            k: 0,
+            disturbance: vec![0.0; n],
+            residual: vec![0.0; n],
+            sensed: vec![0.0; n],
+            slopes: vec![0.0; d.slopes],
+            tweeter: vec![0.0; d.tweeter_actuators],
+            woofer: vec![0.0; d.woofer_actuators],
+            c_w: vec![0.0; d.woofer_modes],
+            c_t: vec![0.0; d.woofer_modes],
+            slow_w: vec![0.0; d.woofer_modes],
+            slow_t: vec![0.0; d.woofer_modes],
+            smoothing: 1.0 - (-1.0 / (FIGHTING_AVERAGE_S * p.rate_hz)).exp(),
+            history_w: vec![Vec::with_capacity(settled); d.woofer_modes],
+            history_t: vec![Vec::with_capacity(settled); d.woofer_modes],
+        })
+    }
+
+    /// Runs one frame and returns what it measured.
+    pub fn step(&mut self) -> Result<FrameView<'_>> {
+        let design = self.design;
+        let pupil = &design.pupil;
+        let t = self.k as f64 * self.period;
+        self.atmosphere.opd_at(t, pupil, &mut self.disturbance)?;
+        // e_k = d_k − R_t a_t − R_w ā_w (as applied during this frame)
+        self.residual.copy_from_slice(&self.disturbance);
+        design
+            .tweeter
+            .add_opd(self.plant.applied_tweeter(), -1.0, &mut self.residual)?;
+        design
+            .woofer
+            .add_opd(self.plant.applied_woofer(), -1.0, &mut self.residual)?;
+        let mut stats = FrameStats {
+            residual_rms_m: pupil.rms_piston_removed(&self.residual)?,
+            open_loop_rms_m: pupil.rms_piston_removed(&self.disturbance)?,
+            ..FrameStats::default()
+        };
+        // s_k = G (correction − d_k) + n_k
+        for (s, e) in self.sensed.iter_mut().zip(&self.residual) {
+            *s = -e;
+        }
+        design.sensor.measure(&self.sensed, &mut self.slopes)?;
+        design.sensor.add_noise(
+            &mut self.slopes,
+            self.options.slope_noise_rad,
+            &mut self.rng,
+        )?;
+        if self.options.open_loop {
+            self.tweeter.fill(0.0);
+            self.woofer.fill(0.0);
+        } else {
+            let c = self.controller.step(&self.slopes)?;
+            self.tweeter.copy_from_slice(c.tweeter);
+            self.woofer.copy_from_slice(c.woofer);
+            let (ct, cw) = self
+                .controller
+                .clip_to_stroke(design.tweeter.stroke(), design.woofer.stroke())?;
+            stats.tweeter_clipped = ct;
+            stats.woofer_clipped = cw;
+            self.tweeter.copy_from_slice(self.controller.tweeter());
+            self.woofer.copy_from_slice(self.controller.woofer());
+        }
+        (stats.tweeter_peak_fraction, stats.tweeter_rms_fraction) =
+            stroke_use(&self.tweeter, design.tweeter.stroke());
+        (stats.woofer_peak_fraction, stats.woofer_rms_fraction) =
+            stroke_use(&self.woofer, design.woofer.stroke());
+        self.plant.advance(&self.tweeter, &self.woofer);
+
+        // The shared modes on each mirror, as applied next frame.
+        mat_vec(
+            &mut self.c_w,
+            design.woofer_modes.a_pinv(),
+            self.plant.applied_woofer(),
+        );
+        mat_vec(
+            &mut self.c_t,
+            self.tweeter_shared.as_ref(),
+            self.plant.applied_tweeter(),
+        );
+        let a = self.smoothing;
+        for (s, c) in self.slow_w.iter_mut().zip(&self.c_w) {
+            *s += a * (c - *s);
+        }
+        for (s, c) in self.slow_t.iter_mut().zip(&self.c_t) {
+            *s += a * (c - *s);
+        }
+        stats.fighting_m = self
+            .slow_w
+            .iter()
+            .zip(&self.slow_t)
+            .map(|(&w, &t)| {
+                if w * t < 0.0 {
+                    w.abs().min(t.abs()).powi(2)
+                } else {
+                    0.0
+                }
+            })
+            .sum::<f64>()
+            .sqrt();
+        if self.k >= self.options.settle_frames {
+            for (j, (&w, &t)) in self.c_w.iter().zip(&self.c_t).enumerate() {
+                self.history_w[j].push(w);
+                self.history_t[j].push(t);
+            }
+            if (self.k - self.options.settle_frames).is_multiple_of(self.options.psf_every) {
+                self.imager.add_frame(&self.residual)?;
+            }
+        }
+        let frame = self.k;
+        self.k += 1;
+        Ok(FrameView {
+            frame,
+            slopes: &self.slopes,
+            tweeter: &self.tweeter,
+            woofer: &self.woofer,
+            stats,
+        })
+    }
+
+    /// Runs every frame, calling `each` after each one (for telemetry and progress), and
+    /// summarises the run.
+    pub fn run(mut self, mut each: impl FnMut(&FrameView<'_>)) -> Result<Outcome> {
+        let start = Instant::now();
+        let mut frames = Vec::with_capacity(self.options.frames);
+        while self.k < self.options.frames {
+            let view = self.step()?;
+            each(&view);
+            frames.push(view.stats);
+        }
+        let seconds = start.elapsed().as_secs_f64();
+        self.finish(frames, seconds)
+    }
+
+    fn finish(self, frames: Vec<FrameStats>, seconds: f64) -> Result<Outcome> {
+        let o = self.options;
+        let settled = &frames[o.settle_frames..];
+        let n = settled.len() as f64;
+        let quad = |f: fn(&FrameStats) -> f64| {
+            (settled.iter().map(|s| f(s).powi(2)).sum::<f64>() / n).sqrt()
+        };
+        let peak = |f: fn(&FrameStats) -> f64| settled.iter().map(f).fold(0.0, f64::max);
+        let residual = quad(|s| s.residual_rms_m);
+        let lambda = o.science_wavelength_m;
+        let sigma = 2.0 * std::f64::consts::PI * residual / lambda;
+        let (nat, naw) = (self.tweeter.len() as f64, self.woofer.len() as f64);
+        let var_w: f64 = self.history_w.iter().flatten().map(|c| c * c).sum();
+        let var_t: f64 = self.history_t.iter().flatten().map(|c| c * c).sum();
+        let summary = Summary {
+            strategy: if o.open_loop {
+                "open-loop".into()
+            } else {
+                o.strategy.name().into()
+            },
+            frames: o.frames,
+            settle_frames: o.settle_frames,
+            residual_rms_nm: residual * 1e9,
+            open_loop_rms_nm: quad(|s| s.open_loop_rms_m) * 1e9,
+            science_wavelength_m: lambda,
+            strehl_marechal: (-sigma * sigma).exp(),
+            strehl_psf: self.imager.strehl()?,
+            psf_fwhm_rad: self.imager.fwhm()?,
+            tweeter_stroke_peak_fraction: peak(|s| s.tweeter_peak_fraction),
+            tweeter_stroke_rms_fraction: quad(|s| s.tweeter_rms_fraction),
+            woofer_stroke_peak_fraction: peak(|s| s.woofer_peak_fraction),
+            woofer_stroke_rms_fraction: quad(|s| s.woofer_rms_fraction),
+            tweeter_clipped_fraction: settled
+                .iter()
+                .map(|s| s.tweeter_clipped as f64)
+                .sum::<f64>()
+                / (n * nat),
+            woofer_clipped_fraction: settled.iter().map(|s| s.woofer_clipped as f64).sum::<f64>()
+                / (n * naw),
+            woofer_shared_variance_fraction: if var_w + var_t > 0.0 {
+                var_w / (var_w + var_t)
+            } else {
+                0.0
+            },
+            fighting_rms_nm: quad(|s| s.fighting_m) * 1e9,
+            fighting_peak_nm: peak(|s| s.fighting_m) * 1e9,
+            frames_per_second: o.frames as f64 / seconds,
+        };
+        let rate = 1.0 / self.period;
+        let spectra = SharedSpectra {
+            frequency_hz: welch_frequencies(settled.len(), rate),
+            woofer: welch_sum(&self.history_w, rate),
+            tweeter: welch_sum(&self.history_t, rate),
+        };
+        Ok(Outcome {
+            summary,
+            frames,
+            spectra,
+            psf: self.imager.long_exposure()?,
+            psf_diffraction: self.imager.diffraction_limited(),
+            psf_pixel_rad: self.imager.pixel_scale(),
+            last_tweeter: self.tweeter,
+            last_woofer: self.woofer,
+        })
+    }
+}
+
+/// (peak, RMS) of |command| / stroke.
+fn stroke_use(commands: &[f64], stroke: &[f64]) -> (f64, f64) {
+    let mut peak = 0.0f64;
+    let mut ss = 0.0;
+    for (a, s) in commands.iter().zip(stroke) {
+        let f = a.abs() / s;
+        peak = peak.max(f);
+        ss += f * f;
+    }
+    (peak, (ss / commands.len().max(1) as f64).sqrt())
+}
+
+/// y = M x, allocation-free.
+fn mat_vec(y: &mut [f64], m: faer::MatRef<'_, f64>, x: &[f64]) {
+    matmul(
+        ColMut::from_slice_mut(y).as_mat_mut(),
+        Accum::Replace,
+        m,
+        ColRef::from_slice(x).as_mat(),
+        1.0,
+        Par::Seq,
+    );
+}
+
+/// Welch segment length for `n` samples: the largest power of two with at least 8 half-overlapping
+/// segments, at most 1024 and at least 16 (or `n` itself when shorter).
+fn welch_segment(n: usize) -> usize {
+    let mut l = 16usize;
+    while l * 2 <= 1024 && l * 2 * 9 / 2 <= n {
+        l *= 2;
+    }
+    l.min(n.max(2))
+}
+
+/// The frequencies of [`welch_sum`]: k·rate/L for k = 1 … L/2.
+fn welch_frequencies(n: usize, rate: f64) -> Vec<f64> {
+    let l = welch_segment(n);
+    (1..=l / 2).map(|k| k as f64 * rate / l as f64).collect()
+}
+
+/// One-sided Welch PSD (Hann window, half-overlapping segments, mean removed per segment), summed
+/// over the series, without the zero frequency; units of the series² per Hz.
+fn welch_sum(series: &[Vec<f64>], rate: f64) -> Vec<f64> {
+    let n = series.first().map_or(0, Vec::len);
+    let l = welch_segment(n);
+    let mut psd = vec![0.0; l / 2];
+    if n < l {
+        return psd;
+    }
+    let window: Vec<f64> = (0..l)
+        .map(|i| 0.5 - 0.5 * (2.0 * std::f64::consts::PI * i as f64 / l as f64).cos())
+        .collect();
+    let power: f64 = window.iter().map(|w| w * w).sum();
+    let fft = FftPlanner::new().plan_fft_forward(l);
+    let mut buf = vec![Complex64::ZERO; l];
+    let mut segments = 0usize;
+    for x in series {
+        let mut start = 0;
+        while start + l <= n {
+            let seg = &x[start..start + l];
+            let mean = seg.iter().sum::<f64>() / l as f64;
+            for ((b, &v), &w) in buf.iter_mut().zip(seg).zip(&window) {
+                *b = Complex64::new((v - mean) * w, 0.0);
+            }
+            fft.process(&mut buf);
+            for (k, p) in psd.iter_mut().enumerate() {
+                // One-sided: twice the power at 0 < f < Nyquist.
+                let two = if k + 1 == l / 2 { 1.0 } else { 2.0 };
+                *p += two * buf[k + 1].norm_sqr() / (rate * power);
+            }
+            segments += 1;
+            start += l / 2;
+        }
+    }
+    let per_series = (segments / series.len().max(1)).max(1) as f64;
+    psd.iter_mut().for_each(|p| *p /= per_series);
+    psd
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn welch_psd_integrates_to_the_variance_and_finds_a_sinusoid() {
+        // A sinusoid of amplitude a at 50 Hz sampled at 1 kHz: variance a²/2, peak at 50 Hz.
+        let rate = 1000.0;
+        let a = 3.0;
+        let x: Vec<f64> = (0..8192)
+            .map(|k| a * (2.0 * std::f64::consts::PI * 50.0 * k as f64 / rate).sin())
+            .collect();
+        let f = welch_frequencies(x.len(), rate);
+        let p = welch_sum(std::slice::from_ref(&x), rate);
+        let df = f[1] - f[0];
+        let total: f64 = p.iter().sum::<f64>() * df;
+        assert!((total / (a * a / 2.0) - 1.0).abs() < 0.02, "∫PSD = {total}");
+        let imax = (0..p.len()).max_by(|&i, &j| p[i].total_cmp(&p[j])).unwrap();
+        assert!((f[imax] - 50.0).abs() <= df, "peak at {} Hz", f[imax]);
+    }
+
+    #[test]
+    fn stroke_use_is_peak_and_rms_of_the_fractions() {
+        let (peak, rms) = stroke_use(&[1.0, -2.0, 0.0, 0.0], &[2.0, 4.0, 1.0, 1.0]);
+        assert_eq!(peak, 0.5);
+        assert!((rms - (0.5f64 / 4.0).sqrt()).abs() < 1e-15);
+    }
+}
