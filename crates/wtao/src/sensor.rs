@@ -60,6 +60,7 @@ use rand_distr::StandardNormal;
 use crate::pupil::Pupil;
 use crate::{Error, Result};
 
+pub mod diffractive;
 /// A geometric Shack-Hartmann sensor on a pupil; see the [module documentation](self).
 #[derive(Debug, Clone)]
 pub struct ShackHartmann {
