@@ -9,13 +9,14 @@
 //! own `Mutex`, which is never contended: the producer only touches the slot at the tail, the
 //! writer only slots between head and tail.
 //!
-//! The writer hands records to a [`TelemetrySink`]. [`BinarySink`] is a plain little-endian file
-//! (read back by [`read_binary`]), written under a temporary name and renamed when finished. The
-//! FITS binary table (one row per frame: FRAME 1K, LATENCY 1J, FLAGS 1J, SLOPES nE, TWEETER nE,
-//! WOOFER nE) plugs in as another `TelemetrySink` once `fits.rs` exists; nothing else changes.
+//! The writer hands records to a [`TelemetrySink`], both written under a temporary name and
+//! renamed when finished, so an interrupted run never leaves a file that looks whole:
+//! - [`FitsSink`]: a FITS binary table `TELEMETRY`, one row per frame (FRAME 1K, LATENCY 1K in ns,
+//!   FLAGS 1J, SLOPES nE, TWEETER nE, WOOFER nE), read by astropy or by [`read_fits`];
+//! - [`BinarySink`]: a plain little-endian file, read back by [`read_binary`].
 
 use std::fs::File;
-use std::io::{BufReader, BufWriter, Read, Write};
+use std::io::{BufReader, BufWriter, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -435,6 +436,326 @@ pub fn read_binary(path: &Path, mut f: impl FnMut(Record<'_>)) -> Result<RecordL
     Ok(layout)
 }
 
+/// `EXTNAME` of the table a [`FitsSink`] writes.
+pub const FITS_TABLE: &str = "TELEMETRY";
+
+/// Bytes of a [`FitsSink`] row before its vectors: FRAME (8), LATENCY (8), FLAGS (4).
+const FITS_ROW_HEAD: usize = 20;
+
+/// A FITS telemetry file: an empty primary HDU, then a binary table [`FITS_TABLE`] with one row
+/// per frame, in frame order:
+///
+/// | column | form | unit | what |
+/// | --- | --- | --- | --- |
+/// | `FRAME` | 1K | | the frame counter |
+/// | `LATENCY` | 1K | ns | the step's latency |
+/// | `FLAGS` | 1J | | [`FLAG_REJECTED`]: the controller rejected the frame (commands held) |
+/// | `SLOPES` | n_s E | | the frame's slopes |
+/// | `TWEETER` | n_at E | m | tweeter commands after the step |
+/// | `WOOFER` | n_aw E | m | woofer commands after the step |
+///
+/// The table's header also carries `DROPPED`, the records the writer thread dropped because it had
+/// fallen behind (the rows of those frames are absent; FRAME shows the gaps). Rows are streamed to
+/// a temporary file; `finish` writes the row count and `DROPPED` into the header, pads the data
+/// to whole FITS blocks, syncs and renames the file over `path`.
+#[derive(Debug)]
+pub struct FitsSink {
+    path: PathBuf,
+    tmp: PathBuf,
+    out: Option<BufWriter<File>>,
+    layout: RecordLayout,
+    /// Where the table's header starts, to rewrite it at `finish`.
+    table_at: u64,
+    rows: u64,
+    scratch: Vec<u8>,
+}
+
+impl FitsSink {
+    /// A sink that will write `path` (its folder must exist).
+    pub fn new(path: &Path) -> Result<FitsSink> {
+        crate::output::check_writable(path, "telemetry file")?;
+        Ok(FitsSink {
+            path: path.to_path_buf(),
+            tmp: crate::output::temp_path(path),
+            out: None,
+            layout: RecordLayout {
+                slopes: 0,
+                tweeter: 0,
+                woofer: 0,
+            },
+            table_at: 0,
+            rows: 0,
+            scratch: Vec::new(),
+        })
+    }
+
+    fn io(&self, source: std::io::Error) -> Error {
+        Error::Io {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    fn fits(&self, e: fitsio_pure::Error) -> Error {
+        self.io(std::io::Error::other(format!("FITS header: {e}")))
+    }
+
+    /// The table's header for `rows` rows and `dropped` dropped records; its length does not
+    /// depend on the two numbers (fixed-format integer cards).
+    fn table_header(&self, rows: u64, dropped: u64) -> Result<Vec<u8>> {
+        use fitsio_pure::header::Card;
+        use fitsio_pure::value::Value;
+        let l = self.layout;
+        let card = |k: &str, v: Value, comment: &str| -> Result<Card> {
+            let mut c = Card::new(k, v).map_err(|e| self.fits(e))?;
+            if !comment.is_empty() {
+                c.comment = Some(comment.into());
+            }
+            Ok(c)
+        };
+        let int = |n: usize| Value::Integer(n as i64);
+        let text = |s: &str| Value::String(s.into());
+        let mut cards = vec![
+            card("XTENSION", text("BINTABLE"), "binary table extension")?,
+            card("BITPIX", Value::Integer(8), "")?,
+            card("NAXIS", Value::Integer(2), "")?,
+            card("NAXIS1", int(FITS_ROW_HEAD + 4 * l.values()), "bytes per row")?,
+            card("NAXIS2", Value::Integer(rows as i64), "rows (frames written)")?,
+            card("PCOUNT", Value::Integer(0), "")?,
+            card("GCOUNT", Value::Integer(1), "")?,
+            card("TFIELDS", Value::Integer(6), "columns")?,
+        ];
+        let columns = [
+            ("FRAME", "1K".to_string(), "", "frame counter"),
+            ("LATENCY", "1K".to_string(), "ns", "step latency"),
+            ("FLAGS", "1J".to_string(), "", "1 = frame rejected, commands held"),
+            ("SLOPES", format!("{}E", l.slopes), "", "slopes of the frame"),
+            ("TWEETER", format!("{}E", l.tweeter), "m", "tweeter commands after the step"),
+            ("WOOFER", format!("{}E", l.woofer), "m", "woofer commands after the step"),
+        ];
+        for (i, (name, form, unit, what)) in columns.into_iter().enumerate() {
+            let n = i + 1;
+            cards.push(card(&format!("TTYPE{n}"), text(name), what)?);
+            cards.push(card(&format!("TFORM{n}"), text(&form), "")?);
+            if !unit.is_empty() {
+                cards.push(card(&format!("TUNIT{n}"), text(unit), "")?);
+            }
+        }
+        cards.push(card("EXTNAME", text(FITS_TABLE), "wtao real-time telemetry")?);
+        cards.push(card(
+            "DROPPED",
+            Value::Integer(dropped as i64),
+            "records dropped: the writer fell behind",
+        )?);
+        fitsio_pure::header::serialize_header(&cards).map_err(|e| self.fits(e))
+    }
+}
+
+impl TelemetrySink for FitsSink {
+    fn begin(&mut self, layout: &RecordLayout) -> Result<()> {
+        use fitsio_pure::header::Card;
+        use fitsio_pure::value::Value;
+        self.layout = *layout;
+        let primary: Vec<Card> = [
+            ("SIMPLE", Value::Logical(true)),
+            ("BITPIX", Value::Integer(8)),
+            ("NAXIS", Value::Integer(0)),
+            ("EXTEND", Value::Logical(true)),
+            ("ORIGIN", Value::String("wtao".into())),
+        ]
+        .into_iter()
+        .map(|(k, v)| Card::new(k, v).map_err(|e| self.fits(e)))
+        .collect::<Result<_>>()?;
+        let head = fitsio_pure::header::serialize_header(&primary).map_err(|e| self.fits(e))?;
+        let table = self.table_header(0, 0)?;
+        let file = File::create(&self.tmp).map_err(|e| self.io(e))?;
+        let mut w = BufWriter::with_capacity(1 << 20, file);
+        w.write_all(&head).map_err(|e| self.io(e))?;
+        w.write_all(&table).map_err(|e| self.io(e))?;
+        self.table_at = head.len() as u64;
+        self.scratch = Vec::with_capacity(FITS_ROW_HEAD + 4 * layout.values());
+        self.out = Some(w);
+        Ok(())
+    }
+
+    fn write(&mut self, r: &Record<'_>) -> Result<()> {
+        let Some(w) = self.out.as_mut() else {
+            return Err(Error::Thread("telemetry sink written before begin".into()));
+        };
+        // FITS is big-endian; LATENCY is a signed 64-bit column, FLAGS a signed 32-bit one.
+        let b = &mut self.scratch;
+        b.clear();
+        b.extend_from_slice(&(r.frame as i64).to_be_bytes());
+        b.extend_from_slice(&i64::from(r.latency_ns).to_be_bytes());
+        b.extend_from_slice(&(r.flags as i32).to_be_bytes());
+        for v in [r.slopes, r.tweeter, r.woofer] {
+            b.extend(v.iter().flat_map(|x| x.to_be_bytes()));
+        }
+        let res = w.write_all(b);
+        res.map_err(|e| self.io(e))?;
+        self.rows += 1;
+        Ok(())
+    }
+
+    fn finish(&mut self, dropped: u64) -> Result<()> {
+        let Some(w) = self.out.take() else {
+            return Ok(());
+        };
+        let result = (|| {
+            let mut file = w.into_inner().map_err(|e| self.io(e.into_error()))?;
+            let data = self.rows * (FITS_ROW_HEAD + 4 * self.layout.values()) as u64;
+            let pad = (2880 - data % 2880) % 2880;
+            file.write_all(&vec![0u8; pad as usize])
+                .map_err(|e| self.io(e))?;
+            let header = self.table_header(self.rows, dropped)?;
+            file.seek(SeekFrom::Start(self.table_at))
+                .and_then(|_| file.write_all(&header))
+                .and_then(|_| file.sync_all())
+                .map_err(|e| self.io(e))?;
+            std::fs::rename(&self.tmp, &self.path).map_err(|e| self.io(e))
+        })();
+        if result.is_err() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+        result
+    }
+}
+
+impl Drop for FitsSink {
+    fn drop(&mut self) {
+        if self.out.is_some() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
+}
+
+/// What [`read_fits`] found besides the records.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FitsTelemetry {
+    /// The vectors' lengths, from the column formats.
+    pub layout: RecordLayout,
+    /// Rows in the table (`NAXIS2`).
+    pub rows: u64,
+    /// Records the writer dropped (`DROPPED`).
+    pub dropped: u64,
+}
+
+/// Reads a [`FitsSink`] file, calling `f` for each row in order. A file that is not one (no
+/// `TELEMETRY` table, other columns) or whose rows run past its end is an error naming the file.
+pub fn read_fits(path: &Path, mut f: impl FnMut(Record<'_>)) -> Result<FitsTelemetry> {
+    use fitsio_pure::value::Value;
+    let bad = |what: String| Error::Fits {
+        path: path.to_path_buf(),
+        hdu: FITS_TABLE.into(),
+        problem: what,
+    };
+    let len = std::fs::metadata(path)
+        .map_err(|source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })?
+        .len();
+    let file = File::open(path).map_err(|source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut reader = fitsio_pure::stream::FitsReader::new(BufReader::with_capacity(1 << 20, file));
+    let mut table = None;
+    while let Some(h) = reader
+        .next_hdu()
+        .map_err(|e| bad(format!("not a readable FITS file: {e}")))?
+    {
+        let is_ours = h.cards.iter().any(|c| {
+            c.keyword_str() == "EXTNAME"
+                && matches!(&c.value, Some(Value::String(s)) if s.trim() == FITS_TABLE)
+        });
+        if is_ours {
+            table = Some(h.clone());
+            break;
+        }
+    }
+    let Some(h) = table else {
+        return Err(bad("no such binary table in the file".into()));
+    };
+    let int = |k: &str| {
+        h.cards
+            .iter()
+            .find(|c| c.keyword_str() == k)
+            .and_then(|c| match c.value {
+                Some(Value::Integer(n)) => Some(n),
+                _ => None,
+            })
+            .ok_or_else(|| bad(format!("no integer header key {k}")))
+    };
+    let form = |n: usize| {
+        h.cards
+            .iter()
+            .find(|c| c.keyword_str() == format!("TFORM{n}"))
+            .and_then(|c| match &c.value {
+                Some(Value::String(s)) => Some(s.trim().to_string()),
+                _ => None,
+            })
+            .unwrap_or_default()
+    };
+    let repeat = |n: usize| -> Result<usize> {
+        let s = form(n);
+        s.strip_suffix('E')
+            .and_then(|r| r.parse().ok())
+            .ok_or_else(|| bad(format!("column {n} has TFORM{n} = '{s}', not nE")))
+    };
+    if (form(1), form(2), form(3)) != ("1K".into(), "1K".into(), "1J".into()) {
+        return Err(bad("not a wtao telemetry table (FRAME, LATENCY, FLAGS)".into()));
+    }
+    let layout = RecordLayout {
+        slopes: repeat(4)?,
+        tweeter: repeat(5)?,
+        woofer: repeat(6)?,
+    };
+    let width = FITS_ROW_HEAD + 4 * layout.values();
+    let rows = int("NAXIS2")?.max(0) as u64;
+    if int("NAXIS1")? != width as i64 {
+        return Err(bad(format!(
+            "NAXIS1 = {}, its columns need {width} bytes per row",
+            int("NAXIS1")?
+        )));
+    }
+    let need = h.data_start as u64 + rows * width as u64;
+    if need > len {
+        return Err(bad(format!(
+            "truncated: {rows} rows need {need} bytes, the file holds {len}"
+        )));
+    }
+    let dropped = int("DROPPED").unwrap_or(0).max(0) as u64;
+    let mut r = reader.into_inner();
+    let mut buf = vec![0u8; width];
+    let mut values = vec![0.0f32; layout.values()];
+    for k in 0..rows {
+        r.read_exact(&mut buf).map_err(|e| Error::Io {
+            path: path.to_path_buf(),
+            source: std::io::Error::new(e.kind(), format!("row {k}: {e}")),
+        })?;
+        for (v, b) in values.iter_mut().zip(buf[FITS_ROW_HEAD..].chunks_exact(4)) {
+            *v = f32::from_be_bytes([b[0], b[1], b[2], b[3]]);
+        }
+        let (s, rest) = values.split_at(layout.slopes);
+        let (t, w) = rest.split_at(layout.tweeter);
+        let be8 = |b: &[u8]| i64::from_be_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]);
+        f(Record {
+            frame: be8(&buf[..8]) as u64,
+            latency_ns: be8(&buf[8..16]).clamp(0, i64::from(u32::MAX)) as u32,
+            flags: i32::from_be_bytes([buf[16], buf[17], buf[18], buf[19]]) as u32,
+            slopes: s,
+            tweeter: t,
+            woofer: w,
+        });
+    }
+    Ok(FitsTelemetry {
+        layout,
+        rows,
+        dropped,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -480,6 +801,188 @@ mod tests {
     #[test]
     fn rtc_telemetry_keeps_every_record_of_5000_frames_at_full_speed() {
         keeps_every_record(5000);
+    }
+
+    #[test]
+    #[ignore = "10^5 frames to FITS (66 MB): run with cargo test --release -p wtao rtc -- --ignored"]
+    fn rtc_fits_telemetry_keeps_every_record_of_1e5_frames_at_full_speed() {
+        fits_keeps_every_record(100_000);
+    }
+
+    #[test]
+    fn rtc_fits_telemetry_keeps_every_record_of_1e4_frames_at_full_speed() {
+        fits_keeps_every_record(10_000);
+    }
+
+    /// Steps the controller as fast as it goes, every frame offered to a FITS sink; then counts
+    /// the rows in the file and checks each against what was recorded.
+    fn fits_keeps_every_record(frames: u64) {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("loop.fits");
+        let mut rt = controller();
+        let l = layout(&rt);
+        let mut tel =
+            Telemetry::start(l, 1 << 14, Box::new(FitsSink::new(&path).unwrap())).unwrap();
+        let slopes: Vec<Vec<f32>> = (0..16)
+            .map(|k| {
+                (0..l.slopes)
+                    .map(|i| ((i * 5 + k) as f32 * 0.07).cos())
+                    .collect()
+            })
+            .collect();
+        // The last frame's commands, to compare with the last row.
+        let mut last = (vec![], vec![]);
+        for k in 0..frames {
+            let s = &slopes[(k % 16) as usize];
+            let t0 = std::time::Instant::now();
+            let (t, w) = rt.step(s).unwrap();
+            let ns = t0.elapsed().as_nanos() as u32;
+            let flags = if k % 1000 == 7 { FLAG_REJECTED } else { 0 };
+            tel.record(k, ns, flags, s, t, w).unwrap();
+            if k == frames - 1 {
+                last = (t.to_vec(), w.to_vec());
+            }
+        }
+        assert!(!path.exists(), "the file appears only when finished");
+        let sum = tel.finish().unwrap();
+        assert_eq!(
+            sum,
+            TelemetrySummary {
+                recorded: frames,
+                written: frames,
+                dropped: 0
+            }
+        );
+        let mut next = 0u64;
+        let got = read_fits(&path, |r| {
+            assert_eq!(r.frame, next);
+            assert_eq!(r.slopes, &slopes[(next % 16) as usize][..]);
+            assert_eq!(r.flags, u32::from(next % 1000 == 7));
+            if next == frames - 1 {
+                assert_eq!((r.tweeter, r.woofer), (&last.0[..], &last.1[..]));
+            }
+            next += 1;
+        })
+        .unwrap();
+        assert_eq!(
+            got,
+            FitsTelemetry {
+                layout: l,
+                rows: frames,
+                dropped: 0
+            }
+        );
+        assert_eq!(next, frames, "rows counted in the file");
+        let bytes = std::fs::metadata(&path).unwrap().len();
+        assert_eq!(bytes % 2880, 0, "whole FITS blocks");
+        assert!(!crate::output::temp_path(&path).exists());
+    }
+
+    /// A sink that blocks every write until the test opens the gate: a disk that has stopped.
+    struct Gated<S> {
+        open: Arc<AtomicBool>,
+        inner: S,
+    }
+    impl<S: TelemetrySink> TelemetrySink for Gated<S> {
+        fn begin(&mut self, l: &RecordLayout) -> Result<()> {
+            self.inner.begin(l)
+        }
+        fn write(&mut self, r: &Record<'_>) -> Result<()> {
+            while !self.open.load(Ordering::Acquire) {
+                std::thread::sleep(Duration::from_micros(200));
+            }
+            self.inner.write(r)
+        }
+        fn finish(&mut self, dropped: u64) -> Result<()> {
+            self.inner.finish(dropped)
+        }
+    }
+
+    #[test]
+    fn rtc_stalled_fits_sink_drops_with_a_counter_never_blocks_and_never_grows() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("stalled.fits");
+        let mut rt = controller();
+        let l = layout(&rt);
+        let open = Arc::new(AtomicBool::new(false));
+        let sink = Gated {
+            open: open.clone(),
+            inner: FitsSink::new(&path).unwrap(),
+        };
+        let cap = 64u64;
+        let mut tel = Telemetry::start(l, cap as usize, Box::new(sink)).unwrap();
+        let bytes = tel.ring_bytes();
+        let s = vec![0.1f32; l.slopes];
+        let frames = 3000u64;
+        let mut kept = vec![];
+        // The writer is stuck on its first record for the whole loop: a step that waited on it
+        // would never return, and a ring that grew would hold every frame.
+        for k in 0..frames {
+            let (t, w) = rt.step(&s).unwrap();
+            if tel.record(k, 0, 0, &s, t, w).unwrap() {
+                kept.push(k);
+            }
+        }
+        assert_eq!(tel.ring_bytes(), bytes, "the ring never grows");
+        assert_eq!(tel.dropped(), frames - cap);
+        assert_eq!(kept, (0..cap).collect::<Vec<_>>(), "the first ring-full is kept");
+        open.store(true, Ordering::Release);
+        let sum = tel.finish().unwrap();
+        assert_eq!(
+            sum,
+            TelemetrySummary {
+                recorded: frames,
+                written: cap,
+                dropped: frames - cap
+            }
+        );
+        let mut rows = vec![];
+        let got = read_fits(&path, |r| rows.push(r.frame)).unwrap();
+        assert_eq!(rows, kept, "the file holds exactly the kept records");
+        assert_eq!((got.rows, got.dropped), (cap, frames - cap));
+    }
+
+    #[test]
+    fn rtc_fits_telemetry_refuses_truncated_and_foreign_files() {
+        let l = RecordLayout {
+            slopes: 3,
+            tweeter: 2,
+            woofer: 1,
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.fits");
+        let mut tel = Telemetry::start(l, 8, Box::new(FitsSink::new(&path).unwrap())).unwrap();
+        for k in 0..5 {
+            tel.record(k, 1000 + k as u32, 0, &[1.0, 2.0, 3.0], &[4.0, 5.0], &[-6.0])
+                .unwrap();
+        }
+        tel.finish().unwrap();
+        let mut n = 0;
+        let got = read_fits(&path, |r| {
+            assert_eq!((r.frame, r.latency_ns), (n, 1000 + n as u32));
+            assert_eq!(
+                (r.slopes, r.tweeter, r.woofer),
+                (&[1.0, 2.0, 3.0][..], &[4.0, 5.0][..], &[-6.0][..])
+            );
+            n += 1;
+        })
+        .unwrap();
+        assert_eq!((got.layout, got.rows, n), (l, 5, 5));
+        // 5 rows of 44 bytes after two header blocks: cut inside the rows.
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::write(&path, &bytes[..2 * 2880 + 100]).unwrap();
+        let e = read_fits(&path, |_| {}).unwrap_err().to_string();
+        assert!(e.contains("truncated") && e.contains("TELEMETRY"), "{e}");
+        // A design-style file without the table.
+        let m = faer::Mat::from_fn(2, 2, |i, j| (i + j) as f64);
+        crate::fits::write(&path, &[], &[crate::fits::Hdu::matrix("H_T", m.as_ref(), "")])
+            .unwrap();
+        let e = read_fits(&path, |_| {}).unwrap_err().to_string();
+        assert!(e.contains("no such binary table"), "{e}");
+        assert!(matches!(
+            read_fits(&dir.path().join("none.fits"), |_| {}),
+            Err(Error::Io { .. })
+        ));
     }
 
     fn keeps_every_record(frames: u64) {
