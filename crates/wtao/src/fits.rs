@@ -610,10 +610,14 @@ fn open(path: &Path) -> Result<FitsFile> {
                 meta.len()
             )
         } else if matches!(&e, fitsio_pure::compat::errors::Error::Fits(fe) if fe.status == 107) {
-            format!(
+            let mut problem = format!(
                 "truncated: a data unit runs past the end of the file ({} bytes)",
                 meta.len()
-            )
+            );
+            if let Some(cut) = locate_truncation(path, meta.len()) {
+                problem += &format!(": {cut}");
+            }
+            problem
         } else {
             format!(
                 "not a readable FITS file (truncated or corrupt?): {}",
@@ -646,6 +650,50 @@ fn open(path: &Path) -> Result<FitsFile> {
         ));
     }
     Ok(f)
+}
+
+/// Which HDU of a truncated file is cut, read from the headers: "HDU RECON (144 × 288 f64) needs
+/// 331776 data bytes, the file holds 1000 of them". None if no data unit is cut (or the file cannot
+/// be walked). Only called on the error path: it reads the file through once.
+fn locate_truncation(path: &Path, len: u64) -> Option<String> {
+    let file = std::fs::File::open(path).ok()?;
+    let mut r = fitsio_pure::stream::FitsReader::new(io::BufReader::new(file));
+    let mut i = 0usize;
+    while let Ok(Some(h)) = r.next_hdu() {
+        let end = (h.data_start + h.data_len) as u64;
+        if end > len {
+            let name = h
+                .cards
+                .iter()
+                .find(|c| c.keyword_str() == "EXTNAME")
+                .and_then(|c| match &c.value {
+                    Some(Value::String(s)) => Some(s.trim().to_string()),
+                    _ => None,
+                })
+                .unwrap_or_else(|| {
+                    if i == 0 {
+                        "PRIMARY".into()
+                    } else {
+                        format!("HDU{i}")
+                    }
+                });
+            let shape = match &h.info {
+                fitsio_pure::hdu::HduInfo::Primary { naxes, .. }
+                | fitsio_pure::hdu::HduInfo::Image { naxes, .. } => {
+                    let s: Vec<usize> = naxes.iter().rev().copied().collect();
+                    format!(" ({})", shape_str(&s))
+                }
+                _ => String::new(),
+            };
+            let have = len.saturating_sub(h.data_start as u64);
+            return Some(format!(
+                "HDU {name}{shape} needs {} data bytes, the file holds {have} of them",
+                h.data_len
+            ));
+        }
+        i += 1;
+    }
+    None
 }
 
 fn describe(e: &fitsio_pure::compat::errors::Error) -> String {
@@ -856,6 +904,39 @@ pub fn read_design(path: &Path, required: &[&str]) -> Result<Contents> {
     for name in required {
         c.image(name)?;
     }
+    check_design_shapes(&c)?;
+    Ok(c)
+}
+
+/// Reads only the image HDUs in `names` (case-insensitive) and the primary keys, opening the file
+/// once (a design file's influence cubes, by far its largest HDUs, are not loaded unless named).
+/// Refuses a missing, truncated or unreadable file, a name the file lacks (listing what it has),
+/// and design HDUs whose shapes disagree ([`check_design_shapes`]).
+pub fn read_design_hdus(path: &Path, names: &[&str]) -> Result<Contents> {
+    let f = open(path)?;
+    let idx = index(path, &f)?;
+    let mut images = Vec::with_capacity(names.len());
+    for name in names {
+        let Some(i) = idx
+            .iter()
+            .position(|(n, _, data)| *data && n.eq_ignore_ascii_case(name))
+        else {
+            return Err(fits_err(
+                path,
+                name,
+                format!("no such HDU with data; the file has {}", listing(&idx)),
+            ));
+        };
+        images.push(load(path, &f, i, &idx[i].0, &idx[i].1)?);
+    }
+    let parsed = f
+        .parsed()
+        .map_err(|e| fits_err(path, "file", describe(&e)))?;
+    let c = Contents {
+        path: path.to_path_buf(),
+        primary: parsed.hdus[0].cards.iter().filter_map(key_of).collect(),
+        images,
+    };
     check_design_shapes(&c)?;
     Ok(c)
 }

@@ -43,6 +43,7 @@ pub mod bench;
 pub mod kernel;
 mod pool;
 
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -524,6 +525,130 @@ impl RtController {
     /// The crossover filter state v_k (woofer modes).
     pub fn filter(&self) -> &[f32] {
         &self.state[self.shape.tweeter_actuators + self.shape.woofer_actuators..]
+    }
+}
+
+/// The HDUs of a design file the real-time controller needs (its influence cubes are not read).
+pub const RT_DESIGN_HDUS: [&str; 8] = ["A_T", "A_W", "H_T", "H_W", "RECON", "M_T", "M_W", "C_WT"];
+
+/// A design file (`wtao design --out`, [`crate::fits::write_design`]) read for the real-time
+/// controller: the matrices of [`RT_DESIGN_HDUS`], the gains and the plant's β and delay from the
+/// primary header (`ALPHA`, `GAMMA`, `GAIN`, `GAMMA_W`, `GAIN_W`, `BETA`, `DELAY`), and the
+/// strokes where the header has them (`STROKE_T`, `STROKE_W`, surface metres).
+///
+/// ```no_run
+/// use wtao::rtc::{RtController, RtDesign};
+///
+/// let design = RtDesign::read("design.fits".as_ref())?;
+/// let mut options = design.options(); // β and delay of the file; 1 thread, f32
+/// options.threads = 2;
+/// let strokes = design.strokes.expect("the file carries STROKE_T and STROKE_W");
+/// let mut rt = RtController::from_design(&design, strokes, options)?;
+/// let (tweeter, woofer) = rt.step(&vec![0.0; rt.shape().slopes])?;
+/// # Ok::<(), wtao::Error>(())
+/// ```
+#[derive(Clone, Debug)]
+pub struct RtDesign {
+    /// The file read.
+    pub path: PathBuf,
+    /// The controller's matrices.
+    pub matrices: Matrices,
+    /// Gains and leaks of the law.
+    pub gains: Gains,
+    /// The woofer lag β of the stability check.
+    pub beta: f64,
+    /// Extra frames of delay of the stability check.
+    pub delay: usize,
+    /// Frame rate (Hz), if the header has `RATE`.
+    pub rate_hz: Option<f64>,
+    /// Strokes, if the header has both `STROKE_T` and `STROKE_W`.
+    pub strokes: Option<Strokes>,
+}
+
+impl RtDesign {
+    /// Reads `path`. Refuses a missing file (I/O error naming it), a truncated or unreadable one
+    /// (naming the HDU that is cut and its shape), a missing HDU or header key (named), matrices
+    /// whose shapes disagree (naming both HDUs and their shapes), and gains out of range.
+    pub fn read(path: &Path) -> Result<RtDesign> {
+        let c = crate::fits::read_design_hdus(path, &RT_DESIGN_HDUS)?;
+        let m = |name: &str| c.matrix(name);
+        let matrices = Matrices {
+            a_t: m("A_T")?,
+            a_w: m("A_W")?,
+            h_t: m("H_T")?,
+            h_w: m("H_W")?,
+            recon: m("RECON")?,
+            m_t: m("M_T")?,
+            m_w: m("M_W")?,
+            c_wt: m("C_WT")?,
+        };
+        // read_design_hdus has checked every HDU's shape against the others (naming both);
+        // the law's own check cannot fail after it, but costs nothing.
+        matrices.dims()?;
+        let key = |name: &str| c.key_f64(name);
+        let gains = Gains {
+            alpha: key("ALPHA")?,
+            gamma_tweeter: key("GAMMA")?,
+            gamma_woofer: key("GAMMA_W")?,
+            gain_tweeter: key("GAIN")?,
+            gain_woofer: key("GAIN_W")?,
+        };
+        let header = |e: Error| Error::Fits {
+            path: path.to_path_buf(),
+            hdu: "PRIMARY".into(),
+            problem: e.to_string(),
+        };
+        gains.validate().map_err(header)?;
+        let beta = key("BETA")?;
+        crate::control::check_range("BETA", beta, 0.0, 1.0, false).map_err(header)?;
+        let delay = c.key_i64("DELAY")?;
+        if !(0..=64).contains(&delay) {
+            return Err(header(Error::invalid("DELAY", delay, "must be in [0, 64]")));
+        }
+        let rate_hz = c.key_f64("RATE").ok();
+        let strokes = match (c.key_f64("STROKE_T"), c.key_f64("STROKE_W")) {
+            (Ok(tweeter), Ok(woofer)) => Some(Strokes { tweeter, woofer }),
+            _ => None,
+        };
+        Ok(RtDesign {
+            path: path.to_path_buf(),
+            matrices,
+            gains,
+            beta,
+            delay: delay as usize,
+            rate_hz,
+            strokes,
+        })
+    }
+
+    /// Options for this design's plant (β and delay of the file): one thread, f32, stability
+    /// required.
+    pub fn options(&self) -> RtOptions {
+        RtOptions::new(self.beta, self.delay)
+    }
+}
+
+impl RtController {
+    /// The controller of a design read by [`RtDesign::read`], with its gains; see [`Self::new`].
+    pub fn from_design(
+        design: &RtDesign,
+        strokes: Strokes,
+        options: RtOptions,
+    ) -> Result<RtController> {
+        RtController::new(&design.matrices, design.gains, strokes, options)
+    }
+
+    /// Reads a design file and builds its controller: single-threaded f32, stability required
+    /// with the file's β and delay, strokes from the file's `STROKE_T` / `STROKE_W` unless
+    /// `strokes` is given (an error naming the keys if neither).
+    pub fn from_design_file(path: &Path, strokes: Option<Strokes>) -> Result<RtController> {
+        let design = RtDesign::read(path)?;
+        let strokes = strokes.or(design.strokes).ok_or_else(|| Error::Fits {
+            path: path.to_path_buf(),
+            hdu: "PRIMARY".into(),
+            problem: "no header keys STROKE_T and STROKE_W (surface m); give the strokes".into(),
+        })?;
+        RtController::from_design(&design, strokes, design.options())
     }
 }
 

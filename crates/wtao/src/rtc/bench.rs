@@ -1,6 +1,7 @@
 //! Latency, jitter and bandwidth of the real-time step on synthetic slopes (`wtao bench rtc`).
 //!
-//! [`run`] builds a [`RtController::synthetic`] of the given shape, steps it over N frames of
+//! [`run`] builds a [`RtController::synthetic`] of the given shape ([`run_controller`] takes any
+//! controller, e.g. one read from a design file), steps it over N frames of
 //! synthetic slopes (a fixed set of 64 vectors, cycled), times every step, and in the same run
 //! measures the machine's read bandwidth with a STREAM-like read of the **same number of bytes on
 //! the same threads** ([`read_bandwidth`]), alternating the two in two rounds so both see the same
@@ -56,9 +57,15 @@ pub struct BenchConfig {
     pub telemetry_capacity: usize,
 }
 
+/// Bytes the telemetry ring of [`BenchConfig::new`] may hold (its capacity is at most 4096 records).
+pub const TELEMETRY_RING_BYTES: usize = 64 << 20;
+
 impl BenchConfig {
-    /// `frames` frames of `shape` on one thread, f32, seed 1, 1 ms spin, 4096-record ring.
+    /// `frames` frames of `shape` on one thread, f32, seed 1, 1 ms spin, and a telemetry ring of
+    /// 4096 records or what fits in [`TELEMETRY_RING_BYTES`] (at least 64 records), whichever is
+    /// fewer.
     pub fn new(shape: Shape, frames: usize) -> Self {
+        let record = 16 + 4 * (shape.slopes + shape.tweeter_actuators + shape.woofer_actuators);
         BenchConfig {
             shape,
             frames,
@@ -66,7 +73,7 @@ impl BenchConfig {
             precision: Precision::F32,
             seed: 1,
             spin: Duration::from_millis(1),
-            telemetry_capacity: 4096,
+            telemetry_capacity: (TELEMETRY_RING_BYTES / record).clamp(64, 4096),
         }
     }
 }
@@ -140,6 +147,12 @@ pub struct BenchReport {
     pub memory_bandwidth_gbps: f64,
     /// achieved_gbps / memory_bandwidth_gbps.
     pub bandwidth_ratio: f64,
+    /// Frames the controller rejected (non-finite slopes or result): commands held.
+    pub rejected: u64,
+    /// Tweeter actuator-frames clipped to stroke over the timed and warm-up frames.
+    pub tweeter_clipped: u64,
+    /// Woofer actuator-frames clipped to stroke.
+    pub woofer_clipped: u64,
     /// Telemetry counts, when a sink was given.
     pub telemetry: Option<TelemetryCounts>,
     /// Every timed step's latency in µs, in frame order (for a histogram).
@@ -174,7 +187,6 @@ pub fn run(cfg: &BenchConfig, sink: Option<Box<dyn TelemetrySink>>) -> Result<Be
     if cfg.frames == 0 {
         return Err(Error::invalid("frames", 0, "must be at least 1"));
     }
-    let shape = cfg.shape;
     let gains = Gains::paper(0.82, 0.99, 0.4);
     let strokes = Strokes {
         tweeter: 10.0,
@@ -184,7 +196,22 @@ pub fn run(cfg: &BenchConfig, sink: Option<Box<dyn TelemetrySink>>) -> Result<Be
     options.threads = cfg.threads;
     options.precision = cfg.precision;
     options.spin = cfg.spin;
-    let mut rt = RtController::synthetic(shape, gains, strokes, options, cfg.seed)?;
+    let rt = RtController::synthetic(cfg.shape, gains, strokes, options, cfg.seed)?;
+    run_controller(rt, cfg, sink)
+}
+
+/// Runs the benchmark on a controller built by the caller (its shape, threads and precision are
+/// the controller's; `cfg`'s are not used), with the slopes, frames, seed and telemetry of `cfg`.
+pub fn run_controller(
+    mut rt: RtController,
+    cfg: &BenchConfig,
+    sink: Option<Box<dyn TelemetrySink>>,
+) -> Result<BenchReport> {
+    if cfg.frames == 0 {
+        return Err(Error::invalid("frames", 0, "must be at least 1"));
+    }
+    let shape = rt.shape();
+    let threads = rt.threads();
     let mut rng = SplitMix(cfg.seed ^ 0x5EED);
     let slopes: Vec<Vec<f32>> = (0..64)
         .map(|_| {
@@ -210,7 +237,7 @@ pub fn run(cfg: &BenchConfig, sink: Option<Box<dyn TelemetrySink>>) -> Result<Be
     let warmup = (cfg.frames / 10).min(200);
     let mut ns = Vec::with_capacity(cfg.frames);
     let mut bw = Vec::with_capacity(2 * bw_reps);
-    let mut reader = StreamRead::new(bytes, cfg.threads, cfg.spin)?;
+    let mut reader = StreamRead::new(bytes, threads, cfg.spin)?;
     let mut frame = 0u64;
     for round in 0..2 {
         bw.extend(reader.passes(bw_reps)?);
@@ -262,6 +289,9 @@ pub fn run(cfg: &BenchConfig, sink: Option<Box<dyn TelemetrySink>>) -> Result<Be
         achieved_gbps,
         memory_bandwidth_gbps,
         bandwidth_ratio: achieved_gbps / memory_bandwidth_gbps,
+        rejected: rt.counters().rejected,
+        tweeter_clipped: rt.counters().tweeter_clipped,
+        woofer_clipped: rt.counters().woofer_clipped,
         telemetry,
         latencies_us,
     })

@@ -355,3 +355,174 @@ fn rtc_synthetic_controller_steps_on_several_threads() {
         );
     }
 }
+
+mod design_file {
+    use super::*;
+    use crate::config::ControlParams;
+    use crate::fits::{self, Hdu, Key};
+
+    fn params(gains: Gains) -> ControlParams {
+        ControlParams {
+            alpha: gains.alpha,
+            beta: 0.82,
+            gamma: gains.gamma_tweeter,
+            gain: gains.gain_tweeter,
+            gamma_woofer: gains.gamma_woofer,
+            gain_woofer: gains.gain_woofer,
+            delay_frames: 0,
+            rate_hz: 1000.0,
+            period_s: 1e-3,
+        }
+    }
+
+    fn stroke_keys() -> [Key; 2] {
+        [
+            Key::float("STROKE_T", 1.75e-6, "tweeter stroke (m)"),
+            Key::float("STROKE_W", 1e-5, "woofer stroke (m)"),
+        ]
+    }
+
+    /// Writes `m` as a design file (the HDU order of `wtao design`), `c_wt` replaced if given.
+    fn write(path: &Path, m: &Matrices, gains: Gains, keys: &[Key], c_wt: Option<&Mat<f64>>) {
+        let hdus = [
+            Hdu::matrix("H_T", m.h_t.as_ref(), "rad/m"),
+            Hdu::matrix("H_W", m.h_w.as_ref(), "rad/m"),
+            Hdu::matrix("A_T", m.a_t.as_ref(), "m/m"),
+            Hdu::matrix("A_W", m.a_w.as_ref(), "m/m"),
+            Hdu::matrix("M_T", m.m_t.as_ref(), ""),
+            Hdu::matrix("M_W", m.m_w.as_ref(), ""),
+            Hdu::matrix("C_WT", c_wt.unwrap_or(&m.c_wt).as_ref(), ""),
+            Hdu::matrix("RECON", m.recon.as_ref(), "m/rad"),
+        ];
+        fits::write_design(path, &params(gains), keys, &hdus).unwrap();
+    }
+
+    #[test]
+    fn rtc_design_file_gives_the_controller_of_its_matrices() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("design.fits");
+        let (m, _) = small();
+        let gains = Gains {
+            alpha: 0.8,
+            gamma_tweeter: 0.99,
+            gamma_woofer: 0.995,
+            gain_tweeter: 0.4,
+            gain_woofer: 0.3,
+        };
+        write(&path, &m, gains, &stroke_keys(), None);
+        let d = RtDesign::read(&path).unwrap();
+        assert_eq!((d.gains, d.beta, d.delay), (gains, 0.82, 0));
+        assert_eq!(d.rate_hz, Some(1000.0));
+        let strokes = Strokes {
+            tweeter: 1.75e-6,
+            woofer: 1e-5,
+        };
+        assert_eq!(d.strokes, Some(strokes));
+        let mut from_file = RtController::from_design_file(&path, None).unwrap();
+        assert!(matches!(from_file.stability(), Stability::Stable { .. }));
+        let mut direct = RtController::new(&m, gains, strokes, RtOptions::new(0.82, 0)).unwrap();
+        assert_eq!(from_file.shape(), direct.shape());
+        for k in 0..300 {
+            let s: Vec<f32> = (0..40).map(|i| ((i * 3 + k) as f32 * 0.1).sin()).collect();
+            let a = from_file.step(&s).unwrap();
+            let (a0, a1) = (a.0.to_vec(), a.1.to_vec());
+            assert_eq!((&a0[..], &a1[..]), direct.step(&s).unwrap(), "frame {k}");
+        }
+        // Strokes given by the caller win over the header's.
+        let big = RtController::from_design_file(&path, Some(BIG)).unwrap();
+        assert_eq!(big.strokes(), BIG);
+    }
+
+    #[test]
+    fn rtc_design_file_missing_or_truncated_is_refused_naming_the_hdu() {
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("none.fits");
+        let e = RtDesign::read(&missing).unwrap_err();
+        assert!(matches!(e, Error::Io { .. }), "{e}");
+        assert!(e.to_string().contains("none.fits"), "{e}");
+
+        let path = dir.path().join("design.fits");
+        let (m, gains) = small();
+        write(&path, &m, gains, &stroke_keys(), None);
+        let bytes = std::fs::read(&path).unwrap();
+        // RECON (12 × 40 f64, 3840 bytes) is the last HDU: cut 1000 bytes into its data.
+        let at = bytes
+            .windows(16)
+            .position(|w| w == b"EXTNAME = 'RECON")
+            .unwrap();
+        let header = at / 2880 * 2880;
+        let cut = dir.path().join("cut.fits");
+        std::fs::write(&cut, &bytes[..header + 2880 + 1000]).unwrap();
+        let e = RtDesign::read(&cut).unwrap_err().to_string();
+        assert!(
+            e.contains("cut.fits")
+                && e.contains("truncated")
+                && e.contains("HDU RECON (12 × 40)")
+                && e.contains("3840 data bytes, the file holds 1000"),
+            "{e}"
+        );
+        // Cut between two HDUs: the primary header's extension count gives it away.
+        std::fs::write(&cut, &bytes[..header]).unwrap();
+        let e = RtDesign::read(&cut).unwrap_err().to_string();
+        assert!(e.contains("promises 8 extensions, the file holds 7"), "{e}");
+        // Not even one FITS block.
+        std::fs::write(&cut, &bytes[..100]).unwrap();
+        let e = RtDesign::read(&cut).unwrap_err().to_string();
+        assert!(e.contains("truncated"), "{e}");
+    }
+
+    #[test]
+    fn rtc_design_file_with_inconsistent_shapes_is_refused_naming_both_hdus() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("design.fits");
+        let (m, gains) = small();
+        // C_WT must be n_w × n_t = 3 × 12; give it 4 rows.
+        let bad = Mat::from_fn(4, 12, |i, j| (i + j) as f64);
+        write(&path, &m, gains, &stroke_keys(), Some(&bad));
+        let e = RtDesign::read(&path).unwrap_err().to_string();
+        assert!(
+            e.contains("HDU C_WT") && e.contains("4 × 12") && e.contains("n_w = 3"),
+            "{e}"
+        );
+        assert!(RtController::from_design_file(&path, None).is_err());
+    }
+
+    #[test]
+    fn rtc_design_file_missing_hdu_or_key_is_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("design.fits");
+        let (m, gains) = small();
+        write(&path, &m, gains, &[], None);
+        // No strokes in the header and none given.
+        let e = RtController::from_design_file(&path, None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("STROKE_T") && e.contains("PRIMARY"), "{e}");
+        assert!(RtController::from_design_file(&path, Some(BIG)).is_ok());
+        // A gain out of range in the header.
+        let mut p = params(gains);
+        p.gain = 7.0;
+        fits::write_design(
+            &path,
+            &p,
+            &[],
+            &[Hdu::matrix("RECON", m.recon.as_ref(), "")],
+        )
+        .unwrap();
+        let e = RtDesign::read(&path).unwrap_err().to_string();
+        assert!(e.contains("RECON") || e.contains("A_T"), "{e}");
+        assert!(e.contains("no such HDU"), "{e}");
+        write(
+            &path,
+            &m,
+            Gains {
+                gain_tweeter: 7.0,
+                ..gains
+            },
+            &[],
+            None,
+        );
+        let e = RtDesign::read(&path).unwrap_err().to_string();
+        assert!(e.contains("PRIMARY") && e.contains("gain = 7"), "{e}");
+    }
+}
