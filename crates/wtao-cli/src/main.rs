@@ -1,5 +1,6 @@
 //! The `wtao` command: parses, prints and plots; all physics and control live in the `wtao` library.
 
+mod bench_cmd;
 mod commands;
 mod plot;
 mod presets_cmd;
@@ -15,7 +16,17 @@ use wtao::stability::LoopParams;
 #[command(name = "wtao", version, about, long_about = None)]
 struct Cli {
     #[command(subcommand)]
-    command: Command,
+    command: TopCommand,
+}
+
+/// The analysis and design commands, then the benchmarks.
+#[derive(Subcommand, Debug)]
+enum TopCommand {
+    #[command(flatten)]
+    Core(Command),
+    /// Benchmarks of the real-time path (`wtao bench rtc`).
+    #[command(subcommand)]
+    Bench(bench_cmd::BenchCommand),
 }
 
 #[derive(Subcommand, Debug)]
@@ -299,7 +310,11 @@ fn main() -> ExitCode {
     };
     plot::register_font();
     wtao::use_sequential_linear_algebra();
-    match commands::run(cli.command) {
+    let result = match cli.command {
+        TopCommand::Core(command) => commands::run(command),
+        TopCommand::Bench(bench) => bench_cmd::run(bench),
+    };
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(Failure::Usage(m)) => {
             eprintln!("error: {m}");

@@ -431,6 +431,124 @@ pub fn mode_maps(
     )
 }
 
+/// The 1-2-5 sequence (…, 10, 20, 50, 100, …) within [lo, hi], for labels on a log axis.
+fn ticks_125(lo: f64, hi: f64) -> Vec<f64> {
+    let mut out = vec![];
+    if !(lo > 0.0 && hi > lo && hi.is_finite()) {
+        return out;
+    }
+    let mut decade = 10f64.powf(lo.log10().floor());
+    while decade <= hi {
+        for m in [1.0, 2.0, 5.0] {
+            let t = m * decade;
+            if t >= lo && t <= hi {
+                out.push(t);
+            }
+        }
+        decade *= 10.0;
+    }
+    out
+}
+
+/// Histogram of step latencies (log-spaced bins on a log axis, log counts) with the median, p99
+/// and p99.9 marked, for `wtao bench rtc --plot`.
+pub fn latency_histogram(
+    path: &Path,
+    title: &str,
+    latencies_us: &[f64],
+    stats: &wtao::rtc::bench::LatencyStats,
+) -> Result<(), Failure> {
+    const BINS: usize = 120;
+    let finite = latencies_us
+        .iter()
+        .copied()
+        .filter(|x| x.is_finite() && *x > 0.0);
+    let (lo, hi) = finite
+        .clone()
+        .fold((f64::INFINITY, 0.0f64), |(a, b), x| (a.min(x), b.max(x)));
+    let (lo, hi) = if lo.is_finite() {
+        (lo / 1.05, (hi * 1.05).max(lo * 1.2))
+    } else {
+        (0.1, 10.0) // no latencies: an empty chart
+    };
+    let step = (hi / lo).ln() / BINS as f64;
+    let edge = |i: usize| lo * (step * i as f64).exp();
+    let mut counts = [0u64; BINS];
+    for x in finite {
+        let i = (((x / lo).ln() / step) as usize).min(BINS - 1);
+        counts[i] += 1;
+    }
+    let top = counts.iter().copied().max().unwrap_or(1).max(1) as f64;
+    render(path, (1000, 640), |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(title, ("sans-serif", 20))
+            .margin(16)
+            .x_label_area_size(48)
+            .y_label_area_size(64)
+            .build_cartesian_2d(
+                (lo..hi).log_scale().with_key_points(ticks_125(lo, hi)),
+                (0.5..top * 3.0).log_scale(),
+            )?;
+        chart
+            .configure_mesh()
+            .x_desc("step latency (µs)")
+            .y_desc("frames per bin")
+            .x_label_formatter(&|v| {
+                if *v >= 10.0 {
+                    format!("{v:.0}")
+                } else {
+                    format!("{v:.2}")
+                }
+            })
+            .y_label_formatter(&|v| format!("{v:.0}"))
+            .label_style(("sans-serif", 16))
+            .axis_desc_style(("sans-serif", 18))
+            .draw()?;
+        chart.draw_series(
+            counts
+                .iter()
+                .enumerate()
+                .filter(|(_, c)| **c > 0)
+                .map(|(i, &c)| {
+                    Rectangle::new([(edge(i), 0.5), (edge(i + 1), c as f64)], TWEETER.filled())
+                }),
+        )?;
+        let marks = [
+            ("median", stats.median_us, RGBColor(44, 160, 44)),
+            ("p99", stats.p99_us, RGBColor(255, 127, 14)),
+            ("p99.9", stats.p999_us, WOOFER),
+        ];
+        let mut marked = false;
+        for (name, x, color) in marks {
+            if !(x > lo && x < hi) {
+                continue;
+            }
+            marked = true;
+            chart
+                .draw_series(DashedLineSeries::new(
+                    [(x, 0.5), (x, top * 3.0)],
+                    6,
+                    4,
+                    color.stroke_width(2),
+                ))?
+                .label(format!("{name} {x:.2} µs"))
+                .legend(move |(px, py)| {
+                    PathElement::new([(px, py), (px + 24, py)], color.stroke_width(2))
+                });
+        }
+        if marked {
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 16))
+                .draw()?;
+        }
+        Ok(())
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -398,3 +398,201 @@ fn bad_system_descriptions_are_refused_by_key() {
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("elt-like"), "{}", stderr(&o));
 }
+
+#[test]
+fn bench_rtc_json_has_the_contract_fields_and_writes_telemetry_and_plot() {
+    let dir = tempfile::tempdir().unwrap();
+    let tlm = dir.path().join("loop.fits");
+    let png = dir.path().join("latency.png");
+    let v = json(&wtao(&[
+        "bench",
+        "rtc",
+        "--preset",
+        "shaneao",
+        "--frames",
+        "500",
+        "--json",
+        "--telemetry",
+        tlm.to_str().unwrap(),
+        "--plot",
+        png.to_str().unwrap(),
+    ]));
+    let num = |k: &str| {
+        v[k].as_f64()
+            .unwrap_or_else(|| panic!("{k} missing in {v}"))
+    };
+    let (med, p99, p999, max) = (
+        num("median_us"),
+        num("p99_us"),
+        num("p999_us"),
+        num("max_us"),
+    );
+    assert!(0.0 < med && med <= p99 && p99 <= p999 && p999 <= max, "{v}");
+    assert!(num("achieved_gbps") > 0.0 && num("memory_bandwidth_gbps") > 0.0);
+    let ratio = num("achieved_gbps") / num("memory_bandwidth_gbps");
+    assert!((num("bandwidth_ratio") - ratio).abs() < 1e-9 * ratio);
+    assert_eq!(v["frames"], 500);
+    assert_eq!(v["threads"], 1);
+    assert_eq!(v["precision"], "f32");
+    assert_eq!(v["rejected"], 0);
+    assert_eq!(
+        (v["slopes"].as_u64(), v["tweeter_actuators"].as_u64()),
+        (Some(288), Some(1024))
+    );
+    assert_eq!(
+        (v["woofer_actuators"].as_u64(), v["woofer_modes"].as_u64()),
+        (Some(52), Some(52))
+    );
+    // 1128 rows × (288 + 52 → 352 padded) columns of f32.
+    assert_eq!(v["matrix_bytes"], 1128 * 352 * 4);
+    assert!(v["source"].as_str().unwrap().contains("synthetic"));
+    // Every frame, the 50 warm-up frames included, is recorded; none dropped.
+    assert_eq!(v["telemetry_written"], 550);
+    assert_eq!(v["telemetry_dropped"], 0);
+    let mut rows = 0u64;
+    let t = wtao::telemetry::read_fits(&tlm, |r| {
+        assert_eq!(r.frame, rows);
+        rows += 1;
+    })
+    .unwrap();
+    assert_eq!((rows, t.dropped), (550, 0), "rows counted in the file");
+    assert_eq!(t.layout.slopes, 288);
+    let head = std::fs::read(&png).unwrap();
+    assert_eq!(&head[1..4], b"PNG");
+    assert!(!Path::new(&format!("{}.tmp", png.display())).exists());
+}
+
+#[test]
+fn bench_rtc_bf16_on_two_threads_and_text_output() {
+    let v = json(&wtao(&[
+        "bench",
+        "rtc",
+        "--frames",
+        "300",
+        "--threads",
+        "2",
+        "--precision",
+        "bf16",
+        "--json",
+    ]));
+    assert_eq!(v["threads"], 2);
+    assert_eq!(v["precision"], "bf16");
+    assert_eq!(v["matrix_bytes"], 1128 * 352 * 2, "half the bytes of f32");
+    assert!(v["telemetry_written"].is_null());
+    let o = wtao(&["bench", "rtc", "--frames", "200"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = String::from_utf8_lossy(&o.stdout);
+    for needle in [
+        "median",
+        "p99.9",
+        "GB/s",
+        "STREAM-like",
+        "ratio",
+        "synthetic",
+    ] {
+        assert!(text.contains(needle), "{needle} missing in {text}");
+    }
+}
+
+#[test]
+fn bench_rtc_bad_flags_are_refused_naming_flag_value_and_range() {
+    let dir = tempfile::tempdir().unwrap();
+    let txt = dir.path().join("t.txt");
+    let svg = dir.path().join("h.svg");
+    let cases: &[(&[&str], &[&str])] = &[
+        (
+            &["--precision", "f16"],
+            &["--precision", "f16", "f32 or bf16"],
+        ),
+        (&["--threads", "0"], &["--threads", "0", "1..=64"]),
+        (&["--threads", "65"], &["--threads", "65"]),
+        (&["--frames", "0"], &["--frames", "0", "[1, 10000000]"]),
+        (&["--frames", "many"], &["--frames", "many"]),
+        (
+            &["--preset", "vlt"],
+            &["--preset", "vlt", "shaneao or elt-like"],
+        ),
+        (
+            &["--telemetry", txt.to_str().unwrap()],
+            &["--telemetry", "t.txt", ".fits"],
+        ),
+        (
+            &["--telemetry", "/no/such/dir/t.fits"],
+            &["--telemetry", "/no/such/dir"],
+        ),
+        (
+            &["--plot", svg.to_str().unwrap()],
+            &["--plot", "h.svg", ".png"],
+        ),
+        (
+            &["--design", "/no/such/design.fits"],
+            &["--design", "/no/such/design.fits", "no such file"],
+        ),
+        (
+            &["--design", "d.fits", "--preset", "shaneao"],
+            &["--design", "--preset"],
+        ),
+    ];
+    for (args, needles) in cases {
+        let mut all = vec!["bench", "rtc"];
+        all.extend_from_slice(args);
+        let o = wtao(&all);
+        let e = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {e}");
+        assert_eq!(e.trim().lines().count(), 1, "{args:?}: one line: {e}");
+        for n in *needles {
+            assert!(e.contains(n), "{args:?}: {n} missing in {e}");
+        }
+    }
+    assert!(!txt.exists() && !svg.exists());
+}
+
+#[test]
+fn bench_rtc_runs_a_design_file_and_refuses_a_truncated_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let design = dir.path().join("design.fits");
+    let o = wtao(&[
+        "design",
+        "--preset",
+        "shaneao-8x",
+        "--out",
+        design.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let tlm = dir.path().join("loop.tlm");
+    let v = json(&wtao(&[
+        "bench",
+        "rtc",
+        "--design",
+        design.to_str().unwrap(),
+        "--frames",
+        "300",
+        "--telemetry",
+        tlm.to_str().unwrap(),
+        "--json",
+    ]));
+    assert!(v["source"].as_str().unwrap().contains("design.fits"), "{v}");
+    let shapes = wtao::fits::image_shapes(&design).unwrap();
+    let shape = |n: &str| shapes.iter().find(|(h, _)| h == n).unwrap().1.clone();
+    assert_eq!(v["slopes"].as_u64(), Some(shape("RECON")[1] as u64));
+    assert_eq!(
+        v["tweeter_actuators"].as_u64(),
+        Some(shape("A_T")[0] as u64)
+    );
+    assert_eq!(v["woofer_modes"].as_u64(), Some(shape("M_W")[0] as u64));
+    assert_eq!(v["telemetry_written"], 330);
+    let mut n = 0;
+    wtao::telemetry::read_binary(&tlm, |_| n += 1).unwrap();
+    assert_eq!(n, 330);
+    // Cut the file in the middle: refused at load, naming the HDU that is cut.
+    let bytes = std::fs::read(&design).unwrap();
+    let cut = dir.path().join("cut.fits");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let o = wtao(&["bench", "rtc", "--design", cut.to_str().unwrap()]);
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(
+        e.contains("cut.fits") && e.contains("truncated") && e.contains("HDU "),
+        "{e}"
+    );
+}

@@ -519,8 +519,16 @@ impl FitsSink {
             card("XTENSION", text("BINTABLE"), "binary table extension")?,
             card("BITPIX", Value::Integer(8), "")?,
             card("NAXIS", Value::Integer(2), "")?,
-            card("NAXIS1", int(FITS_ROW_HEAD + 4 * l.values()), "bytes per row")?,
-            card("NAXIS2", Value::Integer(rows as i64), "rows (frames written)")?,
+            card(
+                "NAXIS1",
+                int(FITS_ROW_HEAD + 4 * l.values()),
+                "bytes per row",
+            )?,
+            card(
+                "NAXIS2",
+                Value::Integer(rows as i64),
+                "rows (frames written)",
+            )?,
             card("PCOUNT", Value::Integer(0), "")?,
             card("GCOUNT", Value::Integer(1), "")?,
             card("TFIELDS", Value::Integer(6), "columns")?,
@@ -528,10 +536,30 @@ impl FitsSink {
         let columns = [
             ("FRAME", "1K".to_string(), "", "frame counter"),
             ("LATENCY", "1K".to_string(), "ns", "step latency"),
-            ("FLAGS", "1J".to_string(), "", "1 = frame rejected, commands held"),
-            ("SLOPES", format!("{}E", l.slopes), "", "slopes of the frame"),
-            ("TWEETER", format!("{}E", l.tweeter), "m", "tweeter commands after the step"),
-            ("WOOFER", format!("{}E", l.woofer), "m", "woofer commands after the step"),
+            (
+                "FLAGS",
+                "1J".to_string(),
+                "",
+                "1 = frame rejected, commands held",
+            ),
+            (
+                "SLOPES",
+                format!("{}E", l.slopes),
+                "",
+                "slopes of the frame",
+            ),
+            (
+                "TWEETER",
+                format!("{}E", l.tweeter),
+                "m",
+                "tweeter commands after the step",
+            ),
+            (
+                "WOOFER",
+                format!("{}E", l.woofer),
+                "m",
+                "woofer commands after the step",
+            ),
         ];
         for (i, (name, form, unit, what)) in columns.into_iter().enumerate() {
             let n = i + 1;
@@ -541,7 +569,11 @@ impl FitsSink {
                 cards.push(card(&format!("TUNIT{n}"), text(unit), "")?);
             }
         }
-        cards.push(card("EXTNAME", text(FITS_TABLE), "wtao real-time telemetry")?);
+        cards.push(card(
+            "EXTNAME",
+            text(FITS_TABLE),
+            "wtao real-time telemetry",
+        )?);
         cards.push(card(
             "DROPPED",
             Value::Integer(dropped as i64),
@@ -704,7 +736,9 @@ pub fn read_fits(path: &Path, mut f: impl FnMut(Record<'_>)) -> Result<FitsTelem
             .ok_or_else(|| bad(format!("column {n} has TFORM{n} = '{s}', not nE")))
     };
     if (form(1), form(2), form(3)) != ("1K".into(), "1K".into(), "1J".into()) {
-        return Err(bad("not a wtao telemetry table (FRAME, LATENCY, FLAGS)".into()));
+        return Err(bad(
+            "not a wtao telemetry table (FRAME, LATENCY, FLAGS)".into()
+        ));
     }
     let layout = RecordLayout {
         slopes: repeat(4)?,
@@ -925,7 +959,11 @@ mod tests {
         }
         assert_eq!(tel.ring_bytes(), bytes, "the ring never grows");
         assert_eq!(tel.dropped(), frames - cap);
-        assert_eq!(kept, (0..cap).collect::<Vec<_>>(), "the first ring-full is kept");
+        assert_eq!(
+            kept,
+            (0..cap).collect::<Vec<_>>(),
+            "the first ring-full is kept"
+        );
         open.store(true, Ordering::Release);
         let sum = tel.finish().unwrap();
         assert_eq!(
@@ -953,8 +991,15 @@ mod tests {
         let path = dir.path().join("t.fits");
         let mut tel = Telemetry::start(l, 8, Box::new(FitsSink::new(&path).unwrap())).unwrap();
         for k in 0..5 {
-            tel.record(k, 1000 + k as u32, 0, &[1.0, 2.0, 3.0], &[4.0, 5.0], &[-6.0])
-                .unwrap();
+            tel.record(
+                k,
+                1000 + k as u32,
+                0,
+                &[1.0, 2.0, 3.0],
+                &[4.0, 5.0],
+                &[-6.0],
+            )
+            .unwrap();
         }
         tel.finish().unwrap();
         let mut n = 0;
@@ -975,8 +1020,12 @@ mod tests {
         assert!(e.contains("truncated") && e.contains("TELEMETRY"), "{e}");
         // A design-style file without the table.
         let m = faer::Mat::from_fn(2, 2, |i, j| (i + j) as f64);
-        crate::fits::write(&path, &[], &[crate::fits::Hdu::matrix("H_T", m.as_ref(), "")])
-            .unwrap();
+        crate::fits::write(
+            &path,
+            &[],
+            &[crate::fits::Hdu::matrix("H_T", m.as_ref(), "")],
+        )
+        .unwrap();
         let e = read_fits(&path, |_| {}).unwrap_err().to_string();
         assert!(e.contains("no such binary table"), "{e}");
         assert!(matches!(
