@@ -1,12 +1,13 @@
 //! Runs the real-time step benchmark and prints the report as JSON (what `wtao bench rtc` wraps).
 //!
 //! `cargo run --release -p wtao --example bench_rtc -- [shaneao|elt-like] [frames] [threads] [f32|bf16] [telemetry-file]`
+//! (a telemetry file ending in `.fits` is a FITS binary table, any other a wtao binary file)
 
 use std::path::Path;
 
 use wtao::rtc::Shape;
 use wtao::rtc::bench::{BenchConfig, run};
-use wtao::telemetry::{BinarySink, TelemetrySink};
+use wtao::telemetry::{BinarySink, FitsSink, TelemetrySink};
 
 fn main() -> wtao::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -31,6 +32,7 @@ fn main() -> wtao::Result<()> {
         .map_err(|_| wtao::Error::invalid("threads", arg(2, ""), "must be a count"))?;
     cfg.precision = arg(3, "f32").parse()?;
     let sink: Option<Box<dyn TelemetrySink>> = match args.get(4) {
+        Some(p) if p.ends_with(".fits") => Some(Box::new(FitsSink::new(Path::new(p))?)),
         Some(p) => Some(Box::new(BinarySink::new(Path::new(p))?)),
         None => None,
     };
