@@ -22,7 +22,9 @@
 //!
 //! The primary header carries the controller parameters `ALPHA`, `BETA`, `GAMMA`, `GAIN`, `GAMMA_W`,
 //! `GAIN_W`, `DELAY`, `RATE` ([`control_keys`]). [`read_design`] loads the file back and refuses a
-//! missing file, a truncated one, a missing HDU, or HDUs whose shapes disagree, naming the HDUs and shapes.
+//! missing file, a truncated one, a missing HDU, or HDUs whose shapes disagree, naming the HDUs and shapes;
+//! [`read_design_hdus`] does the same for named HDUs only (the real-time controller's,
+//! [`crate::rtc::RtDesign`]), leaving the influence cubes unread.
 //!
 //! ```
 //! use faer::Mat;

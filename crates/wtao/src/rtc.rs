@@ -38,6 +38,10 @@
 //!   circle, unless the caller forces it; the outcome is kept in [`RtController::stability`].
 //!
 //! `step` allocates nothing and takes no lock when single-threaded.
+//!
+//! A controller is built from [`Matrices`] ([`RtController::new`]), from a design file written by
+//! `wtao design --out` ([`RtDesign::read`], [`RtController::from_design_file`]), or on a random
+//! matrix of a given [`Shape`] for benchmarks ([`RtController::synthetic`], [`bench`](mod@bench)).
 
 pub mod bench;
 pub mod kernel;
