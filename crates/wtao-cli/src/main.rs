@@ -227,7 +227,7 @@ impl LoopArgs {
     }
 }
 
-fn number(s: &str) -> Result<f64, String> {
+pub(crate) fn number(s: &str) -> Result<f64, String> {
     s.parse::<f64>()
         .map_err(|_| format!("`{s}` is not a number"))
 }
@@ -243,11 +243,11 @@ fn unit_open(s: &str) -> Result<f64, String> {
     ranged(s, 0.0, 1.0, false)
 }
 
-fn unit_closed(s: &str) -> Result<f64, String> {
+pub(crate) fn unit_closed(s: &str) -> Result<f64, String> {
     ranged(s, 0.0, 1.0, true)
 }
 
-fn gain(s: &str) -> Result<f64, String> {
+pub(crate) fn gain(s: &str) -> Result<f64, String> {
     ranged(s, 0.0, 4.0, true)
 }
 
@@ -260,7 +260,7 @@ fn finite(s: &str) -> Result<f64, String> {
     }
 }
 
-fn non_negative(s: &str) -> Result<f64, String> {
+pub(crate) fn non_negative(s: &str) -> Result<f64, String> {
     ranged(s, 0.0, f64::MAX, true)
 }
 
@@ -280,7 +280,7 @@ fn count(s: &str, min: usize) -> Result<usize, String> {
     }
 }
 
-fn frames(s: &str) -> Result<usize, String> {
+pub(crate) fn frames(s: &str) -> Result<usize, String> {
     count(s, 1)
 }
 

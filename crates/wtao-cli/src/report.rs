@@ -41,7 +41,7 @@ pub fn plots(
                 &|f: &FrameStats| f.residual_rms_m * 1e9,
                 RESIDUAL,
                 format!(
-                    "residual, mean {:.1} nm (Strehl {:.3} at {} µm)",
+                    "residual, mean {:.1} nm (Strehl {:.3} at {:.2} µm)",
                     s.residual_rms_nm,
                     s.strehl_psf,
                     s.science_wavelength_m * 1e6
@@ -50,6 +50,10 @@ pub fn plots(
         ],
         &out.frames,
     )?;
+    psf(&dir.join("psf.png"), design, out)?;
+    if s.strategy == "open-loop" {
+        return Ok(()); // the mirrors stay flat: nothing else to show
+    }
     time_series(
         &dir.join("stroke.png"),
         &title("Stroke used (fraction of each mirror's limit)"),
@@ -108,7 +112,6 @@ pub fn plots(
         &out.frames,
     )?;
     shared_psd(&dir.join("shared_psd.png"), out, crossover)?;
-    psf(&dir.join("psf.png"), design, out)?;
     commands(&dir.join("commands.png"), design, out)
 }
 
@@ -242,7 +245,8 @@ where
 /// The shared modes' temporal PSDs on each mirror, with the design's crossover frequency.
 fn shared_psd(path: &Path, out: &Outcome, crossover: Option<f64>) -> Result<(), Failure> {
     let sp = &out.spectra;
-    if sp.frequency_hz.len() < 2 {
+    // Nothing to draw with fewer than two frequencies or with both mirrors flat (open loop).
+    if sp.frequency_hz.len() < 2 || !sp.woofer.iter().chain(&sp.tweeter).any(|v| *v > 0.0) {
         return Ok(());
     }
     render(path, (1000, 680), |root| {
@@ -262,8 +266,7 @@ fn shared_psd(path: &Path, out: &Outcome, crossover: Option<f64>) -> Result<(), 
             .caption(
                 format!(
                     "Shared modes on each mirror (sum over {} modes): {}",
-                    out.last_woofer.len().min(sp.frequency_hz.len()),
-                    out.summary.strategy
+                    sp.modes, out.summary.strategy
                 ),
                 ("sans-serif", 22),
             )
@@ -338,7 +341,7 @@ fn psf(path: &Path, design: &Design, out: &Outcome) -> Result<(), Failure> {
         let mut chart = ChartBuilder::on(root)
             .caption(
                 format!(
-                    "Long-exposure PSF at {} µm: Strehl {:.3}, FWHM {:.3}\" ({})",
+                    "Long-exposure PSF at {:.2} µm: Strehl {:.3}, FWHM {:.3}\" ({})",
                     s.science_wavelength_m * 1e6,
                     s.strehl_psf,
                     s.psf_fwhm_rad.to_degrees() * 3600.0,

@@ -38,6 +38,12 @@ pub struct SimulateArgs {
     /// Wind speed of every layer, m/s (default: the TOML's layers).
     #[arg(long, value_name = "MPS", value_parser = crate::non_negative, allow_negative_numbers = true)]
     wind: Option<f64>,
+    /// Loop gain of both mirrors, overriding the TOML's [control].gain (0 to 2, exclusive).
+    #[arg(long, value_parser = crate::gain, allow_negative_numbers = true)]
+    gain: Option<f64>,
+    /// Integrator leak of both mirrors, overriding the TOML's [control].gamma (0 to 1].
+    #[arg(long, value_parser = crate::unit_closed, allow_negative_numbers = true)]
+    gamma: Option<f64>,
     /// Report folder (PNG plots, telemetry FITS, frames CSV, summary JSON).
     #[arg(long, value_name = "DIR", default_value = "wtao-report")]
     out: PathBuf,
@@ -140,7 +146,16 @@ fn atmosphere(cfg: &SystemConfig, args: &SimulateArgs) -> AtmosphereConfig {
 }
 
 pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
-    let (cfg, label) = load_system(&args.system)?;
+    let (mut cfg, label) = load_system(&args.system)?;
+    if let Some(g) = args.gain {
+        cfg.control.gain = g;
+        cfg.control.gain_woofer = None;
+    }
+    if let Some(g) = args.gamma {
+        cfg.control.gamma = g;
+        cfg.control.gamma_woofer = None;
+    }
+    cfg.validate("the command line")?;
     let strategy = args
         .strategy
         .clone()
@@ -338,7 +353,7 @@ fn print_table(rows: &[&Summary]) {
         "  {:<15} {:>9} {:>9} {:>9} {:>8} {:>8} {:>8} {:>10} {:>8} {:>9} {:>7}",
         "",
         "nm RMS",
-        format!("{lambda} µm"),
+        format!("{lambda:.2} µm"),
         "",
         "peak",
         "peak",

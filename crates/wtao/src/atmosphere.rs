@@ -1534,6 +1534,51 @@ mod tests {
         assert!(rel(mean, noll) < 0.15, "{mean} vs {noll}");
     }
 
+    /// Issue 4: residual variance after removing the first J Noll Zernikes (J = 1 … 21) matches
+    /// Noll (1976), table IV, within 10%, averaged over 800 screens on a full 3-m disk.
+    #[test]
+    fn zernike_residuals_match_nolls_table() {
+        const NOLL: [f64; 21] = [
+            1.0299, 0.582, 0.134, 0.111, 0.0880, 0.0648, 0.0587, 0.0525, 0.0463, 0.0401, 0.0377,
+            0.0352, 0.0328, 0.0304, 0.0279, 0.0267, 0.0255, 0.0243, 0.0232, 0.0220, 0.0208,
+        ];
+        let (d, r0) = (3.0, 0.1);
+        let pupil = Pupil::new(64, d, 0.0, None).unwrap();
+        let points: Vec<(f64, f64)> = pupil.positions().iter().map(|p| (p[0], p[1])).collect();
+        let z = crate::zernike::zernike_basis(21, &points, d / 2.0).unwrap();
+        let w = pupil.weights();
+        // Least-squares fits of the first J modes in the pupil inner product: residual variance
+        // by a QR of √w Z, one prefix at a time (the QR of a prefix is the prefix of the QR).
+        let sz = Mat::from_fn(z.nrows(), z.ncols(), |i, j| w[i].sqrt() * z[(i, j)]);
+        let q = sz.qr().compute_thin_Q();
+        // 800 screens: one mode's variance then has a standard error of 5% (with 400 screens and
+        // another seed the astigmatism's scatter put J = 5 at 11.5%).
+        let screens = screens_on_pupil(&pupil, VonKarman::new(r0, 1e6).unwrap(), 800, 7).unwrap();
+        let area: f64 = w.iter().sum();
+        let mut residual = [0.0; 21];
+        for s in &screens {
+            let sw: Vec<f64> = s.iter().zip(w).map(|(v, w)| v * w.sqrt()).collect();
+            let mut left = sw.iter().map(|v| v * v).sum::<f64>();
+            for (j, r) in residual.iter_mut().enumerate() {
+                let c: f64 = q.col(j).iter().zip(&sw).map(|(a, b)| a * b).sum();
+                left -= c * c;
+                *r += left / area / screens.len() as f64;
+            }
+        }
+        let scale = (d / r0).powf(5.0 / 3.0);
+        let mut worst = 0.0f64;
+        for (j, (&got, &noll)) in residual.iter().zip(&NOLL).enumerate() {
+            let ratio = got / (noll * scale);
+            eprintln!(
+                "J = {:2}: residual {got:8.3} rad², Noll {:8.3}, ratio {ratio:.3}",
+                j + 1,
+                noll * scale
+            );
+            worst = worst.max((ratio - 1.0).abs());
+        }
+        assert!(worst < 0.10, "worst ratio error {worst}");
+    }
+
     /// Structure functions along (column lags) and across (row lags) and the mean square, for the
     /// columns [start, start + count) of a long run of an infinite screen.
     struct BlockStats {

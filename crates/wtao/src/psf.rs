@@ -270,7 +270,8 @@ mod tests {
             "first ring {first_min} λ/D"
         );
         assert!((im.strehl().unwrap() - 1.0).abs() < 1e-12);
-        assert_eq!(dl, im.long_exposure().unwrap());
+        let le = im.long_exposure().unwrap();
+        assert!(dl.iter().zip(&le).all(|(a, b)| (a - b).abs() < 1e-12));
     }
 
     #[test]
@@ -308,6 +309,34 @@ mod tests {
             .max_by(|&a, &b| img[a].total_cmp(&img[b]))
             .unwrap();
         assert_eq!((imax % m, imax / m), (m / 2 + 4, m / 2));
+    }
+
+    /// Issue 4: the long-exposure PSF through Kolmogorov turbulence (open loop, unobstructed 3-m
+    /// aperture, 500 nm, L0 very large) has the seeing FWHM 0.98 λ/r0 within 20%.
+    #[test]
+    fn long_exposure_width_is_the_seeing_width() {
+        use crate::atmosphere::{VonKarman, phase_to_opd, screens_on_pupil};
+        let (d, r0, lambda) = (3.0, 0.12, 500e-9);
+        let pupil = Pupil::new(128, d, 0.0, None).unwrap();
+        let mut im = Imager::new(&pupil, lambda, 2).unwrap();
+        let screens =
+            screens_on_pupil(&pupil, VonKarman::new(r0, 1e6).unwrap(), 400, 1994).unwrap();
+        for s in &screens {
+            let opd: Vec<f64> = s.iter().map(|&p| phase_to_opd(p)).collect();
+            im.add_frame(&opd).unwrap();
+        }
+        let seeing = 0.98 * lambda / r0;
+        let fwhm = im.fwhm().unwrap();
+        eprintln!(
+            "FWHM {:.3}\" vs seeing {:.3}\"",
+            fwhm.to_degrees() * 3600.0,
+            seeing.to_degrees() * 3600.0
+        );
+        assert!(
+            (fwhm / seeing - 1.0).abs() < 0.2,
+            "FWHM {fwhm} vs {seeing} rad"
+        );
+        assert!(im.strehl().unwrap() < 0.01);
     }
 
     #[test]

@@ -22,13 +22,25 @@
 //! - the shared modes (the woofer's modes): their coefficients on each mirror, c_w = A_w† ā_w
 //!   (the woofer as applied) and c_t = M_w C_wt A_t† a_t (the tweeter's share of the same modes);
 //!   the woofer's fraction of their variance Σ⟨c_w²⟩ / (Σ⟨c_w²⟩ + Σ⟨c_t²⟩); their temporal power
-//!   spectra on each mirror; and the **fighting** amplitude: the fighting mode (the paper's
-//!   eigenvector [−1, 1, 0, 1]) is slow (λ = γ), so both mirrors' shared-mode coefficients are
-//!   averaged over [`FIGHTING_AVERAGE_S`] (an exponential moving average, which removes the
-//!   tweeter's legitimate high-pass share above the crossover), and the fighting amplitude is the
-//!   RMS over shared modes of the part of the two averages that cancel, min(|c̄_w|, |c̄_t|) where
-//!   their signs differ. It stays near 0 under the paper's law (the hand-over leaves no slow
-//!   shared content on the tweeter) and grows under a naive split once a mirror clips.
+//!   spectra on each mirror; and the **fighting** amplitude below.
+//!
+//! **Fighting.** The fighting mode is the state in which the two mirrors hold a shared mode in
+//! opposite directions, changing nothing the sensor sees; it is unreachable from the slopes, so it
+//! is only excited when something breaks the linear law (a clip). It is measured from the
+//! controller's state, per shared mode j, through the mode's left eigenvector (its modal
+//! coordinate evolves as z_k = γ z_k-1 with no input), scaled to metres on each mirror:
+//!
+//! ```text
+//! woofer-tweeter   z = (α−γ) c_t + (γ−1) c_w + v,   f = z / (2γ − α − 1)   (γ = γ_t)
+//! naive-split      f = (c_w − c_t) / 2
+//! static-split     f = c_t        (the tweeter's shared content, never driven)
+//! tweeter-only     f = 0
+//! ```
+//!
+//! with c_t = M_w C_wt A_t† a_t,k and c_w = A_w† a_w,k the commands' shared-mode coefficients and
+//! v the crossover state. The amplitude is √(Σ_j f_j²). It is exactly 0 (to rounding) while
+//! nothing clips and the leaks are equal; for the woofer-tweeter law with γ = 1 it is the paper's
+//! invariant v_k = (1−α) c_t,k. With unequal leaks it is a diagnostic, not an invariant.
 
 use std::time::Instant;
 
@@ -51,10 +63,6 @@ use crate::{Error, Result};
 /// Outer scale used when the configuration asks for pure Kolmogorov turbulence (`l0_m = inf`):
 /// the infinite screens need a finite one; at 1 km it is Kolmogorov on any telescope.
 pub const KOLMOGOROV_OUTER_SCALE_M: f64 = 1e3;
-
-/// Averaging time of the shared-mode coefficients for the fighting amplitude, seconds (several
-/// periods of a crossover of tens of Hz).
-pub const FIGHTING_AVERAGE_S: f64 = 0.1;
 
 /// How a run is set up, besides the design and the atmosphere.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -205,6 +213,8 @@ pub struct Summary {
 /// The shared modes' temporal power spectra on each mirror, summed over the modes.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SharedSpectra {
+    /// Number of shared modes summed.
+    pub modes: usize,
     /// Frequencies, Hz (from 1/segment to the Nyquist rate).
     pub frequency_hz: Vec<f64>,
     /// One-sided PSD of the woofer's shared-mode coefficients, m²/Hz.
@@ -255,10 +265,9 @@ pub struct Simulation<'d> {
     woofer: Vec<f64>,
     c_w: Vec<f64>,
     c_t: Vec<f64>,
-    /// Moving averages of c_w and c_t over FIGHTING_AVERAGE_S, and the average's weight per frame.
-    slow_w: Vec<f64>,
-    slow_t: Vec<f64>,
-    smoothing: f64,
+    /// The commands' shared-mode coefficients (for the fighting amplitude).
+    cmd_w: Vec<f64>,
+    cmd_t: Vec<f64>,
     /// Shared-mode coefficients per settled frame, mode-major: [mode][frame].
     history_w: Vec<Vec<f64>>,
     history_t: Vec<Vec<f64>>,
@@ -331,9 +340,8 @@ impl<'d> Simulation<'d> {
             woofer: vec![0.0; d.woofer_actuators],
             c_w: vec![0.0; d.woofer_modes],
             c_t: vec![0.0; d.woofer_modes],
-            slow_w: vec![0.0; d.woofer_modes],
-            slow_t: vec![0.0; d.woofer_modes],
-            smoothing: 1.0 - (-1.0 / (FIGHTING_AVERAGE_S * p.rate_hz)).exp(),
+            cmd_w: vec![0.0; d.woofer_modes],
+            cmd_t: vec![0.0; d.woofer_modes],
             history_w: vec![Vec::with_capacity(settled); d.woofer_modes],
             history_t: vec![Vec::with_capacity(settled); d.woofer_modes],
         })
@@ -400,26 +408,7 @@ impl<'d> Simulation<'d> {
             self.tweeter_shared.as_ref(),
             self.plant.applied_tweeter(),
         );
-        let a = self.smoothing;
-        for (s, c) in self.slow_w.iter_mut().zip(&self.c_w) {
-            *s += a * (c - *s);
-        }
-        for (s, c) in self.slow_t.iter_mut().zip(&self.c_t) {
-            *s += a * (c - *s);
-        }
-        stats.fighting_m = self
-            .slow_w
-            .iter()
-            .zip(&self.slow_t)
-            .map(|(&w, &t)| {
-                if w * t < 0.0 {
-                    w.abs().min(t.abs()).powi(2)
-                } else {
-                    0.0
-                }
-            })
-            .sum::<f64>()
-            .sqrt();
+        stats.fighting_m = self.fighting();
         if self.k >= self.options.settle_frames {
             for (j, (&w, &t)) in self.c_w.iter().zip(&self.c_t).enumerate() {
                 self.history_w[j].push(w);
@@ -438,6 +427,37 @@ impl<'d> Simulation<'d> {
             woofer: &self.woofer,
             stats,
         })
+    }
+
+    /// The fighting amplitude of the controller's state (see the [module documentation](self)).
+    fn fighting(&mut self) -> f64 {
+        if self.options.open_loop {
+            return 0.0;
+        }
+        mat_vec(
+            &mut self.cmd_w,
+            self.design.woofer_modes.a_pinv(),
+            &self.woofer,
+        );
+        mat_vec(&mut self.cmd_t, self.tweeter_shared.as_ref(), &self.tweeter);
+        let g = self.controller.gains();
+        let (alpha, gamma) = (g.alpha, g.gamma_tweeter);
+        let v = self.controller.filter();
+        let f = |j: usize| -> f64 {
+            let (t, w) = (self.cmd_t[j], self.cmd_w[j]);
+            match self.options.strategy {
+                Strategy::WooferTweeter => {
+                    ((alpha - gamma) * t + (gamma - 1.0) * w + v[j]) / (2.0 * gamma - alpha - 1.0)
+                }
+                Strategy::NaiveSplit => (w - t) / 2.0,
+                Strategy::StaticSplit => t,
+                Strategy::TweeterOnly => 0.0,
+            }
+        };
+        (0..self.cmd_w.len())
+            .map(|j| f(j).powi(2))
+            .sum::<f64>()
+            .sqrt()
     }
 
     /// Runs every frame, calling `each` after each one (for telemetry and progress), and
@@ -504,6 +524,7 @@ impl<'d> Simulation<'d> {
         };
         let rate = 1.0 / self.period;
         let spectra = SharedSpectra {
+            modes: self.history_w.len(),
             frequency_hz: welch_frequencies(settled.len(), rate),
             woofer: welch_sum(&self.history_w, rate),
             tweeter: welch_sum(&self.history_t, rate),
@@ -603,6 +624,146 @@ fn welch_sum(series: &[Vec<f64>], rate: f64) -> Vec<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    use crate::config::SystemConfig;
+
+    /// A small woofer-tweeter system (1.5 m, 48-point pupil, 12×12 tweeter, 5×5 woofer, 8×8
+    /// sensor) that builds in well under a second.
+    fn small(tweeter_stroke: f64, gamma: f64) -> (Design, AtmosphereConfig) {
+        let text = format!(
+            r#"
+[telescope]
+diameter_m = 1.5
+obstruction_m = 0.3
+[pupil]
+grid = 48
+[tweeter]
+layout = "square"
+actuators_across = 12
+pitch_m = 0.13636
+stroke_m = {tweeter_stroke}
+[tweeter.influence]
+kind = "gaussian"
+coupling = 0.15
+[woofer]
+layout = "square"
+actuators_across = 5
+pitch_m = 0.375
+stroke_m = 1e-5
+time_constant_s = 0.005
+[woofer.influence]
+kind = "gaussian"
+coupling = 0.25
+[modes]
+gram_schmidt = true
+[sensor]
+subapertures_across = 8
+[control]
+alpha = 0.82
+gamma = {gamma}
+gain = 0.4
+rate_hz = 1000.0
+[atmosphere]
+r0_m = 0.1
+seed = 3
+[[atmosphere.layers]]
+weight = 1.0
+wind_speed_mps = 10.0
+"#
+        );
+        let cfg = SystemConfig::from_toml_str(&text, "test").unwrap();
+        let atm = cfg.atmosphere.clone().unwrap();
+        (Design::build(&cfg).unwrap(), atm)
+    }
+
+    fn run(d: &Design, atm: &AtmosphereConfig, strategy: Strategy, open: bool) -> Outcome {
+        let mut o = Options::new(600);
+        o.settle_frames = 100;
+        o.strategy = strategy;
+        o.open_loop = open;
+        o.psf_every = 10;
+        Simulation::new(d, atm, o).unwrap().run(|_| {}).unwrap()
+    }
+
+    /// The paper's claims on a small system: the loop corrects, the woofer takes the shared
+    /// modes, nothing clips, and the fighting mode stays at rounding level.
+    #[test]
+    fn woofer_tweeter_loop_corrects_and_the_woofer_takes_the_shared_modes() {
+        crate::use_sequential_linear_algebra();
+        let (d, atm) = small(1e-5, 0.99);
+        let open = run(&d, &atm, Strategy::WooferTweeter, true).summary;
+        let wt = run(&d, &atm, Strategy::WooferTweeter, false);
+        let s = &wt.summary;
+        eprintln!("{s:?}");
+        assert!(s.residual_rms_nm < 0.25 * open.residual_rms_nm, "{s:?}");
+        assert_eq!(open.open_loop_rms_nm, s.open_loop_rms_nm, "same turbulence");
+        assert!(s.woofer_shared_variance_fraction > 0.95, "{s:?}");
+        assert_eq!(s.tweeter_clipped_fraction, 0.0);
+        assert!(
+            s.fighting_peak_nm < 1e-6,
+            "fighting {} nm",
+            s.fighting_peak_nm
+        );
+        assert!(s.strehl_psf > open.strehl_psf && s.strehl_psf <= 1.0);
+        // Maréchal and the PSF agree for a good correction.
+        assert!((s.strehl_psf - s.strehl_marechal).abs() < 0.1, "{s:?}");
+        assert_eq!(wt.frames.len(), 600);
+        // Same seeds, same run.
+        let again = run(&d, &atm, Strategy::WooferTweeter, false);
+        assert_eq!(again.summary.residual_rms_nm, s.residual_rms_nm);
+    }
+
+    /// Each strategy splits the shared modes as its name says.
+    #[test]
+    fn strategies_split_the_shared_modes_as_named() {
+        crate::use_sequential_linear_algebra();
+        let (d, atm) = small(1e-5, 0.99);
+        let only = run(&d, &atm, Strategy::TweeterOnly, false).summary;
+        assert_eq!(only.woofer_stroke_peak_fraction, 0.0);
+        assert_eq!(only.woofer_shared_variance_fraction, 0.0);
+        let naive = run(&d, &atm, Strategy::NaiveSplit, false).summary;
+        assert!(
+            (naive.woofer_shared_variance_fraction - 0.5).abs() < 0.1,
+            "{naive:?}"
+        );
+        assert!(
+            naive.fighting_peak_nm < 1e-6,
+            "no clip, no fighting: {naive:?}"
+        );
+        let fixed = run(&d, &atm, Strategy::StaticSplit, false).summary;
+        assert!(fixed.woofer_shared_variance_fraction > 0.999, "{fixed:?}");
+        for s in [&only, &naive, &fixed] {
+            assert!(s.residual_rms_nm < 0.3 * s.open_loop_rms_nm, "{s:?}");
+        }
+    }
+
+    /// With γ = 1 and a tweeter that clips, the naive split's fighting mode is excited and never
+    /// decays; clipping is counted.
+    #[test]
+    fn a_clipping_naive_split_fights() {
+        crate::use_sequential_linear_algebra();
+        let (d, atm) = small(1.5e-7, 1.0);
+        let naive = run(&d, &atm, Strategy::NaiveSplit, false);
+        let s = &naive.summary;
+        assert!(s.tweeter_clipped_fraction > 0.0, "{s:?}");
+        assert!(s.fighting_rms_nm > 1.0, "{s:?}");
+        // Once excited, it stays: no decay at γ = 1 while the clip persists.
+        let last = naive.frames.last().unwrap().fighting_m * 1e9;
+        assert!(
+            last > 0.5 * s.fighting_peak_nm,
+            "{last} vs peak {}",
+            s.fighting_peak_nm
+        );
+    }
+
+    #[test]
+    fn a_run_shorter_than_its_settling_is_refused() {
+        let (d, atm) = small(1e-5, 0.99);
+        let mut o = Options::new(100);
+        o.settle_frames = 100;
+        let e = Simulation::new(&d, &atm, o).unwrap_err().to_string();
+        assert!(e.contains("frames = 100"), "{e}");
+    }
 
     #[test]
     fn welch_psd_integrates_to_the_variance_and_finds_a_sinusoid() {
