@@ -251,7 +251,7 @@ pub(crate) fn gain(s: &str) -> Result<f64, String> {
     ranged(s, 0.0, 4.0, true)
 }
 
-fn finite(s: &str) -> Result<f64, String> {
+pub(crate) fn finite(s: &str) -> Result<f64, String> {
     let x = number(s)?;
     if x.is_finite() {
         Ok(x)

@@ -38,6 +38,10 @@ pub struct SimulateArgs {
     /// Wind speed of every layer, m/s (default: the TOML's layers).
     #[arg(long, value_name = "MPS", value_parser = crate::non_negative, allow_negative_numbers = true)]
     wind: Option<f64>,
+    /// Guide-star R magnitude: simulate the diffractive Shack-Hartmann (spots, photon and read
+    /// noise, centroiding; the TOML's [sensor.lenslets] or its defaults) at this flux.
+    #[arg(long, value_name = "MAG", value_parser = crate::finite, allow_negative_numbers = true)]
+    magnitude: Option<f64>,
     /// Loop gain of both mirrors, overriding the TOML's [control].gain (0 to 2, exclusive).
     #[arg(long, value_parser = crate::gain, allow_negative_numbers = true)]
     gain: Option<f64>,
@@ -155,6 +159,12 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         cfg.control.gamma = g;
         cfg.control.gamma_woofer = None;
     }
+    if let Some(m) = args.magnitude {
+        cfg.sensor
+            .lenslets
+            .get_or_insert_with(Default::default)
+            .magnitude = Some(m);
+    }
     cfg.validate("the command line")?;
     let strategy = args
         .strategy
@@ -181,6 +191,19 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         eprintln!("wtao simulate: {label}: building the design …");
     }
     let design = Design::build(&cfg)?;
+    let lenslets = cfg
+        .sensor
+        .lenslets
+        .as_ref()
+        .map(|l| wtao::simulation::lenslets(l, &design))
+        .transpose()?;
+    let options: Vec<Options> = options
+        .into_iter()
+        .map(|mut o| {
+            o.lenslets = lenslets;
+            o
+        })
+        .collect();
     let atm_line = format!(
         "r0 = {} m at 500 nm, L0 = {} m, {} layer(s), wind {} m/s, seed {}",
         atmosphere.r0_m,
@@ -254,6 +277,27 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
     } else {
         println!("wtao simulate: {label} ({})", cfg.description);
         println!("  atmosphere: {atm_line}");
+        match &lenslets {
+            Some(l) => println!(
+                "  sensor: diffractive Shack-Hartmann at {} nm, {} px/subaperture of {:.3}\", {} photons/subaperture/frame, {} e⁻ read noise, {:?}",
+                l.wavelength_m * 1e9,
+                l.pixels_per_subaperture,
+                l.pixel_scale_rad.to_degrees() * 3600.0,
+                if l.photons_per_subaperture
+                    >= wtao::sensor::diffractive::MAX_PHOTONS_PER_SUBAPERTURE
+                {
+                    "unlimited (noise-free)".to_string()
+                } else {
+                    format!("{:.0}", l.photons_per_subaperture)
+                },
+                l.read_noise_electrons,
+                l.centroid
+            ),
+            None => println!(
+                "  sensor: geometric Shack-Hartmann, {} rad slope noise",
+                cfg.sensor.slope_noise_rad
+            ),
+        }
         println!(
             "  loop: {} Hz, gain {}, leak {}, α = {}, β = {:.3}, delay {} frame(s); crossover {}",
             design.params.rate_hz,

@@ -596,3 +596,138 @@ fn bench_rtc_runs_a_design_file_and_refuses_a_truncated_one() {
         "{e}"
     );
 }
+
+fn small_system() -> String {
+    format!("{}/tests/data/small.toml", env!("CARGO_MANIFEST_DIR"))
+}
+
+#[test]
+fn simulate_json_has_the_contract_fields_and_writes_the_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("report");
+    let cfg = small_system();
+    let v = json(&wtao(&[
+        "simulate",
+        "--config",
+        &cfg,
+        "--json",
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    for key in [
+        "frames",
+        "residual_rms_nm",
+        "woofer_stroke_peak_fraction",
+        "tweeter_stroke_peak_fraction",
+        "tweeter_clipped_fraction",
+        "woofer_shared_variance_fraction",
+        "frames_per_second",
+    ] {
+        assert!(v.get(key).is_some(), "{key} missing in {v}");
+    }
+    assert_eq!(v["frames"], 400);
+    assert!(v["strehl"]["wavelength_m"].as_f64().unwrap() > 0.0);
+    assert!(v["strehl"]["psf"].as_f64().unwrap() > 0.5, "{v}");
+    assert!(v["residual_rms_nm"].as_f64().unwrap() < 0.3 * v["open_loop_rms_nm"].as_f64().unwrap());
+    assert!(v["woofer_shared_variance_fraction"].as_f64().unwrap() > 0.9);
+    for f in [
+        "summary.json",
+        "frames.csv",
+        "psf.fits",
+        "residual.png",
+        "stroke.png",
+        "shared_psd.png",
+        "psf.png",
+        "fighting.png",
+        "commands.png",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    let csv = std::fs::read_to_string(out.join("frames.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 401, "a header and one row per frame");
+    // No temporary files left behind.
+    for e in std::fs::read_dir(&out).unwrap() {
+        let name = e.unwrap().file_name().into_string().unwrap();
+        assert!(!name.starts_with(".tmp-"), "{name}");
+    }
+}
+
+#[test]
+fn simulate_compares_every_strategy_in_a_table() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = small_system();
+    let o = wtao(&[
+        "simulate",
+        "--config",
+        &cfg,
+        "--strategy",
+        "all",
+        "--frames",
+        "300",
+        "--threads",
+        "2",
+        "--out",
+        dir.path().to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let table = String::from_utf8_lossy(&o.stdout);
+    for s in [
+        "woofer-tweeter",
+        "tweeter-only",
+        "naive-split",
+        "static-split",
+        "open-loop",
+    ] {
+        assert!(table.contains(s), "{s} missing in {table}");
+        assert!(dir.path().join(s).join("summary.json").is_file());
+    }
+}
+
+#[test]
+fn simulate_and_phase_screen_refuse_bad_input_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = small_system();
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, "x").unwrap();
+    for (args, needle) in [
+        (vec!["--strategy", "fast"], "--strategy = \"fast\""),
+        (vec!["--r0", "-1"], "--r0"),
+        (vec!["--frames", "0"], "--frames"),
+        (vec!["--gain", "5"], "--gain"),
+        (vec!["--out", file.to_str().unwrap()], "--out"),
+    ] {
+        let mut a = vec!["simulate", "--config", cfg.as_str()];
+        a.extend(args.iter().copied());
+        let o = wtao(&a);
+        assert_eq!(o.status.code(), Some(2), "{a:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains(needle), "{a:?}: {}", stderr(&o));
+        assert_eq!(stderr(&o).trim().lines().count(), 1, "{}", stderr(&o));
+    }
+    let screen = dir.path().join("screen.fits");
+    let o = wtao(&[
+        "phase-screen",
+        "--size",
+        "64",
+        "--pixel-scale",
+        "0.02",
+        "--r0",
+        "0.1",
+        "--out",
+        screen.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(screen.is_file());
+    let o = wtao(&[
+        "phase-screen",
+        "--size",
+        "64",
+        "--pixel-scale",
+        "0",
+        "--r0",
+        "0.1",
+        "--out",
+        screen.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--pixel-scale"), "{}", stderr(&o));
+}

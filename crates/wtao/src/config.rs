@@ -374,6 +374,85 @@ pub struct SensorConfig {
     /// [`CalibrationConfig`].
     #[serde(default)]
     pub calibration: CalibrationConfig,
+    /// The lenslet camera of a diffractive sensor for `wtao simulate` (spots, photon and read
+    /// noise, centroiding). Default: none, the simulation uses the geometric sensor (the design
+    /// always calibrates with the geometric one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lenslets: Option<LensletsConfig>,
+}
+
+/// `[sensor.lenslets]`: the diffractive Shack-Hartmann's camera and guide star.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LensletsConfig {
+    /// Sensing wavelength, m. Default 0.7e-6 (R band).
+    #[serde(default = "default_wfs_wavelength")]
+    pub wavelength_m: f64,
+    /// Detector pixels across a subaperture (2 to 64). Default 8.
+    #[serde(default = "default_pixels")]
+    pub pixels_per_subaperture: usize,
+    /// Detector pixel on the sky, arcsec. Default: Nyquist for the spot, λ/(2d).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pixel_scale_arcsec: Option<f64>,
+    /// Guide-star magnitude in the R band (Bessell zero point). Default: none, noise-free spots.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub magnitude: Option<f64>,
+    /// Sensor pass band, m. Default 0.3e-6.
+    #[serde(default = "default_bandwidth")]
+    pub bandwidth_m: f64,
+    /// End-to-end throughput (optics × quantum efficiency), in (0, 1]. Default 0.3.
+    #[serde(default = "default_throughput")]
+    pub throughput: f64,
+    /// Read noise, electrons RMS per pixel (≥ 0). Default 3.
+    #[serde(default = "default_read_noise")]
+    pub read_noise_electrons: f64,
+    /// `"cog"`, `"thresholded"` or `"weighted"`. Default `"cog"`.
+    #[serde(default = "default_centroid")]
+    pub centroid: String,
+    /// Threshold as a fraction of the peak (thresholded, default 0.1) or weighting FWHM in pixels
+    /// (weighted, default 4).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub centroid_parameter: Option<f64>,
+}
+
+impl Default for LensletsConfig {
+    fn default() -> Self {
+        LensletsConfig {
+            wavelength_m: default_wfs_wavelength(),
+            pixels_per_subaperture: default_pixels(),
+            pixel_scale_arcsec: None,
+            magnitude: None,
+            bandwidth_m: default_bandwidth(),
+            throughput: default_throughput(),
+            read_noise_electrons: default_read_noise(),
+            centroid: default_centroid(),
+            centroid_parameter: None,
+        }
+    }
+}
+
+fn default_wfs_wavelength() -> f64 {
+    0.7e-6
+}
+
+fn default_pixels() -> usize {
+    8
+}
+
+fn default_bandwidth() -> f64 {
+    0.3e-6
+}
+
+fn default_throughput() -> f64 {
+    0.3
+}
+
+fn default_read_noise() -> f64 {
+    3.0
+}
+
+fn default_centroid() -> String {
+    "cog".into()
 }
 
 fn half() -> f64 {
@@ -715,6 +794,44 @@ impl SystemConfig {
         self.validate_modes(&v)?;
         self.validate_reconstructor(&v)?;
         self.validate_control(&v)?;
+        if let Some(l) = &self.sensor.lenslets {
+            v.positive("sensor.lenslets.wavelength_m", l.wavelength_m)?;
+            v.int_range(
+                "sensor.lenslets.pixels_per_subaperture",
+                l.pixels_per_subaperture,
+                2,
+                64,
+            )?;
+            if let Some(p) = l.pixel_scale_arcsec {
+                v.positive("sensor.lenslets.pixel_scale_arcsec", p)?;
+            }
+            if let Some(m) = l.magnitude {
+                v.finite("sensor.lenslets.magnitude", m)?;
+            }
+            v.positive("sensor.lenslets.bandwidth_m", l.bandwidth_m)?;
+            if !(l.throughput > 0.0 && l.throughput <= 1.0) {
+                return Err(v.err(
+                    "sensor.lenslets.throughput",
+                    l.throughput,
+                    "must be in (0, 1]",
+                ));
+            }
+            v.at_least(
+                "sensor.lenslets.read_noise_electrons",
+                l.read_noise_electrons,
+                0.0,
+            )?;
+            if !["cog", "thresholded", "weighted"].contains(&l.centroid.as_str()) {
+                return Err(v.err(
+                    "sensor.lenslets.centroid",
+                    format!("\"{}\"", l.centroid),
+                    "must be one of cog, thresholded, weighted",
+                ));
+            }
+            if let Some(p) = l.centroid_parameter {
+                v.positive("sensor.lenslets.centroid_parameter", p)?;
+            }
+        }
         let sim = &self.simulation;
         v.int_range("simulation.frames", sim.frames, 1, 10_000_000)?;
         if sim.settle_frames >= sim.frames {

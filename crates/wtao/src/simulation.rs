@@ -12,7 +12,9 @@
 //! ```
 //!
 //! The sensor is the geometric Shack-Hartmann of the design with Gaussian slope noise of the
-//! configured RMS. Metrics are taken over the frames after `settle_frames`:
+//! configured RMS, or, given [`Options::lenslets`], the diffractive one of
+//! [`crate::sensor::diffractive`] (spots on a detector, photon and read noise, centroiding) read
+//! through the same reconstructor. Metrics are taken over the frames after `settle_frames`:
 //!
 //! - the residual wavefront RMS (piston removed) per frame, and its quadratic mean;
 //! - Strehl at the science wavelength, by Maréchal (exp(−σ²) of the mean residual variance) and
@@ -53,11 +55,15 @@ use rustfft::FftPlanner;
 use rustfft::num_complex::Complex64;
 
 use crate::atmosphere::{Atmosphere, Layer, VonKarman};
-use crate::config::AtmosphereConfig;
+use crate::config::{AtmosphereConfig, LensletsConfig};
 use crate::control::{Controller, Strategy};
 use crate::design::Design;
 use crate::plant::Plant;
 use crate::psf::Imager;
+use crate::sensor::diffractive::{
+    Band, Centroid, DiffractiveShackHartmann, Lenslets, MAX_PHOTONS_PER_SUBAPERTURE,
+    photons_per_frame,
+};
 use crate::{Error, Result};
 
 /// Outer scale used when the configuration asks for pure Kolmogorov turbulence (`l0_m = inf`):
@@ -85,6 +91,8 @@ pub struct Options {
     pub psf_every: usize,
     /// PSF samples per λ/D (2 = Nyquist).
     pub psf_oversampling: usize,
+    /// The diffractive sensor's camera; `None`: the geometric sensor.
+    pub lenslets: Option<Lenslets>,
 }
 
 impl Options {
@@ -101,6 +109,7 @@ impl Options {
             science_wavelength_m: 1.65e-6,
             psf_every: 5,
             psf_oversampling: 2,
+            lenslets: None,
         }
     }
 
@@ -252,6 +261,7 @@ pub struct Simulation<'d> {
     controller: Controller,
     plant: Plant,
     imager: Imager,
+    diffractive: Option<DiffractiveShackHartmann>,
     rng: ChaCha8Rng,
     period: f64,
     /// M_w C_wt A_t† (woofer modes × tweeter actuators): the tweeter's share of the shared modes.
@@ -319,6 +329,10 @@ impl<'d> Simulation<'d> {
             options.psf_oversampling,
         )?;
         let tweeter_shared = &m.m_w * &m.c_wt * design.tweeter_modes.a_pinv();
+        let diffractive = options
+            .lenslets
+            .map(|l| DiffractiveShackHartmann::new(&design.sensor, pupil, l))
+            .transpose()?;
         let n = pupil.n_valid();
         let settled = options.frames - options.settle_frames;
         Ok(Simulation {
@@ -328,6 +342,7 @@ impl<'d> Simulation<'d> {
             controller,
             plant,
             imager,
+            diffractive,
             rng: ChaCha8Rng::seed_from_u64(options.seed),
             period: 1.0 / p.rate_hz,
             tweeter_shared,
@@ -370,7 +385,10 @@ impl<'d> Simulation<'d> {
         for (s, e) in self.sensed.iter_mut().zip(&self.residual) {
             *s = -e;
         }
-        design.sensor.measure(&self.sensed, &mut self.slopes)?;
+        match &mut self.diffractive {
+            Some(wfs) => wfs.measure(&self.sensed, &mut self.rng, &mut self.slopes)?,
+            None => design.sensor.measure(&self.sensed, &mut self.slopes)?,
+        }
         design.sensor.add_noise(
             &mut self.slopes,
             self.options.slope_noise_rad,
@@ -540,6 +558,57 @@ impl<'d> Simulation<'d> {
             last_woofer: self.woofer,
         })
     }
+}
+
+/// The diffractive sensor's camera of a design from its `[sensor.lenslets]` table: the pixel scale
+/// defaults to Nyquist λ/(2d) for a subaperture of side d, and the flux comes from the guide star's
+/// R magnitude over one subaperture in one frame ([`photons_per_frame`]); no magnitude means
+/// noise-free spots (an effectively infinite flux).
+pub fn lenslets(cfg: &LensletsConfig, design: &Design) -> Result<Lenslets> {
+    let d = design.sensor.subaperture_size();
+    let centroid = match (cfg.centroid.as_str(), cfg.centroid_parameter) {
+        ("cog", _) => Centroid::CenterOfGravity,
+        ("thresholded", p) => Centroid::Thresholded {
+            fraction: p.unwrap_or(0.1),
+        },
+        ("weighted", p) => Centroid::Weighted {
+            fwhm_pixels: p.unwrap_or(4.0),
+        },
+        (other, _) => {
+            return Err(Error::invalid(
+                "sensor.lenslets.centroid",
+                format!("\"{other}\""),
+                "must be one of cog, thresholded, weighted",
+            ));
+        }
+    };
+    let photons = match cfg.magnitude {
+        Some(m) => photons_per_frame(
+            m,
+            Band::R,
+            cfg.bandwidth_m,
+            d * d,
+            cfg.throughput,
+            1.0 / design.params.rate_hz,
+        )?,
+        None => MAX_PHOTONS_PER_SUBAPERTURE,
+    };
+    let l = Lenslets {
+        wavelength_m: cfg.wavelength_m,
+        pixels_per_subaperture: cfg.pixels_per_subaperture,
+        pixel_scale_rad: cfg
+            .pixel_scale_arcsec
+            .map_or(cfg.wavelength_m / (2.0 * d), |a| (a / 3600.0).to_radians()),
+        photons_per_subaperture: photons,
+        read_noise_electrons: if cfg.magnitude.is_some() {
+            cfg.read_noise_electrons
+        } else {
+            0.0
+        },
+        centroid,
+    };
+    l.validate()?;
+    Ok(l)
 }
 
 /// (peak, RMS) of |command| / stroke.
