@@ -13,6 +13,7 @@ use wtao::fits::{self, Hdu, Key};
 use wtao::output::{check_writable, write_atomic};
 use wtao::response;
 use wtao::simulation::{Options, Outcome, Simulation, Summary};
+use wtao::telemetry::{FitsSink, RecordLayout, Telemetry};
 
 use crate::commands::load_system;
 use crate::{Failure, SystemArgs, report};
@@ -221,12 +222,53 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         let o = options[0];
         let sim = Simulation::new(&design, &atmosphere, o)?;
         let bar = progress(o.frames, args.json);
+        // Every frame's slopes and commands, drained to FITS by the telemetry thread.
+        let dims = design.matrices.dims()?;
+        let layout = RecordLayout {
+            slopes: dims.slopes,
+            tweeter: dims.tweeter_actuators,
+            woofer: dims.woofer_actuators,
+        };
+        let path = args.out.join("telemetry.fits");
+        let mut telemetry = Telemetry::start(layout, 4096, Box::new(FitsSink::new(&path)?))?;
+        let (mut s32, mut t32, mut w32) = (
+            vec![0f32; layout.slopes],
+            vec![0f32; layout.tweeter],
+            vec![0f32; layout.woofer],
+        );
+        let mut failed = None;
         let out = sim.run(|v| {
             if v.frame % 50 == 0 {
                 bar.set_position(v.frame as u64);
             }
+            let copy = |dst: &mut [f32], src: &[f64]| {
+                dst.iter_mut().zip(src).for_each(|(d, s)| *d = *s as f32)
+            };
+            copy(&mut s32, v.slopes);
+            copy(&mut t32, v.tweeter);
+            copy(&mut w32, v.woofer);
+            if let Err(e) = telemetry.record(v.frame as u64, 0, 0, &s32, &t32, &w32) {
+                failed.get_or_insert(e);
+            }
         })?;
         bar.finish_and_clear();
+        if let Some(e) = failed {
+            return Err(e.into());
+        }
+        let t = telemetry.finish()?;
+        if !args.json {
+            eprintln!(
+                "telemetry: {} of {} frames written to {}{}",
+                t.written,
+                t.recorded,
+                path.display(),
+                if t.dropped > 0 {
+                    format!(", {} dropped (the disk fell behind)", t.dropped)
+                } else {
+                    String::new()
+                }
+            );
+        }
         vec![out]
     } else {
         let threads = args.threads.map_or_else(

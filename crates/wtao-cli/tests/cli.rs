@@ -640,6 +640,7 @@ fn simulate_json_has_the_contract_fields_and_writes_the_report() {
         "psf.png",
         "fighting.png",
         "commands.png",
+        "telemetry.fits",
     ] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
