@@ -3,6 +3,7 @@
 use std::path::Path;
 
 use plotters::coord::ranged1d::ValueFormatter;
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use wtao::design::Design;
 use wtao::mirror::Mirror;
@@ -135,67 +136,74 @@ fn time_series(
         let values = || {
             series
                 .iter()
-                .flat_map(|(get, _, _)| frames.iter().map(|f| get(f)))
+                .flat_map(|(get, _, _)| frames.iter().map(get))
         };
         let hi = values().fold(0.0f64, f64::max).max(1e-12) * 1.15;
         let lo_pos = values()
             .filter(|v| *v > 0.0)
             .fold(f64::INFINITY, f64::min)
             .min(hi / 10.0);
+        let t = |k: usize| k as f64 * period_ms;
+        let view = TimeView {
+            series,
+            frames,
+            t: &t,
+            settle_ms,
+        };
         if log_y {
-            let mut chart = base(root, title)
-                .build_cartesian_2d(0.0..t_end, (lo_pos * 0.8..hi * 1.5).log_scale())?;
+            let (lo, top) = (lo_pos * 0.8, hi * 1.5);
+            let mut chart =
+                base(root, title).build_cartesian_2d(0.0..t_end, (lo..top).log_scale())?;
             mesh(&mut chart, y_desc)?;
-            for (get, color, label) in series {
-                let c = *color;
-                chart
-                    .draw_series(LineSeries::new(
-                        frames
-                            .iter()
-                            .enumerate()
-                            .map(|(k, f)| (k as f64 * period_ms, get(f).max(lo_pos * 0.8))),
-                        c.stroke_width(1),
-                    ))?
-                    .label(label.as_str())
-                    .legend(move |(x, y)| {
-                        PathElement::new([(x, y), (x + 24, y)], c.stroke_width(2))
-                    });
-            }
-            chart.draw_series(DashedLineSeries::new(
-                [(settle_ms, lo_pos * 0.8), (settle_ms, hi * 1.5)],
-                5,
-                4,
-                BLACK.mix(0.5).stroke_width(1),
-            ))?;
-            legend(&mut chart)?;
+            view.draw(&mut chart, lo, top)?;
         } else {
             let mut chart = base(root, title).build_cartesian_2d(0.0..t_end, 0.0..hi)?;
             mesh(&mut chart, y_desc)?;
-            for (get, color, label) in series {
-                let c = *color;
-                chart
-                    .draw_series(LineSeries::new(
-                        frames
-                            .iter()
-                            .enumerate()
-                            .map(|(k, f)| (k as f64 * period_ms, get(f))),
-                        c.stroke_width(1),
-                    ))?
-                    .label(label.as_str())
-                    .legend(move |(x, y)| {
-                        PathElement::new([(x, y), (x + 24, y)], c.stroke_width(2))
-                    });
-            }
-            chart.draw_series(DashedLineSeries::new(
-                [(settle_ms, 0.0), (settle_ms, hi)],
-                5,
-                4,
-                BLACK.mix(0.5).stroke_width(1),
-            ))?;
-            legend(&mut chart)?;
+            view.draw(&mut chart, 0.0, hi)?;
         }
         Ok(())
     })
+}
+
+/// The curves of a time series, the settling marker and the legend, on linear or log axes.
+struct TimeView<'a> {
+    series: &'a [Series<'a>],
+    frames: &'a [FrameStats],
+    t: &'a dyn Fn(usize) -> f64,
+    settle_ms: f64,
+}
+
+impl TimeView<'_> {
+    fn draw<'c, Y>(
+        &self,
+        chart: &mut ChartContext<'c, BitMapBackend<'c>, Cartesian2d<RangedCoordf64, Y>>,
+        lo: f64,
+        top: f64,
+    ) -> DrawResult
+    where
+        Y: Ranged<ValueType = f64>,
+    {
+        for (get, color, label) in self.series {
+            let c = *color;
+            chart
+                .draw_series(LineSeries::new(
+                    self.frames
+                        .iter()
+                        .enumerate()
+                        .map(|(k, f)| ((self.t)(k), get(f).max(lo))),
+                    c.stroke_width(1),
+                ))?
+                .label(label.as_str())
+                .legend(move |(x, y)| PathElement::new([(x, y), (x + 24, y)], c.stroke_width(2)));
+        }
+        chart.draw_series(DashedLineSeries::new(
+            [(self.settle_ms, lo), (self.settle_ms, top)],
+            5,
+            4,
+            BLACK.mix(0.5).stroke_width(1),
+        ))?;
+        legend(chart)
+    }
 }
 
 fn base<'a, 'b>(root: &'a Area<'b>, title: &str) -> ChartBuilder<'a, 'b, BitMapBackend<'b>> {
