@@ -1,0 +1,297 @@
+#!/usr/bin/env python3
+"""A closed AO loop of the size of wtao's `shaneao` preset, written with HCIPy, for a speed peer.
+
+Per frame, as `wtao simulate` does for shaneao:
+  * frozen-flow infinite phase screen (HCIPy InfiniteAtmosphericLayer, r0 0.12 m at 500 nm,
+    10 m/s, L0 = 1000 m: HCIPy's layer cannot take L0 = inf) on make_pupil_grid(128, 3.048), annular aperture (obstruction 0.26);
+  * minus 2x the surfaces of two HCIPy DeformableMirror objects with Gaussian influence functions
+    (make_gaussian_influence_functions, sparse): tweeter 32x32, pitch D/31, crosstalk 0.15;
+    woofer 8x8 minus 3 actuators per corner = 52, pitch D/6, crosstalk 0.25;
+  * a geometric 16x16 Shack-Hartmann: a scipy.sparse averaging-gradient matrix (average of the
+    finite differences along each run of lit pixels in a subaperture) applied to the residual OPD;
+    subapertures with >= half their pixels lit are valid;
+  * a dense least-squares reconstructor from push-pull pokes of the actuators: tweeter 1024x392
+    (pseudo-inverse truncated to 196 modes, projected off the woofer's slope space) and woofer
+    52x392; leaky integrators (gain 0.4, leak 0.99) on both mirrors, clipped to the strokes
+    (+/-1.75 um tweeter, +/-10 um woofer) in the integrator state; the woofer follows its command
+    through a first-order lag beta = exp(-1 ms / 5 ms);
+  * every 5th frame a 1.65 um long-exposure PSF through HCIPy's FraunhoferPropagator onto
+    make_focal_grid(q=2, num_airy=64) (a 256x256 FFT).
+
+Only the loop is timed (the build of screens, mirrors, sensor and reconstructor is not). Prints one
+JSON object: frames_per_second, residual RMS (nm, piston removed, over frames >= 200 and at frame
+200), open-loop RMS, Strehl at 1.65 um from the long-exposure PSF, versions, and with --profile a
+per-stage breakdown (seconds per frame).
+"""
+import argparse
+import json
+import platform
+import sys
+import time
+
+import numpy as np
+import scipy
+import scipy.sparse as sp
+
+import hcipy
+from hcipy import (
+    Cn_squared_from_fried_parameter,
+    DeformableMirror,
+    FraunhoferPropagator,
+    InfiniteAtmosphericLayer,
+    ModeBasis,
+    Wavefront,
+    make_focal_grid,
+    make_fourier_transform,
+    make_gaussian_influence_functions,
+    make_obstructed_circular_aperture,
+    make_pupil_grid,
+)
+
+D = 3.048
+OBSTRUCTION = 0.787 / 3.048  # 0.258, the preset's 0.787 m secondary
+N_PUPIL = 128
+N_SUB = 16
+N_MODES_TWEETER = 196
+RATE = 1000.0
+WIND = 10.0
+R0 = 0.12
+GAIN = 0.4
+GAMMA = 0.99
+BETA = float(np.exp(-1.0 / RATE / 0.005))
+TWEETER_STROKE = 1.75e-6
+WOOFER_STROKE = 1.0e-5
+SCIENCE_WL = 1.65e-6
+PSF_EVERY = 5
+SETTLE = 200
+L0 = 1000.0  # HCIPy's infinite layer needs a finite outer scale (its covariance is NaN at inf)
+
+
+def woofer_influence(pupil_grid):
+    """52 actuators: 8x8 at pitch D/6, minus a 3-actuator triangle in each corner."""
+    pitch = D / 6
+    full = make_gaussian_influence_functions(pupil_grid, 8, pitch, crosstalk=0.25)
+    keep = []
+    for iy in range(8):
+        for ix in range(8):
+            cx = min(ix, 7 - ix)
+            cy = min(iy, 7 - iy)
+            if cx + cy >= 2:  # drops (0,0), (0,1), (1,0) in each corner
+                keep.append(iy * 8 + ix)
+    # make_actuator_positions orders x fastest, so index iy*8+ix is actuator (ix, iy).
+    matrix = full.transformation_matrix.tocsc()[:, keep]
+    return ModeBasis(matrix, pupil_grid)
+
+
+def geometric_sh(aperture_2d, n_sub, pixel):
+    """Sparse (2 n_valid x N^2) operator: per valid subaperture the mean OPD gradient along x then y.
+
+    Within a subaperture each row (column) splits into runs of adjacent lit pixels; a run of L >= 2
+    pixels contributes (phi_last - phi_first) / ((L - 1) p), weighted by L. Same operator family as
+    wtao's (wtao extrapolates to the run's pixel edges, exact for quadratics).
+    """
+    n = aperture_2d.shape[0]
+    s = n // n_sub
+    lit = aperture_2d > 0.5
+    valid = []
+    for sy in range(n_sub):
+        for sx in range(n_sub):
+            block = lit[sy * s:(sy + 1) * s, sx * s:(sx + 1) * s]
+            if block.mean() >= 0.5:
+                valid.append((sy, sx))
+
+    def runs(line_idx):
+        # line_idx: list of flat indices along a line; yields (first, last, length) of lit runs
+        out, cur = [], []
+        for k in line_idx:
+            if lit.flat[k]:
+                cur.append(k)
+            else:
+                if len(cur) >= 2:
+                    out.append((cur[0], cur[-1], len(cur)))
+                cur = []
+        if len(cur) >= 2:
+            out.append((cur[0], cur[-1], len(cur)))
+        return out
+
+    rows, cols, vals = [], [], []
+    nv = len(valid)
+    for j, (sy, sx) in enumerate(valid):
+        ys = range(sy * s, (sy + 1) * s)
+        xs = range(sx * s, (sx + 1) * s)
+        for axis, lines in ((0, [[y * n + x for x in xs] for y in ys]),
+                            (1, [[y * n + x for y in ys] for x in xs])):
+            rs = [r for line in lines for r in runs(line)]
+            w = sum(r[2] for r in rs)
+            row = j + axis * nv
+            for first, last, length in rs:
+                c = length / w / ((length - 1) * pixel)
+                rows += [row, row]
+                cols += [last, first]
+                vals += [c, -c]
+    g = sp.csr_matrix((vals, (rows, cols)), shape=(2 * nv, n * n))
+    g.sum_duplicates()
+    return g, nv
+
+
+def interaction_matrix(dm, sensor, amp=1e-7):
+    """Push-pull pokes of each actuator: slopes of the mirror's OPD (2x surface) per metre."""
+    m = np.zeros((sensor.shape[0], dm.num_actuators))
+    for i in range(dm.num_actuators):
+        a = np.zeros(dm.num_actuators)
+        a[i] = amp
+        dm.actuators = a
+        plus = sensor @ (2 * np.asarray(dm.surface))
+        dm.actuators = -a
+        minus = sensor @ (2 * np.asarray(dm.surface))
+        m[:, i] = (plus - minus) / (2 * amp)
+    dm.flatten()
+    return m
+
+
+def truncated_pinv(m, n_modes):
+    u, sv, vt = np.linalg.svd(m, full_matrices=False)
+    keep = min(n_modes, int(np.sum(sv > sv[0] * 1e-10)))
+    return (vt[:keep].T / sv[:keep]) @ u[:, :keep].T
+
+
+def build(seed, interpolation=True):
+    pupil_grid = make_pupil_grid(N_PUPIL, D)
+    aperture = make_obstructed_circular_aperture(D, OBSTRUCTION)(pupil_grid)
+    mask = np.asarray(aperture) > 0.5
+
+    layer = InfiniteAtmosphericLayer(pupil_grid, Cn_squared_from_fried_parameter(R0, 500e-9),
+                                     L0=L0, velocity=WIND, seed=seed,
+                                     use_interpolation=interpolation)
+
+    tweeter = DeformableMirror(make_gaussian_influence_functions(pupil_grid, 32, D / 31, crosstalk=0.15))
+    woofer = DeformableMirror(woofer_influence(pupil_grid))
+
+    pixel = pupil_grid.delta[0]
+    sensor, n_valid = geometric_sh(np.asarray(aperture).reshape(N_PUPIL, N_PUPIL), N_SUB, pixel)
+
+    im_w = interaction_matrix(woofer, sensor)
+    im_t = interaction_matrix(tweeter, sensor)
+    r_w = truncated_pinv(im_w, im_w.shape[1])  # 52 x 392
+    r_t = truncated_pinv(im_t, N_MODES_TWEETER)  # 1024 x 392, 196 modes
+    # Static split: the woofer takes its own slope space, the tweeter the rest.
+    r_t = r_t @ (np.eye(im_w.shape[0]) - im_w @ r_w)
+    r_t = np.ascontiguousarray(r_t)
+    r_w = np.ascontiguousarray(r_w)
+
+    focal_grid = make_focal_grid(q=2, num_airy=64, spatial_resolution=SCIENCE_WL / D)
+    prop = FraunhoferPropagator(pupil_grid, focal_grid)
+    return dict(pupil_grid=pupil_grid, aperture=aperture, mask=mask, layer=layer, tweeter=tweeter,
+                woofer=woofer, sensor=sensor, n_valid=n_valid, r_w=r_w, r_t=r_t, prop=prop,
+                focal_grid=focal_grid)
+
+
+def run(frames, seed, profile, interpolation=True):
+    t_build = time.perf_counter()
+    b = build(seed, interpolation)
+    t_build = time.perf_counter() - t_build
+    layer, tweeter, woofer = b['layer'], b['tweeter'], b['woofer']
+    sensor, r_w, r_t, prop, mask = b['sensor'], b['r_w'], b['r_t'], b['prop'], b['mask']
+    aperture = b['aperture']
+    k_sci = 2 * np.pi / SCIENCE_WL
+    c_t = np.zeros(tweeter.num_actuators)
+    c_w = np.zeros(woofer.num_actuators)
+    psf = 0
+    n_psf = 0
+    rms = np.zeros(frames)
+    rms_ol = np.zeros(frames)
+    stage = np.zeros(6)  # atmosphere, mirrors, sensor, control, rms, psf
+    tick = time.perf_counter if profile else None
+
+    t0 = time.perf_counter()
+    for k in range(frames):
+        if profile:
+            ta = tick()
+        layer.evolve_until(k / RATE)
+        atm = layer.phase_for(1.0) / (2 * np.pi)  # OPD in m (phase_for(wl) = screen / wl)
+        if profile:
+            tb = tick(); stage[0] += tb - ta
+        res = atm - 2 * (tweeter.surface + woofer.surface)
+        if profile:
+            tc = tick(); stage[1] += tc - tb
+        s = sensor @ res
+        if profile:
+            td = tick(); stage[2] += td - tc
+        c_t = np.clip(GAMMA * c_t + GAIN * (r_t @ s), -TWEETER_STROKE, TWEETER_STROKE)
+        c_w = np.clip(GAMMA * c_w + GAIN * (r_w @ s), -WOOFER_STROKE, WOOFER_STROKE)
+        tweeter.actuators = c_t
+        woofer.actuators = BETA * woofer.actuators + (1 - BETA) * c_w
+        if profile:
+            te = tick(); stage[3] += te - td
+        r = res[mask]
+        rms[k] = np.std(r)
+        a = atm[mask]
+        rms_ol[k] = np.std(a)
+        if profile:
+            tf = tick(); stage[4] += tf - te
+        if k % PSF_EVERY == 0 and k >= SETTLE:
+            wf = Wavefront(aperture * np.exp(1j * k_sci * res), SCIENCE_WL)
+            psf = psf + prop(wf).power
+            n_psf += 1
+        if profile:
+            stage[5] += tick() - tf
+    elapsed = time.perf_counter() - t0
+
+    wf0 = Wavefront(aperture, SCIENCE_WL)
+    psf_dl = prop(wf0).power
+    strehl = float(np.max(psf) / n_psf / np.max(psf_dl)) if n_psf else float('nan')
+    after = rms[SETTLE:] if frames > SETTLE else rms
+    out = {
+        'peer': 'hcipy',
+        'frames': frames,
+        'frames_per_second': frames / elapsed,
+        'loop_seconds': elapsed,
+        'build_seconds': t_build,
+        'residual_rms_nm': float(np.sqrt(np.mean(after ** 2)) * 1e9),
+        'residual_rms_nm_at_frame_200': float(rms[min(SETTLE, frames - 1)] * 1e9),
+        'open_loop_rms_nm': float(np.sqrt(np.mean(rms_ol[SETTLE:] ** 2 if frames > SETTLE else rms_ol ** 2)) * 1e9),
+        'strehl_psf_1.65um': strehl,
+        'psf_frames': n_psf,
+        'valid_subapertures': int(b['n_valid']),
+        'slopes': int(sensor.shape[0]),
+        'valid_points': int(mask.sum()),
+        'tweeter_actuators': int(tweeter.num_actuators),
+        'woofer_actuators': int(woofer.num_actuators),
+        'reconstructor_shapes': [[int(v) for v in r_t.shape], [int(v) for v in r_w.shape]],
+        'sensor_nnz': int(sensor.nnz),
+        'influence_nnz': {'tweeter': int(tweeter.influence_functions.transformation_matrix.nnz),
+                          'woofer': int(woofer.influence_functions.transformation_matrix.nnz)},
+        'screen_subpixel_interpolation': 'spline order 5 (HCIPy default)' if interpolation else 'none',
+        'outer_scale_m': L0,
+        'fourier_transform': type(make_fourier_transform(
+            b['pupil_grid'], b['focal_grid'].scaled(2 * np.pi / SCIENCE_WL))).__name__,
+        'focal_grid': [int(v) for v in b['focal_grid'].shape],
+        'versions': {'python': platform.python_version(), 'hcipy': hcipy.__version__,
+                     'numpy': np.__version__, 'scipy': scipy.__version__},
+    }
+    if profile:
+        names = ['atmosphere', 'mirrors', 'sensor', 'control', 'rms', 'psf']
+        out['seconds_per_frame'] = {n: float(v / frames) for n, v in zip(names, stage)}
+    try:
+        from threadpoolctl import threadpool_info
+        out['blas'] = [{k: i.get(k) for k in ('internal_api', 'num_threads', 'architecture')}
+                       for i in threadpool_info()]
+    except ImportError:
+        pass
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--frames', type=int, default=2000)
+    ap.add_argument('--seed', type=int, default=1)
+    ap.add_argument('--profile', action='store_true',
+                    help='time each stage (adds a few timer calls per frame)')
+    ap.add_argument('--no-interpolation', action='store_true',
+                    help="HCIPy's use_interpolation=False: the screen moves by whole pixels only")
+    args = ap.parse_args()
+    print(json.dumps(run(args.frames, args.seed, args.profile, not args.no_interpolation)))
+
+
+if __name__ == '__main__':
+    sys.exit(main())
