@@ -24,7 +24,7 @@ use crate::modes::{self, CrossFit, ModeBasis, Truncation, Turbulence};
 use crate::pupil::{Pupil, Spiders};
 use crate::reconstructor::{self, ActuatorPenalty, Diagnostics, Method};
 use crate::sensor::ShackHartmann;
-use crate::stability::{LoopParams, Spectrum, StateSpace};
+use crate::stability::{Eigenvalue, LoopParams, Spectrum, StateSpace};
 use crate::{Error, Result, fits};
 
 /// Wavelength at which r0 is given in the configuration (m).
@@ -86,6 +86,38 @@ pub struct Report {
     pub condition_h_w: f64,
     /// Seconds spent building.
     pub build_seconds: f64,
+    /// Seconds spent in each stage of the build, in order (names as in [`Design::build`]).
+    pub stage_seconds: Vec<(&'static str, f64)>,
+}
+
+/// Set this environment variable (to anything) to have [`Design::build`] print each stage's time
+/// to stderr as it finishes: progress for a user waiting on a large design.
+pub const STAGE_TIMES_ENV: &str = "WTAO_STAGE_TIMES";
+
+/// Wall-clock times of the stages of a build.
+struct Stages {
+    last: Instant,
+    done: Vec<(&'static str, f64)>,
+    print: bool,
+}
+
+impl Stages {
+    fn new() -> Self {
+        Stages {
+            last: Instant::now(),
+            done: vec![],
+            print: std::env::var_os(STAGE_TIMES_ENV).is_some(),
+        }
+    }
+    fn mark(&mut self, name: &'static str) {
+        let now = Instant::now();
+        let dt = (now - self.last).as_secs_f64();
+        self.last = now;
+        if self.print {
+            eprintln!("wtao design: {name}: {dt:.2} s");
+        }
+        self.done.push((name, dt));
+    }
 }
 
 impl Design {
@@ -93,6 +125,7 @@ impl Design {
     /// [`SystemConfig::load`] has already resolved against the configuration's folder).
     pub fn build(config: &SystemConfig) -> Result<Design> {
         let start = Instant::now();
+        let mut stages = Stages::new();
         let cfg = config;
         let pupil = Pupil::new(
             cfg.pupil.grid,
@@ -113,10 +146,12 @@ impl Design {
         )?;
         let points: Vec<(f64, f64)> = pupil.positions().iter().map(|p| (p[0], p[1])).collect();
         let turbulence = turbulence(cfg);
+        stages.mark("pupil, mirrors, sensor");
 
         let r_t = tweeter.opd_influence().as_ref();
         let r_w = woofer.opd_influence().as_ref();
         let t_space = modes::natural_modes(&r_t, pupil.weights(), Truncation::All)?;
+        stages.mark("tweeter natural modes");
         let w_space = modes::natural_modes(&r_w, pupil.weights(), Truncation::All)?;
         let n_t_default = cfg
             .default_tweeter_modes(sensor.n_slopes())
@@ -132,6 +167,7 @@ impl Design {
             "modes.woofer",
         )?)?;
         let piston = Mat::<f64>::from_fn(pupil.n_valid(), 1, |_, _| 1.0);
+        stages.mark("woofer natural modes");
 
         let (
             tweeter_modes,
@@ -148,13 +184,15 @@ impl Design {
             // The order in which the tweeter's own modes join the woofer's: its natural modes,
             // or its KL modes (spatial-frequency order, which keeps waffle-like natural modes of
             // narrow influence functions, invisible to the sensor, out of the truncated basis).
+            let kl;
             let candidates = match cfg.modes.tweeter.basis {
-                Basis::Natural => t_space.clone(),
+                Basis::Natural => &t_space,
                 Basis::Kl => {
                     let turb = turbulence.as_ref().ok_or_else(|| {
                         Error::invalid("modes.tweeter.basis", "kl", "needs an [atmosphere] table")
                     })?;
-                    modes::kl_modes(&t_space, &points, turb, Truncation::All)?
+                    kl = modes::kl_modes(&t_space, &points, turb, Truncation::All)?;
+                    &kl
                 }
                 Basis::Zernike => {
                     return Err(Error::invalid(
@@ -168,7 +206,7 @@ impl Design {
             let shared = modes::shared_modes(
                 &woofer_basis,
                 &w_space,
-                &candidates,
+                candidates,
                 n_t,
                 Some(piston.as_ref()),
             )?;
@@ -195,6 +233,8 @@ impl Design {
             let (errors, overlap) = (cross.fit_errors.clone(), cross.overlap_error);
             (t, woofer_basis, cross, errors, overlap, None)
         };
+        drop(t_space);
+        stages.mark("shared modes and cross-fits");
 
         let (h_t, h_w) = interaction_matrices(
             cfg,
@@ -204,6 +244,7 @@ impl Design {
             &tweeter_modes,
             &woofer_modes,
         )?;
+        stages.mark("interaction matrices");
         let recon = build_reconstructor(
             cfg,
             &h_t,
@@ -213,6 +254,7 @@ impl Design {
             turbulence.as_ref(),
         )?;
         let condition_h_w = condition_number(&h_w)?;
+        stages.mark("reconstructor");
         let matrices = Matrices {
             a_t: tweeter_modes.a().to_owned(),
             a_w: woofer_modes.a().to_owned(),
@@ -250,6 +292,7 @@ impl Design {
             reconstructor: recon.diagnostics().clone(),
             condition_h_w,
             build_seconds: start.elapsed().as_secs_f64(),
+            stage_seconds: stages.done,
         };
         Ok(Design {
             config: cfg.clone(),
@@ -265,8 +308,62 @@ impl Design {
         })
     }
 
-    /// The eigenvalues of the full closed-loop matrix T over [a_t, a_w, v, ā_w (, delay)].
+    /// The eigenvalues of the full closed-loop matrix T over [a_t, a_w, v, ā_w (, delay)], each
+    /// marked controllable or not, computed exactly from a smaller matrix.
+    ///
+    /// The states a_t = A_t c_t, a_w = A_w c_w, ā_w = A_w c̄_w (with v and the delay line) form
+    /// a T-invariant subspace that contains the input's range, so T is block triangular in
+    /// [that subspace, its complement]. On the subspace T is the modal closed loop, the same
+    /// [`StateSpace`] with A_t = I and A_w = I (A† A = I: every design basis has full column
+    /// rank), analysed as usual. On the complement (actuator patterns outside the span of A,
+    /// which A† maps to zero, so the sensor never sees them) T acts as γ_t on the tweeter's,
+    /// and as [[γ_w, 0], [1 − β, β]] on the woofer's (a_w, ā_w) pairs: eigenvalues γ_t
+    /// (n_at − n_t times), γ_w and β (n_aw − n_w times each), all uncontrollable. This gives
+    /// the spectrum of the full T (same count, same values to rounding) at the cost of a
+    /// (n_t + 3 n_w)-state problem instead of an (n_at + 2 n_aw + n_w)-state one; see
+    /// [`Design::actuator_space_spectrum`] for the direct computation.
     pub fn spectrum(&self) -> Result<Spectrum> {
+        let m = &self.matrices;
+        let d = m.dims()?;
+        let modal = Matrices {
+            a_t: Mat::identity(d.tweeter_modes, d.tweeter_modes),
+            a_w: Mat::identity(d.woofer_modes, d.woofer_modes),
+            h_t: m.h_t.clone(),
+            h_w: m.h_w.clone(),
+            recon: m.recon.clone(),
+            m_t: m.m_t.clone(),
+            m_w: m.m_w.clone(),
+            c_wt: m.c_wt.clone(),
+        };
+        let mut spectrum = StateSpace::new(&modal, &self.params)?.spectrum()?;
+        let g = &self.params.gains;
+        let null = |value: f64, count: usize| {
+            std::iter::repeat_n(
+                Eigenvalue {
+                    value: faer::c64::new(value, 0.0),
+                    controllable: false,
+                },
+                count,
+            )
+        };
+        let extra_w = d.woofer_actuators - d.woofer_modes;
+        spectrum
+            .eigenvalues
+            .extend(null(g.gamma_tweeter, d.tweeter_actuators - d.tweeter_modes));
+        spectrum.eigenvalues.extend(null(g.gamma_woofer, extra_w));
+        spectrum.eigenvalues.extend(null(self.params.beta, extra_w));
+        spectrum.eigenvalues.sort_by(|a, b| {
+            b.value
+                .norm()
+                .total_cmp(&a.value.norm())
+                .then(b.value.im.total_cmp(&a.value.im))
+        });
+        Ok(spectrum)
+    }
+
+    /// The same spectrum as [`Design::spectrum`], computed directly on the full actuator-space
+    /// T (dense, (n_at + 2 n_aw + n_w + d n_s)² entries: affordable only for small systems).
+    pub fn actuator_space_spectrum(&self) -> Result<Spectrum> {
         StateSpace::new(&self.matrices, &self.params)?.spectrum()
     }
 
@@ -619,13 +716,25 @@ fn build_reconstructor(
     points: &[(f64, f64)],
     turbulence: Option<&Turbulence>,
 ) -> Result<reconstructor::Reconstructor> {
-    let s_max = h_t
-        .singular_values()
-        .map_err(|e| Error::Numerical(format!("SVD of H_t: {e:?}")))?
-        .first()
-        .copied()
-        .unwrap_or(0.0);
-    let scale = s_max * s_max; // λ_max(HᵀH): the configuration's relative weights are in its units
+    let r = &cfg.reconstructor;
+    let relative = matches!(
+        cfg.reconstructor_method(),
+        config::Reconstructor::Tikhonov { .. }
+    ) || r.waffle_penalty > 0.0
+        || r.piston_penalty > 0.0;
+    // λ_max(HᵀH): the configuration's relative weights are in its units (an SVD of H_t, only
+    // when a relative weight needs it).
+    let scale = if relative {
+        let s_max = h_t
+            .singular_values()
+            .map_err(|e| Error::Numerical(format!("SVD of H_t: {e:?}")))?
+            .first()
+            .copied()
+            .unwrap_or(0.0);
+        s_max * s_max
+    } else {
+        1.0
+    };
     let method = match cfg.reconstructor_method() {
         config::Reconstructor::LeastSquares => Method::LeastSquares,
         config::Reconstructor::Tsvd { threshold } => Method::TruncatedSvd { threshold },
@@ -646,7 +755,6 @@ fn build_reconstructor(
             }
         }
     };
-    let r = &cfg.reconstructor;
     let mut penalties = vec![];
     if r.waffle_penalty > 0.0 {
         let pos: Vec<(f64, f64)> = tweeter.positions().iter().map(|p| (p[0], p[1])).collect();
@@ -780,6 +888,39 @@ mod tests {
             "full {} vs modal {modal}",
             full.controllable_spectral_radius()
         );
+    }
+
+    /// The spectrum from the modal subspace plus the actuator null spaces is the full T's: same
+    /// eigenvalues, same controllable ones (shaneao-8x, with one frame of extra delay so the
+    /// delay line is covered too).
+    #[test]
+    fn spectrum_from_the_modal_subspace_is_the_full_ts() {
+        crate::use_sequential_linear_algebra();
+        let mut cfg: SystemConfig = crate::presets::get("shaneao-8x").unwrap();
+        cfg.control.delay_frames = 1;
+        cfg.validate("test").unwrap();
+        let d = Design::build(&cfg).unwrap();
+        let reduced = d.spectrum().unwrap();
+        let full = d.actuator_space_spectrum().unwrap();
+        assert_eq!(reduced.eigenvalues.len(), full.eigenvalues.len());
+        let count = |s: &Spectrum| s.eigenvalues.iter().filter(|e| e.controllable).count();
+        assert_eq!(count(&reduced), count(&full));
+        assert!(
+            (reduced.controllable_spectral_radius() - full.controllable_spectral_radius()).abs()
+                < 1e-9
+        );
+        assert!((reduced.spectral_radius() - full.spectral_radius()).abs() < 1e-9);
+        // Every eigenvalue of one has a partner in the other with the same controllability.
+        for e in &reduced.eigenvalues {
+            let near = full
+                .eigenvalues
+                .iter()
+                .filter(|f| f.controllable == e.controllable)
+                .map(|f| (f.value - e.value).norm())
+                .fold(f64::INFINITY, f64::min);
+            assert!(near < 1e-6, "{:?} has no partner ({near:e})", e);
+        }
+        assert_eq!(d.report.stage_seconds.len(), 6);
     }
 
     #[test]

@@ -51,16 +51,19 @@
 use crate::atmosphere::bessel_k;
 use crate::{Error, Result};
 use faer::linalg::matmul::matmul;
-use faer::sparse::SparseColMatRef;
+use faer::sparse::{SparseColMat, SparseColMatRef, Triplet};
 use faer::{Accum, Mat, MatRef, Par, Side};
 use rustfft::FftPlanner;
 use rustfft::num_complex::Complex64;
+use std::sync::{Arc, OnceLock};
 
 /// Eigenvalues below this fraction of the largest are numerically null (outside the pupil).
 const NULL_EIGENVALUE: f64 = 1e-12;
 /// A Gram–Schmidt candidate whose part outside the span so far is below this fraction of its
 /// RMS is already spanned and skipped (normalising it would amplify rounding into a mode).
 const GS_DROP: f64 = 1e-2;
+/// Gram–Schmidt candidates projected together by matrix products (see [`shared_modes`]).
+const GS_BLOCK: usize = 64;
 
 /// An influence matrix `R` (pupil points × actuators): column j is actuator j's wavefront (metres
 /// of optical path per metre of surface command, reflection factor included) at each point.
@@ -81,6 +84,11 @@ pub trait Influence {
     /// # Panics
     /// If `w.len() != self.n_points()` (an internal shape contract).
     fn weighted_gram(&self, w: &[f64]) -> Mat<f64>;
+    /// An owned sparse copy, when the matrix is sparse: a basis built from it then keeps `R`
+    /// (and `Rᵀ W R`) instead of its modes sampled on the pupil (see [`ModeBasis::modes`]).
+    fn to_sparse(&self) -> Option<SparseColMat<usize, f64>> {
+        None
+    }
 }
 
 impl Influence for SparseColMatRef<'_, usize, f64> {
@@ -123,6 +131,16 @@ impl Influence for SparseColMatRef<'_, usize, f64> {
             }
         }
         g
+    }
+    fn to_sparse(&self) -> Option<SparseColMat<usize, f64>> {
+        let t: Vec<Triplet<usize, usize, f64>> = (0..self.ncols())
+            .flat_map(|j| {
+                self.row_idx_of_col(j)
+                    .zip(self.val_of_col(j))
+                    .map(move |(i, &v)| Triplet::new(i, j, v))
+            })
+            .collect();
+        SparseColMat::try_new_from_triplets(self.nrows(), self.ncols(), &t).ok()
     }
 }
 
@@ -188,15 +206,127 @@ pub enum BasisKind {
 pub struct ModeBasis {
     kind: BasisKind,
     a: Mat<f64>,
-    a_pinv: Mat<f64>,
-    modes: Mat<f64>,
+    a_pinv: OnceLock<Mat<f64>>,
+    samples: Samples,
     weights: Vec<f64>,
     values: Vec<f64>,
     fit_errors: Vec<f64>,
     orthonormal: bool,
 }
 
+/// How a basis holds its modes on the pupil.
+#[derive(Clone, Debug)]
+enum Samples {
+    /// The modes sampled on the pupil points (points × modes).
+    Dense(Mat<f64>),
+    /// The modes are exactly `R A`: the sparse influence matrix `R` and its weighted Gram matrix
+    /// `Rᵀ W R` (weights normalised) are kept, so pupil inner products run in actuator space
+    /// (`<R x, R y> = xᵀ (Rᵀ W R) y`) or through sparse products, and the dense points × modes
+    /// matrix is formed only when [`ModeBasis::modes`] is called.
+    Influence {
+        r: Arc<SparseColMat<usize, f64>>,
+        gram: Arc<SparseColMat<usize, f64>>,
+        cache: OnceLock<Mat<f64>>,
+    },
+}
+
+impl Samples {
+    fn influence(r: &Arc<SparseColMat<usize, f64>>, gram: &Arc<SparseColMat<usize, f64>>) -> Self {
+        Samples::Influence {
+            r: r.clone(),
+            gram: gram.clone(),
+            cache: OnceLock::new(),
+        }
+    }
+}
+
+/// Dense work above this many multiply-adds runs on faer's parallel (rayon) path; below it,
+/// thread wake-ups cost more than they save (CRATES.md).
+const PARALLEL_WORK: f64 = 2e9;
+
+fn par_for(work: f64) -> Par {
+    if work > PARALLEL_WORK {
+        Par::rayon(0)
+    } else {
+        Par::Seq
+    }
+}
+
+/// `A B` (dense), parallel when large.
+fn mul(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
+    let mut out = Mat::zeros(a.nrows(), b.ncols());
+    let work = a.nrows() as f64 * a.ncols() as f64 * b.ncols() as f64;
+    matmul(out.as_mut(), Accum::Replace, a, b, 1.0, par_for(work));
+    out
+}
+
+/// `S X` for a sparse `S`.
+fn sparse_mul(s: SparseColMatRef<'_, usize, f64>, x: MatRef<'_, f64>) -> Mat<f64> {
+    let mut out = Mat::zeros(s.nrows(), x.ncols());
+    faer::sparse::linalg::matmul::sparse_dense_matmul(
+        out.as_mut(),
+        Accum::Replace,
+        s,
+        x,
+        1.0,
+        Par::Seq,
+    );
+    out
+}
+
+/// `Sᵀ X` for a sparse `S`.
+fn sparse_t_mul(s: SparseColMatRef<'_, usize, f64>, x: MatRef<'_, f64>) -> Mat<f64> {
+    let mut out = Mat::zeros(s.ncols(), x.ncols());
+    faer::sparse::linalg::matmul::sparse_dense_matmul(
+        out.as_mut(),
+        Accum::Replace,
+        s.transpose(),
+        x,
+        1.0,
+        Par::Seq,
+    );
+    out
+}
+
+/// The non-zero entries of a dense matrix as a sparse one.
+fn sparsify(m: &Mat<f64>) -> Result<SparseColMat<usize, f64>> {
+    let mut t = Vec::new();
+    for j in 0..m.ncols() {
+        for i in 0..m.nrows() {
+            if m[(i, j)] != 0.0 {
+                t.push(Triplet::new(i, j, m[(i, j)]));
+            }
+        }
+    }
+    SparseColMat::try_new_from_triplets(m.nrows(), m.ncols(), &t)
+        .map_err(|e| Error::Numerical(format!("sparse Gram matrix: {e:?}")))
+}
+
 impl ModeBasis {
+    /// A basis whose `A` has full column rank by construction (its left inverse is formed when
+    /// first asked for).
+    fn full_rank(
+        kind: BasisKind,
+        a: Mat<f64>,
+        samples: Samples,
+        weights: Vec<f64>,
+        values: Vec<f64>,
+        fit_errors: Vec<f64>,
+        orthonormal: bool,
+    ) -> Self {
+        ModeBasis {
+            kind,
+            a,
+            a_pinv: OnceLock::new(),
+            samples,
+            weights,
+            values,
+            fit_errors,
+            orthonormal,
+        }
+    }
+
+    /// A basis whose `A` is checked for full column rank now (its left inverse is computed).
     fn build(
         kind: BasisKind,
         a: Mat<f64>,
@@ -206,17 +336,54 @@ impl ModeBasis {
         fit_errors: Vec<f64>,
         orthonormal: bool,
     ) -> Result<Self> {
-        let a_pinv = left_inverse(a.as_ref())?;
-        Ok(ModeBasis {
+        let b = Self::full_rank(
             kind,
             a,
-            a_pinv,
-            modes,
+            Samples::Dense(modes),
             weights,
             values,
             fit_errors,
             orthonormal,
-        })
+        );
+        b.a_pinv()?;
+        Ok(b)
+    }
+
+    /// `[<b_i, phi_j>]` (modes × k) for wavefronts `phi` on the pupil points (points × k).
+    fn project(&self, phi: MatRef<'_, f64>) -> Mat<f64> {
+        match &self.samples {
+            Samples::Dense(m) => weighted_cross(m.as_ref(), phi, &self.weights),
+            Samples::Influence { r, .. } => {
+                let wphi = scale_rows(phi, &self.weights);
+                let rt = sparse_t_mul((**r).as_ref(), wphi.as_ref());
+                mul(self.a.transpose(), rt.as_ref())
+            }
+        }
+    }
+
+    /// `B c` (points × k): the wavefronts of coefficient vectors `c` (modes × k).
+    fn synthesise(&self, c: MatRef<'_, f64>) -> Mat<f64> {
+        match &self.samples {
+            Samples::Dense(m) => mul(m.as_ref(), c),
+            Samples::Influence { r, .. } => {
+                let ac = mul(self.a.as_ref(), c);
+                sparse_mul((**r).as_ref(), ac.as_ref())
+            }
+        }
+    }
+
+    /// `[<b_i, o_j>]` (self's modes × other's modes) for two bases on the same pupil.
+    fn cross(&self, other: &ModeBasis) -> Mat<f64> {
+        match (&self.samples, &other.samples) {
+            (Samples::Influence { r, gram, .. }, Samples::Influence { r: r2, .. })
+                if Arc::ptr_eq(r, r2) =>
+            {
+                let mo = sparse_mul((**gram).as_ref(), other.a.as_ref());
+                mul(self.a.transpose(), mo.as_ref())
+            }
+            (_, Samples::Influence { .. }) => other.project(self.modes()).transpose().to_owned(),
+            _ => self.project(other.modes()),
+        }
     }
 
     /// Which construction produced this basis.
@@ -233,20 +400,31 @@ impl ModeBasis {
     }
     /// Number of pupil points the modes are sampled on.
     pub fn n_points(&self) -> usize {
-        self.modes.nrows()
+        self.weights.len()
     }
     /// `A` (actuators × modes): column i is the surface commands (metres) producing mode i.
     pub fn a(&self) -> MatRef<'_, f64> {
         self.a.as_ref()
     }
-    /// `A† = (AᵀA)⁻¹Aᵀ` (modes × actuators), from a QR factorisation of `A`.
-    pub fn a_pinv(&self) -> MatRef<'_, f64> {
-        self.a_pinv.as_ref()
+    /// `A† = (AᵀA)⁻¹Aᵀ` (modes × actuators), from a QR factorisation of `A`, formed when first
+    /// asked for (an error if `A` is rank deficient).
+    pub fn a_pinv(&self) -> Result<MatRef<'_, f64>> {
+        if let Some(p) = self.a_pinv.get() {
+            return Ok(p.as_ref());
+        }
+        let p = left_inverse(self.a.as_ref())?;
+        Ok(self.a_pinv.get_or_init(|| p).as_ref())
     }
     /// The modes on the pupil points (points × modes), metres of optical path per unit
-    /// coefficient.
+    /// coefficient. A basis built from a sparse influence matrix (natural, KL and shared
+    /// tweeter modes) forms this dense matrix, `R A`, on the first call and keeps it.
     pub fn modes(&self) -> MatRef<'_, f64> {
-        self.modes.as_ref()
+        match &self.samples {
+            Samples::Dense(m) => m.as_ref(),
+            Samples::Influence { r, cache, .. } => cache
+                .get_or_init(|| sparse_mul((**r).as_ref(), self.a.as_ref()))
+                .as_ref(),
+        }
     }
     /// The pupil quadrature weights, normalised to sum to 1.
     pub fn weights(&self) -> &[f64] {
@@ -267,7 +445,7 @@ impl ModeBasis {
 
     /// The Gram matrix `[<b_i, b_j>]` in the pupil inner product (modes × modes).
     pub fn gram(&self) -> Mat<f64> {
-        weighted_cross(self.modes(), self.modes(), &self.weights)
+        self.cross(self)
     }
 
     /// The first modes of this basis, chosen by `truncation` (values must be ordered, as every
@@ -288,15 +466,20 @@ impl ModeBasis {
             ));
         }
         let r = first..first + count;
-        ModeBasis::build(
+        // Columns of a full-column-rank A (every basis is checked or full rank by construction).
+        let samples = match &self.samples {
+            Samples::Dense(m) => Samples::Dense(m.subcols(first, count).to_owned()),
+            Samples::Influence { r, gram, .. } => Samples::influence(r, gram),
+        };
+        Ok(ModeBasis::full_rank(
             self.kind,
             self.a.subcols(first, count).to_owned(),
-            self.modes.subcols(first, count).to_owned(),
+            samples,
             self.weights.clone(),
             self.values[r.clone()].to_vec(),
             self.fit_errors[r].to_vec(),
             self.orthonormal,
-        )
+        ))
     }
 
     /// Least-squares coefficients (modes × k) of wavefronts sampled on the same pupil points
@@ -309,12 +492,12 @@ impl ModeBasis {
                 format!("{} rows", wavefronts.nrows()),
             ));
         }
-        let proj = weighted_cross(self.modes(), wavefronts, &self.weights);
+        let proj = self.project(wavefronts);
         if self.orthonormal {
             // One step of refinement absorbs the basis' rounding-level non-orthogonality.
-            let fitted = &self.modes * &proj;
+            let fitted = self.synthesise(proj.as_ref());
             let resid = wavefronts - &fitted;
-            let corr = weighted_cross(self.modes(), resid.as_ref(), &self.weights);
+            let corr = self.project(resid.as_ref());
             Ok(proj + corr)
         } else {
             let g = self.gram();
@@ -350,7 +533,9 @@ impl ModeBasis {
 ///
 /// `weights` are the pupil points' quadrature weights (any positive scale). Modes with eigenvalue
 /// below `1e-12` of the largest are never kept; [`Truncation::Count`] beyond the rest is an
-/// error. Cost: one dense symmetric eigendecomposition of actuators × actuators.
+/// error. Cost: one dense symmetric eigendecomposition of the actuators that reach the pupil
+/// (the others have zero rows and columns in `M` and only null eigenvalues). From a sparse `R`
+/// the basis keeps `R` and `M` rather than its modes on the pupil (see [`ModeBasis::modes`]).
 pub fn natural_modes(
     r: &impl Influence,
     weights: &[f64],
@@ -359,7 +544,9 @@ pub fn natural_modes(
     check_influence(r, weights.len(), None)?;
     let w = normalised_weights(weights, r.n_points())?;
     let m = r.weighted_gram(&w);
-    let (vals, vecs) = eigen_descending(m.as_ref())?;
+    let lit: Vec<usize> = (0..m.nrows()).filter(|&i| m[(i, i)] > 0.0).collect();
+    let m_lit = Mat::from_fn(lit.len(), lit.len(), |i, j| m[(lit[i], lit[j])]);
+    let (vals, vecs) = eigen_descending(m_lit.as_ref())?;
     if vals.is_empty() || vals[0].is_nan() || vals[0] <= 0.0 {
         return Err(Error::Numerical(
             "the influence functions have no support on the pupil (M = 0)".into(),
@@ -370,17 +557,29 @@ pub fn natural_modes(
         .take_while(|&&l| l > NULL_EIGENVALUE * vals[0])
         .count();
     let n = count_for(truncation, &vals[..n_live], n_live)?;
-    let a = Mat::from_fn(r.n_actuators(), n, |i, k| vecs[(i, k)] / vals[k].sqrt());
-    let modes = r.apply(a.as_ref());
-    ModeBasis::build(
+    let mut a = Mat::<f64>::zeros(r.n_actuators(), n);
+    for k in 0..n {
+        let s = vals[k].sqrt();
+        for (ii, &i) in lit.iter().enumerate() {
+            a[(i, k)] = vecs[(ii, k)] / s;
+        }
+    }
+    drop(m_lit);
+    drop(vecs);
+    let samples = match r.to_sparse() {
+        Some(rs) => Samples::influence(&Arc::new(rs), &Arc::new(sparsify(&m)?)),
+        None => Samples::Dense(r.apply(a.as_ref())),
+    };
+    // A = V Λ^(-1/2) with V's columns orthonormal: full column rank.
+    Ok(ModeBasis::full_rank(
         BasisKind::Natural,
         a,
-        modes,
+        samples,
         w,
         vals[..n].to_vec(),
         vec![0.0; n],
         true,
-    )
+    ))
 }
 
 /// Target functions (points × modes) fitted by a mirror: `A = A_s c` with `c` the
@@ -403,7 +602,7 @@ fn fit_into(
     values: Vec<f64>,
 ) -> Result<ModeBasis> {
     let c = space.coefficients(targets.as_ref())?;
-    let achieved = &space.modes * &c;
+    let achieved = space.synthesise(c.as_ref());
     let w = &space.weights;
     let fit_errors = (0..targets.ncols())
         .map(|k| {
@@ -419,7 +618,7 @@ fn fit_into(
             if t > 0.0 { e / t } else { 0.0 }
         })
         .collect();
-    let a = &space.a * &c;
+    let a = mul(space.a.as_ref(), c.as_ref());
     ModeBasis::build(kind, a, targets, w.clone(), values, fit_errors, false)
 }
 
@@ -568,15 +767,20 @@ pub fn kl_modes(
     let (vars, v) = eigen_descending(c.as_ref())?;
     let n = count_for(truncation, &vars, vars.len())?;
     let v = v.subcols(0, n);
-    ModeBasis::build(
+    let samples = match &space.samples {
+        Samples::Dense(m) => Samples::Dense(mul(m.as_ref(), v)),
+        Samples::Influence { r, gram, .. } => Samples::influence(r, gram),
+    };
+    // A_s V with A_s of full column rank and V orthonormal: full column rank.
+    Ok(ModeBasis::full_rank(
         BasisKind::KarhunenLoeve,
-        &space.a * v,
-        &space.modes * v,
+        mul(space.a.as_ref(), v),
+        samples,
         space.weights.clone(),
         vars[..n].to_vec(),
         vec![0.0; n],
         true,
-    )
+    ))
 }
 
 /// The cross-fit matrices between a woofer basis and a tweeter basis on the same pupil
@@ -612,19 +816,23 @@ impl CrossFit {
 /// are the identity for orthonormal bases); a singular Gram matrix is an error.
 pub fn cross_fit(woofer: &ModeBasis, tweeter: &ModeBasis) -> Result<CrossFit> {
     same_pupil(woofer, tweeter)?;
+    let m_t = spd_inverse(tweeter.gram(), "tweeter")?;
+    cross_fit_with(woofer, tweeter, m_t)
+}
+
+/// [`cross_fit`] with the tweeter's `M_t` already computed.
+fn cross_fit_with(woofer: &ModeBasis, tweeter: &ModeBasis, m_t: Mat<f64>) -> Result<CrossFit> {
     let w = &woofer.weights;
     let m_w = spd_inverse(woofer.gram(), "woofer")?;
-    let m_t = spd_inverse(tweeter.gram(), "tweeter")?;
-    let c_wt = weighted_cross(woofer.modes(), tweeter.modes(), w);
-    let f = &m_t * c_wt.transpose(); // tweeter coefficients of each woofer mode
-    let fitted = &tweeter.modes * &f;
+    let c_wt = woofer.cross(tweeter);
+    let f = mul(m_t.as_ref(), c_wt.transpose()); // tweeter coefficients of each woofer mode
+    let fitted = tweeter.synthesise(f.as_ref());
+    let wm = woofer.modes();
     let fit_errors = (0..woofer.n_modes())
         .map(|k| {
-            let t = rms(woofer.modes.col(k).iter().copied(), w);
+            let t = rms(wm.col(k).iter().copied(), w);
             let e = rms(
-                woofer
-                    .modes
-                    .col(k)
+                wm.col(k)
                     .iter()
                     .zip(fitted.col(k).iter())
                     .map(|(a, b)| a - b),
@@ -633,7 +841,14 @@ pub fn cross_fit(woofer: &ModeBasis, tweeter: &ModeBasis) -> Result<CrossFit> {
             if t > 0.0 { e / t } else { 0.0 }
         })
         .collect();
-    let round = &m_t * c_wt.transpose() * &m_w * &c_wt * &f;
+    let round = mul(
+        m_t.as_ref(),
+        mul(
+            c_wt.transpose(),
+            mul(m_w.as_ref(), mul(c_wt.as_ref(), f.as_ref()).as_ref()).as_ref(),
+        )
+        .as_ref(),
+    );
     let overlap_error = (0..f.ncols())
         .map(|k| {
             let num = (round.col(k) - f.col(k)).norm_l2();
@@ -687,8 +902,11 @@ pub struct SharedModes {
 ///   without their piston-like one (see [`ModeBasis::subset`]).
 ///
 /// Cost: the Gram–Schmidt runs in the tweeter space's coordinates (vectors of its `n_s`
-/// modes, where the pupil inner product is the dot product), `O(n_s n_t²)`, followed by one
-/// Cholesky-QR pass on the pupil, `O(p n_t²)`, that restores exact orthonormality.
+/// modes, where the pupil inner product is the dot product), `O(n_s n_t²)` in blocked matrix
+/// products, followed by one Cholesky-QR pass that restores exact orthonormality. With a
+/// tweeter space built from a sparse influence matrix (the design's case) every pupil inner
+/// product runs in actuator space with `Rᵀ W R`, `O(m n_t²)` for `m` actuators, and the pupil
+/// maps `R A` are formed only for the woofer's `n_w` modes; no points × `n_t` product is made.
 ///
 /// A candidate already spanned to 1% of its RMS is skipped. Two woofer modes the tweeter
 /// cannot tell apart are an error; a woofer mode the tweeter fits badly is not (it is reported
@@ -729,26 +947,25 @@ pub fn shared_modes(
     }
     let w = &tweeter_space.weights;
     // 1. Fit each woofer mode by the whole tweeter space.
-    let c = tweeter_space.coefficients(woofer_modes.modes())?;
-    let fits = &tweeter_space.modes * &c;
+    let wm = woofer_modes.modes();
+    let c = tweeter_space.coefficients(wm)?;
+    let fits = tweeter_space.synthesise(c.as_ref());
     let tweeter_fit_errors: Vec<f64> = (0..n_w)
         .map(|k| {
-            let t = rms(woofer_modes.modes.col(k).iter().copied(), w);
+            let t = rms(wm.col(k).iter().copied(), w);
             let e = rms(
-                woofer_modes
-                    .modes
-                    .col(k)
-                    .iter()
-                    .zip(fits.col(k).iter())
-                    .map(|(a, b)| a - b),
+                wm.col(k).iter().zip(fits.col(k).iter()).map(|(a, b)| a - b),
                 w,
             );
             if t > 0.0 { e / t } else { 0.0 }
         })
         .collect();
-    // 2. Modified Gram–Schmidt, twice, over [excluded fits, woofer fits, natural modes], in
-    //    the coordinates of the orthonormal tweeter space (n_s-vectors instead of pupil maps:
-    //    the pupil inner product of B x and B y is xᵀy there); excluded ones dropped at the end.
+    drop(fits);
+    // 2. Gram–Schmidt, each candidate projected out twice (CGS2), over [excluded fits, woofer
+    //    fits, natural modes], in the coordinates of the orthonormal tweeter space (n_s-vectors
+    //    instead of pupil maps: the pupil inner product of B x and B y is xᵀy there); excluded
+    //    ones dropped at the end. Candidates come in blocks: the projection on the vectors
+    //    accepted before a block is two matrix products, the rest is done vector by vector.
     let cx = match exclude {
         Some(x) => tweeter_space.coefficients(x)?,
         None => Mat::zeros(tweeter_space.n_modes(), 0),
@@ -760,48 +977,71 @@ pub fn shared_modes(
     let mut origin = Vec::with_capacity(n_tweeter);
     let mut k = 0;
     let mut k_ex = 0;
-    for cand in 0..n_ex + n_w + n_s {
-        if k == k_ex + n_tweeter {
-            break;
-        }
-        let mut v = if cand < n_ex {
-            cx.col(cand).to_owned()
-        } else if cand < n_ex + n_w {
-            c.col(cand - n_ex).to_owned()
-        } else {
-            let j = cand - n_ex - n_w;
-            faer::Col::<f64>::from_fn(n_s, |i| if i == j { 1.0 } else { 0.0 })
-        };
-        let norm0 = v.norm_l2();
-        for _ in 0..2 {
-            if k == 0 {
-                break;
-            }
-            let h = x.subcols(0, k).transpose() * &v;
-            v -= x.subcols(0, k) * &h;
-        }
-        let norm = v.norm_l2();
-        if norm.is_nan() || norm <= GS_DROP * norm0 {
-            if (n_ex..n_ex + n_w).contains(&cand) {
-                let m = cand - n_ex;
-                return Err(Error::Numerical(format!(
-                    "woofer mode {m} as fitted by the tweeter is (to {GS_DROP}) a combination of the \
-                     excluded functions and the previous modes (its tweeter fit error is {:.3}): the \
-                     tweeter cannot tell them apart",
-                    tweeter_fit_errors.get(m).copied().unwrap_or(f64::NAN)
-                )));
-            }
-            continue;
-        }
+    let n_cand = n_ex + n_w + n_s;
+    let candidate = |cand: usize, i: usize| -> f64 {
         if cand < n_ex {
-            k_ex += 1;
+            cx[(i, cand)]
+        } else if cand < n_ex + n_w {
+            c[(i, cand - n_ex)]
+        } else if i == cand - n_ex - n_w {
+            1.0
         } else {
-            origin.push((cand - n_ex) as f64);
+            0.0
         }
-        for i in 0..n_s {
-            x[(i, k)] = v[i] / norm;
+    };
+    let mut start = 0;
+    'blocks: while start < n_cand && k < k_ex + n_tweeter {
+        let b = GS_BLOCK.min(n_cand - start);
+        let mut v = Mat::from_fn(n_s, b, |i, j| candidate(start + j, i));
+        if k > 0 {
+            for _ in 0..2 {
+                let xs = x.subcols(0, k);
+                let h = mul(xs.transpose(), v.as_ref());
+                v -= mul(xs, h.as_ref());
+            }
         }
-        k += 1;
+        let k_block = k;
+        for j in 0..b {
+            if k == k_ex + n_tweeter {
+                break 'blocks;
+            }
+            let cand = start + j;
+            let norm0 = (0..n_s)
+                .map(|i| candidate(cand, i).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            let mut vj = v.col(j).to_owned();
+            if k > k_block {
+                for _ in 0..2 {
+                    let xs = x.subcols(k_block, k - k_block);
+                    let h = xs.transpose() * &vj;
+                    vj -= xs * &h;
+                }
+            }
+            let norm = vj.norm_l2();
+            if norm.is_nan() || norm <= GS_DROP * norm0 {
+                if (n_ex..n_ex + n_w).contains(&cand) {
+                    let m = cand - n_ex;
+                    return Err(Error::Numerical(format!(
+                        "woofer mode {m} as fitted by the tweeter is (to {GS_DROP}) a combination of the \
+                         excluded functions and the previous modes (its tweeter fit error is {:.3}): the \
+                         tweeter cannot tell them apart",
+                        tweeter_fit_errors.get(m).copied().unwrap_or(f64::NAN)
+                    )));
+                }
+                continue;
+            }
+            if cand < n_ex {
+                k_ex += 1;
+            } else {
+                origin.push((cand - n_ex) as f64);
+            }
+            for i in 0..n_s {
+                x[(i, k)] = vj[i] / norm;
+            }
+            k += 1;
+        }
+        start += b;
     }
     if k < k_ex + n_tweeter {
         return Err(Error::invalid(
@@ -814,33 +1054,37 @@ pub fn shared_modes(
         ));
     }
     let xk = x.subcols(k_ex, n_tweeter);
-    let mut q = &tweeter_space.modes * xk;
-    let mut qa = &tweeter_space.a * xk;
-    // 3. One Cholesky-QR pass in the pupil inner product itself, q <- q L⁻ᵀ with
-    //    qᵀWq = L Lᵀ: removes the tweeter space's rounding-level non-orthonormality
-    //    (~eps lambda_1 / lambda_i), so M_t = I and C_wt = [I 0] hold to rounding.
-    let g = weighted_cross(q.as_ref(), q.as_ref(), w);
-    let llt = g.llt(Side::Lower).map_err(|_| {
-        Error::Numerical("the Gram-Schmidt tweeter modes are not independent on the pupil".into())
-    })?;
-    let l = llt.L();
-    let mut qt = q.transpose().to_owned();
-    faer::linalg::triangular_solve::solve_lower_triangular_in_place(l, qt.as_mut(), Par::Seq);
-    q = qt.transpose().to_owned();
-    let mut qat = qa.transpose().to_owned();
-    faer::linalg::triangular_solve::solve_lower_triangular_in_place(l, qat.as_mut(), Par::Seq);
-    qa = qat.transpose().to_owned();
-    let tweeter = ModeBasis::build(
+    let qa = mul(tweeter_space.a.as_ref(), xk);
+    let samples = match &tweeter_space.samples {
+        Samples::Dense(m) => Samples::Dense(mul(m.as_ref(), xk)),
+        Samples::Influence { r, gram, .. } => Samples::influence(r, gram),
+    };
+    drop(x);
+    // A_s X with A_s of full column rank and X orthonormal: full column rank.
+    let mut tweeter = ModeBasis::full_rank(
         BasisKind::Shared,
         qa,
-        q,
+        samples,
         w.clone(),
         origin,
         vec![0.0; n_tweeter],
         true,
-    )?;
+    );
+    // 3. One Cholesky-QR pass in the pupil inner product itself (in actuator space,
+    //    qaᵀ (Rᵀ W R) qa, for a sparse R), q <- q L⁻ᵀ with qᵀWq = L Lᵀ: removes the tweeter
+    //    space's rounding-level non-orthonormality (~eps lambda_1 / lambda_i), so M_t = I and
+    //    C_wt = [I 0] hold to rounding.
+    let g = tweeter.gram();
+    let llt = g.llt(Side::Lower).map_err(|_| {
+        Error::Numerical("the Gram-Schmidt tweeter modes are not independent on the pupil".into())
+    })?;
+    let l = llt.L();
+    solve_right_lower_transpose(&mut tweeter.a, l);
+    if let Samples::Dense(q) = &mut tweeter.samples {
+        solve_right_lower_transpose(q, l);
+    }
     // 4. The woofer's modes are the shared functions; its commands fit them.
-    let shared = tweeter.modes.subcols(0, n_w).to_owned();
+    let shared = tweeter.subset(0, n_w)?.modes().to_owned();
     let mut woofer = fit_into(
         woofer_space,
         shared,
@@ -848,15 +1092,16 @@ pub fn shared_modes(
         woofer_modes.values.clone(),
     )?;
     woofer.orthonormal = true;
-    let cross = cross_fit(&woofer, &tweeter)?;
+    let m_t = spd_inverse(tweeter.gram(), "tweeter")?;
+    let cross = cross_fit_with(&woofer, &tweeter, m_t.clone())?;
     let cw = woofer_space.coefficients(woofer.modes())?;
     let built = ModeBasis {
-        modes: &woofer_space.modes * &cw,
+        samples: Samples::Dense(woofer_space.synthesise(cw.as_ref())),
         fit_errors: vec![0.0; n_w],
         orthonormal: false,
         ..woofer.clone()
     };
-    let as_built = cross_fit(&built, &tweeter)?;
+    let as_built = cross_fit_with(&built, &tweeter, m_t)?;
     Ok(SharedModes {
         woofer,
         tweeter,
@@ -864,6 +1109,14 @@ pub fn shared_modes(
         as_built,
         tweeter_fit_errors,
     })
+}
+
+/// `m <- m L⁻ᵀ` for a lower-triangular `L`.
+fn solve_right_lower_transpose(m: &mut Mat<f64>, l: MatRef<'_, f64>) {
+    let mut mt = m.transpose().to_owned();
+    let work = l.nrows() as f64 * l.nrows() as f64 * m.nrows() as f64 / 2.0;
+    faer::linalg::triangular_solve::solve_lower_triangular_in_place(l, mt.as_mut(), par_for(work));
+    *m = mt.transpose().to_owned();
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1316,7 +1569,7 @@ pub(crate) mod tests {
         assert!(b.values().windows(2).all(|v| v[0] >= v[1]));
         let ra = r.as_ref().apply(b.a());
         assert!(max_abs((&ra - b.modes()).as_ref()) < 1e-12 * max_abs(ra.as_ref()));
-        let pinv_a = b.a_pinv() * b.a();
+        let pinv_a = b.a_pinv().unwrap() * b.a();
         assert!(
             identity_error(pinv_a.as_ref()) < 1e-9,
             "A+ A - I: {}",
@@ -1356,7 +1609,7 @@ pub(crate) mod tests {
         let all = natural_modes(&r.as_ref(), &w, Truncation::All).unwrap();
         let five = all.truncated(Truncation::Count(5)).unwrap();
         assert_eq!(five.n_modes(), 5);
-        assert!(identity_error((five.a_pinv() * five.a()).as_ref()) < 1e-9);
+        assert!(identity_error((five.a_pinv().unwrap() * five.a()).as_ref()) < 1e-9);
         let t = 0.1;
         let rel = natural_modes(&r.as_ref(), &w, Truncation::Relative(t)).unwrap();
         let expect = all
