@@ -323,19 +323,8 @@ impl Design {
     /// (n_t + 3 n_w)-state problem instead of an (n_at + 2 n_aw + n_w)-state one; see
     /// [`Design::actuator_space_spectrum`] for the direct computation.
     pub fn spectrum(&self) -> Result<Spectrum> {
-        let m = &self.matrices;
-        let d = m.dims()?;
-        let modal = Matrices {
-            a_t: Mat::identity(d.tweeter_modes, d.tweeter_modes),
-            a_w: Mat::identity(d.woofer_modes, d.woofer_modes),
-            h_t: m.h_t.clone(),
-            h_w: m.h_w.clone(),
-            recon: m.recon.clone(),
-            m_t: m.m_t.clone(),
-            m_w: m.m_w.clone(),
-            c_wt: m.c_wt.clone(),
-        };
-        let mut spectrum = StateSpace::new(&modal, &self.params)?.spectrum()?;
+        let d = self.matrices.dims()?;
+        let mut spectrum = modal_state_space(&self.matrices, &self.params)?.spectrum()?;
         let g = &self.params.gains;
         let null = |value: f64, count: usize| {
             std::iter::repeat_n(
@@ -425,6 +414,67 @@ impl Design {
         fits::write_design(path, &self.config.control_params(), &extra, &hdus)?;
         Ok(skipped)
     }
+}
+
+/// The closed loop over [c_t, c_w, v, c̄_w (, delay)]: [`StateSpace::new`] with A_t = I and
+/// A_w = I, built without forming those identities' products and pseudo-inverses.
+fn modal_state_space(m: &Matrices, p: &LoopParams) -> Result<StateSpace> {
+    p.validate()?;
+    let d = m.dims()?;
+    let g = p.gains;
+    let (nt, nw, ns) = (d.tweeter_modes, d.woofer_modes, d.slopes);
+    let layout = crate::stability::StateLayout {
+        tweeter: 0..nt,
+        woofer: nt..nt + nw,
+        filter: nt + nw..nt + 2 * nw,
+        woofer_actual: nt + 2 * nw..nt + 3 * nw,
+        delay: nt + 3 * nw..nt + 3 * nw + p.delay * ns,
+    };
+    let n = layout.delay.end;
+    let (t, w, v, wb) = (0, nt, nt + nw, nt + 2 * nw);
+    let proj = &m.m_w * &m.c_wt * &m.recon; // M_w C_wt H_t†
+    let k = &m.m_t * m.c_wt.transpose(); // M_t C_wtᵀ
+    let mut f = Mat::<f64>::zeros(n, n);
+    for i in 0..nt {
+        f[(t + i, t + i)] = g.gamma_tweeter;
+    }
+    for i in 0..nw {
+        f[(w + i, w + i)] = g.gamma_woofer;
+        f[(wb + i, wb + i)] = p.beta;
+        f[(wb + i, w + i)] = 1.0 - p.beta;
+        f[(v + i, v + i)] = g.alpha;
+    }
+    f.submatrix_mut(t, v, nt, nw).copy_from(-&k);
+    let mut gm = Mat::<f64>::zeros(n, ns);
+    gm.submatrix_mut(t, 0, nt, ns)
+        .copy_from(-g.gain_tweeter * &m.recon);
+    gm.submatrix_mut(w, 0, nw, ns)
+        .copy_from(-g.gain_woofer * &proj);
+    gm.submatrix_mut(v, 0, nw, ns)
+        .copy_from(-((1.0 - g.alpha) * g.gain_tweeter) * &proj);
+    let mut c = Mat::<f64>::zeros(ns, n);
+    if p.delay == 0 {
+        c.submatrix_mut(0, t, ns, nt).copy_from(&m.h_t);
+        c.submatrix_mut(0, wb, ns, nw).copy_from(&m.h_w);
+    } else {
+        let p0 = layout.delay.start;
+        f.submatrix_mut(p0, t, ns, nt).copy_from(&m.h_t);
+        f.submatrix_mut(p0, wb, ns, nw).copy_from(&m.h_w);
+        for j in 1..p.delay {
+            for i in 0..ns {
+                f[(p0 + j * ns + i, p0 + (j - 1) * ns + i)] = 1.0;
+            }
+        }
+        for i in 0..ns {
+            c[(i, p0 + (p.delay - 1) * ns + i)] = 1.0;
+        }
+    }
+    Ok(StateSpace {
+        f,
+        g: gm,
+        c,
+        layout,
+    })
 }
 
 /// One of the two mirrors of a system.
@@ -921,6 +971,20 @@ mod tests {
             assert!(near < 1e-6, "{:?} has no partner ({near:e})", e);
         }
         assert_eq!(d.report.stage_seconds.len(), 6);
+        // The modal builder is StateSpace::new with A_t = I, A_w = I.
+        let m = &d.matrices;
+        let dims = m.dims().unwrap();
+        let eye = Matrices {
+            a_t: Mat::identity(dims.tweeter_modes, dims.tweeter_modes),
+            a_w: Mat::identity(dims.woofer_modes, dims.woofer_modes),
+            ..m.clone()
+        };
+        let want = StateSpace::new(&eye, &d.params).unwrap();
+        let got = modal_state_space(m, &d.params).unwrap();
+        assert_eq!(got.layout, want.layout);
+        for (a, b) in [(&got.f, &want.f), (&got.g, &want.g), (&got.c, &want.c)] {
+            assert!((a - b).norm_max() < 1e-12 * b.norm_max().max(1.0));
+        }
     }
 
     #[test]

@@ -163,7 +163,22 @@ pub fn build_with_penalties(
         // V diag(f(σ)) Uᵀ
         let k = sv.len();
         let vs = Mat::from_fn(nm, k, |i, j| v[(i, j)] * f(sv[j]));
-        vs * u.transpose()
+        let mut out = Mat::zeros(nm, ns);
+        // Large products (ELT size: 4632 × 4632 × 9264) on faer's parallel path.
+        let par = if (nm * k) as f64 * ns as f64 > 2e9 {
+            faer::Par::rayon(0)
+        } else {
+            faer::Par::Seq
+        };
+        faer::linalg::matmul::matmul(
+            out.as_mut(),
+            faer::Accum::Replace,
+            vs.as_ref(),
+            u.transpose(),
+            1.0,
+            par,
+        );
+        out
     };
 
     let (matrix, condition_system, modes_kept) = match method {
