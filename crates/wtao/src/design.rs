@@ -322,9 +322,18 @@ impl Design {
     /// the spectrum of the full T (same count, same values to rounding) at the cost of a
     /// (n_t + 3 n_w)-state problem instead of an (n_at + 2 n_aw + n_w)-state one; see
     /// [`Design::actuator_space_spectrum`] for the direct computation.
+    ///
+    /// When the paper's assumptions hold to [`DECOUPLED_TOL`] (no extra delay, H_t† H_t = I and
+    /// M_w C_wt = [I 0] on the tweeter modes beyond the woofer's, as Gram–Schmidt with a
+    /// least-squares reconstructor gives), those isolated tweeter modes drive nothing else: T is
+    /// block triangular with the (4 n_w)-state shared system on top and (γ_t − g_t) I below,
+    /// whose eigenvalues are controllable (their left eigenvectors meet the input through
+    /// −g_t H_t†'s rows). Only the shared block is then analysed, which is what makes the
+    /// ELT-size design affordable (a 1200-state instead of a 5532-state eigenproblem and
+    /// staircase). Otherwise the modal closed loop is analysed whole.
     pub fn spectrum(&self) -> Result<Spectrum> {
         let d = self.matrices.dims()?;
-        let mut spectrum = modal_state_space(&self.matrices, &self.params)?.spectrum()?;
+        let (mut spectrum, _) = modal_spectrum(&self.matrices, &self.params)?;
         let g = &self.params.gains;
         let null = |value: f64, count: usize| {
             std::iter::repeat_n(
@@ -414,6 +423,69 @@ impl Design {
         fits::write_design(path, &self.config.control_params(), &extra, &hdus)?;
         Ok(skipped)
     }
+}
+
+/// Largest coupling (relative to 1) between the isolated tweeter modes and the rest that
+/// [`Design::spectrum`] treats as zero when it splits them off.
+pub const DECOUPLED_TOL: f64 = 1e-9;
+
+/// The spectrum of the modal closed loop, and whether the isolated tweeter modes were split
+/// off (see [`Design::spectrum`]).
+fn modal_spectrum(m: &Matrices, p: &LoopParams) -> Result<(Spectrum, bool)> {
+    let ss = modal_state_space(m, p)?;
+    let d = m.dims()?;
+    let (nt, nw, ns) = (d.tweeter_modes, d.woofer_modes, d.slopes);
+    if p.delay == 0 && nt > nw && isolated_modes_decouple(m, nw)? {
+        let idx: Vec<usize> = (0..nw).chain(nt..nt + 3 * nw).collect();
+        let n1 = idx.len();
+        let g1 = Mat::from_fn(n1, ns, |i, j| ss.g[(idx[i], j)]);
+        let c1 = Mat::from_fn(ns, n1, |i, j| ss.c[(i, idx[j])]);
+        let t11 = Mat::from_fn(n1, n1, |i, j| ss.f[(idx[i], idx[j])]) + &g1 * &c1;
+        let mut s = Spectrum::analyse(t11.as_ref(), g1.as_ref())?;
+        let lambda = faer::c64::new(p.gains.gamma_tweeter - p.gains.gain_tweeter, 0.0);
+        if s.eigenvalues
+            .iter()
+            .all(|e| (e.value - lambda).norm() > 1e-6)
+        {
+            s.eigenvalues.extend(std::iter::repeat_n(
+                Eigenvalue {
+                    value: lambda,
+                    controllable: true,
+                },
+                nt - nw,
+            ));
+            return Ok((s, true));
+        }
+    }
+    Ok((ss.spectrum()?, false))
+}
+
+/// Whether H_t† H_t = I and M_w C_wt = 0 hold to [`DECOUPLED_TOL`] on the tweeter modes
+/// `n_w..` (the columns through which they would reach the shared system).
+fn isolated_modes_decouple(m: &Matrices, nw: usize) -> Result<bool> {
+    let nt = m.h_t.ncols();
+    let p = &m.m_w * &m.c_wt;
+    if (nw..nt).any(|j| (0..nw).any(|i| p[(i, j)].abs() > DECOUPLED_TOL)) {
+        return Ok(false);
+    }
+    let mut x = Mat::<f64>::zeros(nt, nt - nw);
+    let work = (nt * (nt - nw)) as f64 * m.h_t.nrows() as f64;
+    faer::linalg::matmul::matmul(
+        x.as_mut(),
+        faer::Accum::Replace,
+        m.recon.as_ref(),
+        m.h_t.subcols(nw, nt - nw),
+        1.0,
+        if work > 2e9 {
+            faer::Par::rayon(0)
+        } else {
+            faer::Par::Seq
+        },
+    );
+    for j in 0..nt - nw {
+        x[(nw + j, j)] -= 1.0;
+    }
+    Ok(x.norm_max() <= DECOUPLED_TOL)
 }
 
 /// The closed loop over [c_t, c_w, v, c̄_w (, delay)]: [`StateSpace::new`] with A_t = I and
@@ -950,6 +1022,32 @@ mod tests {
         cfg.control.delay_frames = 1;
         cfg.validate("test").unwrap();
         let d = Design::build(&cfg).unwrap();
+        assert!(!modal_spectrum(&d.matrices, &d.params).unwrap().1);
+        check_spectra_agree(&d);
+        // Without the extra delay the isolated tweeter modes split off; still the full T's.
+        let mut d0 = d;
+        d0.params.delay = 0;
+        assert!(modal_spectrum(&d0.matrices, &d0.params).unwrap().1);
+        check_spectra_agree(&d0);
+        assert_eq!(d0.report.stage_seconds.len(), 6);
+        // The modal builder is StateSpace::new with A_t = I, A_w = I.
+        let d = d0;
+        let m = &d.matrices;
+        let dims = m.dims().unwrap();
+        let eye = Matrices {
+            a_t: Mat::identity(dims.tweeter_modes, dims.tweeter_modes),
+            a_w: Mat::identity(dims.woofer_modes, dims.woofer_modes),
+            ..m.clone()
+        };
+        let want = StateSpace::new(&eye, &d.params).unwrap();
+        let got = modal_state_space(m, &d.params).unwrap();
+        assert_eq!(got.layout, want.layout);
+        for (a, b) in [(&got.f, &want.f), (&got.g, &want.g), (&got.c, &want.c)] {
+            assert!((a - b).norm_max() < 1e-12 * b.norm_max().max(1.0));
+        }
+    }
+
+    fn check_spectra_agree(d: &Design) {
         let reduced = d.spectrum().unwrap();
         let full = d.actuator_space_spectrum().unwrap();
         assert_eq!(reduced.eigenvalues.len(), full.eigenvalues.len());
@@ -969,21 +1067,6 @@ mod tests {
                 .map(|f| (f.value - e.value).norm())
                 .fold(f64::INFINITY, f64::min);
             assert!(near < 1e-6, "{:?} has no partner ({near:e})", e);
-        }
-        assert_eq!(d.report.stage_seconds.len(), 6);
-        // The modal builder is StateSpace::new with A_t = I, A_w = I.
-        let m = &d.matrices;
-        let dims = m.dims().unwrap();
-        let eye = Matrices {
-            a_t: Mat::identity(dims.tweeter_modes, dims.tweeter_modes),
-            a_w: Mat::identity(dims.woofer_modes, dims.woofer_modes),
-            ..m.clone()
-        };
-        let want = StateSpace::new(&eye, &d.params).unwrap();
-        let got = modal_state_space(m, &d.params).unwrap();
-        assert_eq!(got.layout, want.layout);
-        for (a, b) in [(&got.f, &want.f), (&got.g, &want.g), (&got.c, &want.c)] {
-            assert!((a - b).norm_max() < 1e-12 * b.norm_max().max(1.0));
         }
     }
 
