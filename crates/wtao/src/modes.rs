@@ -13,6 +13,10 @@
 //!   defined as target functions (Zernikes, the woofer's shared modes) they are the targets,
 //!   and `R A` differs from them by the per-mode fit error the basis carries, as in the paper's
 //!   `phi_b = sum a_i r_i + e_fit`.
+//!   A basis built from a sparse `R` (the design's mirrors) keeps `R` and `Rᵀ W R` rather than
+//!   these maps: pupil inner products of such modes run in actuator space,
+//!   `<R x, R y> = xᵀ (Rᵀ W R) y`, and the points × n maps are formed only when
+//!   [`ModeBasis::modes`] is called (ELT size: 39 900 × 4400 values, 1.4 GB).
 //!
 //! **Pupil inner product.** All pupil integrals are weighted sums normalised by the total
 //! weight, `<f, g> = sum_p w_p f_p g_p / sum_p w_p`, i.e. means over the pupil. A mode with
