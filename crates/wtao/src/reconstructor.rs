@@ -143,11 +143,8 @@ pub fn build_with_penalties(
     {
         return Err(Error::invalid("H", v, "entries must be finite"));
     }
-    let svd = h
-        .thin_svd()
-        .map_err(|e| Error::Numerical(format!("SVD of H failed: {e:?}")))?;
-    let sv: Vec<f64> = svd.S().column_vector().iter().copied().collect();
-    let (u, v) = (svd.U(), svd.V());
+    let (sv, u, v) = thin_svd(h)?;
+    let (u, v) = (u.as_ref(), v.as_ref());
     let smax = sv[0];
     let smin = sv[sv.len() - 1];
     let condition_h = if smin > 0.0 {
@@ -286,6 +283,44 @@ pub fn build_with_penalties(
             singular_values: sv,
         },
     })
+}
+
+/// Thin SVD `H = U diag(s) Vᵀ` (singular values decreasing), on faer's parallel path for
+/// ELT-size matrices (8800 × 4400: 10¹¹ multiply-adds), sequential below.
+fn thin_svd(h: MatRef<'_, f64>) -> Result<(Vec<f64>, Mat<f64>, Mat<f64>)> {
+    use faer::dyn_stack::{MemBuffer, MemStack};
+    use faer::linalg::svd::{self, ComputeSvdVectors};
+    let (m, n) = h.shape();
+    let k = m.min(n);
+    let work = m as f64 * n as f64 * k as f64;
+    let par = if work > 1e10 {
+        faer::Par::rayon(0)
+    } else {
+        faer::Par::Seq
+    };
+    let mut u = Mat::<f64>::zeros(m, k);
+    let mut v = Mat::<f64>::zeros(n, k);
+    let mut s = faer::diag::Diag::<f64>::zeros(k);
+    let scratch = svd::svd_scratch::<f64>(
+        m,
+        n,
+        ComputeSvdVectors::Thin,
+        ComputeSvdVectors::Thin,
+        par,
+        Default::default(),
+    );
+    svd::svd(
+        h,
+        s.as_mut(),
+        Some(u.as_mut()),
+        Some(v.as_mut()),
+        par,
+        MemStack::new(&mut MemBuffer::new(scratch)),
+        Default::default(),
+    )
+    .map_err(|e| Error::Numerical(format!("SVD of H failed: {e:?}")))?;
+    let sv = s.column_vector().iter().copied().collect();
+    Ok((sv, u, v))
 }
 
 fn rank_error(cond: f64) -> Error {
