@@ -133,11 +133,7 @@ fn time_series(
 ) -> Result<(), Failure> {
     render(path, (1200, 600), |root| {
         let t_end = n as f64 * period_ms;
-        let values = || {
-            series
-                .iter()
-                .flat_map(|(get, _, _)| frames.iter().map(get))
-        };
+        let values = || series.iter().flat_map(|(get, _, _)| frames.iter().map(get));
         let hi = values().fold(0.0f64, f64::max).max(1e-12) * 1.15;
         let lo_pos = values()
             .filter(|v| *v > 0.0)

@@ -24,7 +24,7 @@ use crate::modes::{self, CrossFit, ModeBasis, Truncation, Turbulence};
 use crate::pupil::{Pupil, Spiders};
 use crate::reconstructor::{self, ActuatorPenalty, Diagnostics, Method};
 use crate::sensor::ShackHartmann;
-use crate::stability::{LoopParams, Spectrum, StateSpace};
+use crate::stability::{Eigenvalue, LoopParams, Spectrum, StateSpace};
 use crate::{Error, Result, fits};
 
 /// Wavelength at which r0 is given in the configuration (m).
@@ -97,6 +97,38 @@ pub struct Report {
     pub condition_h_w: f64,
     /// Seconds spent building.
     pub build_seconds: f64,
+    /// Seconds spent in each stage of the build, in order (names as in [`Design::build`]).
+    pub stage_seconds: Vec<(&'static str, f64)>,
+}
+
+/// Set this environment variable (to anything) to have [`Design::build`] print each stage's time
+/// to stderr as it finishes: progress for a user waiting on a large design.
+pub const STAGE_TIMES_ENV: &str = "WTAO_STAGE_TIMES";
+
+/// Wall-clock times of the stages of a build.
+struct Stages {
+    last: Instant,
+    done: Vec<(&'static str, f64)>,
+    print: bool,
+}
+
+impl Stages {
+    fn new() -> Self {
+        Stages {
+            last: Instant::now(),
+            done: vec![],
+            print: std::env::var_os(STAGE_TIMES_ENV).is_some(),
+        }
+    }
+    fn mark(&mut self, name: &'static str) {
+        let now = Instant::now();
+        let dt = (now - self.last).as_secs_f64();
+        self.last = now;
+        if self.print {
+            eprintln!("wtao design: {name}: {dt:.2} s");
+        }
+        self.done.push((name, dt));
+    }
 }
 
 impl Design {
@@ -104,6 +136,7 @@ impl Design {
     /// [`SystemConfig::load`] has already resolved against the configuration's folder).
     pub fn build(config: &SystemConfig) -> Result<Design> {
         let start = Instant::now();
+        let mut stages = Stages::new();
         let cfg = config;
         let pupil = Pupil::new(
             cfg.pupil.grid,
@@ -124,14 +157,25 @@ impl Design {
         )?;
         let points: Vec<(f64, f64)> = pupil.positions().iter().map(|p| (p[0], p[1])).collect();
         let turbulence = turbulence(cfg);
+        stages.mark("pupil, mirrors, sensor");
 
         let r_t = tweeter.opd_influence().as_ref();
         let r_w = woofer.opd_influence().as_ref();
-        let t_space = modes::natural_modes(
-            &r_t,
-            pupil.weights(),
-            Truncation::Relative(TWEETER_SPACE_THRESHOLD),
-        )?;
+        let t_full = modes::natural_modes(&r_t, pupil.weights(), Truncation::All)?;
+        // Keep the modes above TWEETER_SPACE_THRESHOLD, but never fewer than the basis needs.
+        let needed = match cfg.modes.tweeter.truncation() {
+            config::Truncation::Count(n) => n,
+            _ => cfg.default_tweeter_modes(sensor.n_slopes()),
+        }
+        .max(r_w.ncols());
+        let lambda = t_full.values();
+        let above = lambda
+            .iter()
+            .take_while(|&&l| l >= TWEETER_SPACE_THRESHOLD * lambda[0])
+            .count();
+        let t_space =
+            t_full.truncated(Truncation::Count(above.max(needed).min(t_full.n_modes())))?;
+        stages.mark("tweeter natural modes");
         let w_space = modes::natural_modes(&r_w, pupil.weights(), Truncation::All)?;
         let n_t_default = cfg
             .default_tweeter_modes(sensor.n_slopes())
@@ -147,6 +191,7 @@ impl Design {
             "modes.woofer",
         )?)?;
         let piston = Mat::<f64>::from_fn(pupil.n_valid(), 1, |_, _| 1.0);
+        stages.mark("woofer natural modes");
 
         let (
             tweeter_modes,
@@ -163,13 +208,15 @@ impl Design {
             // The order in which the tweeter's own modes join the woofer's: its natural modes,
             // or its KL modes (spatial-frequency order, which keeps waffle-like natural modes of
             // narrow influence functions, invisible to the sensor, out of the truncated basis).
+            let kl;
             let candidates = match cfg.modes.tweeter.basis {
-                Basis::Natural => t_space.clone(),
+                Basis::Natural => &t_space,
                 Basis::Kl => {
                     let turb = turbulence.as_ref().ok_or_else(|| {
                         Error::invalid("modes.tweeter.basis", "kl", "needs an [atmosphere] table")
                     })?;
-                    modes::kl_modes(&t_space, &points, turb, Truncation::All)?
+                    kl = modes::kl_modes(&t_space, &points, turb, Truncation::All)?;
+                    &kl
                 }
                 Basis::Zernike => {
                     return Err(Error::invalid(
@@ -183,7 +230,7 @@ impl Design {
             let shared = modes::shared_modes(
                 &woofer_basis,
                 &w_space,
-                &candidates,
+                candidates,
                 n_t,
                 Some(piston.as_ref()),
             )?;
@@ -210,6 +257,8 @@ impl Design {
             let (errors, overlap) = (cross.fit_errors.clone(), cross.overlap_error);
             (t, woofer_basis, cross, errors, overlap, None)
         };
+        drop(t_space);
+        stages.mark("shared modes and cross-fits");
 
         let (h_t, h_w) = interaction_matrices(
             cfg,
@@ -219,6 +268,7 @@ impl Design {
             &tweeter_modes,
             &woofer_modes,
         )?;
+        stages.mark("interaction matrices");
         let recon = build_reconstructor(
             cfg,
             &h_t,
@@ -228,6 +278,7 @@ impl Design {
             turbulence.as_ref(),
         )?;
         let condition_h_w = condition_number(&h_w)?;
+        stages.mark("reconstructor");
         let matrices = Matrices {
             a_t: tweeter_modes.a().to_owned(),
             a_w: woofer_modes.a().to_owned(),
@@ -265,6 +316,7 @@ impl Design {
             reconstructor: recon.diagnostics().clone(),
             condition_h_w,
             build_seconds: start.elapsed().as_secs_f64(),
+            stage_seconds: stages.done,
         };
         Ok(Design {
             config: cfg.clone(),
@@ -280,8 +332,60 @@ impl Design {
         })
     }
 
-    /// The eigenvalues of the full closed-loop matrix T over [a_t, a_w, v, ā_w (, delay)].
+    /// The eigenvalues of the full closed-loop matrix T over [a_t, a_w, v, ā_w (, delay)], each
+    /// marked controllable or not, computed exactly from a smaller matrix.
+    ///
+    /// The states a_t = A_t c_t, a_w = A_w c_w, ā_w = A_w c̄_w (with v and the delay line) form
+    /// a T-invariant subspace that contains the input's range, so T is block triangular in
+    /// [that subspace, its complement]. On the subspace T is the modal closed loop, the same
+    /// [`StateSpace`] with A_t = I and A_w = I (A† A = I: every design basis has full column
+    /// rank), analysed as usual. On the complement (actuator patterns outside the span of A,
+    /// which A† maps to zero, so the sensor never sees them) T acts as γ_t on the tweeter's,
+    /// and as [[γ_w, 0], [1 − β, β]] on the woofer's (a_w, ā_w) pairs: eigenvalues γ_t
+    /// (n_at − n_t times), γ_w and β (n_aw − n_w times each), all uncontrollable. This gives
+    /// the spectrum of the full T (same count, same values to rounding) at the cost of a
+    /// (n_t + 3 n_w)-state problem instead of an (n_at + 2 n_aw + n_w)-state one; see
+    /// [`Design::actuator_space_spectrum`] for the direct computation.
+    ///
+    /// When the paper's assumptions hold to [`DECOUPLED_TOL`] (no extra delay, H_t† H_t = I and
+    /// M_w C_wt = [I 0] on the tweeter modes beyond the woofer's, as Gram–Schmidt with a
+    /// least-squares reconstructor gives), those isolated tweeter modes drive nothing else: T is
+    /// block triangular with the (4 n_w)-state shared system on top and (γ_t − g_t) I below,
+    /// whose eigenvalues are controllable (their left eigenvectors meet the input through
+    /// −g_t H_t†'s rows). Only the shared block is then analysed, which is what makes the
+    /// ELT-size design affordable (a 1200-state instead of a 5532-state eigenproblem and
+    /// staircase). Otherwise the modal closed loop is analysed whole.
     pub fn spectrum(&self) -> Result<Spectrum> {
+        let d = self.matrices.dims()?;
+        let (mut spectrum, _) = modal_spectrum(&self.matrices, &self.params)?;
+        let g = &self.params.gains;
+        let null = |value: f64, count: usize| {
+            std::iter::repeat_n(
+                Eigenvalue {
+                    value: faer::c64::new(value, 0.0),
+                    controllable: false,
+                },
+                count,
+            )
+        };
+        let extra_w = d.woofer_actuators - d.woofer_modes;
+        spectrum
+            .eigenvalues
+            .extend(null(g.gamma_tweeter, d.tweeter_actuators - d.tweeter_modes));
+        spectrum.eigenvalues.extend(null(g.gamma_woofer, extra_w));
+        spectrum.eigenvalues.extend(null(self.params.beta, extra_w));
+        spectrum.eigenvalues.sort_by(|a, b| {
+            b.value
+                .norm()
+                .total_cmp(&a.value.norm())
+                .then(b.value.im.total_cmp(&a.value.im))
+        });
+        Ok(spectrum)
+    }
+
+    /// The same spectrum as [`Design::spectrum`], computed directly on the full actuator-space
+    /// T (dense, (n_at + 2 n_aw + n_w + d n_s)² entries: affordable only for small systems).
+    pub fn actuator_space_spectrum(&self) -> Result<Spectrum> {
         StateSpace::new(&self.matrices, &self.params)?.spectrum()
     }
 
@@ -343,6 +447,130 @@ impl Design {
         fits::write_design(path, &self.config.control_params(), &extra, &hdus)?;
         Ok(skipped)
     }
+}
+
+/// Largest coupling (relative to 1) between the isolated tweeter modes and the rest that
+/// [`Design::spectrum`] treats as zero when it splits them off.
+pub const DECOUPLED_TOL: f64 = 1e-9;
+
+/// The spectrum of the modal closed loop, and whether the isolated tweeter modes were split
+/// off (see [`Design::spectrum`]).
+fn modal_spectrum(m: &Matrices, p: &LoopParams) -> Result<(Spectrum, bool)> {
+    let ss = modal_state_space(m, p)?;
+    let d = m.dims()?;
+    let (nt, nw, ns) = (d.tweeter_modes, d.woofer_modes, d.slopes);
+    if p.delay == 0 && nt > nw && isolated_modes_decouple(m, nw)? {
+        let idx: Vec<usize> = (0..nw).chain(nt..nt + 3 * nw).collect();
+        let n1 = idx.len();
+        let g1 = Mat::from_fn(n1, ns, |i, j| ss.g[(idx[i], j)]);
+        let c1 = Mat::from_fn(ns, n1, |i, j| ss.c[(i, idx[j])]);
+        let t11 = Mat::from_fn(n1, n1, |i, j| ss.f[(idx[i], idx[j])]) + &g1 * &c1;
+        let mut s = Spectrum::analyse(t11.as_ref(), g1.as_ref())?;
+        let lambda = faer::c64::new(p.gains.gamma_tweeter - p.gains.gain_tweeter, 0.0);
+        if s.eigenvalues
+            .iter()
+            .all(|e| (e.value - lambda).norm() > 1e-6)
+        {
+            s.eigenvalues.extend(std::iter::repeat_n(
+                Eigenvalue {
+                    value: lambda,
+                    controllable: true,
+                },
+                nt - nw,
+            ));
+            return Ok((s, true));
+        }
+    }
+    Ok((ss.spectrum()?, false))
+}
+
+/// Whether H_t† H_t = I and M_w C_wt = 0 hold to [`DECOUPLED_TOL`] on the tweeter modes
+/// `n_w..` (the columns through which they would reach the shared system).
+fn isolated_modes_decouple(m: &Matrices, nw: usize) -> Result<bool> {
+    let nt = m.h_t.ncols();
+    let p = &m.m_w * &m.c_wt;
+    if (nw..nt).any(|j| (0..nw).any(|i| p[(i, j)].abs() > DECOUPLED_TOL)) {
+        return Ok(false);
+    }
+    let mut x = Mat::<f64>::zeros(nt, nt - nw);
+    let work = (nt * (nt - nw)) as f64 * m.h_t.nrows() as f64;
+    faer::linalg::matmul::matmul(
+        x.as_mut(),
+        faer::Accum::Replace,
+        m.recon.as_ref(),
+        m.h_t.subcols(nw, nt - nw),
+        1.0,
+        if work > 2e9 {
+            faer::Par::rayon(0)
+        } else {
+            faer::Par::Seq
+        },
+    );
+    for j in 0..nt - nw {
+        x[(nw + j, j)] -= 1.0;
+    }
+    Ok(x.norm_max() <= DECOUPLED_TOL)
+}
+
+/// The closed loop over [c_t, c_w, v, c̄_w (, delay)]: [`StateSpace::new`] with A_t = I and
+/// A_w = I, built without forming those identities' products and pseudo-inverses.
+fn modal_state_space(m: &Matrices, p: &LoopParams) -> Result<StateSpace> {
+    p.validate()?;
+    let d = m.dims()?;
+    let g = p.gains;
+    let (nt, nw, ns) = (d.tweeter_modes, d.woofer_modes, d.slopes);
+    let layout = crate::stability::StateLayout {
+        tweeter: 0..nt,
+        woofer: nt..nt + nw,
+        filter: nt + nw..nt + 2 * nw,
+        woofer_actual: nt + 2 * nw..nt + 3 * nw,
+        delay: nt + 3 * nw..nt + 3 * nw + p.delay * ns,
+    };
+    let n = layout.delay.end;
+    let (t, w, v, wb) = (0, nt, nt + nw, nt + 2 * nw);
+    let proj = &m.m_w * &m.c_wt * &m.recon; // M_w C_wt H_t†
+    let k = &m.m_t * m.c_wt.transpose(); // M_t C_wtᵀ
+    let mut f = Mat::<f64>::zeros(n, n);
+    for i in 0..nt {
+        f[(t + i, t + i)] = g.gamma_tweeter;
+    }
+    for i in 0..nw {
+        f[(w + i, w + i)] = g.gamma_woofer;
+        f[(wb + i, wb + i)] = p.beta;
+        f[(wb + i, w + i)] = 1.0 - p.beta;
+        f[(v + i, v + i)] = g.alpha;
+    }
+    f.submatrix_mut(t, v, nt, nw).copy_from(-&k);
+    let mut gm = Mat::<f64>::zeros(n, ns);
+    gm.submatrix_mut(t, 0, nt, ns)
+        .copy_from(-g.gain_tweeter * &m.recon);
+    gm.submatrix_mut(w, 0, nw, ns)
+        .copy_from(-g.gain_woofer * &proj);
+    gm.submatrix_mut(v, 0, nw, ns)
+        .copy_from(-((1.0 - g.alpha) * g.gain_tweeter) * &proj);
+    let mut c = Mat::<f64>::zeros(ns, n);
+    if p.delay == 0 {
+        c.submatrix_mut(0, t, ns, nt).copy_from(&m.h_t);
+        c.submatrix_mut(0, wb, ns, nw).copy_from(&m.h_w);
+    } else {
+        let p0 = layout.delay.start;
+        f.submatrix_mut(p0, t, ns, nt).copy_from(&m.h_t);
+        f.submatrix_mut(p0, wb, ns, nw).copy_from(&m.h_w);
+        for j in 1..p.delay {
+            for i in 0..ns {
+                f[(p0 + j * ns + i, p0 + (j - 1) * ns + i)] = 1.0;
+            }
+        }
+        for i in 0..ns {
+            c[(i, p0 + (p.delay - 1) * ns + i)] = 1.0;
+        }
+    }
+    Ok(StateSpace {
+        f,
+        g: gm,
+        c,
+        layout,
+    })
 }
 
 /// One of the two mirrors of a system.
@@ -634,13 +862,25 @@ fn build_reconstructor(
     points: &[(f64, f64)],
     turbulence: Option<&Turbulence>,
 ) -> Result<reconstructor::Reconstructor> {
-    let s_max = h_t
-        .singular_values()
-        .map_err(|e| Error::Numerical(format!("SVD of H_t: {e:?}")))?
-        .first()
-        .copied()
-        .unwrap_or(0.0);
-    let scale = s_max * s_max; // λ_max(HᵀH): the configuration's relative weights are in its units
+    let r = &cfg.reconstructor;
+    let relative = matches!(
+        cfg.reconstructor_method(),
+        config::Reconstructor::Tikhonov { .. }
+    ) || r.waffle_penalty > 0.0
+        || r.piston_penalty > 0.0;
+    // λ_max(HᵀH): the configuration's relative weights are in its units (an SVD of H_t, only
+    // when a relative weight needs it).
+    let scale = if relative {
+        let s_max = h_t
+            .singular_values()
+            .map_err(|e| Error::Numerical(format!("SVD of H_t: {e:?}")))?
+            .first()
+            .copied()
+            .unwrap_or(0.0);
+        s_max * s_max
+    } else {
+        1.0
+    };
     let method = match cfg.reconstructor_method() {
         config::Reconstructor::LeastSquares => Method::LeastSquares,
         config::Reconstructor::Tsvd { threshold } => Method::TruncatedSvd { threshold },
@@ -661,7 +901,6 @@ fn build_reconstructor(
             }
         }
     };
-    let r = &cfg.reconstructor;
     let mut penalties = vec![];
     if r.waffle_penalty > 0.0 {
         let pos: Vec<(f64, f64)> = tweeter.positions().iter().map(|p| (p[0], p[1])).collect();
@@ -761,7 +1000,9 @@ mod tests {
             .woofer_fit_errors
             .iter()
             .fold(0.0f64, |a, &b| a.max(b));
-        assert!(worst < 0.05, "worst woofer fit error {worst}");
+        // 0.058 since the tweeter space leaves out its weakest natural modes (TWEETER_SPACE_THRESHOLD:
+        // fitting with them cost hundreds of times the stroke); DESIGN.md's reference loop had 0.053.
+        assert!(worst < 0.06, "worst woofer fit error {worst}");
         assert!(d.report.overlap_error < worst);
         // Least squares: H_t† H_t = I (a noise-free combination of modes is recovered exactly).
         let id = &m.recon * &m.h_t;
@@ -795,6 +1036,64 @@ mod tests {
             "full {} vs modal {modal}",
             full.controllable_spectral_radius()
         );
+    }
+
+    /// The spectrum from the modal subspace plus the actuator null spaces is the full T's: same
+    /// eigenvalues, same controllable ones (shaneao-8x, with one frame of extra delay so the
+    /// delay line is covered too).
+    #[test]
+    fn spectrum_from_the_modal_subspace_is_the_full_ts() {
+        crate::use_sequential_linear_algebra();
+        let mut cfg: SystemConfig = crate::presets::get("shaneao-8x").unwrap();
+        cfg.control.delay_frames = 1;
+        cfg.validate("test").unwrap();
+        let d = Design::build(&cfg).unwrap();
+        assert!(!modal_spectrum(&d.matrices, &d.params).unwrap().1);
+        check_spectra_agree(&d);
+        // Without the extra delay the isolated tweeter modes split off; still the full T's.
+        let mut d0 = d;
+        d0.params.delay = 0;
+        assert!(modal_spectrum(&d0.matrices, &d0.params).unwrap().1);
+        check_spectra_agree(&d0);
+        assert_eq!(d0.report.stage_seconds.len(), 6);
+        // The modal builder is StateSpace::new with A_t = I, A_w = I.
+        let d = d0;
+        let m = &d.matrices;
+        let dims = m.dims().unwrap();
+        let eye = Matrices {
+            a_t: Mat::identity(dims.tweeter_modes, dims.tweeter_modes),
+            a_w: Mat::identity(dims.woofer_modes, dims.woofer_modes),
+            ..m.clone()
+        };
+        let want = StateSpace::new(&eye, &d.params).unwrap();
+        let got = modal_state_space(m, &d.params).unwrap();
+        assert_eq!(got.layout, want.layout);
+        for (a, b) in [(&got.f, &want.f), (&got.g, &want.g), (&got.c, &want.c)] {
+            assert!((a - b).norm_max() < 1e-12 * b.norm_max().max(1.0));
+        }
+    }
+
+    fn check_spectra_agree(d: &Design) {
+        let reduced = d.spectrum().unwrap();
+        let full = d.actuator_space_spectrum().unwrap();
+        assert_eq!(reduced.eigenvalues.len(), full.eigenvalues.len());
+        let count = |s: &Spectrum| s.eigenvalues.iter().filter(|e| e.controllable).count();
+        assert_eq!(count(&reduced), count(&full));
+        assert!(
+            (reduced.controllable_spectral_radius() - full.controllable_spectral_radius()).abs()
+                < 1e-9
+        );
+        assert!((reduced.spectral_radius() - full.spectral_radius()).abs() < 1e-9);
+        // Every eigenvalue of one has a partner in the other with the same controllability.
+        for e in &reduced.eigenvalues {
+            let near = full
+                .eigenvalues
+                .iter()
+                .filter(|f| f.controllable == e.controllable)
+                .map(|f| (f.value - e.value).norm())
+                .fold(f64::INFINITY, f64::min);
+            assert!(near < 1e-6, "{:?} has no partner ({near:e})", e);
+        }
     }
 
     #[test]

@@ -266,6 +266,8 @@ pub struct Simulation<'d> {
     period: f64,
     /// M_w C_wt A_t† (woofer modes × tweeter actuators): the tweeter's share of the shared modes.
     tweeter_shared: Mat<f64>,
+    /// A_w† (woofer modes × woofer actuators).
+    woofer_pinv: Mat<f64>,
     k: usize,
     disturbance: Vec<f64>,
     residual: Vec<f64>,
@@ -328,7 +330,8 @@ impl<'d> Simulation<'d> {
             options.science_wavelength_m,
             options.psf_oversampling,
         )?;
-        let tweeter_shared = &m.m_w * &m.c_wt * design.tweeter_modes.a_pinv();
+        let tweeter_shared = &m.m_w * &m.c_wt * design.tweeter_modes.a_pinv()?;
+        let woofer_pinv = design.woofer_modes.a_pinv()?.to_owned();
         let diffractive = options
             .lenslets
             .map(|l| DiffractiveShackHartmann::new(&design.sensor, pupil, l))
@@ -346,6 +349,7 @@ impl<'d> Simulation<'d> {
             rng: ChaCha8Rng::seed_from_u64(options.seed),
             period: 1.0 / p.rate_hz,
             tweeter_shared,
+            woofer_pinv,
             k: 0,
             disturbance: vec![0.0; n],
             residual: vec![0.0; n],
@@ -418,7 +422,7 @@ impl<'d> Simulation<'d> {
         // The shared modes on each mirror, as applied next frame.
         mat_vec(
             &mut self.c_w,
-            design.woofer_modes.a_pinv(),
+            self.woofer_pinv.as_ref(),
             self.plant.applied_woofer(),
         );
         mat_vec(
@@ -452,11 +456,7 @@ impl<'d> Simulation<'d> {
         if self.options.open_loop {
             return 0.0;
         }
-        mat_vec(
-            &mut self.cmd_w,
-            self.design.woofer_modes.a_pinv(),
-            &self.woofer,
-        );
+        mat_vec(&mut self.cmd_w, self.woofer_pinv.as_ref(), &self.woofer);
         mat_vec(&mut self.cmd_t, self.tweeter_shared.as_ref(), &self.tweeter);
         let g = self.controller.gains();
         let (alpha, gamma) = (g.alpha, g.gamma_tweeter);
