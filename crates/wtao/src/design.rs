@@ -443,10 +443,26 @@ impl Design {
                 m.recon.ncols() as i64,
                 "number of slopes (x then y)",
             ),
+            // The real-time controller clips each mirror to one stroke: the smallest of its
+            // actuators' (they are all equal unless the TOML gives them one by one).
+            fits::Key::float(
+                "STROKE_T",
+                min_stroke(self.tweeter.stroke()),
+                "[m] tweeter stroke, surface, +/- (smallest actuator's)",
+            ),
+            fits::Key::float(
+                "STROKE_W",
+                min_stroke(self.woofer.stroke()),
+                "[m] woofer stroke, surface, +/- (smallest actuator's)",
+            ),
         ];
         fits::write_design(path, &self.config.control_params(), &extra, &hdus)?;
         Ok(skipped)
     }
+}
+
+fn min_stroke(stroke: &[f64]) -> f64 {
+    stroke.iter().copied().fold(f64::INFINITY, f64::min)
 }
 
 /// Largest coupling (relative to 1) between the isolated tweeter modes and the rest that
