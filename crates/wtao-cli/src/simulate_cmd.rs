@@ -1,6 +1,9 @@
 //! `wtao simulate` and `wtao phase-screen`.
 
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -55,7 +58,8 @@ pub struct SimulateArgs {
     /// Print the summary as one JSON object (an array with --strategy all).
     #[arg(long)]
     json: bool,
-    /// Threads for running strategies side by side with --strategy all (default: all cores).
+    /// Threads: the tweeter's surface beside the atmosphere in each frame, and the strategies side
+    /// by side with --strategy all (default: all cores).
     #[arg(long, value_parser = clap::value_parser!(u16).range(1..=256))]
     threads: Option<u16>,
 }
@@ -188,6 +192,13 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         .collect::<Result<_, _>>()?;
     let atmosphere = atmosphere(&cfg, args);
     prepare_folder(&args.out)?;
+    // Ctrl-C ends the run at the current frame: the report and telemetry cover the frames run.
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        // A handler may already be installed (tests calling twice); then Ctrl-C just kills.
+        let _ = ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed));
+    }
     if !args.json {
         eprintln!("wtao simulate: {label}: building the design …");
     }
@@ -218,6 +229,14 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             .join("/"),
         atmosphere.seed
     );
+    let threads = args.threads.map_or_else(
+        || std::thread::available_parallelism().map_or(1, |n| n.get()),
+        usize::from,
+    );
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| Failure::Runtime(format!("could not start {threads} threads: {e}")))?;
     let outcomes: Vec<Outcome> = if options.len() == 1 {
         let o = options[0];
         let sim = Simulation::new(&design, &atmosphere, o)?;
@@ -237,25 +256,36 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             vec![0f32; layout.woofer],
         );
         let mut failed = None;
-        let out = sim.run(|v| {
-            if v.frame % 50 == 0 {
-                bar.set_position(v.frame as u64);
-            }
-            let copy = |dst: &mut [f32], src: &[f64]| {
-                dst.iter_mut().zip(src).for_each(|(d, s)| *d = *s as f32)
-            };
-            copy(&mut s32, v.slopes);
-            copy(&mut t32, v.tweeter);
-            copy(&mut w32, v.woofer);
-            if let Err(e) = telemetry.record(v.frame as u64, 0, 0, &s32, &t32, &w32) {
-                failed.get_or_insert(e);
-            }
-        })?;
+        let out = pool.install(|| {
+            sim.run(|v| {
+                let flow = if stop.load(Ordering::Relaxed) {
+                    ControlFlow::Break(())
+                } else {
+                    ControlFlow::Continue(())
+                };
+                if v.frame % 50 == 0 {
+                    bar.set_position(v.frame as u64);
+                }
+                let copy = |dst: &mut [f32], src: &[f64]| {
+                    dst.iter_mut().zip(src).for_each(|(d, s)| *d = *s as f32)
+                };
+                copy(&mut s32, v.slopes);
+                copy(&mut t32, v.tweeter);
+                copy(&mut w32, v.woofer);
+                if let Err(e) = telemetry.record(v.frame as u64, 0, 0, &s32, &t32, &w32) {
+                    failed.get_or_insert(e);
+                }
+                flow
+            })
+        });
+        // Whatever happened, close the telemetry so what was written is a valid file.
+        let t = telemetry.finish();
+        let out = out?;
+        let t = t?;
         bar.finish_and_clear();
         if let Some(e) = failed {
             return Err(e.into());
         }
-        let t = telemetry.finish()?;
         if !args.json {
             eprintln!(
                 "telemetry: {} of {} frames written to {}{}",
@@ -271,14 +301,6 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         }
         vec![out]
     } else {
-        let threads = args.threads.map_or_else(
-            || std::thread::available_parallelism().map_or(1, |n| n.get()),
-            usize::from,
-        );
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .map_err(|e| Failure::Runtime(format!("could not start {threads} threads: {e}")))?;
         if !args.json {
             eprintln!(
                 "running {} strategies of {frames} frames on {threads} thread(s) …",
@@ -289,10 +311,21 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         pool.install(|| {
             options
                 .par_iter()
-                .map(|&o| Simulation::new(&design, &atmosphere, o)?.run(|_| {}))
+                .map(|&o| {
+                    Simulation::new(&design, &atmosphere, o)?.run(|_| {
+                        if stop.load(Ordering::Relaxed) {
+                            ControlFlow::Break(())
+                        } else {
+                            ControlFlow::Continue(())
+                        }
+                    })
+                })
                 .collect::<wtao::Result<Vec<_>>>()
         })?
     };
+    if stop.load(Ordering::Relaxed) && !args.json {
+        eprintln!("interrupted: the report covers the frames run before Ctrl-C");
+    }
     let crossover = crossover_hz(&design);
     for out in &outcomes {
         let dir = if outcomes.len() == 1 {
@@ -351,6 +384,13 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             crossover.map_or("–".into(), |f| format!("{f:.1} Hz"))
         );
         print_table(&summaries);
+        for s in &summaries {
+            let t = &s.stage_us;
+            println!(
+                "  {:<15} µs per frame: atmosphere and mirrors {:.0}, sensor {:.0}, control {:.0}, metrics and PSF {:.0}",
+                s.strategy, t.atmosphere_and_mirrors, t.sensor, t.control, t.metrics
+            );
+        }
         println!("  report: {}", args.out.display());
     }
     Ok(())
@@ -416,6 +456,12 @@ fn summary_json(s: &Summary, a: &AtmosphereConfig) -> Value {
         "fighting_rms_nm": s.fighting_rms_nm,
         "fighting_peak_nm": s.fighting_peak_nm,
         "frames_per_second": s.frames_per_second,
+        "stage_us_per_frame": {
+            "atmosphere_and_mirrors": s.stage_us.atmosphere_and_mirrors,
+            "sensor": s.stage_us.sensor,
+            "control": s.stage_us.control,
+            "metrics_and_psf": s.stage_us.metrics,
+        },
     })
 }
 

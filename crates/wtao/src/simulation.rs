@@ -44,6 +44,7 @@
 //! nothing clips and the leaks are equal; for the woofer-tweeter law with γ = 1 it is the paper's
 //! invariant v_k = (1−α) c_t,k. With unequal leaks it is a diagnostic, not an invariant.
 
+use std::ops::ControlFlow;
 use std::time::Instant;
 
 use faer::Mat;
@@ -217,6 +218,30 @@ pub struct Summary {
     pub fighting_peak_nm: f64,
     /// Frames per second of the loop (all work included), wall clock.
     pub frames_per_second: f64,
+    /// Mean time per frame of each stage, µs.
+    pub stage_us: StageTimes,
+}
+
+/// Time spent per stage of a frame (seconds while running; µs per frame in a [`Summary`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StageTimes {
+    /// Sampling the turbulence on the pupil and subtracting the two mirrors' surfaces (sparse
+    /// influence products), side by side when there are two threads.
+    pub atmosphere_and_mirrors: f64,
+    /// The wavefront sensor (and its noise).
+    pub sensor: f64,
+    /// The control law, the clip and the plant.
+    pub control: f64,
+    /// Stroke use, shared modes, fighting and the PSF.
+    pub metrics: f64,
+}
+
+/// Seconds since `clock`, which moves to now.
+fn lap(clock: &mut Instant) -> f64 {
+    let now = Instant::now();
+    let dt = (now - *clock).as_secs_f64();
+    *clock = now;
+    dt
 }
 
 /// The shared modes' temporal power spectra on each mirror, summed over the modes.
@@ -271,6 +296,8 @@ pub struct Simulation<'d> {
     k: usize,
     disturbance: Vec<f64>,
     residual: Vec<f64>,
+    /// R_t a_t: the tweeter's optical path on the pupil.
+    tweeter_surface: Vec<f64>,
     sensed: Vec<f64>,
     slopes: Vec<f64>,
     tweeter: Vec<f64>,
@@ -283,6 +310,7 @@ pub struct Simulation<'d> {
     /// Shared-mode coefficients per settled frame, mode-major: [mode][frame].
     history_w: Vec<Vec<f64>>,
     history_t: Vec<Vec<f64>>,
+    times: StageTimes,
 }
 
 impl std::fmt::Debug for Simulation<'_> {
@@ -353,6 +381,7 @@ impl<'d> Simulation<'d> {
             k: 0,
             disturbance: vec![0.0; n],
             residual: vec![0.0; n],
+            tweeter_surface: vec![0.0; n],
             sensed: vec![0.0; n],
             slopes: vec![0.0; d.slopes],
             tweeter: vec![0.0; d.tweeter_actuators],
@@ -363,6 +392,7 @@ impl<'d> Simulation<'d> {
             cmd_t: vec![0.0; d.woofer_modes],
             history_w: vec![Vec::with_capacity(settled); d.woofer_modes],
             history_t: vec![Vec::with_capacity(settled); d.woofer_modes],
+            times: StageTimes::default(),
         })
     }
 
@@ -371,15 +401,35 @@ impl<'d> Simulation<'d> {
         let design = self.design;
         let pupil = &design.pupil;
         let t = self.k as f64 * self.period;
-        self.atmosphere.opd_at(t, pupil, &mut self.disturbance)?;
-        // e_k = d_k − R_t a_t − R_w ā_w (as applied during this frame)
-        self.residual.copy_from_slice(&self.disturbance);
-        design
-            .tweeter
-            .add_opd(self.plant.applied_tweeter(), -1.0, &mut self.residual)?;
-        design
-            .woofer
-            .add_opd(self.plant.applied_woofer(), -1.0, &mut self.residual)?;
+        let mut clock = Instant::now();
+        // e_k = d_k − R_t a_t − R_w ā_w (as applied during this frame). With more than one rayon
+        // thread the tweeter's surface (the largest sparse product) is formed beside the
+        // atmosphere and the woofer.
+        let (atmosphere, disturbance, residual) = (
+            &mut self.atmosphere,
+            &mut self.disturbance,
+            &mut self.residual,
+        );
+        let (plant, surface) = (&self.plant, &mut self.tweeter_surface);
+        let mut air_and_woofer = || -> Result<()> {
+            atmosphere.opd_at(t, pupil, disturbance)?;
+            residual.copy_from_slice(disturbance);
+            design
+                .woofer
+                .add_opd(plant.applied_woofer(), -1.0, residual)
+        };
+        let mut tweeter = || design.tweeter.opd(plant.applied_tweeter(), surface);
+        let (a, b) = if rayon::current_num_threads() > 1 {
+            rayon::join(air_and_woofer, tweeter)
+        } else {
+            (air_and_woofer(), tweeter())
+        };
+        a?;
+        b?;
+        for (e, s) in self.residual.iter_mut().zip(&self.tweeter_surface) {
+            *e -= s;
+        }
+        self.times.atmosphere_and_mirrors += lap(&mut clock);
         let mut stats = FrameStats {
             residual_rms_m: pupil.rms_piston_removed(&self.residual)?,
             open_loop_rms_m: pupil.rms_piston_removed(&self.disturbance)?,
@@ -398,6 +448,7 @@ impl<'d> Simulation<'d> {
             self.options.slope_noise_rad,
             &mut self.rng,
         )?;
+        self.times.sensor += lap(&mut clock);
         if self.options.open_loop {
             self.tweeter.fill(0.0);
             self.woofer.fill(0.0);
@@ -413,6 +464,7 @@ impl<'d> Simulation<'d> {
             self.tweeter.copy_from_slice(self.controller.tweeter());
             self.woofer.copy_from_slice(self.controller.woofer());
         }
+        self.times.control += lap(&mut clock);
         (stats.tweeter_peak_fraction, stats.tweeter_rms_fraction) =
             stroke_use(&self.tweeter, design.tweeter.stroke());
         (stats.woofer_peak_fraction, stats.woofer_rms_fraction) =
@@ -440,6 +492,7 @@ impl<'d> Simulation<'d> {
                 self.imager.add_frame(&self.residual)?;
             }
         }
+        self.times.metrics += lap(&mut clock);
         let frame = self.k;
         self.k += 1;
         Ok(FrameView {
@@ -478,22 +531,47 @@ impl<'d> Simulation<'d> {
             .sqrt()
     }
 
-    /// Runs every frame, calling `each` after each one (for telemetry and progress), and
-    /// summarises the run.
-    pub fn run(mut self, mut each: impl FnMut(&FrameView<'_>)) -> Result<Outcome> {
+    /// Runs every frame, calling `each` after each one (for telemetry and progress; it may stop
+    /// the run early, e.g. on Ctrl-C, by returning `ControlFlow::Break`), and summarises the frames
+    /// run. A run stopped before the loop settled is an error.
+    pub fn run(
+        mut self,
+        mut each: impl FnMut(&FrameView<'_>) -> ControlFlow<()>,
+    ) -> Result<Outcome> {
         let start = Instant::now();
         let mut frames = Vec::with_capacity(self.options.frames);
         while self.k < self.options.frames {
             let view = self.step()?;
-            each(&view);
+            let flow = each(&view);
             frames.push(view.stats);
+            if flow.is_break() {
+                break;
+            }
         }
         let seconds = start.elapsed().as_secs_f64();
+        if frames.len() <= self.options.settle_frames {
+            return Err(Error::invalid(
+                "simulation",
+                format!("stopped after {} frames", frames.len()),
+                format!(
+                    "needs more than the {} frames left to settle for statistics",
+                    self.options.settle_frames
+                ),
+            ));
+        }
         self.finish(frames, seconds)
     }
 
     fn finish(self, frames: Vec<FrameStats>, seconds: f64) -> Result<Outcome> {
-        let o = self.options;
+        let mut o = self.options;
+        o.frames = frames.len();
+        let per_frame = |t: f64| 1e6 * t / frames.len() as f64;
+        let stage_us = StageTimes {
+            atmosphere_and_mirrors: per_frame(self.times.atmosphere_and_mirrors),
+            sensor: per_frame(self.times.sensor),
+            control: per_frame(self.times.control),
+            metrics: per_frame(self.times.metrics),
+        };
         let settled = &frames[o.settle_frames..];
         let n = settled.len() as f64;
         let quad = |f: fn(&FrameStats) -> f64| {
@@ -539,6 +617,7 @@ impl<'d> Simulation<'d> {
             fighting_rms_nm: quad(|s| s.fighting_m) * 1e9,
             fighting_peak_nm: peak(|s| s.fighting_m) * 1e9,
             frames_per_second: o.frames as f64 / seconds,
+            stage_us,
         };
         let rate = 1.0 / self.period;
         let spectra = SharedSpectra {
@@ -751,7 +830,10 @@ wind_speed_mps = 10.0
         o.strategy = strategy;
         o.open_loop = open;
         o.psf_every = 10;
-        Simulation::new(d, atm, o).unwrap().run(|_| {}).unwrap()
+        Simulation::new(d, atm, o)
+            .unwrap()
+            .run(|_| ControlFlow::Continue(()))
+            .unwrap()
     }
 
     /// The paper's claims on a small system: the loop corrects, the woofer takes the shared
