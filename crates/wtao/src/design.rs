@@ -15,6 +15,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use faer::Mat;
+use faer::sparse::SparseColMatRef;
 
 use crate::calibration::{self, PushPull, SimulatedBench};
 use crate::config::{self, Basis, Calibration, Poke, SystemConfig};
@@ -33,16 +34,34 @@ pub const R0_WAVELENGTH_M: f64 = 0.5e-6;
 /// Largest influence cube written to a design file, in values (2²⁵ values = 256 MiB of f64).
 pub const MAX_INFLUENCE_CUBE: usize = 1 << 25;
 
-/// The tweeter's mode space (what fits the woofer's modes and supplies the Gram–Schmidt
-/// candidates) keeps the natural modes whose eigenvalue is at least this fraction of the first.
+/// A mirror's mode space (for the tweeter: what fits the woofer's modes and supplies the
+/// Gram–Schmidt candidates; for the woofer: its modes) keeps the natural modes whose eigenvalue is
+/// at least this fraction of the first.
 /// Weaker ones are actuator patterns the pupil barely sees (actuators outside or at its edge): a
 /// unit-RMS mode costs 1/√λ of command norm, so fitting with them buys a slightly smaller fit
 /// error with hundreds of times the stroke. On the shaneao preset the full space (down to 1e-12)
 /// gave woofer fit errors 0.016 median / 0.024 max but tweeter modes needing up to 3.8 mm of
 /// surface per metre RMS, which saturated the MEMS in closed loop (406 nm residual); at 1e-2 the
 /// fit errors are 0.023 / 0.058, the largest command per unit mode 8.7, and the loop reaches
-/// 81 nm without clipping.
-pub const TWEETER_SPACE_THRESHOLD: f64 = 1e-2;
+/// 81 nm without clipping. On the elt-like preset the woofer's full space held modes needing
+/// 3.6·10⁵ m of surface per metre of mode, which saturated the woofer and made the loop diverge.
+pub const MODE_SPACE_THRESHOLD: f64 = 1e-2;
+
+/// The natural modes of influence matrix `r` above [`MODE_SPACE_THRESHOLD`], at least `needed` of
+/// them (when the mirror has that many).
+fn mode_space(
+    r: &SparseColMatRef<'_, usize, f64>,
+    pupil: &Pupil,
+    needed: usize,
+) -> Result<ModeBasis> {
+    let full = modes::natural_modes(r, pupil.weights(), Truncation::All)?;
+    let lambda = full.values();
+    let above = lambda
+        .iter()
+        .take_while(|&&l| l >= MODE_SPACE_THRESHOLD * lambda[0])
+        .count();
+    full.truncated(Truncation::Count(above.max(needed).min(full.n_modes())))
+}
 
 /// A woofer mode whose relative tweeter fit error exceeds this is reported as poorly fitted.
 pub const FIT_WARNING: f64 = 0.1;
@@ -161,22 +180,20 @@ impl Design {
 
         let r_t = tweeter.opd_influence().as_ref();
         let r_w = woofer.opd_influence().as_ref();
-        let t_full = modes::natural_modes(&r_t, pupil.weights(), Truncation::All)?;
-        // Keep the modes above TWEETER_SPACE_THRESHOLD, but never fewer than the basis needs.
-        let needed = match cfg.modes.tweeter.truncation() {
+        // Each mirror's space keeps its natural modes above MODE_SPACE_THRESHOLD, but never fewer
+        // than its basis is asked for.
+        let needed_t = match cfg.modes.tweeter.truncation() {
             config::Truncation::Count(n) => n,
             _ => cfg.default_tweeter_modes(sensor.n_slopes()),
         }
         .max(r_w.ncols());
-        let lambda = t_full.values();
-        let above = lambda
-            .iter()
-            .take_while(|&&l| l >= TWEETER_SPACE_THRESHOLD * lambda[0])
-            .count();
-        let t_space =
-            t_full.truncated(Truncation::Count(above.max(needed).min(t_full.n_modes())))?;
+        let t_space = mode_space(&r_t, &pupil, needed_t)?;
         stages.mark("tweeter natural modes");
-        let w_space = modes::natural_modes(&r_w, pupil.weights(), Truncation::All)?;
+        let needed_w = match cfg.modes.woofer.truncation() {
+            config::Truncation::Count(n) => n + 1, // piston is dropped afterwards
+            _ => 0,
+        };
+        let w_space = mode_space(&r_w, &pupil, needed_w)?;
         let n_t_default = cfg
             .default_tweeter_modes(sensor.n_slopes())
             .min(t_space.n_modes());
@@ -1006,7 +1023,10 @@ mod tests {
         assert_eq!(dims.slopes, 2 * d.report.valid_subapertures);
         assert_eq!(dims.tweeter_actuators, 1024);
         assert_eq!(dims.woofer_actuators, 52);
-        assert_eq!(dims.woofer_modes, 51, "all woofer natural modes but piston");
+        assert_eq!(
+            dims.woofer_modes, 31,
+            "the woofer's natural modes above MODE_SPACE_THRESHOLD, but piston"
+        );
         assert_eq!(dims.tweeter_modes, dims.slopes / 2);
         // C_wt = [I 0] and M = I after Gram–Schmidt.
         assert!(d.report.c_wt_identity_error.unwrap() < 1e-10);
@@ -1016,7 +1036,7 @@ mod tests {
             .woofer_fit_errors
             .iter()
             .fold(0.0f64, |a, &b| a.max(b));
-        // 0.058 since the tweeter space leaves out its weakest natural modes (TWEETER_SPACE_THRESHOLD:
+        // 0.058 since the tweeter space leaves out its weakest natural modes (MODE_SPACE_THRESHOLD:
         // fitting with them cost hundreds of times the stroke); DESIGN.md's reference loop had 0.053.
         assert!(worst < 0.06, "worst woofer fit error {worst}");
         assert!(d.report.overlap_error < worst);
