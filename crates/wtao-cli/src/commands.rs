@@ -391,6 +391,26 @@ fn stats(v: &[f64]) -> (f64, f64) {
     (median, s.last().copied().unwrap_or(0.0))
 }
 
+/// Tweeter modes above which the closed loop's spectrum is slow unless the isolated tweeter modes
+/// split off (no extra delay, Gram–Schmidt and least squares: [`Design::spectrum`]).
+const SLOW_SPECTRUM_MODES: usize = 2000;
+
+/// Why `wtao design` skips the closed loop's spectrum (an eigenproblem of every mode state: more
+/// than 12 minutes at ELT size), or `None` when it is affordable.
+fn slow_spectrum(d: &Design) -> Option<String> {
+    let c = &d.config;
+    let splits = d.params.delay == 0
+        && c.modes.gram_schmidt
+        && c.reconstructor.kind == wtao::config::ReconstructorKind::LeastSquares;
+    let n = d.tweeter_modes.n_modes();
+    (!splits && n > SLOW_SPECTRUM_MODES).then(|| {
+        format!(
+            "{n} tweeter modes with a delay, no Gram–Schmidt or a regularised reconstructor make              the full T an eigenproblem of {} states",
+            n + 3 * d.woofer_modes.n_modes() + n * d.params.delay
+        )
+    })
+}
+
 fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<(), Failure> {
     check_writable(out, "--out")?;
     if let Some(dir) = plot_modes
@@ -403,7 +423,10 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
     }
     let (cfg, label) = load_system(system)?;
     let d = Design::build(&cfg)?;
-    let spectrum = d.spectrum()?;
+    let spectrum = match slow_spectrum(&d) {
+        None => Some(d.spectrum()?),
+        Some(_) => None,
+    };
     let r = &d.report;
     let m = &d.matrices;
     println!("wtao design: {label} ({})", cfg.description);
@@ -464,18 +487,25 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
         rd.noise_propagation
     );
     let p = &d.params;
-    println!(
-        "  closed loop ({}): full T of {} states: spectral radius {:.6}, controllable {:.6} → {}",
-        describe(p),
-        spectrum.eigenvalues.len(),
-        spectrum.spectral_radius(),
-        spectrum.controllable_spectral_radius(),
-        if spectrum.stable() {
-            "stable"
-        } else {
-            "NOT STABLE"
-        }
-    );
+    match (&spectrum, slow_spectrum(&d)) {
+        (Some(spectrum), _) => println!(
+            "  closed loop ({}): full T of {} states: spectral radius {:.6}, controllable {:.6} → {}",
+            describe(p),
+            spectrum.eigenvalues.len(),
+            spectrum.spectral_radius(),
+            spectrum.controllable_spectral_radius(),
+            if spectrum.stable() {
+                "stable"
+            } else {
+                "NOT STABLE"
+            }
+        ),
+        (None, reason) => println!(
+            "  closed loop ({}): not analysed here: {}; `wtao stability --config FILE` analyses it anyway",
+            describe(p),
+            reason.unwrap_or_default()
+        ),
+    }
     let skipped = d.write_fits(out)?;
     println!(
         "  built in {:.2} s; wrote {}",
