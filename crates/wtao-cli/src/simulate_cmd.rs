@@ -47,7 +47,7 @@ pub struct SimulateArgs {
     #[arg(long, value_name = "MAG", value_parser = crate::finite, allow_negative_numbers = true)]
     magnitude: Option<f64>,
     /// Loop gain of both mirrors, overriding the TOML's [control].gain (0 to 2, exclusive).
-    #[arg(long, value_parser = crate::gain, allow_negative_numbers = true)]
+    #[arg(long, value_parser = loop_gain, allow_negative_numbers = true)]
     gain: Option<f64>,
     /// Integrator leak of both mirrors, overriding the TOML's [control].gamma (0 to 1].
     #[arg(long, value_parser = crate::unit_closed, allow_negative_numbers = true)]
@@ -93,6 +93,15 @@ fn positive(s: &str) -> Result<f64, String> {
         Ok(x)
     } else {
         Err(format!("{x} is not allowed: must be a finite number > 0"))
+    }
+}
+
+fn loop_gain(s: &str) -> Result<f64, String> {
+    let x = crate::number(s)?;
+    if x > 0.0 && x < 2.0 {
+        Ok(x)
+    } else {
+        Err(format!("{x} is not allowed: must be in (0, 2)"))
     }
 }
 
