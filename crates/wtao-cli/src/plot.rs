@@ -32,6 +32,21 @@ type Curve = (fn(&Frame) -> f64, RGBColor, u32, &'static str);
 pub(crate) type DrawResult = Result<(), Box<dyn std::error::Error>>;
 
 /// Draws into a temporary PNG beside `path` and renames it into place only when drawing succeeded.
+/// The legend box every plot uses, at `position`.
+pub(crate) fn legend<'a, CT: plotters::coord::CoordTranslate>(
+    chart: &mut ChartContext<'a, BitMapBackend<'a>, CT>,
+    position: SeriesLabelPosition,
+) -> DrawResult {
+    chart
+        .configure_series_labels()
+        .position(position)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 16))
+        .draw()?;
+    Ok(())
+}
+
 pub(crate) fn render(
     path: &Path,
     size: (u32, u32),
@@ -133,13 +148,7 @@ pub fn figure3(
                         PathElement::new([(x, y), (x + 24, y)], color.stroke_width(2))
                     });
             }
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::UpperRight)
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 16))
-                .draw()?;
+            legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         }
         Ok(())
     })
@@ -225,13 +234,7 @@ pub fn transfer(
                 .label(format!("crossover {fx:.1} Hz"))
                 .legend(|(x, y)| PathElement::new([(x, y), (x + 24, y)], BLACK.stroke_width(1)));
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 16))
-            .draw()?;
+        legend(&mut chart, SeriesLabelPosition::LowerRight)?;
         Ok(())
     })
 }
@@ -346,13 +349,7 @@ pub fn stability_map(path: &Path, base: &LoopParams, map: &StabilityMap) -> Resu
             }
         }
         if !first {
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::UpperRight)
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 16))
-                .draw()?;
+            legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         }
         // Colour bar.
         let mut cb = ChartBuilder::on(&bar)
@@ -537,13 +534,7 @@ pub fn latency_histogram(
                 });
         }
         if marked {
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::UpperRight)
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 16))
-                .draw()?;
+            legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         }
         Ok(())
     })

@@ -11,7 +11,9 @@ use wtao::psf::radial_profile;
 use wtao::simulation::{FrameStats, Outcome};
 
 use crate::Failure;
-use crate::plot::{Area, DISTURBANCE, DrawResult, RESIDUAL, TWEETER, WOOFER, diverging, render};
+use crate::plot::{
+    Area, DISTURBANCE, DrawResult, RESIDUAL, TWEETER, WOOFER, diverging, legend, render,
+};
 
 /// Writes residual.png, stroke.png, shared_psd.png, psf.png, fighting.png and commands.png.
 pub fn plots(
@@ -68,7 +70,7 @@ pub fn plots(
                 &|f: &FrameStats| f.tweeter_peak_fraction,
                 TWEETER,
                 format!(
-                    "tweeter peak (max {:.1}%, clipped {:.1e})",
+                    "tweeter peak (max {:.1}% after settling, clipped {:.1e})",
                     100.0 * s.tweeter_stroke_peak_fraction,
                     s.tweeter_clipped_fraction
                 ),
@@ -82,7 +84,7 @@ pub fn plots(
                 &|f: &FrameStats| f.woofer_peak_fraction,
                 WOOFER,
                 format!(
-                    "woofer peak (max {:.1}%)",
+                    "woofer peak (max {:.1}% after settling)",
                     100.0 * s.woofer_stroke_peak_fraction
                 ),
             ),
@@ -198,7 +200,7 @@ impl TimeView<'_> {
             4,
             BLACK.mix(0.5).stroke_width(1),
         ))?;
-        legend(chart)
+        legend(chart, SeriesLabelPosition::UpperRight)
     }
 }
 
@@ -225,23 +227,6 @@ where
         .y_desc(y)
         .label_style(("sans-serif", 16))
         .axis_desc_style(("sans-serif", 18))
-        .draw()?;
-    Ok(())
-}
-
-fn legend<'a, X, Y>(
-    chart: &mut ChartContext<'a, BitMapBackend<'a>, Cartesian2d<X, Y>>,
-) -> DrawResult
-where
-    X: Ranged<ValueType = f64>,
-    Y: Ranged<ValueType = f64>,
-{
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 16))
         .draw()?;
     Ok(())
 }
@@ -321,13 +306,7 @@ fn shared_psd(path: &Path, out: &Outcome, crossover: Option<f64>) -> Result<(), 
                 .label(format!("design crossover {fx:.1} Hz"))
                 .legend(|(x, y)| PathElement::new([(x, y), (x + 24, y)], BLACK.stroke_width(1)));
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerLeft)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 16))
-            .draw()?;
+        legend(&mut chart, SeriesLabelPosition::LowerLeft)?;
         Ok(())
     })
 }
@@ -382,13 +361,7 @@ fn psf(path: &Path, design: &Design, out: &Outcome) -> Result<(), Failure> {
                     PathElement::new([(x, y), (x + 24, y)], color.stroke_width(2))
                 });
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 16))
-            .draw()?;
+        legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         Ok(())
     })
 }
