@@ -32,6 +32,30 @@ type Curve = (fn(&Frame) -> f64, RGBColor, u32, &'static str);
 pub(crate) type DrawResult = Result<(), Box<dyn std::error::Error>>;
 
 /// Draws into a temporary PNG beside `path` and renames it into place only when drawing succeeded.
+/// A dashed vertical line at the crossover frequency `fx` from `lo` to `hi`, with its legend.
+pub(crate) fn crossover_marker<'a, X, Y>(
+    chart: &mut ChartContext<'a, BitMapBackend<'a>, Cartesian2d<X, Y>>,
+    fx: f64,
+    lo: f64,
+    hi: f64,
+    what: &str,
+) -> DrawResult
+where
+    X: Ranged<ValueType = f64>,
+    Y: Ranged<ValueType = f64>,
+{
+    chart
+        .draw_series(DashedLineSeries::new(
+            [(fx, lo), (fx, hi)],
+            6,
+            4,
+            BLACK.stroke_width(1),
+        ))?
+        .label(format!("{what} {fx:.1} Hz"))
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 24, y)], BLACK.stroke_width(1)));
+    Ok(())
+}
+
 /// The legend box every plot uses, at `position`.
 pub(crate) fn legend<'a, CT: plotters::coord::CoordTranslate>(
     chart: &mut ChartContext<'a, BitMapBackend<'a>, CT>,
@@ -224,15 +248,7 @@ pub fn transfer(
             BLACK.mix(0.4).stroke_width(1),
         ))?;
         if let Some(fx) = crossover {
-            chart
-                .draw_series(DashedLineSeries::new(
-                    [(fx, lo), (fx, hi)],
-                    6,
-                    4,
-                    BLACK.stroke_width(1),
-                ))?
-                .label(format!("crossover {fx:.1} Hz"))
-                .legend(|(x, y)| PathElement::new([(x, y), (x + 24, y)], BLACK.stroke_width(1)));
+            crossover_marker(&mut chart, fx, lo, hi, "crossover")?;
         }
         legend(&mut chart, SeriesLabelPosition::LowerRight)?;
         Ok(())

@@ -12,7 +12,8 @@ use wtao::simulation::{FrameStats, Outcome};
 
 use crate::Failure;
 use crate::plot::{
-    Area, DISTURBANCE, DrawResult, RESIDUAL, TWEETER, WOOFER, diverging, legend, render,
+    Area, DISTURBANCE, DrawResult, RESIDUAL, TWEETER, WOOFER, crossover_marker, diverging, legend,
+    render,
 };
 
 /// Writes residual.png, stroke.png, shared_psd.png, psf.png, fighting.png and commands.png.
@@ -296,15 +297,7 @@ fn shared_psd(path: &Path, out: &Outcome, crossover: Option<f64>) -> Result<(), 
                 });
         }
         if let Some(fx) = crossover {
-            chart
-                .draw_series(DashedLineSeries::new(
-                    [(fx, lo), (fx, hi)],
-                    6,
-                    4,
-                    BLACK.stroke_width(1),
-                ))?
-                .label(format!("design crossover {fx:.1} Hz"))
-                .legend(|(x, y)| PathElement::new([(x, y), (x + 24, y)], BLACK.stroke_width(1)));
+            crossover_marker(&mut chart, fx, lo, hi, "design crossover")?;
         }
         legend(&mut chart, SeriesLabelPosition::LowerLeft)?;
         Ok(())
