@@ -13,11 +13,16 @@
 //!
 //! Fields over the pupil (wavefronts, mirror modes, influence functions) are vectors with one value per
 //! valid point, in increasing flat grid index. Every pupil integral of the paper (eq. M, eq. C) is a
-//! weighted sum over those points with the quadrature weights w_k (the pixel area p²):
+//! weighted sum over those points with quadrature weights w_k:
 //!
 //! ```text
 //! ∫ f(x) dx ≈ Σ_k w_k f_k,      ⟨f, g⟩ = Σ_k w_k f_k g_k,      rms(f) = sqrt(⟨f, f⟩ / Σ_k w_k).
 //! ```
+//!
+//! The weights are the pixel area p² inside the pupil, corrected near its edges (the lit fraction of
+//! each cut pixel) and for the midpoint rule's O(p²) error, so that a smooth field integrates to
+//! O(p³): see [`Pupil::weights`]. The points themselves, and the 0/1 [`Pupil::mask`] that optics use
+//! for the transmission, are the pixel centres inside the aperture.
 //!
 //! ```
 //! use wtao::pupil::Pupil;
@@ -130,6 +135,30 @@ impl Pupil {
         };
         let half_width = spiders.map_or(0.0, |s| s.width / 2.0);
 
+        let lit = |x: f64, y: f64| {
+            let r = x.hypot(y);
+            (r_in..=r_out).contains(&r)
+                && !vanes.iter().any(|&(c, s)| {
+                    let along = x * c + y * s;
+                    let across = -x * s + y * c;
+                    along > 0.0 && across.abs() < half_width
+                })
+        };
+        // A pixel farther than its half-diagonal from every edge is wholly lit or wholly dark.
+        let reach = p / std::f64::consts::SQRT_2;
+        let may_be_cut = |x: f64, y: f64| {
+            let r = x.hypot(y);
+            (r - r_out).abs() <= reach
+                || (r_in > 0.0 && (r - r_in).abs() <= reach)
+                || vanes.iter().any(|&(c, s)| {
+                    let along = x * c + y * s;
+                    let across = -x * s + y * c;
+                    let side = along >= -reach && (across.abs() - half_width).abs() <= reach;
+                    let end = along.abs() <= reach && across.abs() <= half_width + reach;
+                    side || end
+                })
+        };
+
         let mut valid = Vec::new();
         let mut grid_to_valid = vec![usize::MAX; n * n];
         let mut positions = Vec::new();
@@ -137,16 +166,7 @@ impl Pupil {
             let y = (iy as f64 + 0.5) * p - r_out;
             for ix in 0..n {
                 let x = (ix as f64 + 0.5) * p - r_out;
-                let r = x.hypot(y);
-                if r > r_out || r < r_in {
-                    continue;
-                }
-                let under_vane = vanes.iter().any(|&(c, s)| {
-                    let along = x * c + y * s;
-                    let across = -x * s + y * c;
-                    along > 0.0 && across.abs() < half_width
-                });
-                if under_vane {
+                if !lit(x, y) {
                     continue;
                 }
                 grid_to_valid[iy * n + ix] = valid.len();
@@ -161,7 +181,7 @@ impl Pupil {
                 "no grid point is illuminated; use a finer grid or a smaller obstruction",
             ));
         }
-        let weights = vec![p * p; valid.len()];
+        let weights = quadrature_weights(n, p, &grid_to_valid, valid.len(), lit, may_be_cut);
         Ok(Pupil {
             n,
             diameter,
@@ -214,7 +234,12 @@ impl Pupil {
         &self.positions
     }
 
-    /// Quadrature weight of each valid point (its pixel area, m²), so that ∫ f ≈ Σ w_k f_k.
+    /// Quadrature weight of each valid point (m²), so that ∫ f ≈ Σ w_k f_k.
+    ///
+    /// Inside the pupil a weight is the pixel area p². Within a pixel or two of an edge (rim, central
+    /// obstruction, spiders) it carries the lit part of the cut pixels and the midpoint rule's
+    /// correction −(p²/24)∫∇²f, folded onto the lit samples; the weights stay positive and sum to the
+    /// lit area. On a 128-pixel disk the first 21 Zernikes are orthonormal under them to 6e-4.
     pub fn weights(&self) -> &[f64] {
         &self.weights
     }
@@ -318,6 +343,127 @@ impl Pupil {
     }
 }
 
+/// Sub-samples per side used to measure how much of a pixel cut by an edge is lit.
+const EDGE_SUBSAMPLES: usize = 32;
+
+/// Quadrature weights (m²) of the valid points: a pixel-centre rule with its O(p²) error cancelled.
+///
+/// The plain rule ∫ f ≈ p² Σ f_k errs by −(p²/24)∫∇²f inside the pupil (the midpoint rule) and, on
+/// pixels an edge cuts, by the first moment m_k of the lit part about the centre. Both corrections are
+/// linear in the samples, so they fold into the weights: with φ the lit fraction of each pixel,
+///
+/// ```text
+/// w = p² (φ + Δφ/24 − ∇·m),      Δ, ∇ the 5-point Laplacian and central difference (adjoints),
+/// ```
+///
+/// which reaches one pixel beyond the lit samples. Those outer weights are moved onto the two nearest
+/// lit samples along a grid axis by linear extrapolation (f₀ ≈ 2f₁ − f₂), so every weight sits on a
+/// valid point. On a 128-pixel disk this takes the first 21 Zernikes' Gram matrix from 9.2e-3 (a 0/1
+/// mask) or 3.7e-3 (lit fractions alone) to 6e-4 from the identity, and the weights stay positive.
+fn quadrature_weights(
+    n: usize,
+    p: f64,
+    grid_to_valid: &[usize],
+    n_valid: usize,
+    lit: impl Fn(f64, f64) -> bool,
+    may_be_cut: impl Fn(f64, f64) -> bool,
+) -> Vec<f64> {
+    // A padded grid: two cells each side so that the stencils never leave it.
+    const PAD: usize = 2;
+    let m = n + 2 * PAD;
+    let centre = |i: usize| (i as f64 - PAD as f64 + 0.5) * p - n as f64 * p / 2.0;
+    let mut phi = vec![0.0; m * m];
+    let mut mx = vec![0.0; m * m];
+    let mut my = vec![0.0; m * m];
+    let s = EDGE_SUBSAMPLES;
+    for iy in 0..m {
+        let y = centre(iy);
+        for ix in 0..m {
+            let x = centre(ix);
+            let k = iy * m + ix;
+            if !may_be_cut(x, y) {
+                phi[k] = f64::from(u8::from(lit(x, y)));
+                continue;
+            }
+            let (mut count, mut sx, mut sy) = (0usize, 0.0, 0.0);
+            for a in 0..s {
+                let dy = (a as f64 + 0.5) / s as f64 - 0.5;
+                for b in 0..s {
+                    let dx = (b as f64 + 0.5) / s as f64 - 0.5;
+                    if lit(x + dx * p, y + dy * p) {
+                        count += 1;
+                        sx += dx;
+                        sy += dy;
+                    }
+                }
+            }
+            let total = (s * s) as f64;
+            phi[k] = count as f64 / total;
+            mx[k] = sx / total;
+            my[k] = sy / total;
+        }
+    }
+    // w/p² on the padded grid; the border cells of the padding stay 0 and never reach the pupil.
+    let mut w = vec![0.0; m * m];
+    for iy in 1..m - 1 {
+        for ix in 1..m - 1 {
+            let k = iy * m + ix;
+            let laplacian = phi[k - 1] + phi[k + 1] + phi[k - m] + phi[k + m] - 4.0 * phi[k];
+            let divergence = (mx[k - 1] - mx[k + 1] + my[k - m] - my[k + m]) / 2.0;
+            w[k] = phi[k] + laplacian / 24.0 + divergence;
+        }
+    }
+    let valid_at = |ix: isize, iy: isize| -> Option<usize> {
+        let (gx, gy) = (ix - PAD as isize, iy - PAD as isize);
+        if gx < 0 || gy < 0 || gx >= n as isize || gy >= n as isize {
+            return None;
+        }
+        let v = grid_to_valid[gy as usize * n + gx as usize];
+        (v != usize::MAX).then_some(v)
+    };
+    let mut weights = vec![0.0; n_valid];
+    for iy in 0..m as isize {
+        for ix in 0..m as isize {
+            let wk = w[iy as usize * m + ix as usize];
+            if wk == 0.0 {
+                continue;
+            }
+            if let Some(v) = valid_at(ix, iy) {
+                weights[v] += wk;
+                continue;
+            }
+            // A dark cell's weight: extrapolate linearly from two lit samples along each axis that has
+            // them, or else share it among the lit neighbours.
+            let axes: Vec<(usize, usize)> = [(1, 0), (-1, 0), (0, 1), (0, -1)]
+                .iter()
+                .filter_map(|&(dx, dy)| {
+                    Some((
+                        valid_at(ix + dx, iy + dy)?,
+                        valid_at(ix + 2 * dx, iy + 2 * dy)?,
+                    ))
+                })
+                .collect();
+            if !axes.is_empty() {
+                let share = wk / axes.len() as f64;
+                for (near, far) in axes {
+                    weights[near] += 2.0 * share;
+                    weights[far] -= share;
+                }
+                continue;
+            }
+            let neighbours: Vec<usize> = (-1..=1)
+                .flat_map(|dy| (-1..=1).map(move |dx| (dx, dy)))
+                .filter_map(|(dx, dy)| valid_at(ix + dx, iy + dy))
+                .collect();
+            for &v in &neighbours {
+                weights[v] += wk / neighbours.len() as f64;
+            }
+        }
+    }
+    weights.iter_mut().for_each(|x| *x *= p * p);
+    weights
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -362,12 +508,41 @@ mod tests {
                 "n={n}: area {} vs {exact}, err {err} > {bound}",
                 pupil.area()
             );
-            // In practice the error is far below the worst-case band (pixel errors cancel).
+            // The corrected weights do far better than the worst-case band of a 0/1 mask.
             assert!(
-                err / exact < 0.01,
+                err / exact < 5e-4,
                 "n={n}: relative area error {}",
                 err / exact
             );
+        }
+    }
+
+    #[test]
+    fn weights_are_positive_and_plain_inside() {
+        let s = Spiders {
+            count: 4,
+            width: 0.1,
+            angle: 0.3,
+        };
+        for pupil in [
+            Pupil::new(64, 3.0, 0.8 / 3.0, None).unwrap(),
+            Pupil::new(101, 3.0, 0.3, Some(s)).unwrap(),
+            Pupil::new(240, 39.0, 0.28, Some(s)).unwrap(),
+        ] {
+            let p2 = pupil.pixel_scale().powi(2);
+            let (lo, hi) = pupil
+                .weights()
+                .iter()
+                .fold((f64::MAX, 0.0f64), |(lo, hi), &w| (lo.min(w), hi.max(w)));
+            assert!(
+                lo > 0.25 * p2 && hi < 2.5 * p2,
+                "weights in [{lo}, {hi}] p² = {p2}"
+            );
+            // Three pixels from every edge a weight is the plain pixel area.
+            let k = pupil
+                .point_at(pupil.grid_size() / 2, pupil.grid_size() * 3 / 4)
+                .unwrap();
+            assert_eq!(pupil.weights()[k], p2);
         }
     }
 
@@ -414,7 +589,7 @@ mod tests {
         // ∫ x² over an annulus = π (R⁴ − r⁴) / 4.
         let exact = PI * (ro.powi(4) - ri.powi(4)) / 4.0;
         let got = pupil.inner(&x, &x).unwrap();
-        assert!((got - exact).abs() / exact < 5e-3, "{got} vs {exact}");
+        assert!((got - exact).abs() / exact < 2e-4, "{got} vs {exact}");
         // x and y are orthogonal by symmetry of the grid.
         assert!(pupil.inner(&x, &y).unwrap().abs() < 1e-12);
         // Tilt RMS over the annulus: sqrt((R² + r²)/4); its mean is 0.

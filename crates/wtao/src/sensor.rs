@@ -448,35 +448,53 @@ mod tests {
         }
     }
 
-    /// Centroid of the points in runs of >= 2 along x (for the x slope) or y, computed directly from
-    /// the mask, independently of the operator.
+    /// Area-weighted centroid of the midpoints of the runs of >= 2 lit points along x (for the x slope)
+    /// or y, each run weighted by the sum of its points' quadrature weights: where a quadratic's mean
+    /// gradient over the runs is evaluated. Computed directly from the mask, not from the operator.
     fn run_centroid(
         pupil: &Pupil,
         xs: std::ops::Range<usize>,
         ys: std::ops::Range<usize>,
         along_x: bool,
     ) -> [f64; 2] {
-        let lit = |ix, iy| pupil.point_at(ix, iy).is_some();
-        let (mut sx, mut sy, mut cnt) = (0.0, 0.0, 0.0);
-        for iy in ys.clone() {
-            for ix in xs.clone() {
-                if !lit(ix, iy) {
+        let lines: Vec<Vec<(usize, usize)>> = if along_x {
+            ys.map(|iy| xs.clone().map(|ix| (ix, iy)).collect())
+                .collect()
+        } else {
+            xs.map(|ix| ys.clone().map(|iy| (ix, iy)).collect())
+                .collect()
+        };
+        let (mut sx, mut sy, mut total) = (0.0, 0.0, 0.0);
+        for line in lines {
+            for run in line.split(|&(ix, iy)| pupil.point_at(ix, iy).is_none()) {
+                if run.len() < 2 {
                     continue;
                 }
-                let neighbour = if along_x {
-                    (ix > xs.start && lit(ix - 1, iy)) || (ix + 1 < xs.end && lit(ix + 1, iy))
-                } else {
-                    (iy > ys.start && lit(ix, iy - 1)) || (iy + 1 < ys.end && lit(ix, iy + 1))
-                };
-                if neighbour {
-                    let q = pupil.positions()[pupil.point_at(ix, iy).unwrap()];
-                    sx += q[0];
-                    sy += q[1];
-                    cnt += 1.0;
-                }
+                let k: Vec<usize> = run
+                    .iter()
+                    .map(|&(ix, iy)| pupil.point_at(ix, iy).unwrap())
+                    .collect();
+                let area: f64 = k.iter().map(|&k| pupil.weights()[k]).sum();
+                let (a, b) = (pupil.positions()[k[0]], pupil.positions()[k[k.len() - 1]]);
+                sx += area * (a[0] + b[0]) / 2.0;
+                sy += area * (a[1] + b[1]) / 2.0;
+                total += area;
             }
         }
-        [sx / cnt, sy / cnt]
+        [sx / total, sy / total]
+    }
+
+    /// The valid points of subaperture j.
+    fn subaperture_points(
+        pupil: &Pupil,
+        j: usize,
+        n_sub: usize,
+    ) -> impl Iterator<Item = usize> + '_ {
+        let (xs, ys) = (
+            span(j % n_sub, n_sub, pupil.grid_size()),
+            span(j / n_sub, n_sub, pupil.grid_size()),
+        );
+        ys.flat_map(move |iy| xs.clone().filter_map(move |ix| pupil.point_at(ix, iy)))
     }
 
     #[test]
@@ -517,9 +535,16 @@ mod tests {
                     "subap {j} y: {} vs {ey}",
                     sl[n + v]
                 );
-                // Fully illuminated, divisible grid: the centroid is the subaperture centre, so a
-                // defocus gives slopes proportional to the centre's position.
-                if wfs.illuminated_fractions()[v] == 1.0 && pupil.grid_size() % n_sub == 0 {
+                // Fully illuminated away from the edges' weight corrections, divisible grid: the
+                // centroid is the subaperture centre, so a defocus gives slopes proportional to the
+                // centre's position.
+                let p2 = pupil.pixel_scale().powi(2);
+                let uniform = subaperture_points(&pupil, j, n_sub)
+                    .all(|k| (pupil.weights()[k] - p2).abs() < 1e-12 * p2);
+                if wfs.illuminated_fractions()[v] == 1.0
+                    && uniform
+                    && pupil.grid_size() % n_sub == 0
+                {
                     let [x0, y0] = wfs.subaperture_centres()[v];
                     assert!((sl[v] - (2.0 * a * x0 + b * y0 + c)).abs() < 1e-18);
                     assert!((sl[n + v] - (2.0 * a * y0 + b * x0)).abs() < 1e-18);
@@ -527,7 +552,7 @@ mod tests {
                 }
             }
             if pupil.grid_size() % n_sub == 0 {
-                assert!(full > 100, "{full} full subapertures");
+                assert!(full > 80, "{full} full subapertures");
             }
         }
     }

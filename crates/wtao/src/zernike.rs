@@ -363,41 +363,14 @@ mod tests {
 
     #[test]
     fn orthonormal_over_the_disk_at_128_sampling() {
-        // 128 x 128 pixel centres across the diameter, each weighted by the fraction of its
-        // area inside the disk (16 x 16 sub-samples of the pixels the circle crosses), as a
-        // pupil's quadrature weights are.
-        // The residual is the boundary's discretisation error, not the polynomials': with a
-        // hard 0/1 mask it is 9.2e-3 for Z_21 (aotools gives the same), area weights 3.8e-3.
-        let n = 128;
-        let h = 2.0 / n as f64;
-        let mut pts = Vec::new();
-        let mut w = Vec::new();
-        for k in 0..n * n {
-            let c = |i: usize| (i as f64 + 0.5) * h - 1.0;
-            let (x, y) = (c(k % n), c(k / n));
-            let r = x.hypot(y);
-            if r > 1.0 + h {
-                continue;
-            }
-            let mut inside = 0;
-            for s in 0..if r < 1.0 - h { 0 } else { 256 } {
-                let xs = x + ((s % 16) as f64 + 0.5) / 16.0 * h - h / 2.0;
-                let ys = y + ((s / 16) as f64 + 0.5) / 16.0 * h - h / 2.0;
-                inside += usize::from(xs.hypot(ys) <= 1.0);
-            }
-            let frac = if r < 1.0 - h {
-                1.0
-            } else {
-                inside as f64 / 256.0
-            };
-            if frac > 0.0 {
-                pts.push((x, y));
-                w.push(frac);
-            }
-        }
+        // The pixel centres of a 128-point pupil across the unit disk, under the pupil's own quadrature
+        // weights. A 0/1 mask leaves 9.2e-3 for Z_21 (aotools gives the same) and lit fractions alone
+        // 3.7e-3: the midpoint rule's own error, which the pupil's weights cancel.
+        let pupil = crate::pupil::Pupil::new(128, 2.0, 0.0, None).unwrap();
+        let pts: Vec<(f64, f64)> = pupil.positions().iter().map(|p| (p[0], p[1])).collect();
         let z = zernike_basis(21, &pts, 1.0).unwrap();
-        let dev = gram_deviation(&z, &w);
-        assert!(dev < 4e-3, "Gram matrix deviates from identity by {dev}");
+        let dev = gram_deviation(&z, pupil.weights());
+        assert!(dev < 1e-3, "Gram matrix deviates from identity by {dev}");
     }
 
     #[test]
