@@ -9,7 +9,7 @@ use wtao::stability::{LoopParams, Spectrum, StateSpace, is_stable_radius, respon
 use wtao::stability_map::{Axis, StabilityMap};
 
 use wtao::config::{Basis, SystemConfig};
-use wtao::design::{Design, FIT_WARNING, Which, mirror_basis, write_modes};
+use wtao::design::{Design, FIT_WARNING, SENSED_WARNING, Which, mirror_basis, write_modes};
 use wtao::presets;
 
 use crate::{BasisArg, Command, Failure, MirrorArg, SystemArgs, plot};
@@ -468,6 +468,26 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
             "warning: {} woofer mode(s) are fitted by the tweeter with a relative error above {FIT_WARNING}: {}; the paper's key assumption (the tweeter can produce the woofer's modes) does not hold for them",
             poor.len(),
             poor.join(", ")
+        );
+    }
+    let (med, max) = stats(&r.woofer_sensed_errors);
+    let worst = r
+        .woofer_sensed_errors
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .map_or(0, |(i, _)| i);
+    println!(
+        "  woofer modes as the sensor sees them through H_t† (against their tweeter fit): relative error median {med:.3}, max {max:.3} (mode {worst})"
+    );
+    let unlike = r
+        .woofer_sensed_errors
+        .iter()
+        .filter(|e| **e > SENSED_WARNING)
+        .count();
+    if unlike > 0 {
+        eprintln!(
+            "warning: the sensor sees {unlike} woofer mode(s) unlike their tweeter fit (relative error above {SENSED_WARNING}, worst {max:.2} for mode {worst}): the loop hands them between the mirrors imperfectly. The fit residual is at scales the subapertures see; finer influence-function coupling or subapertures registered on the tweeter's actuators reduce it"
         );
     }
     if let Some(e) = r.c_wt_identity_error {

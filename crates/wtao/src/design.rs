@@ -66,6 +66,10 @@ fn mode_space(
 /// A woofer mode whose relative tweeter fit error exceeds this is reported as poorly fitted.
 pub const FIT_WARNING: f64 = 0.1;
 
+/// A woofer mode whose [`sensed_errors`] entry exceeds this is reported as seen unlike its
+/// tweeter fit (shaneao's worst is 0.06).
+pub const SENSED_WARNING: f64 = 0.2;
+
 /// A built system: optics, modes, matrices and the loop parameters, with the diagnostics.
 #[derive(Debug)]
 pub struct Design {
@@ -106,6 +110,9 @@ pub struct Report {
     pub cross_fit: CrossFit,
     /// Per woofer mode: relative RMS residual of its best fit by the tweeter.
     pub woofer_fit_errors: Vec<f64>,
+    /// Per woofer mode: how differently the sensor sees it from its tweeter fit, through the
+    /// reconstructor (see [`sensed_errors`]).
+    pub woofer_sensed_errors: Vec<f64>,
     /// Tweeter → woofer → tweeter identity error on the overlap, as built by the hardware.
     pub overlap_error: f64,
     /// Largest |C_wt − [I 0]| when Gram–Schmidt was used.
@@ -218,10 +225,16 @@ impl Design {
             overlap_error,
             c_wt_identity_error,
         ) = if cfg.modes.gram_schmidt {
-            let n_t = match cfg.modes.tweeter.truncation() {
-                config::Truncation::Count(n) => n,
-                _ => n_t_default.max(woofer_basis.n_modes()),
+            // The Gram–Schmidt leaves out piston, one direction of the tweeter's space.
+            let explicit = match cfg.modes.tweeter.truncation() {
+                config::Truncation::Count(n) => Some(n),
+                _ => None,
             };
+            let n_t = explicit.unwrap_or_else(|| {
+                n_t_default
+                    .min(t_space.n_modes().saturating_sub(1))
+                    .max(woofer_basis.n_modes())
+            });
             // The order in which the tweeter's own modes join the woofer's: its natural modes,
             // or its KL modes (spatial-frequency order, which keeps waffle-like natural modes of
             // narrow influence functions, invisible to the sensor, out of the truncated basis).
@@ -250,7 +263,13 @@ impl Design {
                 candidates,
                 n_t,
                 Some(piston.as_ref()),
-            )?;
+            )
+            .map_err(|e| match (explicit, e) {
+                (Some(n), Error::InvalidParameter { name, allowed, .. }) if name == "n_tweeter" => {
+                    Error::invalid("modes.tweeter.count", n, allowed)
+                }
+                (_, e) => e,
+            })?;
             let ident = identity_error(&shared.cross.c_wt);
             (
                 shared.tweeter,
@@ -295,6 +314,7 @@ impl Design {
             turbulence.as_ref(),
         )?;
         let condition_h_w = condition_number(&h_w)?;
+        let woofer_sensed_errors = sensed_errors(recon.matrix(), &h_w, &cross_fit);
         stages.mark("reconstructor");
         let matrices = Matrices {
             a_t: tweeter_modes.a().to_owned(),
@@ -328,6 +348,7 @@ impl Design {
             woofer_actuators_illuminated: woofer.illuminated_actuators().len(),
             cross_fit,
             woofer_fit_errors,
+            woofer_sensed_errors,
             overlap_error,
             c_wt_identity_error,
             reconstructor: recon.diagnostics().clone(),
@@ -980,6 +1001,33 @@ fn without_piston(basis: ModeBasis) -> Result<ModeBasis> {
     }
 }
 
+/// Per woofer mode k, the relative error with which the tweeter's reconstructor sees it:
+///
+/// ```text
+/// e_k = ‖H_t† H_w e_k − M_t C_wtᵀ e_k‖ / ‖M_t C_wtᵀ e_k‖,
+/// ```
+///
+/// the woofer mode's slopes reconstructed as tweeter modes, against its least-squares tweeter
+/// fit (e_k itself after Gram–Schmidt). The paper's control law assumes both are the same
+/// mode to the sensor. A small surface fit error does not guarantee it: a fit residual at the
+/// scale of the subapertures (the tweeter's ripple between actuators, say) changes the slopes
+/// far more than the surface.
+pub fn sensed_errors(recon: faer::MatRef<'_, f64>, h_w: &Mat<f64>, cross: &CrossFit) -> Vec<f64> {
+    let seen = recon * h_w;
+    let fit = &cross.m_t * cross.c_wt.transpose();
+    (0..h_w.ncols())
+        .map(|k| {
+            let want = fit.col(k);
+            let norm = want.norm_l2();
+            if norm > 0.0 {
+                (seen.col(k) - want).norm_l2() / norm
+            } else {
+                f64::INFINITY
+            }
+        })
+        .collect()
+}
+
 fn condition_number(h: &Mat<f64>) -> Result<f64> {
     let s = h
         .singular_values()
@@ -1053,6 +1101,17 @@ mod tests {
             }
         }
         assert!(d.report.reconstructor.condition_h < 100.0);
+        // The sensor sees each woofer mode as it sees its tweeter fit: after Gram–Schmidt the
+        // reconstructed woofer mode k is e_k, to 0.06 (the fit residual's slopes).
+        let seen = &m.recon * &m.h_w;
+        for (k, &e) in d.report.woofer_sensed_errors.iter().enumerate() {
+            let direct = (0..seen.nrows())
+                .map(|i| (seen[(i, k)] - if i == k { 1.0 } else { 0.0 }).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            assert!((e - direct).abs() < 1e-9, "mode {k}: {e} vs {direct}");
+            assert!(e < SENSED_WARNING, "mode {k} sensed error {e}");
+        }
         // The full closed loop against the modal form of the paper.
         let full = d.spectrum().unwrap();
         let shared = StateSpace::shared_mode(&d.params)
@@ -1183,5 +1242,11 @@ mod tests {
             .iter()
             .fold(0.0f64, |a, &b| a.max(b));
         assert!(worst > FIT_WARNING, "worst fit error {worst}");
+        let seen = d
+            .report
+            .woofer_sensed_errors
+            .iter()
+            .fold(0.0f64, |a, &b| a.max(b));
+        assert!(seen > SENSED_WARNING, "worst sensed error {seen}");
     }
 }
