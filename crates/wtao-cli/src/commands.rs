@@ -405,8 +405,9 @@ fn slow_spectrum(d: &Design) -> Option<String> {
     let n = d.tweeter_modes.n_modes();
     (!splits && n > SLOW_SPECTRUM_MODES).then(|| {
         format!(
-            "{n} tweeter modes with a delay, no Gram–Schmidt or a regularised reconstructor make              the full T an eigenproblem of {} states",
-            n + 3 * d.woofer_modes.n_modes() + n * d.params.delay
+            "{n} tweeter modes with a delay, no Gram–Schmidt or a regularised reconstructor make \
+             the full T an eigenproblem of {} states",
+            n + 3 * d.woofer_modes.n_modes() + d.matrices.h_t.nrows() * d.params.delay
         )
     })
 }
@@ -487,7 +488,7 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
         .count();
     if unlike > 0 {
         eprintln!(
-            "warning: the sensor sees {unlike} woofer mode(s) unlike their tweeter fit (relative error above {SENSED_WARNING}, worst {max:.2} for mode {worst}): the loop hands them between the mirrors imperfectly. The fit residual is at scales the subapertures see; finer influence-function coupling or subapertures registered on the tweeter's actuators reduce it"
+            "warning: the sensor sees {unlike} woofer mode(s) unlike their tweeter fit (relative error above {SENSED_WARNING}, worst {max:.2} for mode {worst}): their fit residual's slopes reconstruct to other tweeter modes, mostly ones the sensor barely sees (on a pupil cut by spider vanes, its petal modes), so the loop hands them between the mirrors imperfectly; a reconstructor that damps those modes reduces it"
         );
     }
     if let Some(e) = r.c_wt_identity_error {

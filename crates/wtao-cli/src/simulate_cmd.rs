@@ -21,6 +21,9 @@ use wtao::telemetry::{FitsSink, RecordLayout, Telemetry};
 use crate::commands::load_system;
 use crate::{Failure, SystemArgs, report};
 
+/// Below this spot SNR (every pixel read), `simulate` warns unless the centroid is thresholded.
+const SNR_WARNING: f64 = 5.0;
+
 /// Flags of `wtao simulate`.
 #[derive(Args, Debug, Clone)]
 pub struct SimulateArgs {
@@ -218,6 +221,20 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         .as_ref()
         .map(|l| wtao::simulation::lenslets(l, &design))
         .transpose()?;
+    if let Some(l) = &lenslets {
+        let snr = l.snr();
+        let thresholded = matches!(
+            l.centroid,
+            wtao::sensor::diffractive::Centroid::Thresholded { .. }
+        );
+        if snr < SNR_WARNING && !thresholded {
+            eprintln!(
+                "warning: a full subaperture's spot has SNR {snr:.1} ({:.0} photo-electrons against the read noise of all {} pixels): slopes that weigh every pixel are mostly noise and the loop may diverge (on shaneao at magnitude 10 it does, at any gain); sensor.lenslets.centroid = \"thresholded\" reads only the spot's bright pixels",
+                l.photons_per_subaperture,
+                l.pixels_per_subaperture * l.pixels_per_subaperture
+            );
+        }
+    }
     let options: Vec<Options> = options
         .into_iter()
         .map(|mut o| {

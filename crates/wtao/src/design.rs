@@ -314,7 +314,7 @@ impl Design {
             turbulence.as_ref(),
         )?;
         let condition_h_w = condition_number(&h_w)?;
-        let woofer_sensed_errors = sensed_errors(recon.matrix(), &h_w, &cross_fit);
+        let woofer_sensed_errors = sensed_errors(recon.matrix(), &h_w, &h_t, &cross_fit);
         stages.mark("reconstructor");
         let matrices = Matrices {
             a_t: tweeter_modes.a().to_owned(),
@@ -1001,26 +1001,30 @@ fn without_piston(basis: ModeBasis) -> Result<ModeBasis> {
     }
 }
 
-/// Per woofer mode k, the relative error with which the tweeter's reconstructor sees it:
+/// Per woofer mode k, how differently the tweeter's reconstructor sees it from its tweeter fit:
 ///
 /// ```text
-/// e_k = ‖H_t† H_w e_k − M_t C_wtᵀ e_k‖ / ‖M_t C_wtᵀ e_k‖,
+/// e_k = ‖H_t† (H_w e_k − H_t f_k)‖ / ‖f_k‖,      f_k = M_t C_wtᵀ e_k (e_k itself after Gram–Schmidt),
 /// ```
 ///
-/// the woofer mode's slopes reconstructed as tweeter modes, against its least-squares tweeter
-/// fit (e_k itself after Gram–Schmidt). The paper's control law assumes both are the same
-/// mode to the sensor. A small surface fit error does not guarantee it: a fit residual at the
-/// scale of the subapertures (the tweeter's ripple between actuators, say) changes the slopes
-/// far more than the surface.
-pub fn sensed_errors(recon: faer::MatRef<'_, f64>, h_w: &Mat<f64>, cross: &CrossFit) -> Vec<f64> {
-    let seen = recon * h_w;
+/// the tweeter coefficients that the slopes of woofer mode k, less those of its least-squares
+/// tweeter fit f_k, reconstruct to. The paper's control law assumes the sensor sees both as the
+/// same mode (e = 0). A small surface fit error does not guarantee it: a residual at the scale of
+/// the subapertures, or one that projects on modes the sensor barely sees (an ELT's petal modes
+/// between spider vanes), changes the reconstruction far more than the surface.
+pub fn sensed_errors(
+    recon: faer::MatRef<'_, f64>,
+    h_w: &Mat<f64>,
+    h_t: &Mat<f64>,
+    cross: &CrossFit,
+) -> Vec<f64> {
     let fit = &cross.m_t * cross.c_wt.transpose();
+    let mismatch = recon * (h_w - h_t * &fit);
     (0..h_w.ncols())
         .map(|k| {
-            let want = fit.col(k);
-            let norm = want.norm_l2();
+            let norm = fit.col(k).norm_l2();
             if norm > 0.0 {
-                (seen.col(k) - want).norm_l2() / norm
+                mismatch.col(k).norm_l2() / norm
             } else {
                 f64::INFINITY
             }

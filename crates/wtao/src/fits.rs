@@ -664,21 +664,7 @@ fn locate_truncation(path: &Path, len: u64) -> Option<String> {
     while let Ok(Some(h)) = r.next_hdu() {
         let end = (h.data_start + h.data_len) as u64;
         if end > len {
-            let name = h
-                .cards
-                .iter()
-                .find(|c| c.keyword_str() == "EXTNAME")
-                .and_then(|c| match &c.value {
-                    Some(Value::String(s)) => Some(s.trim().to_string()),
-                    _ => None,
-                })
-                .unwrap_or_else(|| {
-                    if i == 0 {
-                        "PRIMARY".into()
-                    } else {
-                        format!("HDU{i}")
-                    }
-                });
+            let name = hdu_name(&h.cards, i);
             let shape = match &h.info {
                 fitsio_pure::hdu::HduInfo::Primary { naxes, .. }
                 | fitsio_pure::hdu::HduInfo::Image { naxes, .. } => {
@@ -696,6 +682,24 @@ fn locate_truncation(path: &Path, len: u64) -> Option<String> {
         i += 1;
     }
     None
+}
+
+/// An HDU's EXTNAME, or PRIMARY / HDU<i> when it has none.
+fn hdu_name(cards: &[fitsio_pure::header::Card], i: usize) -> String {
+    cards
+        .iter()
+        .find(|c| c.keyword_str() == "EXTNAME")
+        .and_then(|c| match &c.value {
+            Some(Value::String(s)) => Some(s.trim().to_string()),
+            _ => None,
+        })
+        .unwrap_or_else(|| {
+            if i == 0 {
+                "PRIMARY".into()
+            } else {
+                format!("HDU{i}")
+            }
+        })
 }
 
 fn describe(e: &fitsio_pure::compat::errors::Error) -> String {
@@ -720,21 +724,7 @@ fn index(path: &Path, f: &FitsFile) -> Result<Vec<(String, Vec<usize>, bool)>> {
                 | fitsio_pure::hdu::HduInfo::Image { naxes, .. } => (naxes.clone(), true),
                 _ => (Vec::new(), false),
             };
-            let name = h
-                .cards
-                .iter()
-                .find(|c| c.keyword_str() == "EXTNAME")
-                .and_then(|c| match &c.value {
-                    Some(Value::String(s)) => Some(s.trim().to_string()),
-                    _ => None,
-                })
-                .unwrap_or_else(|| {
-                    if i == 0 {
-                        "PRIMARY".into()
-                    } else {
-                        format!("HDU{i}")
-                    }
-                });
+            let name = hdu_name(&h.cards, i);
             let shape: Vec<usize> = naxes.iter().rev().copied().collect();
             let has_data = is_image && !shape.is_empty() && shape.iter().all(|&n| n > 0);
             (name, shape, has_data)

@@ -104,16 +104,7 @@ impl Influence for SparseColMatRef<'_, usize, f64> {
     }
     fn apply(&self, x: MatRef<'_, f64>) -> Mat<f64> {
         assert_eq!(x.nrows(), self.ncols());
-        let mut out = Mat::zeros(self.nrows(), x.ncols());
-        faer::sparse::linalg::matmul::sparse_dense_matmul(
-            out.as_mut(),
-            Accum::Replace,
-            *self,
-            x,
-            1.0,
-            Par::Seq,
-        );
-        out
+        sparse_mul(*self, x)
     }
     fn weighted_gram(&self, w: &[f64]) -> Mat<f64> {
         assert_eq!(w.len(), self.nrows());

@@ -179,6 +179,29 @@ pub struct Lenslets {
 }
 
 impl Lenslets {
+    /// Signal-to-noise ratio of a fully illuminated subaperture's spot when every one of its n²
+    /// pixels enters the centroid (the plain centre of gravity):
+    ///
+    /// ```text
+    /// SNR = N / sqrt(N + n² σ²),      N photo-electrons, σ the read noise in e⁻ RMS,
+    /// ```
+    ///
+    /// infinite for a noise-free sensor. Below a few, the centre of gravity's slopes are mostly
+    /// noise; a thresholded or weighted centroid reads fewer pixels and does better.
+    pub fn snr(&self) -> f64 {
+        if self.photons_per_subaperture >= MAX_PHOTONS_PER_SUBAPERTURE {
+            return f64::INFINITY;
+        }
+        let n = self.photons_per_subaperture;
+        let pixels = (self.pixels_per_subaperture * self.pixels_per_subaperture) as f64;
+        let variance = n + pixels * self.read_noise_electrons.powi(2);
+        if variance > 0.0 {
+            n / variance.sqrt()
+        } else {
+            0.0
+        }
+    }
+
     /// Checks every field on its own, naming the first bad one with its value and allowed range.
     /// (Whether the field of view fits the pupil sampling is checked by
     /// [`DiffractiveShackHartmann::new`], which knows the pupil.)
@@ -826,6 +849,23 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     const LAMBDA: f64 = 0.7e-6;
+
+    #[test]
+    fn snr_counts_photon_and_read_noise_over_every_pixel() {
+        let l = |photons, read_noise| Lenslets {
+            wavelength_m: LAMBDA,
+            pixels_per_subaperture: 8,
+            pixel_scale_rad: 1e-6,
+            photons_per_subaperture: photons,
+            read_noise_electrons: read_noise,
+            centroid: Centroid::CenterOfGravity,
+        };
+        // Photon noise alone: sqrt(N).
+        assert!((l(400.0, 0.0).snr() - 20.0).abs() < 1e-12);
+        // 64 pixels of 3 e⁻: 100 / sqrt(100 + 576).
+        assert!((l(100.0, 3.0).snr() - 100.0 / 676f64.sqrt()).abs() < 1e-12);
+        assert_eq!(l(MAX_PHOTONS_PER_SUBAPERTURE, 3.0).snr(), f64::INFINITY);
+    }
 
     /// A 3-m pupil on `n` points with `n_sub` subapertures (threshold 0.5 or 1.0 for full ones only)
     /// and a detector of `n_pix` pixels of `pixels_per_lambda_over_d`⁻¹ λ/d each.
