@@ -1240,17 +1240,10 @@ mod tests {
         cfg.modes.woofer.count = Some(30);
         cfg.validate("test").unwrap();
         let d = Design::build(&cfg).unwrap();
-        let worst = d
-            .report
-            .woofer_fit_errors
-            .iter()
-            .fold(0.0f64, |a, &b| a.max(b));
+        let max = |v: &[f64]| v.iter().fold(0.0f64, |a, &b| a.max(b));
+        let worst = max(&d.report.woofer_fit_errors);
         assert!(worst > FIT_WARNING, "worst fit error {worst}");
-        let seen = d
-            .report
-            .woofer_sensed_errors
-            .iter()
-            .fold(0.0f64, |a, &b| a.max(b));
+        let seen = max(&d.report.woofer_sensed_errors);
         assert!(seen > SENSED_WARNING, "worst sensed error {seen}");
     }
 }

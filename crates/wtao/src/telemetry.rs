@@ -848,15 +848,21 @@ mod tests {
         fits_keeps_every_record(10_000);
     }
 
-    /// Steps the controller as fast as it goes, every frame offered to a FITS sink; then counts
-    /// the rows in the file and checks each against what was recorded.
-    fn fits_keeps_every_record(frames: u64) {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("loop.fits");
+    /// The layout, the cycled slopes and the last frame's (tweeter, woofer) commands.
+    type Recorded = (RecordLayout, Vec<Vec<f32>>, (Vec<f32>, Vec<f32>));
+
+    /// Steps the controller `frames` times as fast as it goes, offering every frame to `sink`
+    /// (flagged by `flag(k)`), runs `before_finish`, then finishes and checks nothing was dropped.
+    /// Returns the cycled slopes (frame k used `slopes[k % 16]`) and the last frame's commands.
+    fn record_every_frame(
+        frames: u64,
+        sink: Box<dyn TelemetrySink>,
+        flag: impl Fn(u64) -> u32,
+        before_finish: impl FnOnce(),
+    ) -> Recorded {
         let mut rt = controller();
         let l = layout(&rt);
-        let mut tel =
-            Telemetry::start(l, 1 << 14, Box::new(FitsSink::new(&path).unwrap())).unwrap();
+        let mut tel = Telemetry::start(l, 1 << 14, sink).unwrap();
         let slopes: Vec<Vec<f32>> = (0..16)
             .map(|k| {
                 (0..l.slopes)
@@ -864,20 +870,18 @@ mod tests {
                     .collect()
             })
             .collect();
-        // The last frame's commands, to compare with the last row.
         let mut last = (vec![], vec![]);
         for k in 0..frames {
             let s = &slopes[(k % 16) as usize];
             let t0 = std::time::Instant::now();
             let (t, w) = rt.step(s).unwrap();
             let ns = t0.elapsed().as_nanos() as u32;
-            let flags = if k % 1000 == 7 { FLAG_REJECTED } else { 0 };
-            tel.record(k, ns, flags, s, t, w).unwrap();
+            tel.record(k, ns, flag(k), s, t, w).unwrap();
             if k == frames - 1 {
                 last = (t.to_vec(), w.to_vec());
             }
         }
-        assert!(!path.exists(), "the file appears only when finished");
+        before_finish();
         let sum = tel.finish().unwrap();
         assert_eq!(
             sum,
@@ -886,6 +890,21 @@ mod tests {
                 written: frames,
                 dropped: 0
             }
+        );
+        (l, slopes, last)
+    }
+
+    /// Every frame to a FITS sink; then counts the rows in the file and checks each against what
+    /// was recorded.
+    fn fits_keeps_every_record(frames: u64) {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("loop.fits");
+        let flag = |k: u64| if k % 1000 == 7 { FLAG_REJECTED } else { 0 };
+        let (l, slopes, last) = record_every_frame(
+            frames,
+            Box::new(FitsSink::new(&path).unwrap()),
+            flag,
+            || assert!(!path.exists(), "the file appears only when finished"),
         );
         let mut next = 0u64;
         let got = read_fits(&path, |r| {
@@ -1037,32 +1056,11 @@ mod tests {
     fn keeps_every_record(frames: u64) {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("loop.tlm");
-        let mut rt = controller();
-        let l = layout(&rt);
-        let mut tel =
-            Telemetry::start(l, 1 << 14, Box::new(BinarySink::new(&path).unwrap())).unwrap();
-        let slopes: Vec<Vec<f32>> = (0..16)
-            .map(|k| {
-                (0..l.slopes)
-                    .map(|i| ((i * 3 + k) as f32 * 0.1).sin())
-                    .collect()
-            })
-            .collect();
-        for k in 0..frames {
-            let s = &slopes[(k % 16) as usize];
-            let t0 = std::time::Instant::now();
-            let (t, w) = rt.step(s).unwrap();
-            let ns = t0.elapsed().as_nanos() as u32;
-            tel.record(k, ns, 0, s, t, w).unwrap();
-        }
-        let sum = tel.finish().unwrap();
-        assert_eq!(
-            sum,
-            TelemetrySummary {
-                recorded: frames,
-                written: frames,
-                dropped: 0
-            }
+        let (l, slopes, _) = record_every_frame(
+            frames,
+            Box::new(BinarySink::new(&path).unwrap()),
+            |_| 0,
+            || {},
         );
         let mut next = 0u64;
         let got = read_binary(&path, |r| {
