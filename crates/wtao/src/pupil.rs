@@ -239,7 +239,7 @@ impl Pupil {
     /// Inside the pupil a weight is the pixel area p². Within a pixel or two of an edge (rim, central
     /// obstruction, spiders) it carries the lit part of the cut pixels and the midpoint rule's
     /// correction −(p²/24)∫∇²f, folded onto the lit samples; the weights stay positive and sum to the
-    /// lit area. On a 128-pixel disk the first 21 Zernikes are orthonormal under them to 6e-4.
+    /// lit area. On a 128-pixel disk the first 21 Zernikes are orthonormal under them to 7.0e-4.
     pub fn weights(&self) -> &[f64] {
         &self.weights
     }
@@ -359,7 +359,7 @@ const EDGE_SUBSAMPLES: usize = 32;
 /// which reaches one pixel beyond the lit samples. Those outer weights are moved onto the two nearest
 /// lit samples along a grid axis by linear extrapolation (f₀ ≈ 2f₁ − f₂), so every weight sits on a
 /// valid point. On a 128-pixel disk this takes the first 21 Zernikes' Gram matrix from 9.2e-3 (a 0/1
-/// mask) or 3.7e-3 (lit fractions alone) to 6e-4 from the identity, and the weights stay positive.
+/// mask) or 3.7e-3 (lit fractions alone) to 7.0e-4 from the identity, and the weights stay positive.
 fn quadrature_weights(
     n: usize,
     p: f64,
