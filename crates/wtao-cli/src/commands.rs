@@ -451,6 +451,12 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
         r.woofer_actuators_illuminated,
         m.a_w.ncols()
     );
+    if r.petals_excluded > 0 {
+        println!(
+            "  petals: the tweeter's own modes leave out the pistons of the {} segments between the spider vanes (modes.exclude_petals)",
+            r.petals_excluded
+        );
+    }
     let (med, max) = stats(&r.woofer_fit_errors);
     println!(
         "  woofer modes fitted by the tweeter: relative RMS fit error median {med:.4}, max {max:.4} ({:.1} / {:.1} nm RMS on a 1 µm RMS mode)",
@@ -487,8 +493,13 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
         .filter(|e| **e > SENSED_WARNING)
         .count();
     if unlike > 0 {
+        let hint = if d.pupil.petals().is_empty() || r.petals_excluded > 0 {
+            ""
+        } else {
+            "; the spider vanes' petal pistons are among the tweeter's modes, which modes.exclude_petals = true leaves out"
+        };
         eprintln!(
-            "warning: the sensor sees {unlike} woofer mode(s) unlike their tweeter fit (relative error above {SENSED_WARNING}, worst {max:.2} for mode {worst}): their fit residual's slopes reconstruct to other tweeter modes, mostly ones the sensor barely sees (on a pupil cut by spider vanes, its petal modes), so the loop hands them between the mirrors imperfectly; a reconstructor that damps those modes reduces it"
+            "warning: the sensor sees {unlike} woofer mode(s) unlike their tweeter fit (relative error above {SENSED_WARNING}, worst {max:.2} for mode {worst}): the slopes of their tweeter-fit residual reconstruct to other tweeter modes, so the loop hands them between the mirrors imperfectly{hint}"
         );
     }
     if let Some(e) = r.c_wt_identity_error {

@@ -310,6 +310,11 @@ pub struct ModesConfig {
     /// fitted by the tweeter, then the tweeter's own modes], so that C_wt = [I 0]. Default true.
     #[serde(default = "yes")]
     pub gram_schmidt: bool,
+    /// With Gram–Schmidt and two or more spider vanes: the tweeter's own modes leave out the
+    /// petal pistons (the segments between the vanes), which the sensor cannot see, so that the
+    /// reconstructor does not turn slope residuals into them. Default true.
+    #[serde(default = "yes")]
+    pub exclude_petals: bool,
 }
 
 fn yes() -> bool {
@@ -322,6 +327,7 @@ impl Default for ModesConfig {
             tweeter: BasisConfig::default(),
             woofer: BasisConfig::default(),
             gram_schmidt: true,
+            exclude_petals: true,
         }
     }
 }

@@ -113,6 +113,9 @@ pub struct Report {
     /// Per woofer mode: how differently the sensor sees it from its tweeter fit, through the
     /// reconstructor (see [`sensed_errors`]).
     pub woofer_sensed_errors: Vec<f64>,
+    /// Petal pistons the tweeter's own modes leave out (0 without Gram–Schmidt or spiders, or
+    /// with `modes.exclude_petals = false`).
+    pub petals_excluded: usize,
     /// Tweeter → woofer → tweeter identity error on the overlap, as built by the hardware.
     pub overlap_error: f64,
     /// Largest |C_wt − [I 0]| when Gram–Schmidt was used.
@@ -257,12 +260,19 @@ impl Design {
                     ));
                 }
             };
-            let shared = modes::shared_modes(
+            let petals = if cfg.modes.exclude_petals {
+                pupil.petals()
+            } else {
+                Vec::new()
+            };
+            let petals = Mat::<f64>::from_fn(pupil.n_valid(), petals.len(), |i, k| petals[k][i]);
+            let shared = modes::shared_modes_excluding(
                 &woofer_basis,
                 &w_space,
                 candidates,
                 n_t,
                 Some(piston.as_ref()),
+                (petals.ncols() > 0).then_some(petals.as_ref()),
             )
             .map_err(|e| match (explicit, e) {
                 (Some(n), Error::InvalidParameter { name, allowed, .. }) if name == "n_tweeter" => {
@@ -349,6 +359,11 @@ impl Design {
             cross_fit,
             woofer_fit_errors,
             woofer_sensed_errors,
+            petals_excluded: if cfg.modes.gram_schmidt && cfg.modes.exclude_petals {
+                pupil.petals().len()
+            } else {
+                0
+            },
             overlap_error,
             c_wt_identity_error,
             reconstructor: recon.diagnostics().clone(),
@@ -1227,6 +1242,45 @@ mod tests {
         assert_eq!(c.key_f64("ALPHA").unwrap(), 0.82);
         assert_eq!(c.key_f64("GAIN").unwrap(), 0.4);
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn leaving_the_petals_out_of_the_tweeter_modes_conditions_a_spidered_pupil() {
+        // shaneao behind four 0.2 m vanes (a subaperture is 0.19 m): with the petal pistons in
+        // its own modes the tweeter makes patterns the sensor barely sees.
+        crate::use_sequential_linear_algebra();
+        let build = |exclude: bool| {
+            let mut cfg: SystemConfig = crate::presets::get("shaneao").unwrap();
+            cfg.telescope.spiders = Some(config::SpiderConfig {
+                count: 4,
+                width_m: 0.2,
+                angle_deg: 45.0,
+            });
+            cfg.modes.exclude_petals = exclude;
+            cfg.validate("test").unwrap();
+            Design::build(&cfg).unwrap()
+        };
+        let (with, without) = (build(true), build(false));
+        assert_eq!(
+            (with.report.petals_excluded, without.report.petals_excluded),
+            (4, 0)
+        );
+        let max = |v: &[f64]| v.iter().fold(0.0f64, |a, &b| a.max(b));
+        let cond = |d: &Design| d.report.reconstructor.condition_h;
+        // Measured: cond 21.3 against 37.3, worst sensed error 0.089 against 0.176.
+        assert!(
+            cond(&with) < 0.7 * cond(&without),
+            "{} vs {}",
+            cond(&with),
+            cond(&without)
+        );
+        let (a, b) = (
+            max(&with.report.woofer_sensed_errors),
+            max(&without.report.woofer_sensed_errors),
+        );
+        assert!(a < 0.7 * b && a < SENSED_WARNING, "sensed {a} vs {b}");
+        // The shared modes are untouched: C_wt = [I 0] still.
+        assert!(with.report.c_wt_identity_error.unwrap() < 1e-10);
     }
 
     #[test]

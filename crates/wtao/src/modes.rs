@@ -913,6 +913,32 @@ pub fn shared_modes(
     n_tweeter: usize,
     exclude: Option<MatRef<'_, f64>>,
 ) -> Result<SharedModes> {
+    shared_modes_excluding(
+        woofer_modes,
+        woofer_space,
+        tweeter_space,
+        n_tweeter,
+        exclude,
+        None,
+    )
+}
+
+/// [`shared_modes`] whose tweeter-only modes (those after the woofer's) are also orthogonal to
+/// `exclude_own` (points × k wavefronts), less what the woofer's modes hold of them.
+///
+/// This is for functions the sensor cannot see but the woofer's modes overlap, such as the
+/// petal pistons of a pupil cut by spider vanes (see [`crate::pupil::Pupil::petals`]). A tilt
+/// overlaps them, so they cannot leave the shared modes, but the tweeter's own modes need not
+/// make them: without this, the reconstructor turns slope residuals into petal modes.
+/// In the Gram–Schmidt they come after the woofer's fits and are then dropped.
+pub fn shared_modes_excluding(
+    woofer_modes: &ModeBasis,
+    woofer_space: &ModeBasis,
+    tweeter_space: &ModeBasis,
+    n_tweeter: usize,
+    exclude: Option<MatRef<'_, f64>>,
+    exclude_own: Option<MatRef<'_, f64>>,
+) -> Result<SharedModes> {
     same_pupil(woofer_modes, tweeter_space)?;
     same_pupil(woofer_space, tweeter_space)?;
     if woofer_modes.n_actuators() != woofer_space.n_actuators() {
@@ -965,27 +991,38 @@ pub fn shared_modes(
         Some(x) => tweeter_space.coefficients(x)?,
         None => Mat::zeros(tweeter_space.n_modes(), 0),
     };
-    let n_ex = cx.ncols();
+    let co = match exclude_own {
+        Some(x) => tweeter_space.coefficients(x)?,
+        None => Mat::zeros(tweeter_space.n_modes(), 0),
+    };
+    let (n_ex, n_eo) = (cx.ncols(), co.ncols());
     let n_s = tweeter_space.n_modes();
-    let cap = n_tweeter + n_ex;
+    let cap = n_tweeter + n_ex + n_eo;
     let mut x = Mat::<f64>::zeros(n_s, cap);
+    // Per accepted vector: kept as a mode, or an excluded function's.
+    let mut kept = Vec::with_capacity(cap);
     let mut origin = Vec::with_capacity(n_tweeter);
     let mut k = 0;
-    let mut k_ex = 0;
-    let n_cand = n_ex + n_w + n_s;
+    let mut n_kept = 0;
+    // Candidates: [excluded, woofer fits, excluded from the own modes, natural modes].
+    let own0 = n_ex + n_w;
+    let nat0 = own0 + n_eo;
+    let n_cand = nat0 + n_s;
     let candidate = |cand: usize, i: usize| -> f64 {
         if cand < n_ex {
             cx[(i, cand)]
-        } else if cand < n_ex + n_w {
+        } else if cand < own0 {
             c[(i, cand - n_ex)]
-        } else if i == cand - n_ex - n_w {
+        } else if cand < nat0 {
+            co[(i, cand - own0)]
+        } else if i == cand - nat0 {
             1.0
         } else {
             0.0
         }
     };
     let mut start = 0;
-    'blocks: while start < n_cand && k < k_ex + n_tweeter {
+    'blocks: while start < n_cand && n_kept < n_tweeter {
         let b = GS_BLOCK.min(n_cand - start);
         let mut v = Mat::from_fn(n_s, b, |i, j| candidate(start + j, i));
         if k > 0 {
@@ -997,7 +1034,7 @@ pub fn shared_modes(
         }
         let k_block = k;
         for j in 0..b {
-            if k == k_ex + n_tweeter {
+            if n_kept == n_tweeter {
                 break 'blocks;
             }
             let cand = start + j;
@@ -1026,11 +1063,17 @@ pub fn shared_modes(
                 }
                 continue;
             }
-            if cand < n_ex {
-                k_ex += 1;
-            } else {
-                origin.push((cand - n_ex) as f64);
+            let keep = (n_ex..own0).contains(&cand) || cand >= nat0;
+            if keep {
+                // The woofer mode's index, or n_w + the natural mode's.
+                origin.push(if cand < own0 {
+                    cand - n_ex
+                } else {
+                    n_w + cand - nat0
+                } as f64);
+                n_kept += 1;
             }
+            kept.push(keep);
             for i in 0..n_s {
                 x[(i, k)] = vj[i] / norm;
             }
@@ -1038,17 +1081,16 @@ pub fn shared_modes(
         }
         start += b;
     }
-    if k < k_ex + n_tweeter {
+    if n_kept < n_tweeter {
         return Err(Error::invalid(
             "n_tweeter",
             n_tweeter,
-            format!(
-                "the tweeter space yields only {} independent modes",
-                k - k_ex
-            ),
+            format!("the tweeter space yields only {n_kept} independent modes"),
         ));
     }
-    let xk = x.subcols(k_ex, n_tweeter);
+    let columns: Vec<usize> = (0..k).filter(|&j| kept[j]).collect();
+    let xk = Mat::from_fn(n_s, n_tweeter, |i, j| x[(i, columns[j])]);
+    let xk = xk.as_ref();
     let qa = mul(tweeter_space.a.as_ref(), xk);
     let samples = match &tweeter_space.samples {
         Samples::Dense(m) => Samples::Dense(mul(m.as_ref(), xk)),

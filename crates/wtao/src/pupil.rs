@@ -307,6 +307,23 @@ impl Pupil {
         Ok((ss / self.area()).sqrt())
     }
 
+    /// The petals: one 0/1 field per segment of the pupil between consecutive spider vanes
+    /// (segment k lies between vane k and vane k + 1, counter-clockwise), or none with fewer
+    /// than two vanes (the pupil is then in one piece). A petal's piston, a step at the vanes,
+    /// is all but invisible to a Shack-Hartmann sensor whose subapertures the vanes cut.
+    pub fn petals(&self) -> Vec<Vec<f64>> {
+        let Some(s) = self.spiders.filter(|s| s.count >= 2) else {
+            return Vec::new();
+        };
+        let sector = std::f64::consts::TAU / s.count as f64;
+        let mut petals = vec![vec![0.0; self.n_valid()]; s.count];
+        for (k, &[x, y]) in self.positions.iter().enumerate() {
+            let t = (y.atan2(x) - s.angle).rem_euclid(std::f64::consts::TAU);
+            petals[((t / sector) as usize).min(s.count - 1)][k] = 1.0;
+        }
+        petals
+    }
+
     /// Scatters a field on the valid points into a full N×N image (row-major, x fastest), writing `fill`
     /// at dark points.
     pub fn to_grid(&self, f: &[f64], fill: f64) -> Result<Vec<f64>> {
@@ -544,6 +561,40 @@ mod tests {
                 .unwrap();
             assert_eq!(pupil.weights()[k], p2);
         }
+    }
+
+    #[test]
+    fn petals_split_the_pupil_between_the_vanes() {
+        let s = Spiders {
+            count: 4,
+            width: 0.1,
+            angle: 0.3,
+        };
+        let pupil = Pupil::new(101, 3.0, 0.3, Some(s)).unwrap();
+        let petals = pupil.petals();
+        assert_eq!(petals.len(), 4);
+        // Every lit point is in exactly one petal, and the petals have equal areas.
+        for k in 0..pupil.n_valid() {
+            assert_eq!(petals.iter().map(|p| p[k]).sum::<f64>(), 1.0);
+        }
+        let areas: Vec<f64> = petals.iter().map(|p| pupil.integrate(p).unwrap()).collect();
+        for a in &areas {
+            assert!(
+                (a / pupil.area() - 0.25).abs() < 5e-3,
+                "petal areas {areas:?}"
+            );
+        }
+        // A point just counter-clockwise of the first vane is in petal 0, past the second in 1.
+        let at = |t: f64| {
+            let (x, y) = (1.0 * t.cos(), 1.0 * t.sin());
+            let p = 3.0 / 101.0;
+            pupil
+                .point_at(((x + 1.5) / p) as usize, ((y + 1.5) / p) as usize)
+                .unwrap()
+        };
+        assert_eq!(petals[0][at(0.3 + 0.3)], 1.0);
+        assert_eq!(petals[1][at(0.3 + PI / 2.0 + 0.3)], 1.0);
+        assert!(Pupil::new(64, 3.0, 0.3, None).unwrap().petals().is_empty());
     }
 
     #[test]
