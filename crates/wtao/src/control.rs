@@ -38,6 +38,19 @@ use faer::{Accum, ColMut, ColRef, Mat, MatRef, Par};
 
 use crate::{Error, Result};
 
+/// A_t H_t† above this many entries (elt-like: 6400 × 8800) is multiplied on faer's parallel
+/// path: a product of tens of milliseconds, where thread wake-ups cost nothing (shaneao's
+/// 1024 × 392 stays sequential).
+const PARALLEL_ENTRIES: usize = 10_000_000;
+
+fn par_for(entries: usize) -> Par {
+    if entries > PARALLEL_ENTRIES {
+        Par::rayon(0)
+    } else {
+        Par::Seq
+    }
+}
+
 /// The scalar parameters of the control law.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Gains {
@@ -411,7 +424,7 @@ impl Controller {
             self.r_t.as_ref(),
             s,
             -gain_tweeter,
-            Par::Seq,
+            par_for(self.r_t.nrows() * self.r_t.ncols()),
         );
         matvec_add(&mut self.a_t_state, self.k.as_ref(), &self.v, -1.0);
         // a_w,k = γ_w a_w,k-1 − g_w A_w u_k
