@@ -238,8 +238,9 @@ impl Pupil {
     ///
     /// Inside the pupil a weight is the pixel area p². Within a pixel or two of an edge (rim, central
     /// obstruction, spiders) it carries the lit part of the cut pixels and the midpoint rule's
-    /// correction −(p²/24)∫∇²f, folded onto the lit samples; the weights stay positive and sum to the
-    /// lit area. On a 128-pixel disk the first 21 Zernikes are orthonormal under them to 7.0e-4.
+    /// correction −(p²/24)∫∇²f, folded onto the lit samples; the weights sum to the lit area and are
+    /// never negative (on a grid too coarse for its edges, they are the lit fractions). On a
+    /// 128-pixel disk the first 21 Zernikes are orthonormal under them to 7.0e-4.
     pub fn weights(&self) -> &[f64] {
         &self.weights
     }
@@ -363,6 +364,10 @@ impl Pupil {
 /// Sub-samples per side used to measure how much of a pixel cut by an edge is lit.
 const EDGE_SUBSAMPLES: usize = 32;
 
+/// A corrected weight below this fraction of p² makes [`quadrature_weights`] fall back to the lit
+/// fractions (the corrections assume edges a few pixels apart).
+const MIN_WEIGHT: f64 = 0.05;
+
 /// Quadrature weights (m²) of the valid points: a pixel-centre rule with its O(p²) error cancelled.
 ///
 /// The plain rule ∫ f ≈ p² Σ f_k errs by −(p²/24)∫∇²f inside the pupil (the midpoint rule) and, on
@@ -376,7 +381,8 @@ const EDGE_SUBSAMPLES: usize = 32;
 /// which reaches one pixel beyond the lit samples. Those outer weights are moved onto the two nearest
 /// lit samples along a grid axis by linear extrapolation (f₀ ≈ 2f₁ − f₂), so every weight sits on a
 /// valid point. On a 128-pixel disk this takes the first 21 Zernikes' Gram matrix from 9.2e-3 (a 0/1
-/// mask) or 3.7e-3 (lit fractions alone) to 7.0e-4 from the identity, and the weights stay positive.
+/// mask) or 3.7e-3 (lit fractions alone) to 7.0e-4 from the identity. Should a corrected weight come
+/// out below [`MIN_WEIGHT`] p² (edges a pixel or two apart), the lit fractions are used instead.
 fn quadrature_weights(
     n: usize,
     p: f64,
@@ -438,44 +444,55 @@ fn quadrature_weights(
         let v = grid_to_valid[gy as usize * n + gx as usize];
         (v != usize::MAX).then_some(v)
     };
-    let mut weights = vec![0.0; n_valid];
-    for iy in 0..m as isize {
-        for ix in 0..m as isize {
-            let wk = w[iy as usize * m + ix as usize];
-            if wk == 0.0 {
-                continue;
-            }
-            if let Some(v) = valid_at(ix, iy) {
-                weights[v] += wk;
-                continue;
-            }
-            // A dark cell's weight: extrapolate linearly from two lit samples along each axis that has
-            // them, or else share it among the lit neighbours.
-            let axes: Vec<(usize, usize)> = [(1, 0), (-1, 0), (0, 1), (0, -1)]
-                .iter()
-                .filter_map(|&(dx, dy)| {
-                    Some((
-                        valid_at(ix + dx, iy + dy)?,
-                        valid_at(ix + 2 * dx, iy + 2 * dy)?,
-                    ))
-                })
-                .collect();
-            if !axes.is_empty() {
-                let share = wk / axes.len() as f64;
-                for (near, far) in axes {
-                    weights[near] += 2.0 * share;
-                    weights[far] -= share;
+    // Moves each dark cell's weight onto lit samples: by linear extrapolation from two lit
+    // samples along each axis that has them (`extrapolate`), else shared among its lit neighbours.
+    let fold = |w: &[f64], extrapolate: bool| -> Vec<f64> {
+        let mut weights = vec![0.0; n_valid];
+        for iy in 0..m as isize {
+            for ix in 0..m as isize {
+                let wk = w[iy as usize * m + ix as usize];
+                if wk == 0.0 {
+                    continue;
                 }
-                continue;
-            }
-            let neighbours: Vec<usize> = (-1..=1)
-                .flat_map(|dy| (-1..=1).map(move |dx| (dx, dy)))
-                .filter_map(|(dx, dy)| valid_at(ix + dx, iy + dy))
-                .collect();
-            for &v in &neighbours {
-                weights[v] += wk / neighbours.len() as f64;
+                if let Some(v) = valid_at(ix, iy) {
+                    weights[v] += wk;
+                    continue;
+                }
+                let axes: Vec<(usize, usize)> = [(1, 0), (-1, 0), (0, 1), (0, -1)]
+                    .iter()
+                    .filter(|_| extrapolate)
+                    .filter_map(|&(dx, dy)| {
+                        Some((
+                            valid_at(ix + dx, iy + dy)?,
+                            valid_at(ix + 2 * dx, iy + 2 * dy)?,
+                        ))
+                    })
+                    .collect();
+                if !axes.is_empty() {
+                    let share = wk / axes.len() as f64;
+                    for (near, far) in axes {
+                        weights[near] += 2.0 * share;
+                        weights[far] -= share;
+                    }
+                    continue;
+                }
+                let neighbours: Vec<usize> = (-1..=1)
+                    .flat_map(|dy| (-1..=1).map(move |dx| (dx, dy)))
+                    .filter_map(|(dx, dy)| valid_at(ix + dx, iy + dy))
+                    .collect();
+                for &v in &neighbours {
+                    weights[v] += wk / neighbours.len() as f64;
+                }
             }
         }
+        weights
+    };
+    let mut weights = fold(&w, true);
+    // On a grid too coarse for its edges (a few pixels across a vane or the pupil) the
+    // corrections can make a weight small or negative: fall back to the lit fractions, each dark
+    // cell's shared among its lit neighbours, which are positive and keep the lit area.
+    if weights.iter().any(|&x| x < MIN_WEIGHT) {
+        weights = fold(&phi, false);
     }
     weights.iter_mut().for_each(|x| *x *= p * p);
     weights
@@ -560,6 +577,30 @@ mod tests {
                 .point_at(pupil.grid_size() / 2, pupil.grid_size() * 3 / 4)
                 .unwrap();
             assert_eq!(pupil.weights()[k], p2);
+        }
+    }
+
+    #[test]
+    fn coarse_grids_and_odd_pupils_keep_positive_weights() {
+        // Where edges are a pixel or two apart the corrections fall back to lit fractions,
+        // which are never negative.
+        for n in [2usize, 3, 4, 5, 8, 16, 33, 64] {
+            for eps in [0.0, 0.3, 0.6, 0.9, 0.97] {
+                for sp in [None, Some((3, 0.02)), Some((4, 0.1)), Some((6, 0.3))] {
+                    let s = sp.map(|(count, width)| Spiders {
+                        count,
+                        width,
+                        angle: 0.2,
+                    });
+                    let Ok(pupil) = Pupil::new(n, 1.0, eps, s) else {
+                        continue;
+                    };
+                    // Zero only for a lit centre whose whole pixel lies under vanes that meet there.
+                    let lo = pupil.weights().iter().fold(f64::MAX, |a, &b| a.min(b));
+                    assert!(lo >= 0.0, "n={n} eps={eps} {sp:?}: {lo}");
+                    assert!(pupil.area() > 0.0);
+                }
+            }
         }
     }
 
