@@ -778,15 +778,12 @@ impl DiffractiveShackHartmann {
                 if grid[b * mx + a] == usize::MAX {
                     continue;
                 }
-                let (fr, fi) = (field_re[b * mx + a], field_im[b * mx + a]);
-                let (wr, wi) = (
-                    &kr[a * k_len..(a + 1) * k_len],
-                    &ki[a * k_len..(a + 1) * k_len],
+                let row = a * k_len..(a + 1) * k_len;
+                complex_axpy(
+                    (gr, gi),
+                    (field_re[b * mx + a], field_im[b * mx + a]),
+                    (&kr[row.clone()], &ki[row]),
                 );
-                for u in 0..k_len {
-                    gr[u] += fr * wr[u] - fi * wi[u];
-                    gi[u] += fr * wi[u] + fi * wr[u];
-                }
             }
         }
         // E[v][u] = Σ_b W[b][v] G[b][u]; |E|² summed into pixel (v/q, u/q).
@@ -796,15 +793,12 @@ impl DiffractiveShackHartmann {
             line_re.fill(0.0);
             line_im.fill(0.0);
             for b in 0..my {
-                let (wr, wi) = (kr[b * k_len + v], ki[b * k_len + v]);
-                let (gr, gi) = (
-                    &rows_re[b * k_len..(b + 1) * k_len],
-                    &rows_im[b * k_len..(b + 1) * k_len],
+                let row = b * k_len..(b + 1) * k_len;
+                complex_axpy(
+                    (&mut *line_re, &mut *line_im),
+                    (kr[b * k_len + v], ki[b * k_len + v]),
+                    (&rows_re[row.clone()], &rows_im[row]),
                 );
-                for u in 0..k_len {
-                    line_re[u] += wr * gr[u] - wi * gi[u];
-                    line_im[u] += wr * gi[u] + wi * gr[u];
-                }
             }
             let row = &mut image[(v / self.q) * self.n_pix..(v / self.q + 1) * self.n_pix];
             for (u, (r, i)) in line_re.iter().zip(line_im.iter()).enumerate() {
@@ -840,6 +834,20 @@ fn centroid(image: &[f64], pixel_x: &[f64], weight: &[f64], method: Centroid) ->
         }
     }
     (sum > 0.0 && sum.is_finite()).then(|| [sx / sum, sy / sum])
+}
+
+/// acc += a·x for a complex scalar a and complex vectors acc, x held as (re, im) slices: the
+/// inner step of both stages of the lenslet's matrix Fourier transform.
+#[inline]
+fn complex_axpy(
+    (acc_re, acc_im): (&mut [f64], &mut [f64]),
+    (ar, ai): (f64, f64),
+    (xr, xi): (&[f64], &[f64]),
+) {
+    for (((cr, ci), &r), &i) in acc_re.iter_mut().zip(acc_im.iter_mut()).zip(xr).zip(xi) {
+        *cr += ar * r - ai * i;
+        *ci += ar * i + ai * r;
+    }
 }
 
 #[cfg(test)]
@@ -883,6 +891,12 @@ mod tests {
         (pupil, geometric, wfs)
     }
 
+    /// The bright-star sensor of most tests: 64 pupil points, 8×8 subapertures (obstruction 0.2,
+    /// threshold 0.5), 8 Nyquist pixels, 10⁴ photons and no read noise.
+    fn bright(centroid: Centroid) -> (Pupil, ShackHartmann, DiffractiveShackHartmann) {
+        sensor(64, 8, 0.2, 0.5, nyquist(8, 1e4, 0.0, centroid))
+    }
+
     fn nyquist(
         n_pix: usize,
         photons: f64,
@@ -920,13 +934,7 @@ mod tests {
     fn tilt_gives_slopes_equal_to_the_tilt_over_the_linear_range() {
         // 8×8 pupil points per subaperture, 8×8 Nyquist pixels (a field of ±2 λ/d), an obstructed
         // pupil so that partial subapertures are included.
-        let (pupil, geo, mut wfs) = sensor(
-            64,
-            8,
-            0.2,
-            0.5,
-            nyquist(8, 1e4, 0.0, Centroid::CenterOfGravity),
-        );
+        let (pupil, geo, mut wfs) = bright(Centroid::CenterOfGravity);
         let lod = LAMBDA / geo.subaperture_size();
         let n = wfs.n_valid();
         let full: Vec<bool> = geo
@@ -1003,7 +1011,7 @@ mod tests {
             (Centroid::Thresholded { fraction: 0.1 }, 0.3),
             (Centroid::Thresholded { fraction: 0.2 }, 0.6),
         ] {
-            let (pupil, geo, mut wfs) = sensor(64, 8, 0.2, 0.5, nyquist(8, 1e4, 0.0, centroid));
+            let (pupil, geo, mut wfs) = bright(centroid);
             let lod = LAMBDA / geo.subaperture_size();
             let n = wfs.n_valid();
             let full: Vec<bool> = geo
@@ -1046,13 +1054,7 @@ mod tests {
 
     #[test]
     fn agrees_with_the_geometric_sensor_on_a_low_order_aberration() {
-        let (pupil, geo, mut wfs) = sensor(
-            64,
-            8,
-            0.2,
-            0.5,
-            nyquist(8, 1e4, 0.0, Centroid::CenterOfGravity),
-        );
+        let (pupil, geo, mut wfs) = bright(Centroid::CenterOfGravity);
         let lod = LAMBDA / geo.subaperture_size();
         // Defocus, astigmatism and coma-like cubic, scaled to a largest slope of 0.3 λ/d.
         let shape = |x: f64, y: f64| {
