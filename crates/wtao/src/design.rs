@@ -228,14 +228,20 @@ impl Design {
             overlap_error,
             c_wt_identity_error,
         ) = if cfg.modes.gram_schmidt {
-            // The Gram–Schmidt leaves out piston, one direction of the tweeter's space.
+            let petals = if cfg.modes.exclude_petals {
+                pupil.petals()
+            } else {
+                Vec::new()
+            };
+            let petals = Mat::<f64>::from_fn(pupil.n_valid(), petals.len(), |i, k| petals[k][i]);
+            // The Gram–Schmidt leaves out piston and the petals, directions of the tweeter's space.
             let explicit = match cfg.modes.tweeter.truncation() {
                 config::Truncation::Count(n) => Some(n),
                 _ => None,
             };
             let n_t = explicit.unwrap_or_else(|| {
                 n_t_default
-                    .min(t_space.n_modes().saturating_sub(1))
+                    .min(t_space.n_modes().saturating_sub(1 + petals.ncols()))
                     .max(woofer_basis.n_modes())
             });
             // The order in which the tweeter's own modes join the woofer's: its natural modes,
@@ -260,12 +266,6 @@ impl Design {
                     ));
                 }
             };
-            let petals = if cfg.modes.exclude_petals {
-                pupil.petals()
-            } else {
-                Vec::new()
-            };
-            let petals = Mat::<f64>::from_fn(pupil.n_valid(), petals.len(), |i, k| petals[k][i]);
             let shared = modes::shared_modes_excluding(
                 &woofer_basis,
                 &w_space,
