@@ -493,10 +493,10 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
         .filter(|e| **e > SENSED_WARNING)
         .count();
     if unlike > 0 {
-        let hint = if d.pupil.petals().is_empty() || r.petals_excluded > 0 {
+        let hint = if d.pupil.petal_count() == r.petals_excluded {
             ""
         } else {
-            "; the spider vanes' petal pistons are among the tweeter's modes, which modes.exclude_petals = true leaves out"
+            "; the spider vanes' petal pistons are among the tweeter's modes, which modes.exclude_petals = true (with modes.gram_schmidt) leaves out"
         };
         eprintln!(
             "warning: the sensor sees {unlike} woofer mode(s) unlike their tweeter fit (relative error above {SENSED_WARNING}, worst {max:.2} for mode {worst}): the slopes of their tweeter-fit residual reconstruct to other tweeter modes, so the loop hands them between the mirrors imperfectly{hint}"

@@ -229,7 +229,7 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         );
         if snr < SNR_WARNING && !thresholded {
             eprintln!(
-                "warning: a full subaperture's spot has SNR {snr:.1} ({:.0} photo-electrons against the read noise of all {} pixels): slopes that weigh every pixel are mostly noise and the loop may diverge (on shaneao at magnitude 10 it does, at any gain); sensor.lenslets.centroid = \"thresholded\" reads only the spot's bright pixels",
+                "warning: a full subaperture's spot has SNR {snr:.1} ({:.0} photo-electrons against the read noise of all {} pixels): slopes that weigh every pixel are mostly noise and the loop may diverge (on shaneao at magnitude 10 it does, at gain 0.4 and at 0.1); sensor.lenslets.centroid = \"thresholded\" reads only the spot's bright pixels",
                 l.photons_per_subaperture,
                 l.pixels_per_subaperture * l.pixels_per_subaperture
             );

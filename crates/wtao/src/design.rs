@@ -360,7 +360,7 @@ impl Design {
             woofer_fit_errors,
             woofer_sensed_errors,
             petals_excluded: if cfg.modes.gram_schmidt && cfg.modes.exclude_petals {
-                pupil.petals().len()
+                pupil.petal_count()
             } else {
                 0
             },

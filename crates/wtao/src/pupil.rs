@@ -308,12 +308,21 @@ impl Pupil {
         Ok((ss / self.area()).sqrt())
     }
 
+    /// How many petals [`Pupil::petals`] gives: the number of spider vanes if there are two or
+    /// more, else 0.
+    pub fn petal_count(&self) -> usize {
+        match self.spiders {
+            Some(s) if s.count >= 2 => s.count,
+            _ => 0,
+        }
+    }
+
     /// The petals: one 0/1 field per segment of the pupil between consecutive spider vanes
     /// (segment k lies between vane k and vane k + 1, counter-clockwise), or none with fewer
     /// than two vanes (the pupil is then in one piece). A petal's piston, a step at the vanes,
     /// is all but invisible to a Shack-Hartmann sensor whose subapertures the vanes cut.
     pub fn petals(&self) -> Vec<Vec<f64>> {
-        let Some(s) = self.spiders.filter(|s| s.count >= 2) else {
+        let Some(s) = self.spiders.filter(|s| s.count == self.petal_count()) else {
             return Vec::new();
         };
         let sector = std::f64::consts::TAU / s.count as f64;
@@ -613,7 +622,7 @@ mod tests {
         };
         let pupil = Pupil::new(101, 3.0, 0.3, Some(s)).unwrap();
         let petals = pupil.petals();
-        assert_eq!(petals.len(), 4);
+        assert_eq!((petals.len(), pupil.petal_count()), (4, 4));
         // Every lit point is in exactly one petal, and the petals have equal areas.
         for k in 0..pupil.n_valid() {
             assert_eq!(petals.iter().map(|p| p[k]).sum::<f64>(), 1.0);

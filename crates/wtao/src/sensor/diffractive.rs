@@ -897,6 +897,14 @@ mod tests {
         sensor(64, 8, 0.2, 0.5, nyquist(8, 1e4, 0.0, centroid))
     }
 
+    /// Per valid subaperture: whether it is fully illuminated.
+    fn full_subapertures(geo: &ShackHartmann) -> Vec<bool> {
+        geo.illuminated_fractions()
+            .iter()
+            .map(|&f| f == 1.0)
+            .collect()
+    }
+
     fn nyquist(
         n_pix: usize,
         photons: f64,
@@ -937,11 +945,7 @@ mod tests {
         let (pupil, geo, mut wfs) = bright(Centroid::CenterOfGravity);
         let lod = LAMBDA / geo.subaperture_size();
         let n = wfs.n_valid();
-        let full: Vec<bool> = geo
-            .illuminated_fractions()
-            .iter()
-            .map(|&f| f == 1.0)
-            .collect();
+        let full = full_subapertures(&geo);
         assert!(full.iter().filter(|&&f| f).count() >= 20);
         // Calibrated gains: near 1 on full subapertures, since the 2-sub-sample pixel integration and
         // the 8-point pupil are fine enough and the spot nearly fills ±2 λ/d.
@@ -1014,11 +1018,7 @@ mod tests {
             let (pupil, geo, mut wfs) = bright(centroid);
             let lod = LAMBDA / geo.subaperture_size();
             let n = wfs.n_valid();
-            let full: Vec<bool> = geo
-                .illuminated_fractions()
-                .iter()
-                .map(|&f| f == 1.0)
-                .collect();
+            let full = full_subapertures(&geo);
             let mut s = vec![0.0; wfs.n_slopes()];
             let (mut errs_full, mut errs_partial) = (Vec::new(), Vec::new());
             for t in [0.05, 0.1, 0.15, 0.25] {
