@@ -10,8 +10,8 @@ mod simulate_cmd;
 use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
-use wtao::control::{Gains, check_range};
-use wtao::stability::LoopParams;
+use wtao::control::law::{Gains, check_range};
+use wtao::control::stability::LoopParams;
 
 /// Woofer-tweeter adaptive-optics control (Gavel & Norton 2014): stability, responses and maps.
 #[derive(Parser, Debug)]

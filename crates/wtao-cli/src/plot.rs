@@ -6,11 +6,11 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 use wtao::modes::ModeBasis;
-use wtao::output::{commit_temp, discard_temp, temp_path};
-use wtao::pupil::Pupil;
-use wtao::response::{self, Disturbance, Frame, FrequencyPoint};
-use wtao::stability::LoopParams;
-use wtao::stability_map::StabilityMap;
+use wtao::io::output::{commit_temp, discard_temp, temp_path};
+use wtao::optics::pupil::Pupil;
+use wtao::control::response::{self, Disturbance, Frame, FrequencyPoint};
+use wtao::control::stability::LoopParams;
+use wtao::control::stability_map::StabilityMap;
 
 use crate::Failure;
 
@@ -559,7 +559,7 @@ pub fn latency_histogram(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use wtao::stability_map::{Axis, Param};
+    use wtao::control::stability_map::{Axis, Param};
 
     #[test]
     fn contour_of_a_linear_field_is_a_straight_line_at_the_level() {

@@ -1,6 +1,6 @@
 //! `wtao presets [--show NAME]`: list the built-in systems, or print one's TOML to start a file from.
 
-use wtao::presets;
+use wtao::config::presets;
 
 /// The text `wtao presets [--show NAME]` prints: with `show`, the preset's TOML exactly as embedded
 /// (comments and citations included, so it parses back to the same system); without, one line per preset

@@ -6,8 +6,8 @@ use plotters::coord::ranged1d::ValueFormatter;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use wtao::design::Design;
-use wtao::mirror::Mirror;
-use wtao::psf::radial_profile;
+use wtao::optics::mirror::Mirror;
+use wtao::optics::psf::radial_profile;
 use wtao::simulation::{FrameStats, Outcome};
 
 use crate::Failure;

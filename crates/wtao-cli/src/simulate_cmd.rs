@@ -10,13 +10,13 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{Value, json};
 use wtao::atmosphere::{REFERENCE_WAVELENGTH, phase_screen as fft_screen};
 use wtao::config::{AtmosphereConfig, LayerConfig, STRATEGIES, SystemConfig};
-use wtao::control::Strategy;
+use wtao::control::law::Strategy;
 use wtao::design::Design;
-use wtao::fits::{self, Hdu, Key};
-use wtao::output::{check_writable, write_atomic};
-use wtao::response;
+use wtao::io::fits::{self, Hdu, Key};
+use wtao::io::output::{check_writable, write_atomic};
+use wtao::control::response;
 use wtao::simulation::{Options, Outcome, Simulation, Summary};
-use wtao::telemetry::{FitsSink, RecordLayout, Telemetry};
+use wtao::io::telemetry::{FitsSink, RecordLayout, Telemetry};
 
 use crate::commands::load_system;
 use crate::{Failure, SystemArgs, report};
@@ -225,7 +225,7 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         let snr = l.snr();
         let thresholded = matches!(
             l.centroid,
-            wtao::sensor::diffractive::Centroid::Thresholded { .. }
+            wtao::sensing::diffractive::Centroid::Thresholded { .. }
         );
         if snr < SNR_WARNING && !thresholded {
             eprintln!(
@@ -385,7 +385,7 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
                 l.pixels_per_subaperture,
                 l.pixel_scale_rad.to_degrees() * 3600.0,
                 if l.photons_per_subaperture
-                    >= wtao::sensor::diffractive::MAX_PHOTONS_PER_SUBAPERTURE
+                    >= wtao::sensing::diffractive::MAX_PHOTONS_PER_SUBAPERTURE
                 {
                     "unlimited (noise-free)".to_string()
                 } else {

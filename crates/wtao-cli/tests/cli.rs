@@ -450,7 +450,7 @@ fn bench_rtc_json_has_the_contract_fields_and_writes_telemetry_and_plot() {
     assert_eq!(v["telemetry_written"], 550);
     assert_eq!(v["telemetry_dropped"], 0);
     let mut rows = 0u64;
-    let t = wtao::telemetry::read_fits(&tlm, |r| {
+    let t = wtao::io::telemetry::read_fits(&tlm, |r| {
         assert_eq!(r.frame, rows);
         rows += 1;
     })
@@ -572,7 +572,7 @@ fn bench_rtc_runs_a_design_file_and_refuses_a_truncated_one() {
         "--json",
     ]));
     assert!(v["source"].as_str().unwrap().contains("design.fits"), "{v}");
-    let shapes = wtao::fits::image_shapes(&design).unwrap();
+    let shapes = wtao::io::fits::image_shapes(&design).unwrap();
     let shape = |n: &str| shapes.iter().find(|(h, _)| h == n).unwrap().1.clone();
     assert_eq!(v["slopes"].as_u64(), Some(shape("RECON")[1] as u64));
     assert_eq!(
@@ -582,7 +582,7 @@ fn bench_rtc_runs_a_design_file_and_refuses_a_truncated_one() {
     assert_eq!(v["woofer_modes"].as_u64(), Some(shape("M_W")[0] as u64));
     assert_eq!(v["telemetry_written"], 330);
     let mut n = 0;
-    wtao::telemetry::read_binary(&tlm, |_| n += 1).unwrap();
+    wtao::io::telemetry::read_binary(&tlm, |_| n += 1).unwrap();
     assert_eq!(n, 330);
     // Cut the file in the middle: refused at load, naming the HDU that is cut.
     let bytes = std::fs::read(&design).unwrap();

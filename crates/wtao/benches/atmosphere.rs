@@ -8,7 +8,7 @@ use std::cell::Cell;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use wtao::atmosphere::{Atmosphere, InfiniteScreen, Layer, ScreenGenerator, Stencil, VonKarman};
-use wtao::pupil::Pupil;
+use wtao::optics::pupil::Pupil;
 
 fn main() {
     divan::main();

@@ -4,7 +4,7 @@
 //! Run with `cargo bench -p wtao --bench control`.
 
 use faer::Mat;
-use wtao::control::{Controller, Gains, Matrices};
+use wtao::control::law::{Controller, Gains, Matrices};
 
 fn main() {
     divan::main();

@@ -10,7 +10,7 @@ use std::time::Duration;
 use divan::{Bencher, black_box};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Col, Mat, Par};
-use wtao::control::Gains;
+use wtao::control::law::Gains;
 use wtao::rtc::bench::StreamRead;
 use wtao::rtc::kernel::{PackedMatrix, Precision};
 use wtao::rtc::{RtController, RtOptions, Shape, Strokes};

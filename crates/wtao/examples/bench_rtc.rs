@@ -7,7 +7,7 @@ use std::path::Path;
 
 use wtao::rtc::Shape;
 use wtao::rtc::bench::{BenchConfig, run};
-use wtao::telemetry::{BinarySink, FitsSink, TelemetrySink};
+use wtao::io::telemetry::{BinarySink, FitsSink, TelemetrySink};
 
 fn main() -> wtao::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();

@@ -17,16 +17,17 @@ use std::time::Instant;
 use faer::Mat;
 use faer::sparse::SparseColMatRef;
 
-use crate::calibration::{self, PushPull, SimulatedBench};
+use crate::sensing::calibration::{self, PushPull, SimulatedBench};
 use crate::config::{self, Basis, Calibration, Poke, SystemConfig};
-use crate::control::{Gains, Matrices};
-use crate::mirror::{self, Mirror, Stroke};
+use crate::control::law::{Gains, Matrices};
+use crate::optics::mirror::{self, Mirror, Stroke};
 use crate::modes::{self, CrossFit, ModeBasis, Truncation, Turbulence};
-use crate::pupil::{Pupil, Spiders};
-use crate::reconstructor::{self, ActuatorPenalty, Diagnostics, Method};
-use crate::sensor::ShackHartmann;
-use crate::stability::{Eigenvalue, LoopParams, Spectrum, StateSpace};
-use crate::{Error, Result, fits};
+use crate::optics::pupil::{Pupil, Spiders};
+use crate::sensing::reconstructor::{self, ActuatorPenalty, Diagnostics, Method};
+use crate::sensing::shack_hartmann::ShackHartmann;
+use crate::control::stability::{Eigenvalue, LoopParams, Spectrum, StateSpace};
+use crate::io::fits;
+use crate::{Error, Result};
 
 /// Wavelength at which r0 is given in the configuration (m).
 pub const R0_WAVELENGTH_M: f64 = 0.5e-6;
@@ -588,7 +589,7 @@ fn modal_state_space(m: &Matrices, p: &LoopParams) -> Result<StateSpace> {
     let d = m.dims()?;
     let g = p.gains;
     let (nt, nw, ns) = (d.tweeter_modes, d.woofer_modes, d.slopes);
-    let layout = crate::stability::StateLayout {
+    let layout = crate::control::stability::StateLayout {
         tweeter: 0..nt,
         woofer: nt..nt + nw,
         filter: nt + nw..nt + 2 * nw,
@@ -1073,11 +1074,11 @@ fn identity_error(c_wt: &Mat<f64>) -> f64 {
 mod tests {
     use super::*;
     use crate::config::SystemConfig;
-    use crate::stability::StateSpace;
+    use crate::control::stability::StateSpace;
 
     fn shaneao() -> Design {
         crate::use_sequential_linear_algebra();
-        Design::build(&crate::presets::get("shaneao").unwrap()).unwrap()
+        Design::build(&crate::config::presets::get("shaneao").unwrap()).unwrap()
     }
 
     /// The shaneao preset end to end: the paper's assumptions hold to the fit error, the
@@ -1158,7 +1159,7 @@ mod tests {
     #[test]
     fn spectrum_from_the_modal_subspace_is_the_full_ts() {
         crate::use_sequential_linear_algebra();
-        let mut cfg: SystemConfig = crate::presets::get("shaneao-8x").unwrap();
+        let mut cfg: SystemConfig = crate::config::presets::get("shaneao-8x").unwrap();
         cfg.control.delay_frames = 1;
         cfg.validate("test").unwrap();
         let d = Design::build(&cfg).unwrap();
@@ -1250,7 +1251,7 @@ mod tests {
         // its own modes the tweeter makes patterns the sensor barely sees.
         crate::use_sequential_linear_algebra();
         let build = |exclude: bool| {
-            let mut cfg: SystemConfig = crate::presets::get("shaneao").unwrap();
+            let mut cfg: SystemConfig = crate::config::presets::get("shaneao").unwrap();
             cfg.telescope.spiders = Some(config::SpiderConfig {
                 count: 4,
                 width_m: 0.2,
@@ -1285,7 +1286,7 @@ mod tests {
 
     #[test]
     fn a_tweeter_that_cannot_fit_the_woofer_is_reported() {
-        let mut cfg: SystemConfig = crate::presets::get("shaneao").unwrap();
+        let mut cfg: SystemConfig = crate::config::presets::get("shaneao").unwrap();
         // A 6×6 tweeter behind an 8×8 woofer: the woofer's finer modes are beyond it.
         cfg.tweeter.actuators_across = 6;
         cfg.tweeter.pitch_m = cfg.telescope.diameter_m / 5.0;

@@ -1,8 +1,8 @@
-//! The real-time controller: the law of [`crate::control`] in f32, folded into one stacked
+//! The real-time controller: the law of [`crate::control::law`] in f32, folded into one stacked
 //! matrix-vector product per frame, with guards that keep bad frames off the mirrors.
 //!
 //! The law (eqs. filterState2, wooferState, tweeterState, with per-mirror leak γ and gain g; the
-//! crossover's input scaled by g_t, see [`crate::control`]):
+//! crossover's input scaled by g_t, see [`crate::control::law`]):
 //!
 //! ```text
 //! a_t,k = γ_t a_t,k-1 − g_t A_t H_t† s_k − A_t M_t C_wtᵀ v_k-1
@@ -34,7 +34,7 @@
 //!   (anti-windup: the state never runs past what the mirror can do), and the clipped actuators
 //!   are counted per mirror; the crossover state v is not clipped;
 //! - at construction, the closed loop with the plant's woofer lag β and delay d
-//!   ([`crate::stability::StateSpace`]) must have every controllable eigenvalue inside the unit
+//!   ([`crate::control::stability::StateSpace`]) must have every controllable eigenvalue inside the unit
 //!   circle, unless the caller forces it; the outcome is kept in [`RtController::stability`].
 //!
 //! `step` allocates nothing and takes no lock when single-threaded.
@@ -53,8 +53,8 @@ use std::time::Duration;
 
 use faer::Mat;
 
-use crate::control::{Gains, Matrices};
-use crate::stability::{LoopParams, StateSpace, is_stable_radius};
+use crate::control::law::{Gains, Matrices};
+use crate::control::stability::{LoopParams, StateSpace, is_stable_radius};
 use crate::{Error, Result};
 use kernel::{PackedMatrix, Precision};
 use pool::{Job, Pool};
@@ -90,7 +90,7 @@ pub enum Stability {
     },
     /// The design is unstable and the caller forced it to start.
     ForcedUnstable {
-        /// The controllable spectral radius (≥ 1 − [`crate::stability::UNIT_CIRCLE_TOL`]).
+        /// The controllable spectral radius (≥ 1 − [`crate::control::stability::UNIT_CIRCLE_TOL`]).
         radius: f64,
     },
     /// Not analysed (the caller skipped it, or the matrices are synthetic).
@@ -535,7 +535,7 @@ impl RtController {
 /// The HDUs of a design file the real-time controller needs (its influence cubes are not read).
 pub const RT_DESIGN_HDUS: [&str; 8] = ["A_T", "A_W", "H_T", "H_W", "RECON", "M_T", "M_W", "C_WT"];
 
-/// A design file (`wtao design --out`, [`crate::fits::write_design`]) read for the real-time
+/// A design file (`wtao design --out`, [`crate::io::fits::write_design`]) read for the real-time
 /// controller: the matrices of [`RT_DESIGN_HDUS`], the gains and the plant's β and delay from the
 /// primary header (`ALPHA`, `GAMMA`, `GAIN`, `GAMMA_W`, `GAIN_W`, `BETA`, `DELAY`), and the
 /// strokes where the header has them (`STROKE_T`, `STROKE_W`, surface metres).
@@ -574,7 +574,7 @@ impl RtDesign {
     /// (naming the HDU that is cut and its shape), a missing HDU or header key (named), matrices
     /// whose shapes disagree (naming both HDUs and their shapes), and gains out of range.
     pub fn read(path: &Path) -> Result<RtDesign> {
-        let c = crate::fits::read_design_hdus(path, &RT_DESIGN_HDUS)?;
+        let c = crate::io::fits::read_design_hdus(path, &RT_DESIGN_HDUS)?;
         let m = |name: &str| c.matrix(name);
         let matrices = Matrices {
             a_t: m("A_T")?,
@@ -604,7 +604,7 @@ impl RtDesign {
         };
         gains.validate().map_err(header)?;
         let beta = key("BETA")?;
-        crate::control::check_range("BETA", beta, 0.0, 1.0, false).map_err(header)?;
+        crate::control::law::check_range("BETA", beta, 0.0, 1.0, false).map_err(header)?;
         let delay = c.key_i64("DELAY")?;
         if !(0..=64).contains(&delay) {
             return Err(header(Error::invalid("DELAY", delay, "must be in [0, 64]")));
@@ -669,7 +669,7 @@ fn check_options(strokes: &Strokes, options: &RtOptions) -> Result<()> {
             ));
         }
     }
-    crate::control::check_range("beta", options.beta, 0.0, 1.0, false)?;
+    crate::control::law::check_range("beta", options.beta, 0.0, 1.0, false)?;
     if !(1..=64).contains(&options.threads) {
         return Err(Error::invalid(
             "threads",
@@ -682,7 +682,7 @@ fn check_options(strokes: &Strokes, options: &RtOptions) -> Result<()> {
 
 /// The same design in units where A_t, A_w and H_t have entries of order one: commands divided
 /// by max|A|, slopes by max|H_t|. The closed loop's eigenvalues and their controllability do not
-/// depend on units, but the controllability test in [`crate::stability`] uses a tolerance relative
+/// depend on units, but the controllability test in [`crate::control::stability`] uses a tolerance relative
 /// to ‖T‖ and ‖G‖ together: in physical units (≈1e-7 m of command per mode, slopes of order one) a
 /// delayed loop's T holds H A† ≈ 1e7 while G ≈ 1e-7, and every eigenvalue would be called
 /// uncontrollable (a delay-2 loop with gain 0.9 reported "stable, radius 0").

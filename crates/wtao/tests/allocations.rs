@@ -8,12 +8,12 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use faer::Mat;
 use wtao::atmosphere::{Atmosphere, Layer, VonKarman};
-use wtao::control::{Controller, Gains, Matrices};
-use wtao::plant::Plant;
-use wtao::pupil::Pupil;
+use wtao::control::law::{Controller, Gains, Matrices};
+use wtao::control::plant::Plant;
+use wtao::optics::pupil::Pupil;
 use wtao::rtc::kernel::Precision;
 use wtao::rtc::{RtController, RtOptions, Shape, Strokes};
-use wtao::telemetry::{Record, RecordLayout, Telemetry, TelemetrySink};
+use wtao::io::telemetry::{Record, RecordLayout, Telemetry, TelemetrySink};
 
 struct Counting;
 static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);

@@ -6,8 +6,8 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use super::*;
-use crate::control::Controller;
-use crate::plant::Plant;
+use crate::control::law::Controller;
+use crate::control::plant::Plant;
 
 fn gaussian(rows: usize, cols: usize, rng: &mut ChaCha8Rng) -> Mat<f64> {
     Mat::from_fn(rows, cols, |_, _| StandardNormal.sample(rng))
@@ -359,7 +359,7 @@ fn rtc_synthetic_controller_steps_on_several_threads() {
 mod design_file {
     use super::*;
     use crate::config::ControlParams;
-    use crate::fits::{self, Hdu, Key};
+    use crate::io::fits::{self, Hdu, Key};
 
     fn params(gains: Gains) -> ControlParams {
         ControlParams {

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Regenerate crates/wtao/tests/data/zernike_noll_aotools.txt, the golden values that
-wtao::zernike is tested against (Noll j = 1..21 from aotools' zernike_noll).
+wtao::modes::zernike is tested against (Noll j = 1..21 from aotools' zernike_noll).
 
 Usage (aotools is a test helper only, not vendored):
     python3 -m venv /tmp/aoenv && /tmp/aoenv/bin/pip install aotools

@@ -1,0 +1,701 @@
+//! The woofer-tweeter control law of Gavel & Norton (2014), eqs. filterState2, wooferState and
+//! tweeterState, with the leaky integrator γ and the feedback gain g of their stability section:
+//!
+//! ```text
+//! c_k    = H_t† s_k                                  tweeter-mode reconstruction
+//! u_k    = M_w C_wt c_k                              projection on the woofer modes (eq. CrossFit)
+//! a_t,k  = γ_t a_t,k-1 − g_t A_t c_k − A_t M_t C_wtᵀ v_k-1
+//! a_w,k  = γ_w a_w,k-1 − g_w A_w u_k
+//! v_k    = α v_k-1 − (1−α) g_t u_k                    the low-pass crossover
+//! ```
+//!
+//! With γ_t = γ_w = γ and g_t = g_w = g this is exactly the paper's law. The leak and the gain may
+//! differ per mirror (ShaneAO's operating notes use a tweeter bleed of 0.900 and a woofer bleed of
+//! 0.995 at gain 0.3). **The crossover filter's input is scaled by the tweeter's gain g_t**, not the
+//! woofer's: the filter state v is what the tweeter hands over, and with γ_t = 1 this keeps the
+//! invariant v_k = (1−α) c_t∈w,k at every frame, so that a shared mode bleeds off the tweeter
+//! completely at steady state whatever g_w is. (Scaling it by g_w instead would leave the fraction
+//! (g_t − g_w)/g_w of a static shared mode on the tweeter.) The woofer's gain only sets how fast the
+//! woofer integrates.
+//!
+//! **Strategies.** [`Strategy`] names the ways of sharing the reconstructed modes between the two
+//! mirrors that the closed-loop simulation compares; all are this law with blocks switched off:
+//!
+//! ```text
+//! woofer-tweeter  the law above
+//! tweeter-only    u_k = 0: the woofer stays flat, the tweeter takes every mode
+//! naive-split     no hand-over (K = 0): both mirrors integrate the shared modes
+//! static-split    no hand-over, and the tweeter's reconstructor loses the shared modes:
+//!                 a_t,k = γ_t a_t,k-1 − g_t A_t (I − M_t C_wtᵀ M_w C_wt) c_k
+//! ```
+//!
+//! **Saturation.** [`Controller::clip_to_stroke`] clips the two integrators' states to the
+//! mirrors' strokes after a step (anti-windup: the integrator never runs past what the mirror can
+//! do) and counts the clipped actuators.
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, ColMut, ColRef, Mat, MatRef, Par};
+
+use crate::{Error, Result};
+
+/// A_t H_t† above this many entries (elt-like: 6400 × 8800) is multiplied on faer's parallel
+/// path: a product of tens of milliseconds, where thread wake-ups cost nothing (shaneao's
+/// 1024 × 392 stays sequential).
+const PARALLEL_ENTRIES: usize = 10_000_000;
+
+fn par_for(entries: usize) -> Par {
+    if entries > PARALLEL_ENTRIES {
+        Par::rayon(0)
+    } else {
+        Par::Seq
+    }
+}
+
+/// The scalar parameters of the control law.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Gains {
+    /// Crossover low-pass pole α, in [0, 1). Its time constant is T / ln(1/α).
+    pub alpha: f64,
+    /// Tweeter integrator leak γ_t, in [0, 1] (1 = pure integrator).
+    pub gamma_tweeter: f64,
+    /// Woofer integrator leak γ_w, in [0, 1].
+    pub gamma_woofer: f64,
+    /// Tweeter feedback gain g_t, in [0, 4]; also scales the crossover filter's input.
+    pub gain_tweeter: f64,
+    /// Woofer feedback gain g_w, in [0, 4].
+    pub gain_woofer: f64,
+}
+
+impl Gains {
+    /// The paper's law: one leak γ and one gain g for both mirrors.
+    pub fn paper(alpha: f64, gamma: f64, gain: f64) -> Self {
+        Gains {
+            alpha,
+            gamma_tweeter: gamma,
+            gamma_woofer: gamma,
+            gain_tweeter: gain,
+            gain_woofer: gain,
+        }
+    }
+
+    /// Checks every parameter's range; the error names the parameter, its value and the range.
+    pub fn validate(&self) -> Result<()> {
+        check_range("alpha", self.alpha, 0.0, 1.0, false)?;
+        check_range("gamma", self.gamma_tweeter, 0.0, 1.0, true)?;
+        check_range("gamma-woofer", self.gamma_woofer, 0.0, 1.0, true)?;
+        check_range("gain", self.gain_tweeter, 0.0, 4.0, true)?;
+        check_range("gain-woofer", self.gain_woofer, 0.0, 4.0, true)?;
+        Ok(())
+    }
+}
+
+/// Checks `lo <= value < hi` (or `<= hi` when `hi_inclusive`), refusing NaN and infinities; the
+/// error names `name` and the interval.
+pub fn check_range(name: &str, value: f64, lo: f64, hi: f64, hi_inclusive: bool) -> Result<()> {
+    let upper_ok = if hi_inclusive {
+        value <= hi
+    } else {
+        value < hi
+    };
+    if value.is_finite() && value >= lo && upper_ok {
+        Ok(())
+    } else {
+        let close = if hi_inclusive { ']' } else { ')' };
+        Err(Error::invalid(
+            name,
+            value,
+            format!("must be in [{lo}, {hi}{close}"),
+        ))
+    }
+}
+
+/// The matrices of a designed woofer-tweeter system, with the paper's shapes.
+///
+/// n_s slopes, n_t tweeter modes, n_w woofer modes, n_at tweeter and n_aw woofer actuators.
+#[derive(Clone, Debug)]
+pub struct Matrices {
+    /// A_t: tweeter actuators × tweeter modes (eq. A: a = A c).
+    pub a_t: Mat<f64>,
+    /// A_w: woofer actuators × woofer modes.
+    pub a_w: Mat<f64>,
+    /// H_t: slopes × tweeter modes (the interaction matrix).
+    pub h_t: Mat<f64>,
+    /// H_w: slopes × woofer modes.
+    pub h_w: Mat<f64>,
+    /// H_t†: tweeter modes × slopes (the reconstructor, eq. H).
+    pub recon: Mat<f64>,
+    /// M_t = [∫ b_ti b_tj]⁻¹: tweeter modes × tweeter modes (eq. M).
+    pub m_t: Mat<f64>,
+    /// M_w = [∫ b_wi b_wj]⁻¹: woofer modes × woofer modes.
+    pub m_w: Mat<f64>,
+    /// C_wt = [∫ b_wi b_tj]: woofer modes × tweeter modes (eq. C).
+    pub c_wt: Mat<f64>,
+}
+
+/// The sizes of a [`Matrices`] set, read off and cross-checked by [`Matrices::dims`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Dims {
+    /// Number of slopes n_s.
+    pub slopes: usize,
+    /// Number of tweeter modes n_t.
+    pub tweeter_modes: usize,
+    /// Number of woofer modes n_w.
+    pub woofer_modes: usize,
+    /// Number of tweeter actuators.
+    pub tweeter_actuators: usize,
+    /// Number of woofer actuators.
+    pub woofer_actuators: usize,
+}
+
+impl Matrices {
+    /// A one-mode system with every matrix 1×1 and equal to one: the paper's shared mode
+    /// (eq. overlapDynamics) when the woofer's modes are an orthonormal subset of the tweeter's.
+    pub fn shared_mode() -> Self {
+        let one = || Mat::from_fn(1, 1, |_, _| 1.0);
+        Matrices {
+            a_t: one(),
+            a_w: one(),
+            h_t: one(),
+            h_w: one(),
+            recon: one(),
+            m_t: one(),
+            m_w: one(),
+            c_wt: one(),
+        }
+    }
+
+    /// A one-mode tweeter system with no woofer mode: the paper's isolated tweeter mode.
+    pub fn isolated_mode() -> Self {
+        let one = || Mat::from_fn(1, 1, |_, _| 1.0);
+        Matrices {
+            a_t: one(),
+            a_w: Mat::zeros(0, 0),
+            h_t: one(),
+            h_w: Mat::zeros(1, 0),
+            recon: one(),
+            m_t: one(),
+            m_w: Mat::zeros(0, 0),
+            c_wt: Mat::zeros(0, 1),
+        }
+    }
+
+    /// Reads the sizes off the matrices and checks that every pair fits; the error names the matrix
+    /// and the mismatched shape.
+    pub fn dims(&self) -> Result<Dims> {
+        let d = Dims {
+            slopes: self.recon.ncols(),
+            tweeter_modes: self.recon.nrows(),
+            woofer_modes: self.m_w.nrows(),
+            tweeter_actuators: self.a_t.nrows(),
+            woofer_actuators: self.a_w.nrows(),
+        };
+        let checks = [
+            (
+                "A_t (tweeter actuators × tweeter modes)",
+                &self.a_t,
+                d.tweeter_actuators,
+                d.tweeter_modes,
+            ),
+            (
+                "A_w (woofer actuators × woofer modes)",
+                &self.a_w,
+                d.woofer_actuators,
+                d.woofer_modes,
+            ),
+            (
+                "H_t (slopes × tweeter modes)",
+                &self.h_t,
+                d.slopes,
+                d.tweeter_modes,
+            ),
+            (
+                "H_w (slopes × woofer modes)",
+                &self.h_w,
+                d.slopes,
+                d.woofer_modes,
+            ),
+            (
+                "M_t (tweeter modes × tweeter modes)",
+                &self.m_t,
+                d.tweeter_modes,
+                d.tweeter_modes,
+            ),
+            (
+                "M_w (woofer modes × woofer modes)",
+                &self.m_w,
+                d.woofer_modes,
+                d.woofer_modes,
+            ),
+            (
+                "C_wt (woofer modes × tweeter modes)",
+                &self.c_wt,
+                d.woofer_modes,
+                d.tweeter_modes,
+            ),
+        ];
+        for (what, m, rows, cols) in checks {
+            if m.nrows() != rows || m.ncols() != cols {
+                return Err(Error::shape(
+                    format!(
+                        "{what}, given H_t† of {}×{} and M_w of {}×{}",
+                        d.tweeter_modes, d.slopes, d.woofer_modes, d.woofer_modes
+                    ),
+                    format!("{rows}×{cols}"),
+                    format!("{}×{}", m.nrows(), m.ncols()),
+                ));
+            }
+        }
+        let finite = [
+            &self.a_t,
+            &self.a_w,
+            &self.h_t,
+            &self.h_w,
+            &self.recon,
+            &self.m_t,
+            &self.m_w,
+            &self.c_wt,
+        ]
+        .iter()
+        .all(|m| m.col_iter().all(|c| c.iter().all(|x| x.is_finite())));
+        if !finite {
+            return Err(Error::Numerical(
+                "a design matrix holds NaN or infinite entries".into(),
+            ));
+        }
+        Ok(d)
+    }
+}
+
+/// How the reconstructed modes are shared between the two mirrors; see the
+/// [module documentation](self).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Strategy {
+    /// The paper's law: woofer integrator, tweeter integrator and the low-pass hand-over.
+    #[default]
+    WooferTweeter,
+    /// One mirror: the tweeter takes every mode (with its own stroke), the woofer stays flat.
+    TweeterOnly,
+    /// Both mirrors integrate the shared modes, with no hand-over (shows the fighting mode).
+    NaiveSplit,
+    /// The shared modes go to the woofer only and the rest to the tweeter, with no hand-over.
+    StaticSplit,
+}
+
+impl Strategy {
+    /// Every strategy, in the order of the comparison table.
+    pub const ALL: [Strategy; 4] = [
+        Strategy::WooferTweeter,
+        Strategy::TweeterOnly,
+        Strategy::NaiveSplit,
+        Strategy::StaticSplit,
+    ];
+
+    /// The name used on the command line and in TOML.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Strategy::WooferTweeter => "woofer-tweeter",
+            Strategy::TweeterOnly => "tweeter-only",
+            Strategy::NaiveSplit => "naive-split",
+            Strategy::StaticSplit => "static-split",
+        }
+    }
+
+    /// The strategy called `name`; `key` names the flag or TOML key in the error.
+    pub fn parse(key: &str, name: &str) -> Result<Strategy> {
+        Strategy::ALL
+            .into_iter()
+            .find(|s| s.name() == name)
+            .ok_or_else(|| {
+                Error::invalid(
+                    key,
+                    format!("\"{name}\""),
+                    "must be one of woofer-tweeter, tweeter-only, naive-split, static-split",
+                )
+            })
+    }
+}
+
+impl std::fmt::Display for Strategy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The commands of one frame, borrowed from the controller.
+#[derive(Clone, Copy, Debug)]
+pub struct Commands<'a> {
+    /// Tweeter actuator commands a_t,k (surface metres).
+    pub tweeter: &'a [f64],
+    /// Woofer actuator commands a_w,k (surface metres).
+    pub woofer: &'a [f64],
+}
+
+/// The woofer-tweeter controller: it owns its folded matrices and its state, and takes one slope
+/// vector per [`step`](Controller::step). This is the f64 reference law; `step` allocates nothing.
+#[derive(Clone, Debug)]
+pub struct Controller {
+    gains: Gains,
+    /// R_t = A_t H_t† (tweeter actuators × slopes).
+    r_t: Mat<f64>,
+    /// P = M_w C_wt H_t† (woofer modes × slopes).
+    p: Mat<f64>,
+    /// A_w (woofer actuators × woofer modes).
+    a_w: Mat<f64>,
+    /// K = A_t M_t C_wtᵀ (tweeter actuators × woofer modes): the crossover's hand-back.
+    k: Mat<f64>,
+    a_t_state: Vec<f64>,
+    a_w_state: Vec<f64>,
+    v: Vec<f64>,
+    u: Vec<f64>,
+}
+
+impl Controller {
+    /// The paper's law ([`Strategy::WooferTweeter`]): folds the matrix products once and starts at
+    /// rest. Shapes and gains are checked here, once.
+    pub fn new(m: &Matrices, gains: Gains) -> Result<Self> {
+        Self::with_strategy(m, gains, Strategy::WooferTweeter)
+    }
+
+    /// The law with the blocks of `strategy` switched off (see the [module documentation](self)).
+    pub fn with_strategy(m: &Matrices, gains: Gains, strategy: Strategy) -> Result<Self> {
+        gains.validate()?;
+        let d = m.dims()?;
+        let mut p = &m.m_w * &m.c_wt * &m.recon;
+        let mut r_t = &m.a_t * &m.recon;
+        let mut k = &m.a_t * &m.m_t * m.c_wt.transpose();
+        match strategy {
+            Strategy::WooferTweeter => {}
+            Strategy::TweeterOnly => {
+                p.fill(0.0);
+                k.fill(0.0);
+            }
+            Strategy::NaiveSplit => k.fill(0.0),
+            Strategy::StaticSplit => {
+                // A_t (I − M_t C_wtᵀ M_w C_wt) H_t† = R_t − K P
+                r_t -= &k * &p;
+                k.fill(0.0);
+            }
+        }
+        Ok(Controller {
+            gains,
+            r_t,
+            p,
+            a_w: m.a_w.clone(),
+            k,
+            a_t_state: vec![0.0; d.tweeter_actuators],
+            a_w_state: vec![0.0; d.woofer_actuators],
+            v: vec![0.0; d.woofer_modes],
+            u: vec![0.0; d.woofer_modes],
+        })
+    }
+
+    /// One frame of the law: takes the slopes s_k, updates the state, returns the new commands.
+    /// A slope vector of the wrong length is refused (the state is left unchanged).
+    pub fn step(&mut self, slopes: &[f64]) -> Result<Commands<'_>> {
+        if slopes.len() != self.r_t.ncols() {
+            return Err(Error::shape(
+                "slope vector given to Controller::step",
+                self.r_t.ncols(),
+                slopes.len(),
+            ));
+        }
+        let Gains {
+            alpha,
+            gamma_tweeter,
+            gamma_woofer,
+            gain_tweeter,
+            gain_woofer,
+        } = self.gains;
+        let s = ColRef::from_slice(slopes).as_mat();
+        // u_k = M_w C_wt H_t† s_k
+        matmul(
+            col(&mut self.u),
+            Accum::Replace,
+            self.p.as_ref(),
+            s,
+            1.0,
+            Par::Seq,
+        );
+        // a_t,k = γ_t a_t,k-1 − g_t A_t H_t† s_k − A_t M_t C_wtᵀ v_k-1  (v still holds v_k-1)
+        scale(&mut self.a_t_state, gamma_tweeter);
+        matmul(
+            col(&mut self.a_t_state),
+            Accum::Add,
+            self.r_t.as_ref(),
+            s,
+            -gain_tweeter,
+            par_for(self.r_t.nrows() * self.r_t.ncols()),
+        );
+        matvec_add(&mut self.a_t_state, self.k.as_ref(), &self.v, -1.0);
+        // a_w,k = γ_w a_w,k-1 − g_w A_w u_k
+        scale(&mut self.a_w_state, gamma_woofer);
+        matvec_add(
+            &mut self.a_w_state,
+            self.a_w.as_ref(),
+            &self.u,
+            -gain_woofer,
+        );
+        // v_k = α v_k-1 − (1−α) g_t u_k
+        for (v, u) in self.v.iter_mut().zip(&self.u) {
+            *v = alpha * *v - (1.0 - alpha) * gain_tweeter * u;
+        }
+        Ok(Commands {
+            tweeter: &self.a_t_state,
+            woofer: &self.a_w_state,
+        })
+    }
+
+    /// Clips the integrators' states (the commands just returned by [`Controller::step`]) to
+    /// ±stroke per actuator, in place, so the next frame integrates from what the mirrors can do
+    /// (anti-windup); a non-finite command becomes 0. Returns the clipped (tweeter, woofer) counts.
+    pub fn clip_to_stroke(
+        &mut self,
+        tweeter_stroke: &[f64],
+        woofer_stroke: &[f64],
+    ) -> Result<(usize, usize)> {
+        if tweeter_stroke.len() != self.a_t_state.len() {
+            return Err(Error::shape(
+                "tweeter strokes given to Controller::clip_to_stroke",
+                self.a_t_state.len(),
+                tweeter_stroke.len(),
+            ));
+        }
+        if woofer_stroke.len() != self.a_w_state.len() {
+            return Err(Error::shape(
+                "woofer strokes given to Controller::clip_to_stroke",
+                self.a_w_state.len(),
+                woofer_stroke.len(),
+            ));
+        }
+        Ok((
+            crate::optics::mirror::clip_to(&mut self.a_t_state, tweeter_stroke),
+            crate::optics::mirror::clip_to(&mut self.a_w_state, woofer_stroke),
+        ))
+    }
+
+    /// Returns to rest: all integrators and the crossover filter at zero.
+    pub fn reset(&mut self) {
+        for x in self
+            .a_t_state
+            .iter_mut()
+            .chain(&mut self.a_w_state)
+            .chain(&mut self.v)
+        {
+            *x = 0.0;
+        }
+    }
+
+    /// The gains this controller runs with.
+    pub fn gains(&self) -> Gains {
+        self.gains
+    }
+
+    /// The number of slopes `step` expects.
+    pub fn slopes(&self) -> usize {
+        self.r_t.ncols()
+    }
+
+    /// The current tweeter commands a_t,k.
+    pub fn tweeter(&self) -> &[f64] {
+        &self.a_t_state
+    }
+
+    /// The current woofer commands a_w,k.
+    pub fn woofer(&self) -> &[f64] {
+        &self.a_w_state
+    }
+
+    /// The crossover filter state v_k (woofer modes).
+    pub fn filter(&self) -> &[f64] {
+        &self.v
+    }
+}
+
+fn col(x: &mut [f64]) -> faer::MatMut<'_, f64> {
+    ColMut::from_slice_mut(x).as_mat_mut()
+}
+
+fn scale(x: &mut [f64], by: f64) {
+    x.iter_mut().for_each(|x| *x *= by);
+}
+
+/// y += alpha · M x, allocation-free.
+fn matvec_add(y: &mut [f64], m: MatRef<'_, f64>, x: &[f64], alpha: f64) {
+    matmul(
+        col(y),
+        Accum::Add,
+        m,
+        ColRef::from_slice(x).as_mat(),
+        alpha,
+        Par::Seq,
+    );
+}
+
+/// The woofer's lag coefficient β = exp(−T/τ) for a time constant τ and a frame rate 1/T
+/// (eq. wooferLag: τ = T / ln β⁻¹). A 5 ms woofer at 1 kHz gives β = e^−0.2 ≈ 0.819.
+pub fn beta_from_time_constant(time_constant_s: f64, rate_hz: f64) -> Result<f64> {
+    if !(time_constant_s.is_finite() && time_constant_s > 0.0) {
+        return Err(Error::invalid(
+            "time constant (s)",
+            time_constant_s,
+            "must be finite and > 0",
+        ));
+    }
+    if !(rate_hz.is_finite() && rate_hz > 0.0) {
+        return Err(Error::invalid(
+            "rate (Hz)",
+            rate_hz,
+            "must be finite and > 0",
+        ));
+    }
+    Ok((-1.0 / (rate_hz * time_constant_s)).exp())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn random(rows: usize, cols: usize, seed: u64) -> Mat<f64> {
+        let mut state = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        Mat::from_fn(rows, cols, |_, _| {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+        })
+    }
+
+    fn system(ns: usize, nt: usize, nw: usize, nat: usize, naw: usize) -> Matrices {
+        Matrices {
+            a_t: random(nat, nt, 1),
+            a_w: random(naw, nw, 2),
+            h_t: random(ns, nt, 3),
+            h_w: random(ns, nw, 4),
+            recon: random(nt, ns, 5),
+            m_t: random(nt, nt, 6),
+            m_w: random(nw, nw, 7),
+            c_wt: random(nw, nt, 8),
+        }
+    }
+
+    /// The law written out with plain loops over the unfolded matrices: the obviously-correct reference.
+    fn reference_step(
+        m: &Matrices,
+        g: Gains,
+        at: &mut [f64],
+        aw: &mut [f64],
+        v: &mut [f64],
+        s: &[f64],
+    ) {
+        let mv = |a: &Mat<f64>, x: &[f64]| -> Vec<f64> {
+            (0..a.nrows())
+                .map(|i| (0..a.ncols()).map(|j| a[(i, j)] * x[j]).sum())
+                .collect()
+        };
+        let c = mv(&m.recon, s);
+        let u = mv(&m.m_w, &mv(&m.c_wt, &c));
+        let ct_from_v = mv(&m.m_t, &mv(&m.c_wt.transpose().to_owned(), v));
+        let at_c = mv(&m.a_t, &c);
+        let at_v = mv(&m.a_t, &ct_from_v);
+        for i in 0..at.len() {
+            at[i] = g.gamma_tweeter * at[i] - g.gain_tweeter * at_c[i] - at_v[i];
+        }
+        let aw_u = mv(&m.a_w, &u);
+        for i in 0..aw.len() {
+            aw[i] = g.gamma_woofer * aw[i] - g.gain_woofer * aw_u[i];
+        }
+        for i in 0..v.len() {
+            v[i] = g.alpha * v[i] - (1.0 - g.alpha) * g.gain_tweeter * u[i];
+        }
+    }
+
+    #[test]
+    fn folded_law_matches_the_paper_equations_term_by_term() {
+        let m = system(12, 6, 3, 9, 5);
+        let gains = Gains {
+            alpha: 0.8,
+            gamma_tweeter: 0.97,
+            gamma_woofer: 0.995,
+            gain_tweeter: 0.4,
+            gain_woofer: 0.3,
+        };
+        let mut c = Controller::new(&m, gains).unwrap();
+        let (mut at, mut aw, mut v) = (vec![0.0; 9], vec![0.0; 5], vec![0.0; 3]);
+        for k in 0..50 {
+            let s: Vec<f64> = random(12, 1, 100 + k).col(0).iter().copied().collect();
+            let out = c.step(&s).unwrap();
+            let (t, w) = (out.tweeter.to_vec(), out.woofer.to_vec());
+            reference_step(&m, gains, &mut at, &mut aw, &mut v, &s);
+            for (x, y) in t
+                .iter()
+                .zip(&at)
+                .chain(w.iter().zip(&aw))
+                .chain(c.filter().iter().zip(&v))
+            {
+                assert!(
+                    (x - y).abs() < 1e-12 * (1.0 + y.abs()),
+                    "frame {k}: {x} vs {y}"
+                );
+            }
+        }
+        c.reset();
+        assert!(
+            c.tweeter()
+                .iter()
+                .chain(c.woofer())
+                .chain(c.filter())
+                .all(|&x| x == 0.0)
+        );
+    }
+
+    #[test]
+    fn mismatched_shapes_are_named() {
+        let mut m = system(12, 6, 3, 9, 5);
+        m.c_wt = random(3, 5, 9);
+        let e = Controller::new(&m, Gains::paper(0.8, 1.0, 0.5))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("C_wt") && e.contains("3×6") && e.contains("3×5"),
+            "{e}"
+        );
+        let mut m = system(12, 6, 3, 9, 5);
+        m.a_w = random(5, 4, 9);
+        let e = Controller::new(&m, Gains::paper(0.8, 1.0, 0.5))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("A_w"), "{e}");
+    }
+
+    #[test]
+    fn wrong_slope_length_is_an_error_not_a_panic() {
+        let mut c = Controller::new(&system(12, 6, 3, 9, 5), Gains::paper(0.8, 1.0, 0.5)).unwrap();
+        let e = c.step(&[0.0; 11]).unwrap_err().to_string();
+        assert!(e.contains("12") && e.contains("11"), "{e}");
+        assert!(c.tweeter().iter().all(|&x| x == 0.0));
+    }
+
+    #[test]
+    fn gains_out_of_range_are_refused_by_name() {
+        for (g, name) in [
+            (Gains::paper(1.0, 1.0, 0.5), "alpha"),
+            (Gains::paper(f64::NAN, 1.0, 0.5), "alpha"),
+            (Gains::paper(0.5, 1.1, 0.5), "gamma"),
+            (Gains::paper(0.5, 1.0, -0.1), "gain"),
+        ] {
+            let e = g.validate().unwrap_err().to_string();
+            assert!(e.starts_with(name), "{e}");
+        }
+    }
+
+    #[test]
+    fn five_ms_woofer_at_one_khz_is_the_papers_beta() {
+        let b = beta_from_time_constant(0.005, 1000.0).unwrap();
+        assert!((b - (-0.2f64).exp()).abs() < 1e-15);
+        assert!((b - 0.82).abs() < 0.005);
+        assert!(beta_from_time_constant(0.0, 1000.0).is_err());
+        assert!(beta_from_time_constant(0.005, -1.0).is_err());
+    }
+}

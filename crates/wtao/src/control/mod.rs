@@ -1,0 +1,15 @@
+//! The control loop of the paper: the law, the plant it drives, and what can be proved about them.
+//!
+//! - [`law`]: the woofer-tweeter law (eqs. filterState2, wooferState, tweeterState), its
+//!   strategies, and the folded form that simulation and real time both run;
+//! - [`plant`]: the woofer's lag β (eq. wooferLag) and the loop delay;
+//! - [`stability`]: the closed-loop matrix T = F + G C (eq. overlapDynamics), its eigenvalues and
+//!   their controllability;
+//! - [`response`]: step and frequency responses of a shared mode (the paper's Figure 3);
+//! - [`stability_map`]: the controllable spectral radius over a grid of two loop parameters.
+
+pub mod law;
+pub mod plant;
+pub mod response;
+pub mod stability;
+pub mod stability_map;

@@ -1,0 +1,1002 @@
+//! Deformable mirrors: actuator layouts, influence functions, stroke, and the sparse influence matrix.
+//!
+//! A mirror's commands are **surface metres at an actuator's peak**: command a_i = 1e-6 raises the
+//! surface by 1 µm at actuator i (for an influence function whose peak is 1). A wavefront reflected
+//! off a surface displaced by h gains an optical path of 2h, so the wavefront the mirror adds at pupil
+//! point x is
+//!
+//! ```text
+//! φ(x) = REFLECTION · Σ_i a_i r_i(x),        REFLECTION = 2,
+//! ```
+//!
+//! with r_i the surface influence function of actuator i (paper: φ_b(x) = Σ_i a_i r_i(x) + e_fit). This
+//! module applies the factor [`REFLECTION`] in exactly one place, when it builds the matrix returned by
+//! [`Mirror::opd_influence`]: the (valid pupil points × actuators) matrix R_opd = 2 [r_i(x_k)] that
+//! maps commands to wavefront optical path in metres. Everything downstream (modes, sensor,
+//! interaction matrices, simulation) uses that matrix, [`Mirror::opd`] or [`Mirror::add_opd`], never
+//! the factor itself.
+//!
+//! Influence functions are either Gaussian with coupling c at one pitch,
+//!
+//! ```text
+//! r(ρ) = exp(ln(c) · (ρ / pitch)²),     truncated where r < cutoff, i.e. ρ > pitch · sqrt(ln cutoff / ln c),
+//! ```
+//!
+//! or measured maps on the pupil grid (e.g. read from a FITS cube). Both are local, so R_opd is kept
+//! sparse as a `faer::sparse::SparseColMat<usize, f64>`: faer's CSC type so that the mode and
+//! reconstructor code can use faer's sparse products (RᵀWR, G·R) directly, and one column per actuator
+//! so that building it and applying it (Σ_i a_i r_i) are both contiguous per-actuator loops. An
+//! 80×80-actuator mirror over a 240×240 pupil has ~1e6 non-zeros (~16 MB) where the dense matrix would
+//! take 2.3 GB; [`Mirror::opd_influence_dense`] exists only for small mirrors.
+//!
+//! ```
+//! use wtao::optics::mirror::{Influence, Layout, Mirror, Stroke};
+//! use wtao::optics::pupil::Pupil;
+//! let pupil = Pupil::new(64, 3.0, 0.27, None).unwrap();
+//! let woofer = Mirror::new(
+//!     &pupil,
+//!     &Layout::SquareMinusCorners { n: 8, per_corner: 3 },
+//!     3.0 / 7.0,
+//!     Influence::Gaussian { coupling: 0.3, cutoff: wtao::optics::mirror::DEFAULT_CUTOFF },
+//!     &Stroke::Uniform(25e-6),
+//! )
+//! .unwrap();
+//! assert_eq!(woofer.n_actuators(), 52);
+//! let mut phase = vec![0.0; pupil.n_valid()];
+//! woofer.opd(&vec![0.0; 52], &mut phase).unwrap();
+//! assert!(phase.iter().all(|&v| v == 0.0));
+//! ```
+
+use faer::Mat;
+use faer::sparse::{SparseColMat, SymbolicSparseColMat};
+
+use crate::optics::pupil::Pupil;
+use crate::{Error, Result};
+
+/// Optical path added per metre of surface displacement on reflection (normal incidence). Applied
+/// once, in the construction of [`Mirror::opd_influence`].
+pub const REFLECTION: f64 = 2.0;
+
+/// Default truncation of influence functions: values below 1e-4 of the peak are dropped.
+pub const DEFAULT_CUTOFF: f64 = 1e-4;
+
+/// Largest number of entries [`Mirror::opd_influence_dense`] will allocate (2²⁶ f64 = 512 MiB).
+pub const DENSE_LIMIT: usize = 1 << 26;
+
+/// Where the actuators are, on a square lattice of the mirror's pitch centred on the optical axis.
+///
+/// Lattice site (i, j), i along x and j along y, both in 0 … n−1, sits at
+/// ((i − (n−1)/2) · pitch, (j − (n−1)/2) · pitch). Actuators are numbered row by row (j outer, i inner),
+/// skipping removed sites.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Layout {
+    /// All n×n sites (e.g. a 32×32 MEMS, 1024 actuators).
+    Square {
+        /// Sites per side.
+        n: usize,
+    },
+    /// n×n sites less a triangle of `per_corner` sites at each corner (a triangular number: 1, 3, 6,
+    /// …; the triangle with legs m holds m(m+1)/2). 8×8 less 3 per corner is the 52-actuator ALPAO DM52.
+    SquareMinusCorners {
+        /// Sites per side.
+        n: usize,
+        /// Sites removed at each corner.
+        per_corner: usize,
+    },
+    /// The sites of an n×n lattice within `radius` metres of the axis (e.g. ALPAO DM97: n = 11).
+    Circular {
+        /// Sites per side of the underlying lattice.
+        n: usize,
+        /// Radius in metres, as projected on the pupil.
+        radius: f64,
+    },
+}
+
+/// Sites per side accepted by a layout.
+const MAX_SIDE: usize = 1024;
+
+impl Layout {
+    /// Actuator positions (x, y) in metres for a lattice `pitch` in metres, in actuator order.
+    ///
+    /// Errors if the layout's parameters are out of range or it has no actuator.
+    pub fn positions(&self, pitch: f64) -> Result<Vec<[f64; 2]>> {
+        if !(pitch.is_finite() && pitch > 0.0) {
+            return Err(Error::invalid(
+                "actuator pitch",
+                pitch,
+                "must be finite and > 0 metres",
+            ));
+        }
+        let n = match *self {
+            Layout::Square { n }
+            | Layout::SquareMinusCorners { n, .. }
+            | Layout::Circular { n, .. } => n,
+        };
+        if !(1..=MAX_SIDE).contains(&n) {
+            return Err(Error::invalid(
+                "actuators per side",
+                n,
+                format!("must be in [1, {MAX_SIDE}]"),
+            ));
+        }
+        let keep: Box<dyn Fn(usize, usize, f64, f64) -> bool> = match *self {
+            Layout::Square { .. } => Box::new(|_, _, _, _| true),
+            Layout::SquareMinusCorners { per_corner, .. } => {
+                // Legs m of the triangle: m(m+1)/2 = per_corner.
+                let m = (0..=n)
+                    .find(|m| m * (m + 1) / 2 >= per_corner)
+                    .unwrap_or(n + 1);
+                if m * (m + 1) / 2 != per_corner || 2 * m > n {
+                    return Err(Error::invalid(
+                        "actuators removed per corner",
+                        per_corner,
+                        format!(
+                            "must be a triangular number m(m+1)/2 (0, 1, 3, 6, 10, …) with 2m <= n = {n}"
+                        ),
+                    ));
+                }
+                Box::new(move |i, j, _, _| i.min(n - 1 - i) + j.min(n - 1 - j) >= m)
+            }
+            Layout::Circular { radius, .. } => {
+                if !(radius.is_finite() && radius > 0.0) {
+                    return Err(Error::invalid(
+                        "actuator radius",
+                        radius,
+                        "must be finite and > 0 metres",
+                    ));
+                }
+                let r = radius * (1.0 + 1e-12);
+                Box::new(move |_, _, x: f64, y: f64| x.hypot(y) <= r)
+            }
+        };
+        let c = (n as f64 - 1.0) / 2.0;
+        let mut out = Vec::new();
+        for j in 0..n {
+            for i in 0..n {
+                let (x, y) = ((i as f64 - c) * pitch, (j as f64 - c) * pitch);
+                if keep(i, j, x, y) {
+                    out.push([x, y]);
+                }
+            }
+        }
+        if out.is_empty() {
+            return Err(Error::invalid(
+                "actuator layout",
+                format!("{self:?}"),
+                "has no actuator",
+            ));
+        }
+        Ok(out)
+    }
+}
+
+/// The shape of each actuator's surface response.
+#[derive(Debug, Clone, Copy)]
+pub enum Influence<'a> {
+    /// r(ρ) = exp(ln(c)(ρ/pitch)²) with `coupling` c in (0, 1) at one pitch, set to zero where
+    /// r < `cutoff` (in (0, 1); [`DEFAULT_CUTOFF`] is a good choice).
+    Gaussian {
+        /// Surface response at one pitch from a poked actuator, relative to its peak.
+        coupling: f64,
+        /// Relative value below which the function is truncated.
+        cutoff: f64,
+    },
+    /// Measured surface responses sampled on the pupil grid: `maps` holds n_actuators × N × N values,
+    /// (actuator, y, x) row-major as a FITS cube (NAXIS1 = x) reads, in surface metres per metre of
+    /// command (peak ≈ 1). Values at dark pupil points are ignored; values below `cutoff` (in [0, 1))
+    /// times the map's largest |value| are dropped.
+    Measured {
+        /// The maps, n_actuators × N × N.
+        maps: &'a [f64],
+        /// Relative magnitude below which values are dropped (0 keeps every non-zero value).
+        cutoff: f64,
+    },
+}
+
+/// Stroke limits: each actuator's command may range over ±stroke (surface metres about zero).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Stroke {
+    /// The same limit for every actuator.
+    Uniform(f64),
+    /// One limit per actuator, in actuator order.
+    PerActuator(Vec<f64>),
+}
+
+/// A deformable mirror on a given pupil; see the [module documentation](self).
+#[derive(Debug, Clone)]
+pub struct Mirror {
+    layout: Layout,
+    pitch: f64,
+    positions: Vec<[f64; 2]>,
+    stroke: Vec<f64>,
+    n_points: usize,
+    opd_influence: SparseColMat<usize, f64>,
+}
+
+impl Mirror {
+    /// Builds a mirror of `layout` with lattice `pitch` metres (as projected on the pupil), the given
+    /// influence functions and stroke, sampled on `pupil`.
+    ///
+    /// Errors name the parameter: pitch, layout, coupling and cutoff ranges, the length and finiteness
+    /// of measured maps (and a map that is zero on the pupil), and positive finite strokes of the right
+    /// count. Actuators whose influence does not reach the pupil are kept, with an empty column; see
+    /// [`Mirror::illuminated_actuators`].
+    pub fn new(
+        pupil: &Pupil,
+        layout: &Layout,
+        pitch: f64,
+        influence: Influence<'_>,
+        stroke: &Stroke,
+    ) -> Result<Mirror> {
+        let positions = layout.positions(pitch)?;
+        let n_act = positions.len();
+        let stroke = match stroke {
+            Stroke::Uniform(s) => vec![*s; n_act],
+            Stroke::PerActuator(v) => {
+                if v.len() != n_act {
+                    return Err(Error::shape("per-actuator stroke", n_act, v.len()));
+                }
+                v.clone()
+            }
+        };
+        if let Some((i, s)) = stroke
+            .iter()
+            .enumerate()
+            .find(|(_, s)| !(s.is_finite() && **s > 0.0))
+        {
+            return Err(Error::invalid(
+                format!("stroke of actuator {i}"),
+                s,
+                "must be finite and > 0 surface metres",
+            ));
+        }
+        let columns = match influence {
+            Influence::Gaussian { coupling, cutoff } => {
+                gaussian_columns(pupil, &positions, pitch, coupling, cutoff)?
+            }
+            Influence::Measured { maps, cutoff } => measured_columns(pupil, n_act, maps, cutoff)?,
+        };
+        Ok(Mirror {
+            layout: layout.clone(),
+            pitch,
+            positions,
+            stroke,
+            n_points: pupil.n_valid(),
+            opd_influence: columns.into_matrix(pupil.n_valid()),
+        })
+    }
+
+    /// Number of actuators (the length of a command vector).
+    pub fn n_actuators(&self) -> usize {
+        self.positions.len()
+    }
+
+    /// Number of pupil points the mirror was sampled on (the length of [`Mirror::opd`]'s output).
+    pub fn n_points(&self) -> usize {
+        self.n_points
+    }
+
+    /// The layout the mirror was built with.
+    pub fn layout(&self) -> &Layout {
+        &self.layout
+    }
+
+    /// Actuator pitch in metres, as projected on the pupil.
+    pub fn pitch(&self) -> f64 {
+        self.pitch
+    }
+
+    /// Actuator positions (x, y) in metres on the pupil, in actuator order.
+    pub fn positions(&self) -> &[[f64; 2]] {
+        &self.positions
+    }
+
+    /// Per-actuator stroke: commands are limited to ±stroke surface metres.
+    pub fn stroke(&self) -> &[f64] {
+        &self.stroke
+    }
+
+    /// The sparse (valid pupil points × actuators) matrix R_opd that maps commands (surface metres) to
+    /// wavefront optical path (metres): R_opd = [`REFLECTION`] · [r_i(x_k)].
+    pub fn opd_influence(&self) -> &SparseColMat<usize, f64> {
+        &self.opd_influence
+    }
+
+    /// R_opd as a dense matrix, for small mirrors only: errors when points × actuators exceeds
+    /// [`DENSE_LIMIT`].
+    pub fn opd_influence_dense(&self) -> Result<Mat<f64>> {
+        let entries = self.n_points.saturating_mul(self.n_actuators());
+        if entries > DENSE_LIMIT {
+            return Err(Error::invalid(
+                "dense influence matrix entries",
+                entries,
+                format!("must be <= {DENSE_LIMIT}; use the sparse opd_influence()"),
+            ));
+        }
+        Ok(self.opd_influence.to_dense())
+    }
+
+    /// Actuators whose influence function reaches at least one valid pupil point.
+    pub fn illuminated_actuators(&self) -> Vec<usize> {
+        let col_ptr = self.opd_influence.symbolic().col_ptr();
+        (0..self.n_actuators())
+            .filter(|&j| col_ptr[j + 1] > col_ptr[j])
+            .collect()
+    }
+
+    /// Writes the mirror's wavefront optical path φ = R_opd · a (metres, one value per valid pupil point)
+    /// into `out`, without allocating. Errors if a length is wrong.
+    pub fn opd(&self, commands: &[f64], out: &mut [f64]) -> Result<()> {
+        self.check_lengths(commands, out)?;
+        out.fill(0.0);
+        self.accumulate(commands, 1.0, out);
+        Ok(())
+    }
+
+    /// Adds `scale` · R_opd · a to `out` without allocating: with `scale` = −1 this subtracts the
+    /// mirror's correction from a wavefront in place. Errors if a length is wrong.
+    pub fn add_opd(&self, commands: &[f64], scale: f64, out: &mut [f64]) -> Result<()> {
+        self.check_lengths(commands, out)?;
+        self.accumulate(commands, scale, out);
+        Ok(())
+    }
+
+    fn check_lengths(&self, commands: &[f64], out: &[f64]) -> Result<()> {
+        if commands.len() != self.n_actuators() {
+            return Err(Error::shape(
+                "mirror commands",
+                self.n_actuators(),
+                commands.len(),
+            ));
+        }
+        if out.len() != self.n_points {
+            return Err(Error::shape(
+                "mirror wavefront output",
+                self.n_points,
+                out.len(),
+            ));
+        }
+        Ok(())
+    }
+
+    fn accumulate(&self, commands: &[f64], scale: f64, out: &mut [f64]) {
+        let (symbolic, val) = self.opd_influence.parts();
+        let (col_ptr, row_idx) = (symbolic.col_ptr(), symbolic.row_idx());
+        for (j, &a) in commands.iter().enumerate() {
+            if a == 0.0 {
+                continue;
+            }
+            let a = scale * a;
+            let range = col_ptr[j]..col_ptr[j + 1];
+            for (&k, &r) in row_idx[range.clone()].iter().zip(&val[range]) {
+                out[k] += r * a;
+            }
+        }
+    }
+
+    /// Clips commands in place to ±stroke and returns how many were clipped. A non-finite command is
+    /// set to 0 and counted as clipped. Errors if the length is wrong.
+    pub fn clip(&self, commands: &mut [f64]) -> Result<usize> {
+        if commands.len() != self.n_actuators() {
+            return Err(Error::shape(
+                "mirror commands",
+                self.n_actuators(),
+                commands.len(),
+            ));
+        }
+        Ok(clip_to(commands, &self.stroke))
+    }
+}
+
+/// Clips each command to ±its stroke in place (a non-finite command becomes 0) and counts the
+/// clipped ones; shared by [`Mirror::clip`] and the controller's anti-windup.
+pub(crate) fn clip_to(commands: &mut [f64], stroke: &[f64]) -> usize {
+    let mut clipped = 0;
+    for (a, &s) in commands.iter_mut().zip(stroke) {
+        if !a.is_finite() {
+            *a = 0.0;
+            clipped += 1;
+        } else if a.abs() > s {
+            *a = s.copysign(*a);
+            clipped += 1;
+        }
+    }
+    clipped
+}
+
+/// CSC parts of R_opd, assembled column by column with sorted rows.
+struct Columns {
+    col_ptr: Vec<usize>,
+    row_idx: Vec<usize>,
+    val: Vec<f64>,
+}
+
+impl Columns {
+    fn new(n_act: usize) -> Columns {
+        let mut col_ptr = Vec::with_capacity(n_act + 1);
+        col_ptr.push(0);
+        Columns {
+            col_ptr,
+            row_idx: Vec::new(),
+            val: Vec::new(),
+        }
+    }
+
+    /// Adds one surface sample of the current column; the reflection factor is applied here and
+    /// nowhere else in the crate.
+    fn push(&mut self, point: usize, surface: f64) {
+        self.row_idx.push(point);
+        self.val.push(REFLECTION * surface);
+    }
+
+    fn end_column(&mut self) {
+        self.col_ptr.push(self.row_idx.len());
+    }
+
+    fn into_matrix(self, n_points: usize) -> SparseColMat<usize, f64> {
+        let n_act = self.col_ptr.len() - 1;
+        // Rows are pushed in increasing pupil order within each column, as new_checked requires.
+        let symbolic =
+            SymbolicSparseColMat::new_checked(n_points, n_act, self.col_ptr, None, self.row_idx);
+        SparseColMat::new(symbolic, self.val)
+    }
+}
+
+fn gaussian_columns(
+    pupil: &Pupil,
+    positions: &[[f64; 2]],
+    pitch: f64,
+    coupling: f64,
+    cutoff: f64,
+) -> Result<Columns> {
+    if !(coupling > 0.0 && coupling < 1.0) {
+        return Err(Error::invalid(
+            "influence coupling",
+            coupling,
+            "must be in (0, 1)",
+        ));
+    }
+    if !(cutoff > 0.0 && cutoff < 1.0) {
+        return Err(Error::invalid(
+            "influence cutoff",
+            cutoff,
+            "must be in (0, 1)",
+        ));
+    }
+    let ln_c = coupling.ln();
+    // r(ρ) >= cutoff  ⇔  (ρ/pitch)² <= ln(cutoff)/ln(c).
+    let u_max = cutoff.ln() / ln_c;
+    let rho_max = pitch * u_max.sqrt();
+    let n = pupil.grid_size();
+    let p = pupil.pixel_scale();
+    let half = pupil.diameter() / 2.0;
+    // Grid index range whose pixel centres lie within [lo, hi] metres.
+    let range = |lo: f64, hi: f64| {
+        let a = ((lo + half) / p - 0.5).ceil().max(0.0);
+        let b = ((hi + half) / p - 0.5).floor().min(n as f64 - 1.0);
+        if b < a {
+            0..0
+        } else {
+            a as usize..b as usize + 1
+        }
+    };
+    let mut cols = Columns::new(positions.len());
+    let inv_pitch2 = 1.0 / (pitch * pitch);
+    for &[xa, ya] in positions {
+        for iy in range(ya - rho_max, ya + rho_max) {
+            let dy = (iy as f64 + 0.5) * p - half - ya;
+            for ix in range(xa - rho_max, xa + rho_max) {
+                let Some(k) = pupil.point_at(ix, iy) else {
+                    continue;
+                };
+                let dx = (ix as f64 + 0.5) * p - half - xa;
+                let u = (dx * dx + dy * dy) * inv_pitch2;
+                if u <= u_max {
+                    cols.push(k, (ln_c * u).exp());
+                }
+            }
+        }
+        cols.end_column();
+    }
+    Ok(cols)
+}
+
+fn measured_columns(pupil: &Pupil, n_act: usize, maps: &[f64], cutoff: f64) -> Result<Columns> {
+    let n = pupil.grid_size();
+    let per_map = n * n;
+    if maps.len() != n_act * per_map {
+        return Err(Error::shape(
+            "measured influence maps",
+            format!("{n_act} x {n} x {n} = {} values", n_act * per_map),
+            maps.len(),
+        ));
+    }
+    if !(0.0..1.0).contains(&cutoff) {
+        return Err(Error::invalid(
+            "influence cutoff",
+            cutoff,
+            "must be in [0, 1)",
+        ));
+    }
+    if let Some(i) = maps.iter().position(|v| !v.is_finite()) {
+        return Err(Error::invalid(
+            format!(
+                "measured influence map {} at (y, x) = ({}, {})",
+                i / per_map,
+                i % per_map / n,
+                i % n
+            ),
+            maps[i],
+            "must be finite",
+        ));
+    }
+    let mut cols = Columns::new(n_act);
+    for (a, map) in maps.chunks_exact(per_map).enumerate() {
+        let peak = pupil
+            .valid_indices()
+            .iter()
+            .map(|&g| map[g].abs())
+            .fold(0.0, f64::max);
+        if peak == 0.0 {
+            return Err(Error::invalid(
+                format!("measured influence map {a}"),
+                "all zero on the pupil",
+                "each actuator's map must be non-zero on an illuminated point",
+            ));
+        }
+        let floor = cutoff * peak;
+        for (k, &g) in pupil.valid_indices().iter().enumerate() {
+            let v = map[g];
+            if v != 0.0 && v.abs() >= floor {
+                cols.push(k, v);
+            }
+        }
+        cols.end_column();
+    }
+    Ok(cols)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn gaussian(coupling: f64) -> Influence<'static> {
+        Influence::Gaussian {
+            coupling,
+            cutoff: DEFAULT_CUTOFF,
+        }
+    }
+
+    #[test]
+    fn layouts_have_the_published_counts_and_are_centred() {
+        let count = |l: Layout| l.positions(1.0).unwrap().len();
+        assert_eq!(count(Layout::Square { n: 32 }), 1024);
+        assert_eq!(
+            count(Layout::SquareMinusCorners {
+                n: 8,
+                per_corner: 3
+            }),
+            52
+        );
+        assert_eq!(
+            count(Layout::SquareMinusCorners {
+                n: 8,
+                per_corner: 0
+            }),
+            64
+        );
+        // ALPAO DM97: 11×11 lattice within a radius of 5.5 pitches.
+        assert_eq!(count(Layout::Circular { n: 11, radius: 5.5 }), 97);
+        // DM52 rows hold 4, 6, 8, 8, 8, 8, 6, 4 actuators.
+        let pos = Layout::SquareMinusCorners {
+            n: 8,
+            per_corner: 3,
+        }
+        .positions(0.5)
+        .unwrap();
+        let first_row: Vec<_> = pos.iter().filter(|p| (p[1] + 1.75).abs() < 1e-12).collect();
+        assert_eq!(first_row.len(), 4);
+        assert!((first_row[0][0] + 0.75).abs() < 1e-12);
+        for l in [
+            Layout::Square { n: 5 },
+            Layout::SquareMinusCorners {
+                n: 8,
+                per_corner: 3,
+            },
+        ] {
+            let pos = l.positions(0.3).unwrap();
+            let (sx, sy) = pos
+                .iter()
+                .fold((0.0, 0.0), |(a, b), p| (a + p[0], b + p[1]));
+            assert!(sx.abs() < 1e-12 && sy.abs() < 1e-12);
+        }
+        let e = Layout::SquareMinusCorners {
+            n: 8,
+            per_corner: 4,
+        }
+        .positions(1.0)
+        .unwrap_err();
+        assert!(
+            e.to_string().contains("actuators removed per corner = 4"),
+            "{e}"
+        );
+        assert!(Layout::Square { n: 0 }.positions(1.0).is_err());
+        assert!(Layout::Square { n: 4 }.positions(0.0).is_err());
+        assert!(
+            Layout::Circular { n: 4, radius: -1.0 }
+                .positions(1.0)
+                .is_err()
+        );
+    }
+
+    /// An odd grid puts pixel centres at integer multiples of p, and an even layout with pitch 4p puts
+    /// every actuator on a pixel centre.
+    fn aligned() -> (Pupil, Mirror) {
+        let n = 65;
+        let pupil = Pupil::new(n, 6.5, 0.0, None).unwrap(); // p = 0.1 m
+        let m = Mirror::new(
+            &pupil,
+            &Layout::Square { n: 12 },
+            0.4,
+            gaussian(0.15),
+            &Stroke::Uniform(1e-6),
+        )
+        .unwrap();
+        (pupil, m)
+    }
+
+    fn point_near(pupil: &Pupil, x: f64, y: f64) -> usize {
+        let p = pupil.pixel_scale();
+        let h = pupil.diameter() / 2.0;
+        let ix = ((x + h) / p).floor() as usize;
+        let iy = ((y + h) / p).floor() as usize;
+        let k = pupil.point_at(ix, iy).unwrap();
+        let q = pupil.positions()[k];
+        assert!(
+            (q[0] - x).abs() < 1e-9 && (q[1] - y).abs() < 1e-9,
+            "no point at ({x}, {y})"
+        );
+        k
+    }
+
+    #[test]
+    fn zero_commands_give_a_flat_mirror() {
+        let (pupil, m) = aligned();
+        let mut out = vec![f64::NAN; pupil.n_valid()];
+        m.opd(&vec![0.0; m.n_actuators()], &mut out).unwrap();
+        assert!(out.iter().all(|&v| v == 0.0));
+        // Adding a correction and then subtracting it leaves the wavefront as it was.
+        let cmd: Vec<f64> = (0..m.n_actuators())
+            .map(|i| (i as f64 * 0.37).sin() * 1e-7)
+            .collect();
+        let before: Vec<f64> = pupil.positions().iter().map(|q| 1e-7 * q[0]).collect();
+        let mut w = before.clone();
+        m.add_opd(&cmd, 1.0, &mut w).unwrap();
+        let mut phi = vec![0.0; pupil.n_valid()];
+        m.opd(&cmd, &mut phi).unwrap();
+        for k in 0..w.len() {
+            assert!((w[k] - before[k] - phi[k]).abs() < 1e-21);
+        }
+        m.add_opd(&cmd, -1.0, &mut w).unwrap();
+        assert!(w.iter().zip(&before).all(|(a, b)| (a - b).abs() < 1e-21));
+        assert!(m.add_opd(&cmd[1..], 1.0, &mut w).is_err());
+    }
+
+    #[test]
+    fn peak_is_twice_the_command_and_coupling_at_one_pitch_is_c() {
+        let (pupil, m) = aligned();
+        let a = 37; // an interior actuator
+        let [xa, ya] = m.positions()[a];
+        let mut cmd = vec![0.0; m.n_actuators()];
+        cmd[a] = 0.5e-6;
+        let mut out = vec![0.0; pupil.n_valid()];
+        m.opd(&cmd, &mut out).unwrap();
+        let peak = out[point_near(&pupil, xa, ya)];
+        assert!((peak - REFLECTION * 0.5e-6).abs() < 1e-20, "peak {peak}");
+        for (dx, dy) in [(0.4, 0.0), (-0.4, 0.0), (0.0, 0.4), (0.0, -0.4)] {
+            let v = out[point_near(&pupil, xa + dx, ya + dy)];
+            assert!((v / peak - 0.15).abs() < 1e-12, "coupling {}", v / peak);
+        }
+        // At √2 pitches the Gaussian gives c².
+        let v = out[point_near(&pupil, xa + 0.4, ya + 0.4)];
+        assert!((v / peak - 0.15f64.powi(2)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn truncation_is_where_the_cutoff_says() {
+        let (pupil, m) = aligned();
+        let rho_max = 0.4 * (DEFAULT_CUTOFF.ln() / 0.15f64.ln()).sqrt();
+        let r = m.opd_influence();
+        let a = 37;
+        let [xa, ya] = m.positions()[a];
+        let peak = REFLECTION;
+        let range = r.symbolic().col_range(a);
+        let rows = &r.symbolic().row_idx()[range.clone()];
+        let vals = &r.val()[range];
+        let mut max_rho: f64 = 0.0;
+        for (&k, &v) in rows.iter().zip(vals) {
+            let [x, y] = pupil.positions()[k];
+            max_rho = max_rho.max((x - xa).hypot(y - ya));
+            assert!(v >= DEFAULT_CUTOFF * peak * (1.0 - 1e-12));
+        }
+        assert!(max_rho <= rho_max && max_rho > rho_max - pupil.pixel_scale() * 1.5);
+        // Every point inside the support radius is present.
+        let inside = pupil
+            .positions()
+            .iter()
+            .filter(|q| (q[0] - xa).hypot(q[1] - ya) <= rho_max)
+            .count();
+        assert_eq!(inside, rows.len());
+    }
+
+    #[test]
+    fn poke_centroid_sits_on_its_actuator() {
+        // Aligned grid: exact by symmetry. Unaligned grid (actuators between pixel centres, 3.75 px
+        // per pitch): within a small fraction of a pixel.
+        let (pupil, m) = aligned();
+        check_centroids(&pupil, &m, 1e-12);
+        let pupil = Pupil::new(128, 3.0, 0.27, None).unwrap();
+        let m = Mirror::new(
+            &pupil,
+            &Layout::Square { n: 32 },
+            3.0 / 41.0 * 1.2,
+            gaussian(0.15),
+            &Stroke::Uniform(1.5e-6),
+        )
+        .unwrap();
+        check_centroids(&pupil, &m, 0.02 * pupil.pixel_scale());
+    }
+
+    fn check_centroids(pupil: &Pupil, m: &Mirror, tol: f64) {
+        let rho_max = m.pitch() * (DEFAULT_CUTOFF.ln() / 0.15f64.ln()).sqrt();
+        let mut out = vec![0.0; pupil.n_valid()];
+        let mut cmd = vec![0.0; m.n_actuators()];
+        let mut checked = 0;
+        for (a, &[xa, ya]) in m.positions().iter().enumerate() {
+            // Only actuators whose whole support is illuminated have a symmetric poke.
+            let r = xa.hypot(ya);
+            let r_in = pupil.obstruction() * pupil.diameter() / 2.0;
+            if r + rho_max + pupil.pixel_scale() > pupil.diameter() / 2.0
+                || r - rho_max - pupil.pixel_scale() < r_in
+            {
+                continue;
+            }
+            cmd.fill(0.0);
+            cmd[a] = 1e-6;
+            m.opd(&cmd, &mut out).unwrap();
+            let w = pupil.integrate(&out).unwrap();
+            let x: Vec<f64> = pupil
+                .positions()
+                .iter()
+                .zip(&out)
+                .map(|(q, v)| q[0] * v)
+                .collect();
+            let y: Vec<f64> = pupil
+                .positions()
+                .iter()
+                .zip(&out)
+                .map(|(q, v)| q[1] * v)
+                .collect();
+            let cx = pupil.integrate(&x).unwrap() / w;
+            let cy = pupil.integrate(&y).unwrap() / w;
+            assert!(
+                (cx - xa).abs() < tol && (cy - ya).abs() < tol,
+                "actuator {a}: ({cx}, {cy}) vs ({xa}, {ya})"
+            );
+            checked += 1;
+        }
+        assert!(checked > 10, "only {checked} interior actuators");
+    }
+
+    #[test]
+    fn sparse_and_dense_paths_agree() {
+        let pupil = Pupil::new(48, 3.0, 0.27, None).unwrap();
+        let m = Mirror::new(
+            &pupil,
+            &Layout::SquareMinusCorners {
+                n: 8,
+                per_corner: 3,
+            },
+            3.0 / 7.0,
+            gaussian(0.3),
+            &Stroke::Uniform(30e-6),
+        )
+        .unwrap();
+        let dense = m.opd_influence_dense().unwrap();
+        assert_eq!((dense.nrows(), dense.ncols()), (pupil.n_valid(), 52));
+        let cmd: Vec<f64> = (0..52)
+            .map(|i| ((i * 7919) % 13) as f64 * 1e-7 - 6e-7)
+            .collect();
+        let mut sparse_out = vec![0.0; pupil.n_valid()];
+        m.opd(&cmd, &mut sparse_out).unwrap();
+        let scale = sparse_out.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+        for (k, &s) in sparse_out.iter().enumerate() {
+            let d: f64 = (0..52).map(|j| dense[(k, j)] * cmd[j]).sum();
+            assert!((d - s).abs() <= 1e-14 * scale, "point {k}: {d} vs {s}");
+        }
+        // The dense matrix is the analytic Gaussian, times the reflection factor.
+        let [xa, ya] = m.positions()[20];
+        for (k, q) in pupil.positions().iter().enumerate() {
+            let u = ((q[0] - xa).powi(2) + (q[1] - ya).powi(2)) / m.pitch().powi(2);
+            let r = (0.3f64.ln() * u).exp();
+            let expected = if r >= DEFAULT_CUTOFF {
+                REFLECTION * r
+            } else {
+                0.0
+            };
+            assert!((dense[(k, 20)] - expected).abs() < 1e-15);
+        }
+    }
+
+    #[test]
+    fn measured_maps_round_trip_a_gaussian_mirror() {
+        // Sample the Gaussian mirror's surfaces as grid maps, then rebuild from them.
+        let pupil = Pupil::new(40, 3.0, 0.27, None).unwrap();
+        let layout = Layout::SquareMinusCorners {
+            n: 8,
+            per_corner: 3,
+        };
+        let g = Mirror::new(
+            &pupil,
+            &layout,
+            3.0 / 7.0,
+            gaussian(0.3),
+            &Stroke::Uniform(30e-6),
+        )
+        .unwrap();
+        let dense = g.opd_influence_dense().unwrap();
+        let n2 = 40 * 40;
+        let mut maps = vec![0.0; 52 * n2];
+        for a in 0..52 {
+            let col: Vec<f64> = (0..pupil.n_valid())
+                .map(|k| dense[(k, a)] / REFLECTION)
+                .collect();
+            let grid = pupil.to_grid(&col, 123.0).unwrap(); // junk at dark points is ignored
+            maps[a * n2..(a + 1) * n2].copy_from_slice(&grid);
+        }
+        let m = Mirror::new(
+            &pupil,
+            &layout,
+            3.0 / 7.0,
+            Influence::Measured {
+                maps: &maps,
+                cutoff: 0.0,
+            },
+            &Stroke::Uniform(30e-6),
+        )
+        .unwrap();
+        let md = m.opd_influence_dense().unwrap();
+        assert!((&md - &dense).norm_max() < 1e-15);
+
+        let bad = Mirror::new(
+            &pupil,
+            &layout,
+            3.0 / 7.0,
+            Influence::Measured {
+                maps: &maps[1..],
+                cutoff: 0.0,
+            },
+            &Stroke::Uniform(1.0),
+        );
+        assert!(
+            bad.unwrap_err()
+                .to_string()
+                .contains("measured influence maps")
+        );
+        let mut nan = maps.clone();
+        nan[5 * n2 + 3 * 40 + 7] = f64::NAN;
+        let e = Mirror::new(
+            &pupil,
+            &layout,
+            1.0,
+            Influence::Measured {
+                maps: &nan,
+                cutoff: 0.0,
+            },
+            &Stroke::Uniform(1.0),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("map 5 at (y, x) = (3, 7) = NaN"), "{e}");
+        let mut zero = maps.clone();
+        zero[2 * n2..3 * n2].fill(0.0);
+        let e = Mirror::new(
+            &pupil,
+            &layout,
+            1.0,
+            Influence::Measured {
+                maps: &zero,
+                cutoff: 0.0,
+            },
+            &Stroke::Uniform(1.0),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("measured influence map 2"), "{e}");
+    }
+
+    #[test]
+    fn clip_limits_to_stroke_and_counts() {
+        let pupil = Pupil::new(16, 1.0, 0.0, None).unwrap();
+        let stroke = Stroke::PerActuator(vec![1.0, 2.0, 3.0, 4.0]);
+        let m = Mirror::new(
+            &pupil,
+            &Layout::Square { n: 2 },
+            0.5,
+            gaussian(0.2),
+            &stroke,
+        )
+        .unwrap();
+        let mut c = vec![-1.5, 1.0, f64::NAN, 4.5];
+        assert_eq!(m.clip(&mut c).unwrap(), 3);
+        assert_eq!(c, vec![-1.0, 1.0, 0.0, 4.0]);
+        assert_eq!(m.clip(&mut c).unwrap(), 0);
+        assert!(m.clip(&mut [0.0; 3]).is_err());
+        assert_eq!(m.illuminated_actuators(), vec![0, 1, 2, 3]);
+    }
+
+    #[test]
+    fn bad_parameters_are_errors_naming_them() {
+        let pupil = Pupil::new(16, 1.0, 0.0, None).unwrap();
+        let l = Layout::Square { n: 4 };
+        let e = |inf, s: &Stroke| {
+            Mirror::new(&pupil, &l, 0.3, inf, s)
+                .unwrap_err()
+                .to_string()
+        };
+        assert!(e(gaussian(1.0), &Stroke::Uniform(1.0)).contains("influence coupling = 1"));
+        assert!(e(gaussian(0.0), &Stroke::Uniform(1.0)).contains("influence coupling = 0"));
+        let cut = Influence::Gaussian {
+            coupling: 0.2,
+            cutoff: 0.0,
+        };
+        assert!(e(cut, &Stroke::Uniform(1.0)).contains("influence cutoff = 0"));
+        assert!(e(gaussian(0.2), &Stroke::Uniform(-1.0)).contains("stroke of actuator 0 = -1"));
+        assert!(
+            e(gaussian(0.2), &Stroke::PerActuator(vec![1.0; 3])).contains("per-actuator stroke")
+        );
+        let m = Mirror::new(&pupil, &l, 0.3, gaussian(0.2), &Stroke::Uniform(1.0)).unwrap();
+        assert!(m.opd(&[0.0; 3], &mut vec![0.0; pupil.n_valid()]).is_err());
+        assert!(m.opd(&[0.0; 16], &mut [0.0; 3]).is_err());
+    }
+
+    /// Build cost of the ELT-like tweeter (80×80 actuators, 240-point pupil). Run with
+    /// `cargo test --release -p wtao elt_like_mirror_build -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn elt_like_mirror_build() {
+        let t0 = std::time::Instant::now();
+        let pupil = Pupil::new(240, 39.0, 0.28, None).unwrap();
+        let t1 = std::time::Instant::now();
+        let m = Mirror::new(
+            &pupil,
+            &Layout::Square { n: 80 },
+            39.0 / 79.0,
+            gaussian(0.15),
+            &Stroke::Uniform(1.5e-6),
+        )
+        .unwrap();
+        let t2 = std::time::Instant::now();
+        let r = m.opd_influence();
+        let nnz = r.val().len();
+        let bytes = nnz * (8 + 8) + (m.n_actuators() + 1) * 8;
+        let mut out = vec![0.0; pupil.n_valid()];
+        let cmd = vec![1e-7; m.n_actuators()];
+        let t3 = std::time::Instant::now();
+        m.opd(&cmd, &mut out).unwrap();
+        let t4 = std::time::Instant::now();
+        println!(
+            "ELT-like mirror: {} points, {} actuators, nnz {nnz} ({:.1} per actuator), {:.1} MB sparse vs {:.1} GB dense; \
+             pupil {:?}, mirror {:?}, one opd() {:?}",
+            pupil.n_valid(),
+            m.n_actuators(),
+            nnz as f64 / m.n_actuators() as f64,
+            bytes as f64 / 1e6,
+            (pupil.n_valid() * m.n_actuators() * 8) as f64 / 1e9,
+            t1 - t0,
+            t2 - t1,
+            t4 - t3,
+        );
+        assert!(m.opd_influence_dense().is_err());
+    }
+}

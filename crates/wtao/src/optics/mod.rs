@@ -1,0 +1,9 @@
+//! The optical train: the sampled pupil, the two deformable mirrors, and the science image.
+//!
+//! - [`pupil`]: the aperture sampled on a grid, with integrals over it as weighted sums;
+//! - [`mirror`]: actuator layouts, sparse influence functions, stroke, the reflection factor 2;
+//! - [`psf`]: long-exposure images by FFT, Strehl ratios and widths.
+
+pub mod mirror;
+pub mod psf;
+pub mod pupil;

@@ -1,0 +1,477 @@
+//! Interaction matrices measured the way a bench measures them: push-pull pokes through the system.
+//!
+//! For a command matrix A (actuators × modes; the identity for a zonal calibration) and a poke
+//! amplitude a (surface metres at the actuator peak, per unit column entry), column i of the
+//! interaction matrix H (slopes × modes, paper: s = H c) is
+//!
+//! ```text
+//! H[:, i] = (s(+a·A_i) − s(−a·A_i)) / (2a),
+//! ```
+//!
+//! where s(·) is whatever the [`Bench`] returns for a command vector: a simulated mirror and sensor
+//! ([`SimulatedBench`]), or a real one behind any type that implements the trait (or a closure in an
+//! [`FnBench`]). The difference cancels the bench's static aberration and, to first order, its
+//! non-linearity. With independent slope noise of σ radians on each reading, each entry of H carries
+//! noise of σ / (a √2).
+//!
+//! For a noise-free geometric model the result equals G·R_opd·A (sensor operator times the mirror's
+//! OPD influence matrix times A), which [`model_interaction_matrix`] computes directly with sparse
+//! products.
+//!
+//! ```
+//! use faer::Mat;
+//! use wtao::sensing::calibration::{PushPull, SimulatedBench, model_interaction_matrix, push_pull};
+//! use wtao::optics::mirror::{DEFAULT_CUTOFF, Influence, Layout, Mirror, Stroke};
+//! use wtao::optics::pupil::Pupil;
+//! use wtao::sensing::shack_hartmann::ShackHartmann;
+//! let pupil = Pupil::new(64, 3.0, 0.27, None).unwrap();
+//! let woofer = Mirror::new(
+//!     &pupil,
+//!     &Layout::SquareMinusCorners { n: 8, per_corner: 3 },
+//!     3.0 / 7.0,
+//!     Influence::Gaussian { coupling: 0.3, cutoff: DEFAULT_CUTOFF },
+//!     &Stroke::Uniform(25e-6),
+//! )
+//! .unwrap();
+//! let wfs = ShackHartmann::new(&pupil, 8, 0.5).unwrap();
+//! let zonal = Mat::<f64>::identity(52, 52);
+//! let mut bench = SimulatedBench::new(&woofer, &wfs).unwrap();
+//! let h = push_pull(&mut bench, zonal.as_ref(), &PushPull { amplitude: 1e-7, noise_rms: 0.0, seed: 0 }).unwrap();
+//! let model = model_interaction_matrix(&woofer, &wfs, zonal.as_ref()).unwrap();
+//! assert!((&h - &model).norm_max() < 1e-12 * model.norm_max());
+//! ```
+
+use faer::sparse::linalg::matmul::{sparse_dense_matmul, sparse_sparse_matmul};
+use faer::{Accum, Mat, MatRef, Par};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::optics::mirror::Mirror;
+use crate::sensing::shack_hartmann::{ShackHartmann, add_gaussian_noise};
+use crate::{Error, Result};
+
+/// Anything that turns actuator commands into slopes: a simulated system or a real bench.
+pub trait Bench {
+    /// Length of a command vector.
+    fn n_actuators(&self) -> usize;
+    /// Length of a slope vector.
+    fn n_slopes(&self) -> usize;
+    /// Applies `commands` (surface metres) and writes the resulting slopes (radians) into `slopes`.
+    fn measure(&mut self, commands: &[f64], slopes: &mut [f64]) -> Result<()>;
+}
+
+/// A noise-free simulated bench: one mirror seen by a geometric Shack-Hartmann on the same pupil.
+///
+/// It refuses (with an error) a command beyond the mirror's stroke, since a real mirror would clip it
+/// and the measured column would be wrong: lower the poke amplitude.
+#[derive(Debug)]
+pub struct SimulatedBench<'a> {
+    mirror: &'a Mirror,
+    sensor: &'a ShackHartmann,
+    opd: Vec<f64>,
+}
+
+impl<'a> SimulatedBench<'a> {
+    /// Pairs a mirror and a sensor built on the same pupil (checked by its number of points).
+    pub fn new(mirror: &'a Mirror, sensor: &'a ShackHartmann) -> Result<SimulatedBench<'a>> {
+        if mirror.n_points() != sensor.n_points() {
+            return Err(Error::shape(
+                "mirror and sensor pupil points",
+                mirror.n_points(),
+                sensor.n_points(),
+            ));
+        }
+        Ok(SimulatedBench {
+            mirror,
+            sensor,
+            opd: vec![0.0; mirror.n_points()],
+        })
+    }
+}
+
+impl Bench for SimulatedBench<'_> {
+    fn n_actuators(&self) -> usize {
+        self.mirror.n_actuators()
+    }
+
+    fn n_slopes(&self) -> usize {
+        self.sensor.n_slopes()
+    }
+
+    fn measure(&mut self, commands: &[f64], slopes: &mut [f64]) -> Result<()> {
+        if let Some((i, a)) = commands
+            .iter()
+            .zip(self.mirror.stroke())
+            .enumerate()
+            .find(|(_, (a, s))| a.abs() > **s)
+        {
+            return Err(Error::invalid(
+                format!("poke command on actuator {i}"),
+                a.0,
+                format!(
+                    "must be within the stroke ±{}; lower the poke amplitude",
+                    a.1
+                ),
+            ));
+        }
+        self.mirror.opd(commands, &mut self.opd)?;
+        self.sensor.measure(&self.opd, slopes)
+    }
+}
+
+/// A [`Bench`] from a closure `(commands, slopes) -> Result<()>` and the two vector lengths.
+pub struct FnBench<F> {
+    n_actuators: usize,
+    n_slopes: usize,
+    f: F,
+}
+
+impl<F: FnMut(&[f64], &mut [f64]) -> Result<()>> FnBench<F> {
+    /// Wraps `f`, which maps `n_actuators` commands to `n_slopes` slopes.
+    pub fn new(n_actuators: usize, n_slopes: usize, f: F) -> FnBench<F> {
+        FnBench {
+            n_actuators,
+            n_slopes,
+            f,
+        }
+    }
+}
+
+impl<F: FnMut(&[f64], &mut [f64]) -> Result<()>> Bench for FnBench<F> {
+    fn n_actuators(&self) -> usize {
+        self.n_actuators
+    }
+
+    fn n_slopes(&self) -> usize {
+        self.n_slopes
+    }
+
+    fn measure(&mut self, commands: &[f64], slopes: &mut [f64]) -> Result<()> {
+        (self.f)(commands, slopes)
+    }
+}
+
+/// How to poke: amplitude, and optional simulated slope noise from a seeded stream.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PushPull {
+    /// Poke amplitude a in surface metres per unit entry of a command column (finite, > 0).
+    pub amplitude: f64,
+    /// RMS in radians of independent Gaussian noise added to every slope reading (0 for none).
+    pub noise_rms: f64,
+    /// Seed of the ChaCha8 noise stream (unused when `noise_rms` is 0).
+    pub seed: u64,
+}
+
+/// Measures H (slopes × columns of `commands`) by push-pull pokes of each column through `bench`.
+///
+/// Errors if the amplitude or noise is out of range, if `commands` does not have one row per actuator
+/// of the bench, or if the bench fails (e.g. a poke beyond stroke in a [`SimulatedBench`]).
+pub fn push_pull<B: Bench + ?Sized>(
+    bench: &mut B,
+    commands: MatRef<'_, f64>,
+    how: &PushPull,
+) -> Result<Mat<f64>> {
+    let a = how.amplitude;
+    if !(a.is_finite() && a > 0.0) {
+        return Err(Error::invalid(
+            "poke amplitude",
+            a,
+            "must be finite and > 0 surface metres",
+        ));
+    }
+    if !(how.noise_rms.is_finite() && how.noise_rms >= 0.0) {
+        return Err(Error::invalid(
+            "calibration slope noise rms",
+            how.noise_rms,
+            "must be finite and >= 0 radians",
+        ));
+    }
+    let n_act = bench.n_actuators();
+    if commands.nrows() != n_act {
+        return Err(Error::shape(
+            "calibration command matrix (actuators x modes)",
+            format!("{n_act} rows"),
+            format!("{} x {}", commands.nrows(), commands.ncols()),
+        ));
+    }
+    let n_s = bench.n_slopes();
+    let mut rng = ChaCha8Rng::seed_from_u64(how.seed);
+    let mut cmd = vec![0.0; n_act];
+    let (mut plus, mut minus) = (vec![0.0; n_s], vec![0.0; n_s]);
+    let mut h = Mat::<f64>::zeros(n_s, commands.ncols());
+    for i in 0..commands.ncols() {
+        for (sign, out) in [(1.0, &mut plus), (-1.0, &mut minus)] {
+            for (c, &v) in cmd.iter_mut().zip(commands.col(i).iter()) {
+                *c = sign * a * v;
+            }
+            bench.measure(&cmd, out)?;
+            add_gaussian_noise(out, how.noise_rms, &mut rng)?;
+        }
+        for (r, (p, m)) in plus.iter().zip(&minus).enumerate() {
+            h[(r, i)] = (p - m) / (2.0 * a);
+        }
+    }
+    Ok(h)
+}
+
+/// The model interaction matrix G · R_opd · A (slopes × columns of `commands`) of a mirror and a
+/// geometric sensor on the same pupil, by sparse products.
+pub fn model_interaction_matrix(
+    mirror: &Mirror,
+    sensor: &ShackHartmann,
+    commands: MatRef<'_, f64>,
+) -> Result<Mat<f64>> {
+    if mirror.n_points() != sensor.n_points() {
+        return Err(Error::shape(
+            "mirror and sensor pupil points",
+            mirror.n_points(),
+            sensor.n_points(),
+        ));
+    }
+    if commands.nrows() != mirror.n_actuators() {
+        return Err(Error::shape(
+            "command matrix (actuators x modes)",
+            format!("{} rows", mirror.n_actuators()),
+            format!("{} x {}", commands.nrows(), commands.ncols()),
+        ));
+    }
+    let gr = sparse_sparse_matmul(
+        sensor.gradient_operator().as_ref(),
+        mirror.opd_influence().as_ref(),
+        1.0,
+        Par::Seq,
+    )
+    .map_err(|e| Error::Numerical(format!("sparse product G·R: {e:?}")))?;
+    let mut h = Mat::<f64>::zeros(sensor.n_slopes(), commands.ncols());
+    sparse_dense_matmul(
+        h.as_mut(),
+        Accum::Replace,
+        gr.as_ref(),
+        commands,
+        1.0,
+        Par::Seq,
+    );
+    Ok(h)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::optics::mirror::{DEFAULT_CUTOFF, Influence, Layout, Stroke};
+    use crate::optics::pupil::Pupil;
+
+    fn system() -> (Pupil, Mirror, ShackHartmann) {
+        let pupil = Pupil::new(96, 3.0, 0.27, None).unwrap();
+        let m = Mirror::new(
+            &pupil,
+            &Layout::Square { n: 13 },
+            3.0 / 12.0,
+            Influence::Gaussian {
+                coupling: 0.15,
+                cutoff: DEFAULT_CUTOFF,
+            },
+            &Stroke::Uniform(1.5e-6),
+        )
+        .unwrap();
+        let wfs = ShackHartmann::new(&pupil, 12, 0.5).unwrap();
+        (pupil, m, wfs)
+    }
+
+    /// A modal command matrix: smooth, non-trivial columns (cosines across the actuator grid).
+    fn modes(m: &Mirror, n_modes: usize) -> Mat<f64> {
+        Mat::from_fn(m.n_actuators(), n_modes, |i, j| {
+            let [x, y] = m.positions()[i];
+            ((j + 1) as f64 * 0.7 * x + (j % 3) as f64 * y).cos() * 0.5
+        })
+    }
+
+    #[test]
+    fn noise_free_push_pull_equals_g_r_a() {
+        let (pupil, m, wfs) = system();
+        let mut bench = SimulatedBench::new(&m, &wfs).unwrap();
+        for a in [
+            Mat::<f64>::identity(m.n_actuators(), m.n_actuators()),
+            modes(&m, 20),
+        ] {
+            let h = push_pull(
+                &mut bench,
+                a.as_ref(),
+                &PushPull {
+                    amplitude: 5e-7,
+                    noise_rms: 0.0,
+                    seed: 1,
+                },
+            )
+            .unwrap();
+            let model = model_interaction_matrix(&m, &wfs, a.as_ref()).unwrap();
+            assert_eq!((h.nrows(), h.ncols()), (wfs.n_slopes(), a.ncols()));
+            let err = (&h - &model).norm_max();
+            assert!(
+                err < 1e-12 * model.norm_max(),
+                "err {err} vs scale {}",
+                model.norm_max()
+            );
+            // And G·R·A by dense products agrees with the sparse path.
+            let g = wfs.gradient_operator().to_dense();
+            let r = m.opd_influence_dense().unwrap();
+            let dense = &g * &r * &a;
+            assert!((&dense - &model).norm_max() < 1e-12 * model.norm_max());
+        }
+        assert_eq!(pupil.n_valid(), m.n_points());
+    }
+
+    #[test]
+    fn noise_in_h_has_rms_sigma_over_a_root_two() {
+        let (_, m, wfs) = system();
+        let a = modes(&m, 30);
+        let model = model_interaction_matrix(&m, &wfs, a.as_ref()).unwrap();
+        let mut bench = SimulatedBench::new(&m, &wfs).unwrap();
+        let (sigma, amp) = (0.02, 2e-7);
+        let h = push_pull(
+            &mut bench,
+            a.as_ref(),
+            &PushPull {
+                amplitude: amp,
+                noise_rms: sigma,
+                seed: 42,
+            },
+        )
+        .unwrap();
+        let d = &h - &model;
+        let n = (d.nrows() * d.ncols()) as f64;
+        let rms = (d.squared_norm_l2() / n).sqrt();
+        let expected = sigma / (amp * 2f64.sqrt());
+        assert!(
+            (rms / expected - 1.0).abs() < 0.1,
+            "rms {rms}, expected {expected} over {n} entries"
+        );
+        // Same seed, same matrix; another seed, another one.
+        let h2 = push_pull(
+            &mut bench,
+            a.as_ref(),
+            &PushPull {
+                amplitude: amp,
+                noise_rms: sigma,
+                seed: 42,
+            },
+        )
+        .unwrap();
+        assert_eq!(h, h2);
+        let h3 = push_pull(
+            &mut bench,
+            a.as_ref(),
+            &PushPull {
+                amplitude: amp,
+                noise_rms: sigma,
+                seed: 43,
+            },
+        )
+        .unwrap();
+        assert!(h != h3);
+    }
+
+    #[test]
+    fn push_pull_cancels_a_static_offset_and_a_quadratic_non_linearity() {
+        // A bench with a static slope offset and an even (quadratic) response: push-pull removes both.
+        let h_true = Mat::<f64>::from_fn(6, 3, |i, j| (i + 2 * j) as f64 - 3.0);
+        let mut bench = FnBench::new(3, 6, |c: &[f64], s: &mut [f64]| {
+            for (i, out) in s.iter_mut().enumerate() {
+                let lin: f64 = (0..3).map(|j| h_true[(i, j)] * c[j]).sum();
+                *out = 0.3 + lin + 5.0 * lin * lin;
+            }
+            Ok(())
+        });
+        let eye = Mat::<f64>::identity(3, 3);
+        let h = push_pull(
+            &mut bench,
+            eye.as_ref(),
+            &PushPull {
+                amplitude: 1e-3,
+                noise_rms: 0.0,
+                seed: 0,
+            },
+        )
+        .unwrap();
+        assert!((&h - &h_true).norm_max() < 1e-10);
+    }
+
+    #[test]
+    fn bad_input_is_an_error_naming_it() {
+        let (pupil, m, wfs) = system();
+        let mut bench = SimulatedBench::new(&m, &wfs).unwrap();
+        let eye = Mat::<f64>::identity(m.n_actuators(), m.n_actuators());
+        let run = |bench: &mut SimulatedBench, a: MatRef<f64>, amplitude, noise_rms| {
+            push_pull(
+                bench,
+                a,
+                &PushPull {
+                    amplitude,
+                    noise_rms,
+                    seed: 0,
+                },
+            )
+            .unwrap_err()
+            .to_string()
+        };
+        assert!(run(&mut bench, eye.as_ref(), 0.0, 0.0).contains("poke amplitude = 0"));
+        assert!(run(&mut bench, eye.as_ref(), 1e-7, -0.1).contains("noise rms = -0.1"));
+        let wrong = Mat::<f64>::identity(5, 5);
+        assert!(run(&mut bench, wrong.as_ref(), 1e-7, 0.0).contains("169 rows"));
+        // A poke beyond the 1.5 µm stroke is refused, naming the actuator.
+        let e = run(&mut bench, eye.as_ref(), 2e-6, 0.0);
+        assert!(e.contains("poke command on actuator 0 = 0.000002"), "{e}");
+        // Mirror and sensor on different pupils.
+        let other = Pupil::new(64, 3.0, 0.27, None).unwrap();
+        let wfs2 = ShackHartmann::new(&other, 8, 0.5).unwrap();
+        assert!(SimulatedBench::new(&m, &wfs2).is_err());
+        assert!(model_interaction_matrix(&m, &wfs2, eye.as_ref()).is_err());
+        assert!(model_interaction_matrix(&m, &wfs, wrong.as_ref()).is_err());
+        assert!(pupil.n_valid() > 0);
+    }
+
+    /// Cost of a zonal push-pull calibration of a ShaneAO-like tweeter (32×32, 128-point pupil,
+    /// 16×16 sensor). Run with
+    /// `cargo test --release -p wtao shaneao_like_zonal_calibration -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn shaneao_like_zonal_calibration() {
+        let t0 = std::time::Instant::now();
+        let pupil = Pupil::new(128, 3.0, 0.8 / 3.0, None).unwrap();
+        let m = Mirror::new(
+            &pupil,
+            &Layout::Square { n: 32 },
+            3.0 / 30.0,
+            Influence::Gaussian {
+                coupling: 0.15,
+                cutoff: DEFAULT_CUTOFF,
+            },
+            &Stroke::Uniform(1.5e-6),
+        )
+        .unwrap();
+        let wfs = ShackHartmann::new(&pupil, 16, 0.5).unwrap();
+        let t1 = std::time::Instant::now();
+        let eye = Mat::<f64>::identity(1024, 1024);
+        let mut bench = SimulatedBench::new(&m, &wfs).unwrap();
+        let how = PushPull {
+            amplitude: 1e-7,
+            noise_rms: 0.0,
+            seed: 0,
+        };
+        let h = push_pull(&mut bench, eye.as_ref(), &how).unwrap();
+        let t2 = std::time::Instant::now();
+        let model = model_interaction_matrix(&m, &wfs, eye.as_ref()).unwrap();
+        let t3 = std::time::Instant::now();
+        println!(
+            "ShaneAO-like: {} points, {} of 1024 actuators illuminated, {} slopes, R nnz {}; \
+             build {:?}, push-pull (2048 pokes) {:?}, model G·R·A {:?}",
+            pupil.n_valid(),
+            m.illuminated_actuators().len(),
+            wfs.n_slopes(),
+            m.opd_influence().val().len(),
+            t1 - t0,
+            t2 - t1,
+            t3 - t2
+        );
+        assert!((&h - &model).norm_max() < 1e-12 * model.norm_max());
+    }
+}

@@ -1,0 +1,1088 @@
+//! Modal reconstructors, paper eq. H: `H† = (Q + Hᵀ P H)⁻¹ Hᵀ P`.
+//!
+//! `H` is the interaction matrix (slopes × modes), `H†` (modes × slopes) maps slopes to mode
+//! coefficients, `c = H† s` (eq. R), and `R = A H†` maps slopes to actuator commands (eq. R2).
+//! The named variants choose `P` (slope weighting) and `Q` (regularisation):
+//!
+//! | [`Method`] | `P` | `Q` | solved by |
+//! | --- | --- | --- | --- |
+//! | `LeastSquares` | `I` | `0` | SVD of `H` (full rank required) |
+//! | `TruncatedSvd` | `I` | — | SVD, singular values below `threshold σ_max` dropped |
+//! | `Tikhonov` | `I` | `λ I` | SVD filter `σ / (σ² + λ)` |
+//! | `MinimumVariance` | `I / σ_n²` | `C⁻¹` | Cholesky in whitened coordinates |
+//!
+//! Actuator penalties add `Q += μ Aᵀ Pₐ A` with `Pₐ = p pᵀ / pᵀp` the projector onto an actuator
+//! pattern `p` (waffle, piston; see [`waffle_pattern`], [`piston_pattern`]); with penalties the
+//! normal equations `(Q + HᵀPH) X = HᵀP` are solved by Cholesky.
+//!
+//! Minimum variance (MAP) never inverts the prior covariance `C` (modes × modes, m², e.g.
+//! [`crate::modes::modal_covariance`] or, for Zernikes, [`crate::modes::zernike::noll_covariance`]
+//! scaled): with `C = S Sᵀ` (`S = V Λ^(1/2)` from its eigendecomposition, zero-variance
+//! directions (below 1e-12 of the largest variance) dropped), `c = S z` turns eq. H into
+//! `H† = S (I + Sᵀ Hᵀ P H S)⁻¹ Sᵀ Hᵀ P`, algebraically the same matrix, whose system matrix has
+//! every eigenvalue ≥ 1. A mode with zero prior variance (Noll's piston) is never estimated.
+//!
+//! No ill-conditioned matrix is ever inverted explicitly; the diagnostics kept with the result
+//! report the condition number of `H` and of the system actually solved, the noise propagation
+//! `trace(H† H†ᵀ)` (the coefficient error variance per unit slope noise variance, for white
+//! noise), and the number of modes kept.
+
+use crate::{Error, Result};
+use faer::linalg::solvers::Solve;
+use faer::{Mat, MatRef, Side};
+
+/// Which reconstructor to build (the choice of `P` and `Q` in eq. H).
+#[derive(Clone, Debug)]
+pub enum Method {
+    /// Least squares, `P = I`, `Q = 0`.
+    LeastSquares,
+    /// Truncated SVD: singular values below `threshold × σ_max` are dropped; `threshold` in
+    /// (0, 1).
+    TruncatedSvd {
+        /// Relative singular-value threshold.
+        threshold: f64,
+    },
+    /// Tikhonov, `Q = λ I` (`λ ≥ 0`, in units of `HᵀH`: slope² per coefficient²).
+    Tikhonov {
+        /// Regularisation weight.
+        lambda: f64,
+    },
+    /// Minimum variance / MAP: `P = I / noise_rms²` (white slope noise of that RMS, in slope
+    /// units), `Q = covariance⁻¹` (the modes' prior covariance, modes × modes, in
+    /// coefficient units², symmetric positive semi-definite).
+    MinimumVariance {
+        /// Slope noise RMS, > 0.
+        noise_rms: f64,
+        /// Prior covariance of the mode coefficients.
+        covariance: Mat<f64>,
+    },
+}
+
+/// An actuator penalty `μ Aᵀ Pₐ A`, `Pₐ` the projector onto `pattern` (one entry per actuator).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ActuatorPenalty {
+    /// Actuator pattern to suppress (any non-zero scale).
+    pub pattern: Vec<f64>,
+    /// Penalty weight `μ ≥ 0`, in units of `HᵀPH`.
+    pub weight: f64,
+}
+
+/// Diagnostics kept with a reconstructor.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Diagnostics {
+    /// Condition number of `H`, `σ_max / σ_min` (infinite if rank deficient).
+    pub condition_h: f64,
+    /// Condition number of the system actually solved (for SVD variants, the ratio of the
+    /// largest to the smallest singular value used or filtered denominator; for Cholesky
+    /// variants, of the system matrix).
+    pub condition_system: f64,
+    /// `trace(H† H†ᵀ)`: coefficient error variance per unit white slope-noise variance.
+    pub noise_propagation: f64,
+    /// Modes kept (TSVD: singular values above threshold; otherwise all).
+    pub modes_kept: usize,
+    /// Singular values of `H`, decreasing.
+    pub singular_values: Vec<f64>,
+}
+
+/// A reconstructor `H†` (modes × slopes) with its diagnostics.
+#[derive(Clone, Debug)]
+pub struct Reconstructor {
+    matrix: Mat<f64>,
+    diagnostics: Diagnostics,
+}
+
+impl Reconstructor {
+    /// `H†` (modes × slopes).
+    pub fn matrix(&self) -> MatRef<'_, f64> {
+        self.matrix.as_ref()
+    }
+    /// The diagnostics of the build.
+    pub fn diagnostics(&self) -> &Diagnostics {
+        &self.diagnostics
+    }
+    /// Mode coefficients `c = H† s` for one slope vector.
+    pub fn apply(&self, slopes: &[f64]) -> Result<Vec<f64>> {
+        if slopes.len() != self.matrix.ncols() {
+            return Err(Error::shape("slopes", self.matrix.ncols(), slopes.len()));
+        }
+        Ok((0..self.matrix.nrows())
+            .map(|i| {
+                (0..slopes.len())
+                    .map(|j| self.matrix[(i, j)] * slopes[j])
+                    .sum()
+            })
+            .collect())
+    }
+}
+
+/// Builds `H†` for `h` (slopes × modes) by `method`, without actuator penalties.
+pub fn build(h: MatRef<'_, f64>, method: &Method) -> Result<Reconstructor> {
+    build_with_penalties(h, method, None, &[])
+}
+
+/// Builds `H†` with actuator penalties `Q += Σ μ Aᵀ Pₐ A`; `a` is the basis' `A` (actuators ×
+/// modes), required when `penalties` is not empty.
+pub fn build_with_penalties(
+    h: MatRef<'_, f64>,
+    method: &Method,
+    a: Option<MatRef<'_, f64>>,
+    penalties: &[ActuatorPenalty],
+) -> Result<Reconstructor> {
+    let (ns, nm) = (h.nrows(), h.ncols());
+    if ns == 0 || nm == 0 {
+        return Err(Error::shape(
+            "H (slopes x modes)",
+            "at least 1 x 1",
+            format!("{ns} x {nm}"),
+        ));
+    }
+    if let Some(v) = (0..nm)
+        .flat_map(|j| (0..ns).map(move |i| (i, j)))
+        .map(|(i, j)| h[(i, j)])
+        .find(|v| !v.is_finite())
+    {
+        return Err(Error::invalid("H", v, "entries must be finite"));
+    }
+    let (sv, u, v) = thin_svd(h)?;
+    let (u, v) = (u.as_ref(), v.as_ref());
+    let smax = sv[0];
+    let smin = sv[sv.len() - 1];
+    let condition_h = if smin > 0.0 {
+        smax / smin
+    } else {
+        f64::INFINITY
+    };
+    let rank_floor = smax * f64::EPSILON * ns.max(nm) as f64;
+    // Penalty vectors u_k = sqrt(mu) Aᵀ p / |p| (modes), so Q_pen = Σ u_k u_kᵀ.
+    let pen = penalty_vectors(nm, a, penalties)?;
+
+    let svd_filter = |f: &dyn Fn(f64) -> f64| -> Mat<f64> {
+        // V diag(f(σ)) Uᵀ
+        let k = sv.len();
+        let vs = Mat::from_fn(nm, k, |i, j| v[(i, j)] * f(sv[j]));
+        let mut out = Mat::zeros(nm, ns);
+        // Large products (ELT size: 4632 × 4632 × 9264) on faer's parallel path.
+        let par = if (nm * k) as f64 * ns as f64 > 2e9 {
+            faer::Par::rayon(0)
+        } else {
+            faer::Par::Seq
+        };
+        faer::linalg::matmul::matmul(
+            out.as_mut(),
+            faer::Accum::Replace,
+            vs.as_ref(),
+            u.transpose(),
+            1.0,
+            par,
+        );
+        out
+    };
+
+    let (matrix, condition_system, modes_kept) = match method {
+        Method::TruncatedSvd { threshold } => {
+            if !(threshold.is_finite() && *threshold > 0.0 && *threshold < 1.0) {
+                return Err(Error::invalid("threshold", threshold, "must be in (0, 1)"));
+            }
+            if !pen.is_empty() {
+                return Err(Error::invalid(
+                    "penalties",
+                    penalties.len(),
+                    "actuator penalties need a regularised method (Tikhonov, MinimumVariance or LeastSquares)",
+                ));
+            }
+            let cut = threshold * smax;
+            let kept = sv.iter().filter(|&&s| s >= cut && s > 0.0).count();
+            let smallest = sv[kept - 1];
+            (
+                svd_filter(&|s| if s >= cut && s > 0.0 { 1.0 / s } else { 0.0 }),
+                smax / smallest,
+                kept,
+            )
+        }
+        Method::LeastSquares | Method::Tikhonov { .. } if pen.is_empty() => {
+            let lambda = match method {
+                Method::Tikhonov { lambda } => {
+                    if !(lambda.is_finite() && *lambda >= 0.0) {
+                        return Err(Error::invalid("lambda", lambda, "must be finite and >= 0"));
+                    }
+                    *lambda
+                }
+                _ => 0.0,
+            };
+            if lambda == 0.0 && smin <= rank_floor {
+                return Err(rank_error(condition_h));
+            }
+            // LS solves with H itself (its SVD); Tikhonov's system is HᵀH + λI.
+            let cond = if lambda == 0.0 {
+                condition_h
+            } else {
+                (smax * smax + lambda) / (smin * smin + lambda)
+            };
+            (svd_filter(&|s| s / (s * s + lambda)), cond, nm)
+        }
+        Method::LeastSquares | Method::Tikhonov { .. } => {
+            let lambda = match method {
+                Method::Tikhonov { lambda } => {
+                    if !(lambda.is_finite() && *lambda >= 0.0) {
+                        return Err(Error::invalid("lambda", lambda, "must be finite and >= 0"));
+                    }
+                    *lambda
+                }
+                _ => 0.0,
+            };
+            let mut n = h.transpose() * h;
+            for i in 0..nm {
+                n[(i, i)] += lambda;
+            }
+            add_outer(&mut n, &pen);
+            let rhs = h.transpose().to_owned();
+            let (x, cond) = cholesky_solve(n, rhs)?;
+            (x, cond, nm)
+        }
+        Method::MinimumVariance {
+            noise_rms,
+            covariance,
+        } => {
+            if !(noise_rms.is_finite() && *noise_rms > 0.0) {
+                return Err(Error::invalid(
+                    "noise_rms",
+                    noise_rms,
+                    "must be finite and > 0",
+                ));
+            }
+            let s = covariance_factor(covariance.as_ref(), nm)?;
+            let p = 1.0 / (noise_rms * noise_rms);
+            let hs = h * &s; // slopes × r
+            let r = s.ncols();
+            let mut n = hs.transpose() * &hs * faer::Scale(p);
+            for i in 0..r {
+                n[(i, i)] += 1.0;
+            }
+            let pen_z: Vec<Vec<f64>> = pen
+                .iter()
+                .map(|uk| {
+                    (0..r)
+                        .map(|j| (0..nm).map(|i| s[(i, j)] * uk[i]).sum())
+                        .collect()
+                })
+                .collect();
+            add_outer(&mut n, &pen_z);
+            let rhs = hs.transpose() * faer::Scale(p);
+            let (x, cond) = cholesky_solve(n, rhs)?;
+            (&s * x, cond, nm)
+        }
+    };
+    let noise_propagation = matrix.squared_norm_l2();
+    Ok(Reconstructor {
+        matrix,
+        diagnostics: Diagnostics {
+            condition_h,
+            condition_system,
+            noise_propagation,
+            modes_kept,
+            singular_values: sv,
+        },
+    })
+}
+
+/// Thin SVD `H = U diag(s) Vᵀ` (singular values decreasing), on faer's parallel path for
+/// ELT-size matrices (8800 × 4400: 10¹¹ multiply-adds), sequential below.
+fn thin_svd(h: MatRef<'_, f64>) -> Result<(Vec<f64>, Mat<f64>, Mat<f64>)> {
+    use faer::dyn_stack::{MemBuffer, MemStack};
+    use faer::linalg::svd::{self, ComputeSvdVectors};
+    let (m, n) = h.shape();
+    let k = m.min(n);
+    let work = m as f64 * n as f64 * k as f64;
+    let par = if work > 1e10 {
+        faer::Par::rayon(0)
+    } else {
+        faer::Par::Seq
+    };
+    let mut u = Mat::<f64>::zeros(m, k);
+    let mut v = Mat::<f64>::zeros(n, k);
+    let mut s = faer::diag::Diag::<f64>::zeros(k);
+    let scratch = svd::svd_scratch::<f64>(
+        m,
+        n,
+        ComputeSvdVectors::Thin,
+        ComputeSvdVectors::Thin,
+        par,
+        Default::default(),
+    );
+    svd::svd(
+        h,
+        s.as_mut(),
+        Some(u.as_mut()),
+        Some(v.as_mut()),
+        par,
+        MemStack::new(&mut MemBuffer::new(scratch)),
+        Default::default(),
+    )
+    .map_err(|e| Error::Numerical(format!("SVD of H failed: {e:?}")))?;
+    let sv = s.column_vector().iter().copied().collect();
+    Ok((sv, u, v))
+}
+
+fn rank_error(cond: f64) -> Error {
+    Error::Numerical(format!(
+        "H is rank deficient (condition number {cond:.3e}): some modes are invisible to the sensor; \
+         use TruncatedSvd, Tikhonov, MinimumVariance or an actuator penalty"
+    ))
+}
+
+fn penalty_vectors(
+    nm: usize,
+    a: Option<MatRef<'_, f64>>,
+    penalties: &[ActuatorPenalty],
+) -> Result<Vec<Vec<f64>>> {
+    if penalties.is_empty() {
+        return Ok(Vec::new());
+    }
+    let a = a.ok_or_else(|| {
+        Error::invalid(
+            "a",
+            "None",
+            "actuator penalties need the basis' A (actuators x modes)",
+        )
+    })?;
+    if a.ncols() != nm {
+        return Err(Error::shape("A's columns against H's modes", nm, a.ncols()));
+    }
+    penalties
+        .iter()
+        .enumerate()
+        .map(|(k, pnl)| {
+            if pnl.pattern.len() != a.nrows() {
+                return Err(Error::shape(
+                    format!("penalties[{k}].pattern against A's actuators"),
+                    a.nrows(),
+                    pnl.pattern.len(),
+                ));
+            }
+            if !(pnl.weight.is_finite() && pnl.weight >= 0.0) {
+                return Err(Error::invalid(
+                    format!("penalties[{k}].weight"),
+                    pnl.weight,
+                    "must be finite and >= 0",
+                ));
+            }
+            let norm = pnl.pattern.iter().map(|x| x * x).sum::<f64>().sqrt();
+            if !(norm.is_finite() && norm > 0.0) {
+                return Err(Error::invalid(
+                    format!("penalties[{k}].pattern"),
+                    "zero or non-finite",
+                    "needs a finite, non-zero pattern",
+                ));
+            }
+            let scale = pnl.weight.sqrt() / norm;
+            Ok((0..nm)
+                .map(|j| {
+                    scale
+                        * (0..a.nrows())
+                            .map(|i| a[(i, j)] * pnl.pattern[i])
+                            .sum::<f64>()
+                })
+                .collect())
+        })
+        .collect()
+}
+
+fn add_outer(n: &mut Mat<f64>, vecs: &[Vec<f64>]) {
+    for u in vecs {
+        for i in 0..u.len() {
+            for j in 0..u.len() {
+                n[(i, j)] += u[i] * u[j];
+            }
+        }
+    }
+}
+
+/// Solves the SPD system `N X = B` by Cholesky and returns `X` with `cond(N)` (from its
+/// eigenvalues).
+fn cholesky_solve(n: Mat<f64>, rhs: Mat<f64>) -> Result<(Mat<f64>, f64)> {
+    let eig = n
+        .self_adjoint_eigenvalues(Side::Lower)
+        .map_err(|e| Error::Numerical(format!("eigenvalues of the normal matrix failed: {e:?}")))?;
+    let (lo, hi) = (eig[0], eig[eig.len() - 1]);
+    let cond = if lo > 0.0 { hi / lo } else { f64::INFINITY };
+    if lo.is_nan() || lo <= hi * f64::EPSILON * n.nrows() as f64 {
+        return Err(rank_error(cond));
+    }
+    let llt = n.llt(Side::Lower).map_err(|_| rank_error(cond))?;
+    Ok((llt.solve(rhs.as_ref()), cond))
+}
+
+/// `S` with `C = S Sᵀ`, from the eigendecomposition of `C`; directions with (relative)
+/// eigenvalue below 1e-12 are dropped, negative ones below -1e-6 are an error.
+fn covariance_factor(c: MatRef<'_, f64>, nm: usize) -> Result<Mat<f64>> {
+    if c.nrows() != nm || c.ncols() != nm {
+        return Err(Error::shape(
+            "covariance against H's modes",
+            format!("{nm} x {nm}"),
+            format!("{} x {}", c.nrows(), c.ncols()),
+        ));
+    }
+    for i in 0..nm {
+        for j in 0..nm {
+            let (x, y) = (c[(i, j)], c[(j, i)]);
+            if !x.is_finite() {
+                return Err(Error::invalid("covariance", x, "entries must be finite"));
+            }
+            if (x - y).abs() > 1e-10 * (x.abs() + y.abs()).max(f64::MIN_POSITIVE) {
+                return Err(Error::invalid(
+                    format!("covariance[({i}, {j})]"),
+                    x,
+                    format!("must equal covariance[({j}, {i})] = {y} (symmetric)"),
+                ));
+            }
+        }
+    }
+    // Decompose C / max|C_ij| (covariances in m² are ~1e-13; keep the solver in unit range).
+    let scale = (0..nm)
+        .flat_map(|j| (0..nm).map(move |i| (i, j)))
+        .map(|(i, j)| c[(i, j)].abs())
+        .fold(0.0, f64::max);
+    if scale == 0.0 {
+        return Err(Error::invalid(
+            "covariance",
+            "all zero",
+            "must be positive semi-definite and non-zero",
+        ));
+    }
+    let cs = Mat::from_fn(nm, nm, |i, j| c[(i, j)] / scale);
+    let evd = cs.self_adjoint_eigen(Side::Lower).map_err(|e| {
+        Error::Numerical(format!(
+            "eigendecomposition of the covariance failed: {e:?}"
+        ))
+    })?;
+    let vals: Vec<f64> = evd.S().column_vector().iter().copied().collect();
+    let top = vals.iter().copied().fold(0.0, f64::max);
+    if top <= 0.0 {
+        return Err(Error::invalid(
+            "covariance",
+            "no positive eigenvalue",
+            "must be positive semi-definite and non-zero",
+        ));
+    }
+    if let Some(&neg) = vals.iter().find(|&&l| l < -1e-6 * top) {
+        return Err(Error::invalid(
+            "covariance",
+            format!("eigenvalue {neg:e}"),
+            "must be positive semi-definite",
+        ));
+    }
+    // Covariances computed by FFT or quadrature are positive semi-definite only to rounding
+    // (~1e-12 of the largest variance); directions below 1e-12 are treated as zero variance.
+    let keep: Vec<usize> = (0..nm).filter(|&k| vals[k] > 1e-12 * top).collect();
+    let u = evd.U();
+    Ok(Mat::from_fn(nm, keep.len(), |i, j| {
+        u[(i, keep[j])] * (vals[keep[j]] * scale).sqrt()
+    }))
+}
+
+/// The piston pattern (all ones) for `n_actuators`.
+pub fn piston_pattern(n_actuators: usize) -> Vec<f64> {
+    vec![1.0; n_actuators]
+}
+
+/// The waffle pattern `(-1)^(i + j)` of actuators on a square grid, from their positions
+/// (metres); `(i, j)` are the grid indices, inferred from the smallest spacing. Errors if the
+/// positions are not on a regular grid.
+pub fn waffle_pattern(positions: &[(f64, f64)]) -> Result<Vec<f64>> {
+    if positions.is_empty() {
+        return Err(Error::invalid(
+            "positions",
+            "none",
+            "need at least one actuator",
+        ));
+    }
+    let index = |c: &dyn Fn(&(f64, f64)) -> f64| -> Result<Vec<i64>> {
+        let mut v: Vec<f64> = positions.iter().map(c).collect();
+        if v.iter().any(|x| !x.is_finite()) {
+            return Err(Error::invalid("positions", "non-finite", "must be finite"));
+        }
+        v.sort_by(f64::total_cmp);
+        let (lo, hi) = (v[0], v[v.len() - 1]);
+        let tol = 1e-9 * (hi - lo).max(f64::MIN_POSITIVE);
+        let step = v
+            .windows(2)
+            .map(|p| p[1] - p[0])
+            .filter(|d| *d > tol)
+            .fold(f64::INFINITY, f64::min);
+        let step = if step.is_finite() { step } else { 1.0 };
+        positions
+            .iter()
+            .map(|p| {
+                let f = (c(p) - lo) / step;
+                if (f - f.round()).abs() > 1e-6 {
+                    Err(Error::invalid(
+                        "positions",
+                        format!("({}, {})", p.0, p.1),
+                        format!("must lie on a square grid of pitch {step} m"),
+                    ))
+                } else {
+                    Ok(f.round() as i64)
+                }
+            })
+            .collect()
+    };
+    let ix = index(&|p| p.0)?;
+    let iy = index(&|p| p.1)?;
+    Ok(ix
+        .iter()
+        .zip(&iy)
+        .map(|(i, j)| if (i + j) % 2 == 0 { 1.0 } else { -1.0 })
+        .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::modes::tests::{gaussian, pupil};
+    use crate::modes::{Truncation, natural_modes};
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::{Distribution, StandardNormal};
+
+    /// A geometric Shack-Hartmann on the test pupil grid: `n` pixels across `d`, subapertures
+    /// of `k` x `k` pixels, valid when fully illuminated; slope = mean finite-difference
+    /// gradient over the subaperture. Returns the gradient operator (slopes x points).
+    fn shack_hartmann(pts: &[(f64, f64)], n: usize, d: f64, k: usize) -> Mat<f64> {
+        let h = d / n as f64;
+        let mut at = vec![usize::MAX; n * n];
+        for (p, &(x, y)) in pts.iter().enumerate() {
+            let i = ((x + d / 2.0) / h - 0.5).round() as usize;
+            let j = ((y + d / 2.0) / h - 0.5).round() as usize;
+            at[j * n + i] = p;
+        }
+        let ns = n / k;
+        let mut rows: Vec<Vec<(usize, f64)>> = Vec::new();
+        let mut ys: Vec<Vec<(usize, f64)>> = Vec::new();
+        for sj in 0..ns {
+            for si in 0..ns {
+                let px = |a: usize, b: usize| at[(sj * k + b) * n + si * k + a];
+                if (0..k).any(|a| (0..k).any(|b| px(a, b) == usize::MAX)) {
+                    continue;
+                }
+                let c = 1.0 / (k as f64 * (k - 1) as f64 * h);
+                let mut rx = Vec::new();
+                let mut ry = Vec::new();
+                for b in 0..k {
+                    rx.push((px(k - 1, b), c));
+                    rx.push((px(0, b), -c));
+                    ry.push((px(b, k - 1), c));
+                    ry.push((px(b, 0), -c));
+                }
+                rows.push(rx);
+                ys.push(ry);
+            }
+        }
+        rows.extend(ys);
+        let mut g = Mat::zeros(rows.len(), pts.len());
+        for (r, row) in rows.iter().enumerate() {
+            for &(p, v) in row {
+                g[(r, p)] += v;
+            }
+        }
+        g
+    }
+
+    struct System {
+        h: Mat<f64>,
+        a: Mat<f64>,
+        positions: Vec<(f64, f64)>,
+    }
+
+    /// H for the first `n_modes` natural modes of a 9 x 9 mirror on a 24-pixel pupil seen by
+    /// an 8 x 8 Shack-Hartmann (Fried geometry: actuators at subaperture corners).
+    fn system(n_modes: usize) -> System {
+        let (n, d) = (24, 2.0);
+        let pts = pupil(n, d, 0.0);
+        let r = gaussian(&pts, 9, d, 0.15);
+        let w = vec![1.0; pts.len()];
+        let b = natural_modes(&r.as_ref(), &w, Truncation::Count(n_modes)).unwrap();
+        let g = shack_hartmann(&pts, n, d, 3);
+        let pitch = d / 8.0;
+        let positions = (0..81)
+            .map(|a| ((a % 9) as f64 * pitch - 1.0, (a / 9) as f64 * pitch - 1.0))
+            .collect();
+        System {
+            h: &g * b.modes(),
+            a: b.a().to_owned(),
+            positions,
+        }
+    }
+
+    fn rel(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> f64 {
+        (a - b).norm_l2() / b.norm_l2()
+    }
+
+    #[test]
+    fn least_squares_recovers_modes_from_noise_free_slopes() {
+        let sys = system(40);
+        assert!(sys.h.nrows() >= 80, "{} slopes", sys.h.nrows());
+        // Drop the (invisible) piston mode for a full-rank H.
+        let h = sys.h.subcols(1, 39).to_owned();
+        let rec = build(h.as_ref(), &Method::LeastSquares).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let c = Mat::from_fn(39, 1, |_, _| StandardNormal.sample(&mut rng));
+        let s = &h * &c;
+        let chat = rec.matrix() * &s;
+        assert!(
+            rel(chat.as_ref(), c.as_ref()) < 1e-8,
+            "{}",
+            rel(chat.as_ref(), c.as_ref())
+        );
+        let d = rec.diagnostics();
+        assert_eq!(d.modes_kept, 39);
+        assert!(
+            d.condition_h > 1.0 && d.condition_h < 1e4,
+            "cond {}",
+            d.condition_h
+        );
+        assert_eq!(d.condition_system, d.condition_h);
+        let via_apply = rec.apply(s.col_as_slice(0)).unwrap();
+        assert!((via_apply[5] - chat[(5, 0)]).abs() < 1e-12);
+        // A mode exactly invisible to the sensor (piston: every slope of a constant is 0)
+        // makes H rank deficient, and least squares refuses.
+        let hp = Mat::from_fn(
+            h.nrows(),
+            40,
+            |i, j| if j == 0 { 0.0 } else { h[(i, j - 1)] },
+        );
+        let err = build(hp.as_ref(), &Method::LeastSquares).unwrap_err();
+        assert!(err.to_string().contains("rank deficient"), "{err}");
+    }
+
+    #[test]
+    fn noise_error_variance_matches_trace() {
+        let sys = system(40);
+        let h = sys.h.subcols(1, 39).to_owned();
+        let rec = build(h.as_ref(), &Method::LeastSquares).unwrap();
+        let sigma = 0.3;
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let draws = 2000;
+        let ns = h.nrows();
+        let noise = Mat::from_fn(ns, draws, |_, _| {
+            sigma * Distribution::<f64>::sample(&StandardNormal, &mut rng)
+        });
+        // c_hat - c = H† n for noise-free-consistent slopes.
+        let err = rec.matrix() * &noise;
+        let measured = err.squared_norm_l2() / draws as f64;
+        let predicted = rec.diagnostics().noise_propagation * sigma * sigma;
+        assert!(
+            (measured / predicted - 1.0).abs() < 0.1,
+            "measured {measured}, predicted {predicted}"
+        );
+    }
+
+    #[test]
+    fn tikhonov_tends_to_least_squares() {
+        let sys = system(40);
+        let h = sys.h.subcols(1, 39).to_owned();
+        let ls = build(h.as_ref(), &Method::LeastSquares).unwrap();
+        let s2 = ls.diagnostics().singular_values[0].powi(2);
+        let mut last = f64::INFINITY;
+        for &l in &[1e-2, 1e-4, 1e-6, 1e-10] {
+            let t = build(h.as_ref(), &Method::Tikhonov { lambda: l * s2 }).unwrap();
+            let d = rel(t.matrix(), ls.matrix());
+            assert!(d < last, "lambda {l}: {d} not below {last}");
+            last = d;
+            assert!(
+                t.diagnostics().noise_propagation
+                    <= ls.diagnostics().noise_propagation * (1.0 + 1e-12)
+            );
+        }
+        assert!(last < 1e-6, "{last}");
+        // The Cholesky path (used with penalties) gives the same matrix as the SVD filter.
+        let lam = 1e-3 * s2;
+        let t = build(h.as_ref(), &Method::Tikhonov { lambda: lam }).unwrap();
+        let zero = ActuatorPenalty {
+            pattern: piston_pattern(81),
+            weight: 0.0,
+        };
+        let tc = build_with_penalties(
+            h.as_ref(),
+            &Method::Tikhonov { lambda: lam },
+            Some(sys.a.subcols(1, 39)),
+            &[zero],
+        )
+        .unwrap();
+        assert!(rel(tc.matrix(), t.matrix()) < 1e-10);
+        assert!(build(h.as_ref(), &Method::Tikhonov { lambda: -1.0 }).is_err());
+    }
+
+    #[test]
+    fn truncated_svd_drops_modes_below_threshold() {
+        let sys = system(60);
+        let full = build(sys.h.as_ref(), &Method::TruncatedSvd { threshold: 1e-12 }).unwrap();
+        let sv = full.diagnostics().singular_values.clone();
+        let thr = 0.05;
+        let t = build(sys.h.as_ref(), &Method::TruncatedSvd { threshold: thr }).unwrap();
+        let kept = sv.iter().filter(|&&s| s >= thr * sv[0]).count();
+        assert!(kept < 60 && kept > 10, "kept {kept}");
+        assert_eq!(t.diagnostics().modes_kept, kept);
+        assert!(
+            (t.diagnostics().condition_system - sv[0] / sv[kept - 1]).abs()
+                < 1e-9 * sv[0] / sv[kept - 1]
+        );
+        // H† H is the projector onto the kept right singular vectors: rank = kept, idempotent.
+        let p = t.matrix() * &sys.h;
+        let trace: f64 = (0..60).map(|i| p[(i, i)]).sum();
+        assert!((trace - kept as f64).abs() < 1e-8, "trace {trace}");
+        assert!(rel((&p * &p).as_ref(), p.as_ref()) < 1e-8);
+        // Slopes along a dropped left singular vector reconstruct to zero.
+        let svd = sys.h.thin_svd().unwrap();
+        let u_drop = svd.U().col(kept).to_owned();
+        let c = t.matrix() * &u_drop;
+        assert!(c.norm_l2() < 1e-10 * t.matrix().norm_l2());
+        assert!(build(sys.h.as_ref(), &Method::TruncatedSvd { threshold: 1.5 }).is_err());
+    }
+
+    #[test]
+    fn minimum_variance_is_eq_h_with_the_kolmogorov_prior() {
+        use crate::modes::{Turbulence, modal_covariance};
+        let (n, d) = (24, 2.0);
+        let pts = pupil(n, d, 0.0);
+        let r = gaussian(&pts, 9, d, 0.15);
+        let w = vec![1.0; pts.len()];
+        let b = natural_modes(&r.as_ref(), &w, Truncation::Count(40)).unwrap();
+        let h = shack_hartmann(&pts, n, d, 3) * b.modes();
+        let turb = Turbulence {
+            r0: 0.1,
+            wavelength: 0.5e-6,
+            outer_scale: 30.0,
+        };
+        let c = modal_covariance(&b, &pts, &turb).unwrap();
+        let sigma = 1e-7; // slope noise (rad of tilt)
+        let mv = build(
+            h.as_ref(),
+            &Method::MinimumVariance {
+                noise_rms: sigma,
+                covariance: c.clone(),
+            },
+        )
+        .unwrap();
+        // Independent primal form of eq. H with Q = C⁻¹, P = I/σ², by LU (C is well conditioned
+        // enough here for the check).
+        let cinv = c.partial_piv_lu().solve(Mat::<f64>::identity(40, 40));
+        let p = 1.0 / (sigma * sigma);
+        let nmat = &cinv + h.transpose() * &h * faer::Scale(p);
+        let primal = nmat.partial_piv_lu().solve(h.transpose() * faer::Scale(p));
+        assert!(
+            rel(mv.matrix(), primal.as_ref()) < 1e-6,
+            "{}",
+            rel(mv.matrix(), primal.as_ref())
+        );
+        // MV beats LS in expected error: E|c_hat - c|² = tr((I - H†H) C (I - H†H)ᵀ) + σ² tr(H†H†ᵀ).
+        let err = |hd: MatRef<'_, f64>| {
+            let e = Mat::<f64>::identity(40, 40) - hd * &h;
+            (&e * &c * e.transpose())
+                .diagonal()
+                .column_vector()
+                .iter()
+                .sum::<f64>()
+                + sigma * sigma * hd.squared_norm_l2()
+        };
+        let ls = build(h.as_ref(), &Method::TruncatedSvd { threshold: 1e-6 }).unwrap();
+        assert!(err(mv.matrix()) < err(ls.matrix()));
+        assert!(mv.diagnostics().condition_system >= 1.0);
+        // A zero prior variance (Noll's piston) means "never estimated".
+        let mut c0 = c.clone();
+        for k in 0..40 {
+            c0[(0, k)] = 0.0;
+            c0[(k, 0)] = 0.0;
+        }
+        let mv0 = build(
+            h.as_ref(),
+            &Method::MinimumVariance {
+                noise_rms: sigma,
+                covariance: c0,
+            },
+        )
+        .unwrap();
+        assert!(mv0.matrix().row(0).norm_l2() < 1e-12 * mv0.matrix().norm_l2());
+        // Bad input.
+        assert!(
+            build(
+                h.as_ref(),
+                &Method::MinimumVariance {
+                    noise_rms: 0.0,
+                    covariance: c.clone()
+                }
+            )
+            .is_err()
+        );
+        assert!(
+            build(
+                h.as_ref(),
+                &Method::MinimumVariance {
+                    noise_rms: 1.0,
+                    covariance: Mat::identity(3, 3)
+                }
+            )
+            .is_err()
+        );
+        let mut asym = c.clone();
+        asym[(1, 2)] *= 2.0;
+        assert!(
+            build(
+                h.as_ref(),
+                &Method::MinimumVariance {
+                    noise_rms: 1.0,
+                    covariance: asym
+                }
+            )
+            .is_err()
+        );
+    }
+
+    #[test]
+    fn waffle_and_piston_penalties_suppress_their_patterns() {
+        let sys = system(60);
+        let waffle = waffle_pattern(&sys.positions).unwrap();
+        assert_eq!(waffle[0], 1.0);
+        assert_eq!(waffle[1], -1.0);
+        assert_eq!(waffle[9], -1.0);
+        let s2 = build(sys.h.as_ref(), &Method::TruncatedSvd { threshold: 1e-12 })
+            .unwrap()
+            .diagnostics()
+            .singular_values[0]
+            .powi(2);
+        let method = Method::Tikhonov { lambda: 1e-8 * s2 };
+        let plain = build(sys.h.as_ref(), &method).unwrap();
+        let pens = [
+            ActuatorPenalty {
+                pattern: waffle.clone(),
+                weight: s2,
+            },
+            ActuatorPenalty {
+                pattern: piston_pattern(81),
+                weight: s2,
+            },
+        ];
+        let pen =
+            build_with_penalties(sys.h.as_ref(), &method, Some(sys.a.as_ref()), &pens).unwrap();
+        // Pattern content of the commands R = A H† for random slopes.
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let s = Mat::from_fn(sys.h.nrows(), 200, |_, _| {
+            Distribution::<f64>::sample(&StandardNormal, &mut rng)
+        });
+        let content = |hd: MatRef<'_, f64>, p: &[f64]| {
+            let cmds = &sys.a * hd * &s;
+            let pn = p.iter().map(|x| x * x).sum::<f64>().sqrt();
+            (0..200)
+                .map(|k| (0..81).map(|i| p[i] * cmds[(i, k)]).sum::<f64>().powi(2))
+                .sum::<f64>()
+                .sqrt()
+                / pn
+        };
+        let (w0, w1) = (
+            content(plain.matrix(), &waffle),
+            content(pen.matrix(), &waffle),
+        );
+        let (p0, p1) = (
+            content(plain.matrix(), &piston_pattern(81)),
+            content(pen.matrix(), &piston_pattern(81)),
+        );
+        assert!(w1 < 0.1 * w0, "waffle {w0} -> {w1}");
+        assert!(p1 < 0.1 * p0, "piston {p0} -> {p1}");
+        assert!(pen.diagnostics().condition_system < plain.diagnostics().condition_system);
+        // Misuse is refused.
+        assert!(build_with_penalties(sys.h.as_ref(), &method, None, &pens).is_err());
+        assert!(
+            build_with_penalties(
+                sys.h.as_ref(),
+                &Method::TruncatedSvd { threshold: 0.1 },
+                Some(sys.a.as_ref()),
+                &pens
+            )
+            .is_err()
+        );
+        let short = [ActuatorPenalty {
+            pattern: vec![1.0; 3],
+            weight: 1.0,
+        }];
+        assert!(
+            build_with_penalties(sys.h.as_ref(), &method, Some(sys.a.as_ref()), &short).is_err()
+        );
+        assert!(waffle_pattern(&[(0.0, 0.0), (1.0, 0.0), (1.3, 0.0)]).is_err());
+    }
+
+    #[test]
+    fn bad_h_is_refused() {
+        let mut h = Mat::<f64>::identity(4, 2);
+        h[(0, 1)] = f64::NAN;
+        assert!(build(h.as_ref(), &Method::LeastSquares).is_err());
+        assert!(build(Mat::<f64>::zeros(0, 2).as_ref(), &Method::LeastSquares).is_err());
+        let rec = build(Mat::<f64>::identity(4, 2).as_ref(), &Method::LeastSquares).unwrap();
+        assert!(rec.apply(&[1.0, 2.0]).is_err());
+    }
+
+    /// Sparse Gaussian influence functions (cut at 1e-6 of the peak) of an `m` x `m` grid
+    /// spanning diameter `d`, coupling `c`, for the large timing runs.
+    fn sparse_gaussian(
+        pts: &[(f64, f64)],
+        m: usize,
+        d: f64,
+        c: f64,
+    ) -> faer::sparse::SparseColMat<usize, f64> {
+        let pitch = d / (m as f64 - 1.0);
+        let cut = (6.0 * 10f64.ln() / -c.ln()).sqrt() * pitch; // exp(ln c r²) = 1e-6
+        let mut t = Vec::new();
+        for a in 0..m * m {
+            let (ax, ay) = (
+                (a % m) as f64 * pitch - d / 2.0,
+                (a / m) as f64 * pitch - d / 2.0,
+            );
+            for (p, &(x, y)) in pts.iter().enumerate() {
+                let r2 = (x - ax).powi(2) + (y - ay).powi(2);
+                if r2 < cut * cut {
+                    t.push(faer::sparse::Triplet::new(
+                        p,
+                        a,
+                        2.0 * (c.ln() * r2 / (pitch * pitch)).exp(),
+                    ));
+                }
+            }
+        }
+        faer::sparse::SparseColMat::try_new_from_triplets(pts.len(), m * m, &t).unwrap()
+    }
+
+    /// ShaneAO-size timings (ignored: run in release with
+    /// `cargo test --release -p wtao shaneao_size_timings -- --ignored --nocapture`).
+    #[test]
+    #[ignore]
+    fn shaneao_size_timings() {
+        use crate::modes::{Turbulence, kl_modes, modal_covariance, shared_modes};
+        use std::time::Instant;
+        let (n, d) = (128, 3.0);
+        let pts = pupil(n, d, 0.25);
+        let w = vec![1.0; pts.len()];
+        let t0 = Instant::now();
+        let rt = sparse_gaussian(&pts, 32, d, 0.15);
+        let rw = sparse_gaussian(&pts, 8, d, 0.3);
+        println!(
+            "pupil {} points; R_t nnz {}; influence build {:.2?}",
+            pts.len(),
+            rt.compute_nnz(),
+            t0.elapsed()
+        );
+        let t = Instant::now();
+        let tsp = natural_modes(&rt.as_ref(), &w, Truncation::All).unwrap();
+        println!(
+            "tweeter natural modes (1024 actuators, {} kept): {:.2?}",
+            tsp.n_modes(),
+            t.elapsed()
+        );
+        let t = Instant::now();
+        let wsp = natural_modes(&rw.as_ref(), &w, Truncation::All).unwrap();
+        println!(
+            "woofer natural modes (64 actuators, {} kept): {:.2?}",
+            wsp.n_modes(),
+            t.elapsed()
+        );
+        let turb = Turbulence {
+            r0: 0.12,
+            wavelength: 0.5e-6,
+            outer_scale: 30.0,
+        };
+        let t = Instant::now();
+        let kl = kl_modes(&tsp, &pts, &turb, Truncation::Count(300)).unwrap();
+        println!(
+            "tweeter KL modes ({} modes from {} FFT convolutions on a 256^2 grid): {:.2?}",
+            kl.n_modes(),
+            tsp.n_modes(),
+            t.elapsed()
+        );
+        let g = shack_hartmann(&pts, n, d, 8);
+        let n_t = g.nrows() / 2;
+        // Woofer modes 1..=52 (not its piston-like mode 0); every mode orthogonal to piston.
+        let woofer = wsp.subset(1, 52).unwrap();
+        let piston = Mat::<f64>::from_fn(pts.len(), 1, |_, _| 1.0);
+        let t = Instant::now();
+        let sh = shared_modes(&woofer, &wsp, &tsp, n_t, Some(piston.as_ref())).unwrap();
+        let worst = sh.tweeter_fit_errors.iter().copied().fold(0.0, f64::max);
+        let mut sorted = sh.tweeter_fit_errors.clone();
+        sorted.sort_by(f64::total_cmp);
+        println!(
+            "Gram-Schmidt shared modes ({} woofer, {} tweeter): {:.2?}; woofer-on-tweeter fit error median {:.4} max {:.4}; overlap error {:.1e}, as built {:.1e}",
+            woofer.n_modes(),
+            n_t,
+            t.elapsed(),
+            sorted[sorted.len() / 2],
+            worst,
+            sh.cross.overlap_error,
+            sh.as_built.overlap_error
+        );
+        let h = &g * sh.tweeter.modes();
+        let t = Instant::now();
+        let ls = build(h.as_ref(), &Method::LeastSquares).unwrap();
+        println!(
+            "LS reconstructor {} slopes x {} modes: {:.2?}; cond(H) {:.1}, noise propagation {:.3e}",
+            h.nrows(),
+            h.ncols(),
+            t.elapsed(),
+            ls.diagnostics().condition_h,
+            ls.diagnostics().noise_propagation
+        );
+        let t = Instant::now();
+        let c = modal_covariance(&sh.tweeter, &pts, &turb).unwrap();
+        let tc = t.elapsed();
+        let t = Instant::now();
+        let mv = build(
+            h.as_ref(),
+            &Method::MinimumVariance {
+                noise_rms: 1e-7,
+                covariance: c,
+            },
+        )
+        .unwrap();
+        println!(
+            "modal covariance {:.2?}; MV reconstructor {:.2?}; cond(system) {:.2e}, noise propagation {:.3e}",
+            tc,
+            t.elapsed(),
+            mv.diagnostics().condition_system,
+            mv.diagnostics().noise_propagation
+        );
+    }
+
+    /// ELT-size natural modes (ignored, slow: the 6400² eigenproblem; run in release with
+    /// `cargo test --release -p wtao elt_size_natural_modes -- --ignored --nocapture`).
+    #[test]
+    #[ignore]
+    fn elt_size_natural_modes() {
+        use std::time::Instant;
+        let (n, d) = (240, 39.0);
+        let pts = pupil(n, d, 0.28);
+        let w = vec![1.0; pts.len()];
+        let t = Instant::now();
+        let rt = sparse_gaussian(&pts, 80, d, 0.15);
+        println!(
+            "pupil {} points; R_t nnz {}; build {:.2?}",
+            pts.len(),
+            rt.compute_nnz(),
+            t.elapsed()
+        );
+        let t = Instant::now();
+        let tsp = natural_modes(&rt.as_ref(), &w, Truncation::All).unwrap();
+        println!(
+            "natural modes of 6400 actuators ({} kept): {:.2?}",
+            tsp.n_modes(),
+            t.elapsed()
+        );
+        let rw = sparse_gaussian(&pts, 20, d, 0.3);
+        let wsp = natural_modes(&rw.as_ref(), &w, Truncation::All).unwrap();
+        let woofer = wsp.subset(1, 300).unwrap();
+        let piston = Mat::<f64>::from_fn(pts.len(), 1, |_, _| 1.0);
+        let t = Instant::now();
+        let sh =
+            crate::modes::shared_modes(&woofer, &wsp, &tsp, 4000, Some(piston.as_ref())).unwrap();
+        println!(
+            "Gram-Schmidt 300 woofer / 4000 tweeter modes: {:.2?}; worst woofer fit error {:.4}; overlap error {:.1e}",
+            t.elapsed(),
+            sh.tweeter_fit_errors.iter().copied().fold(0.0, f64::max),
+            sh.cross.overlap_error
+        );
+    }
+}

@@ -1,0 +1,942 @@
+//! The closed loop through turbulence, frame by frame: what the paper claims happens on sky.
+//!
+//! One frame k (DESIGN.md's timing: the state before frame 0 is zero):
+//!
+//! ```text
+//! d_k  = atmosphere at t = kT                          (optical path, m, on the pupil points)
+//! e_k  = d_k − R_t a_t,applied − R_w ā_w,applied        the residual (R: OPD influence, ×2 inside)
+//! s_k  = G (−e_k) + n_k                                  slopes of the correction minus d_k
+//! a_t,k, a_w,k = law(s_k)                                one step of the chosen Strategy
+//! clip a_t,k, a_w,k to stroke, in the integrator state   anti-windup, counted per mirror
+//! plant: woofer lag β, d extra frames of delay           what is applied during frame k+1
+//! ```
+//!
+//! The sensor is the geometric Shack-Hartmann of the design with Gaussian slope noise of the
+//! configured RMS, or, given [`Options::lenslets`], the diffractive one of
+//! [`crate::sensing::diffractive`] (spots on a detector, photon and read noise, centroiding) read
+//! through the same reconstructor. Metrics are taken over the frames after `settle_frames`:
+//!
+//! - the residual wavefront RMS (piston removed) per frame, and its quadratic mean;
+//! - Strehl at the science wavelength, by Maréchal (exp(−σ²) of the mean residual variance) and
+//!   from the long-exposure PSF ([`crate::optics::psf`]) of the residual;
+//! - the stroke each mirror uses, as a fraction of its limit: the peak over actuators and frames,
+//!   and the RMS over actuators and frames; clipped actuator-frames over all actuator-frames;
+//! - the shared modes (the woofer's modes): their coefficients on each mirror, c_w = A_w† ā_w
+//!   (the woofer as applied) and c_t = M_w C_wt A_t† a_t (the tweeter's share of the same modes);
+//!   the woofer's fraction of their variance Σ⟨c_w²⟩ / (Σ⟨c_w²⟩ + Σ⟨c_t²⟩); their temporal power
+//!   spectra on each mirror; and the **fighting** amplitude below.
+//!
+//! **Fighting.** The fighting mode is the state in which the two mirrors hold a shared mode in
+//! opposite directions, changing nothing the sensor sees; it is unreachable from the slopes, so it
+//! is only excited when something breaks the linear law (a clip). It is measured from the
+//! controller's state, per shared mode j, through the mode's left eigenvector (its modal
+//! coordinate evolves as z_k = γ z_k-1 with no input), scaled to metres on each mirror:
+//!
+//! ```text
+//! woofer-tweeter   z = (α−γ) c_t + (γ−1) c_w + v,   f = z / (2γ − α − 1)   (γ = γ_t)
+//! naive-split      f = (c_w − c_t) / 2
+//! static-split     f = c_t        (the tweeter's shared content, never driven)
+//! tweeter-only     f = 0
+//! ```
+//!
+//! with c_t = M_w C_wt A_t† a_t,k and c_w = A_w† a_w,k the commands' shared-mode coefficients and
+//! v the crossover state. The amplitude is √(Σ_j f_j²). It is exactly 0 (to rounding) while
+//! nothing clips and the leaks are equal; for the woofer-tweeter law with γ = 1 it is the paper's
+//! invariant v_k = (1−α) c_t,k. With unequal leaks it is a diagnostic, not an invariant.
+
+use std::ops::ControlFlow;
+use std::time::Instant;
+
+use faer::Mat;
+use faer::linalg::matmul::matmul;
+use faer::{Accum, ColMut, ColRef, Par};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rustfft::FftPlanner;
+use rustfft::num_complex::Complex64;
+
+use crate::atmosphere::{Atmosphere, Layer, VonKarman};
+use crate::config::{AtmosphereConfig, LensletsConfig};
+use crate::control::law::{Controller, Strategy};
+use crate::design::Design;
+use crate::control::plant::Plant;
+use crate::optics::psf::Imager;
+use crate::sensing::diffractive::{
+    Band, Centroid, DiffractiveShackHartmann, Lenslets, MAX_PHOTONS_PER_SUBAPERTURE,
+    photons_per_frame,
+};
+use crate::{Error, Result};
+
+/// Outer scale used when the configuration asks for pure Kolmogorov turbulence (`l0_m = inf`):
+/// the infinite screens need a finite one; at 1 km it is Kolmogorov on any telescope.
+pub const KOLMOGOROV_OUTER_SCALE_M: f64 = 1e3;
+
+/// How a run is set up, besides the design and the atmosphere.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Options {
+    /// Frames to run (> settle_frames).
+    pub frames: usize,
+    /// Frames left out of the statistics while the loop closes.
+    pub settle_frames: usize,
+    /// How the two mirrors share the modes.
+    pub strategy: Strategy,
+    /// Leave the loop open (the mirrors stay flat): the uncorrected reference.
+    pub open_loop: bool,
+    /// Seed of the slope noise (the atmosphere has its own in [`AtmosphereConfig::seed`]).
+    pub seed: u64,
+    /// Additive slope noise, RMS per slope, radians.
+    pub slope_noise_rad: f64,
+    /// Wavelength of the science image (Strehl, PSF), metres.
+    pub science_wavelength_m: f64,
+    /// Add every n-th settled frame to the long-exposure PSF (≥ 1).
+    pub psf_every: usize,
+    /// PSF samples per λ/D (2 = Nyquist).
+    pub psf_oversampling: usize,
+    /// The diffractive sensor's camera; `None`: the geometric sensor.
+    pub lenslets: Option<Lenslets>,
+}
+
+impl Options {
+    /// `frames` frames of the paper's law, 200 (or a tenth of the run) to settle, 1.65 µm science
+    /// image sampled at Nyquist from every 5th frame, no slope noise.
+    pub fn new(frames: usize) -> Options {
+        Options {
+            frames,
+            settle_frames: 200.min(frames / 10),
+            strategy: Strategy::WooferTweeter,
+            open_loop: false,
+            seed: 1,
+            slope_noise_rad: 0.0,
+            science_wavelength_m: 1.65e-6,
+            psf_every: 5,
+            psf_oversampling: 2,
+            lenslets: None,
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        if self.frames == 0 || self.settle_frames >= self.frames {
+            return Err(Error::invalid(
+                "frames",
+                self.frames,
+                format!(
+                    "must be more than the {} frames left to settle",
+                    self.settle_frames
+                ),
+            ));
+        }
+        if self.psf_every == 0 {
+            return Err(Error::invalid("psf_every", 0, "must be >= 1"));
+        }
+        if !(self.slope_noise_rad.is_finite() && self.slope_noise_rad >= 0.0) {
+            return Err(Error::invalid(
+                "slope noise",
+                self.slope_noise_rad,
+                "must be finite and >= 0 radians",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What one frame measured.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct FrameStats {
+    /// Residual wavefront RMS, piston removed, metres.
+    pub residual_rms_m: f64,
+    /// Uncorrected wavefront RMS, piston removed, metres.
+    pub open_loop_rms_m: f64,
+    /// Largest |command| / stroke over the tweeter's actuators.
+    pub tweeter_peak_fraction: f64,
+    /// Largest |command| / stroke over the woofer's actuators.
+    pub woofer_peak_fraction: f64,
+    /// RMS of command / stroke over the tweeter's actuators.
+    pub tweeter_rms_fraction: f64,
+    /// RMS of command / stroke over the woofer's actuators.
+    pub woofer_rms_fraction: f64,
+    /// Tweeter actuators clipped this frame.
+    pub tweeter_clipped: usize,
+    /// Woofer actuators clipped this frame.
+    pub woofer_clipped: usize,
+    /// Fighting amplitude on the shared modes, metres RMS of optical path.
+    pub fighting_m: f64,
+}
+
+/// The frame just run, borrowed from the simulation (for telemetry).
+#[derive(Clone, Copy, Debug)]
+pub struct FrameView<'a> {
+    /// Frame index k.
+    pub frame: usize,
+    /// The slopes s_k given to the controller (radians).
+    pub slopes: &'a [f64],
+    /// The tweeter commands after the step and the clip (surface metres).
+    pub tweeter: &'a [f64],
+    /// The woofer commands after the step and the clip (surface metres).
+    pub woofer: &'a [f64],
+    /// The frame's measurements.
+    pub stats: FrameStats,
+}
+
+/// The whole run's figures, over the settled frames.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Summary {
+    /// Strategy run ("open-loop" when the loop was open).
+    pub strategy: String,
+    /// Frames run.
+    pub frames: usize,
+    /// Frames left out of the statistics.
+    pub settle_frames: usize,
+    /// Quadratic mean of the residual RMS, nm.
+    pub residual_rms_nm: f64,
+    /// Quadratic mean of the uncorrected RMS, nm.
+    pub open_loop_rms_nm: f64,
+    /// Science wavelength, metres.
+    pub science_wavelength_m: f64,
+    /// Strehl by Maréchal, exp(−(2π σ/λ)²).
+    pub strehl_marechal: f64,
+    /// Strehl as the long-exposure PSF's peak over the diffraction-limited peak.
+    pub strehl_psf: f64,
+    /// FWHM of the long-exposure PSF, radians.
+    pub psf_fwhm_rad: f64,
+    /// Peak tweeter stroke used, fraction of its limit.
+    pub tweeter_stroke_peak_fraction: f64,
+    /// RMS tweeter stroke used, fraction of its limit.
+    pub tweeter_stroke_rms_fraction: f64,
+    /// Peak woofer stroke used, fraction of its limit.
+    pub woofer_stroke_peak_fraction: f64,
+    /// RMS woofer stroke used, fraction of its limit.
+    pub woofer_stroke_rms_fraction: f64,
+    /// Clipped tweeter actuator-frames over all tweeter actuator-frames.
+    pub tweeter_clipped_fraction: f64,
+    /// Clipped woofer actuator-frames over all woofer actuator-frames.
+    pub woofer_clipped_fraction: f64,
+    /// Woofer's fraction of the shared modes' variance.
+    pub woofer_shared_variance_fraction: f64,
+    /// RMS fighting amplitude, nm; and its largest value.
+    pub fighting_rms_nm: f64,
+    /// Largest fighting amplitude, nm.
+    pub fighting_peak_nm: f64,
+    /// Frames per second of the loop (all work included), wall clock.
+    pub frames_per_second: f64,
+    /// Mean time per frame of each stage, µs.
+    pub stage_us: StageTimes,
+}
+
+/// Time spent per stage of a frame (seconds while running; µs per frame in a [`Summary`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StageTimes {
+    /// Sampling the turbulence on the pupil and subtracting the two mirrors' surfaces (sparse
+    /// influence products), side by side when there are two threads.
+    pub atmosphere_and_mirrors: f64,
+    /// The wavefront sensor (and its noise).
+    pub sensor: f64,
+    /// The control law, the clip and the plant.
+    pub control: f64,
+    /// Stroke use, shared modes, fighting and the PSF.
+    pub metrics: f64,
+}
+
+/// Seconds since `clock`, which moves to now.
+fn lap(clock: &mut Instant) -> f64 {
+    let now = Instant::now();
+    let dt = (now - *clock).as_secs_f64();
+    *clock = now;
+    dt
+}
+
+/// The shared modes' temporal power spectra on each mirror, summed over the modes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SharedSpectra {
+    /// Number of shared modes summed.
+    pub modes: usize,
+    /// Frequencies, Hz (from 1/segment to the Nyquist rate).
+    pub frequency_hz: Vec<f64>,
+    /// One-sided PSD of the woofer's shared-mode coefficients, m²/Hz.
+    pub woofer: Vec<f64>,
+    /// One-sided PSD of the tweeter's shared-mode coefficients, m²/Hz.
+    pub tweeter: Vec<f64>,
+}
+
+/// Everything a run produced.
+#[derive(Debug)]
+pub struct Outcome {
+    /// The figures.
+    pub summary: Summary,
+    /// Every frame's measurements.
+    pub frames: Vec<FrameStats>,
+    /// Shared-mode spectra.
+    pub spectra: SharedSpectra,
+    /// Long-exposure PSF (M×M, peak normalised to the diffraction limit) and its pixel, radians.
+    pub psf: Vec<f64>,
+    /// Diffraction-limited PSF on the same pixels.
+    pub psf_diffraction: Vec<f64>,
+    /// PSF pixel, radians.
+    pub psf_pixel_rad: f64,
+    /// The last frame's tweeter and woofer commands (surface metres).
+    pub last_tweeter: Vec<f64>,
+    /// The last frame's woofer commands.
+    pub last_woofer: Vec<f64>,
+}
+
+/// A closed-loop run in progress; see the [module documentation](self).
+pub struct Simulation<'d> {
+    design: &'d Design,
+    options: Options,
+    atmosphere: Atmosphere,
+    controller: Controller,
+    plant: Plant,
+    imager: Imager,
+    diffractive: Option<DiffractiveShackHartmann>,
+    rng: ChaCha8Rng,
+    period: f64,
+    /// M_w C_wt A_t† (woofer modes × tweeter actuators): the tweeter's share of the shared modes.
+    tweeter_shared: Mat<f64>,
+    /// A_w† (woofer modes × woofer actuators).
+    woofer_pinv: Mat<f64>,
+    k: usize,
+    disturbance: Vec<f64>,
+    residual: Vec<f64>,
+    /// R_t a_t: the tweeter's optical path on the pupil.
+    tweeter_surface: Vec<f64>,
+    sensed: Vec<f64>,
+    slopes: Vec<f64>,
+    tweeter: Vec<f64>,
+    woofer: Vec<f64>,
+    c_w: Vec<f64>,
+    c_t: Vec<f64>,
+    /// The commands' shared-mode coefficients (for the fighting amplitude).
+    cmd_w: Vec<f64>,
+    cmd_t: Vec<f64>,
+    /// Shared-mode coefficients per settled frame, mode-major: [mode][frame].
+    history_w: Vec<Vec<f64>>,
+    history_t: Vec<Vec<f64>>,
+    times: StageTimes,
+}
+
+impl std::fmt::Debug for Simulation<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Simulation")
+            .field("options", &self.options)
+            .field("frame", &self.k)
+            .finish()
+    }
+}
+
+impl<'d> Simulation<'d> {
+    /// Sets up a run of `design` through `atmosphere` (r0, L0, layers, seed; an infinite L0 is
+    /// taken as [`KOLMOGOROV_OUTER_SCALE_M`]).
+    pub fn new(
+        design: &'d Design,
+        atmosphere: &AtmosphereConfig,
+        options: Options,
+    ) -> Result<Simulation<'d>> {
+        options.validate()?;
+        let l0 = if atmosphere.l0_m.is_finite() {
+            atmosphere.l0_m
+        } else {
+            KOLMOGOROV_OUTER_SCALE_M
+        };
+        let turbulence = VonKarman::new(atmosphere.r0_m, l0)?;
+        let layers: Vec<Layer> = atmosphere
+            .layers
+            .iter()
+            .map(|l| Layer {
+                fraction: l.weight,
+                speed: l.wind_speed_mps,
+                direction: l.direction_deg.to_radians(),
+            })
+            .collect();
+        let pupil = &design.pupil;
+        let atmosphere = Atmosphere::new(turbulence, &layers, pupil, atmosphere.seed)?;
+        let m = &design.matrices;
+        let d = m.dims()?;
+        let p = &design.params;
+        let controller = Controller::with_strategy(m, p.gains, options.strategy)?;
+        let plant = Plant::new(d.tweeter_actuators, d.woofer_actuators, p.beta, p.delay)?;
+        let imager = Imager::new(
+            pupil,
+            options.science_wavelength_m,
+            options.psf_oversampling,
+        )?;
+        let tweeter_shared = &m.m_w * &m.c_wt * design.tweeter_modes.a_pinv()?;
+        let woofer_pinv = design.woofer_modes.a_pinv()?.to_owned();
+        let diffractive = options
+            .lenslets
+            .map(|l| DiffractiveShackHartmann::new(&design.sensor, pupil, l))
+            .transpose()?;
+        let n = pupil.n_valid();
+        let settled = options.frames - options.settle_frames;
+        Ok(Simulation {
+            design,
+            options,
+            atmosphere,
+            controller,
+            plant,
+            imager,
+            diffractive,
+            rng: ChaCha8Rng::seed_from_u64(options.seed),
+            period: 1.0 / p.rate_hz,
+            tweeter_shared,
+            woofer_pinv,
+            k: 0,
+            disturbance: vec![0.0; n],
+            residual: vec![0.0; n],
+            tweeter_surface: vec![0.0; n],
+            sensed: vec![0.0; n],
+            slopes: vec![0.0; d.slopes],
+            tweeter: vec![0.0; d.tweeter_actuators],
+            woofer: vec![0.0; d.woofer_actuators],
+            c_w: vec![0.0; d.woofer_modes],
+            c_t: vec![0.0; d.woofer_modes],
+            cmd_w: vec![0.0; d.woofer_modes],
+            cmd_t: vec![0.0; d.woofer_modes],
+            history_w: vec![Vec::with_capacity(settled); d.woofer_modes],
+            history_t: vec![Vec::with_capacity(settled); d.woofer_modes],
+            times: StageTimes::default(),
+        })
+    }
+
+    /// Runs one frame and returns what it measured.
+    pub fn step(&mut self) -> Result<FrameView<'_>> {
+        let design = self.design;
+        let pupil = &design.pupil;
+        let t = self.k as f64 * self.period;
+        let mut clock = Instant::now();
+        // e_k = d_k − R_t a_t − R_w ā_w (as applied during this frame). With more than one rayon
+        // thread the tweeter's surface (the largest sparse product) is formed beside the
+        // atmosphere and the woofer.
+        let (atmosphere, disturbance, residual) = (
+            &mut self.atmosphere,
+            &mut self.disturbance,
+            &mut self.residual,
+        );
+        let (plant, surface) = (&self.plant, &mut self.tweeter_surface);
+        let mut air_and_woofer = || -> Result<()> {
+            atmosphere.opd_at(t, pupil, disturbance)?;
+            residual.copy_from_slice(disturbance);
+            design
+                .woofer
+                .add_opd(plant.applied_woofer(), -1.0, residual)
+        };
+        let mut tweeter = || design.tweeter.opd(plant.applied_tweeter(), surface);
+        let (a, b) = if rayon::current_num_threads() > 1 {
+            rayon::join(air_and_woofer, tweeter)
+        } else {
+            (air_and_woofer(), tweeter())
+        };
+        a?;
+        b?;
+        for (e, s) in self.residual.iter_mut().zip(&self.tweeter_surface) {
+            *e -= s;
+        }
+        self.times.atmosphere_and_mirrors += lap(&mut clock);
+        let mut stats = FrameStats {
+            residual_rms_m: pupil.rms_piston_removed(&self.residual)?,
+            open_loop_rms_m: pupil.rms_piston_removed(&self.disturbance)?,
+            ..FrameStats::default()
+        };
+        // s_k = G (correction − d_k) + n_k
+        for (s, e) in self.sensed.iter_mut().zip(&self.residual) {
+            *s = -e;
+        }
+        match &mut self.diffractive {
+            Some(wfs) => wfs.measure(&self.sensed, &mut self.rng, &mut self.slopes)?,
+            None => design.sensor.measure(&self.sensed, &mut self.slopes)?,
+        }
+        design.sensor.add_noise(
+            &mut self.slopes,
+            self.options.slope_noise_rad,
+            &mut self.rng,
+        )?;
+        self.times.sensor += lap(&mut clock);
+        if self.options.open_loop {
+            self.tweeter.fill(0.0);
+            self.woofer.fill(0.0);
+        } else {
+            let c = self.controller.step(&self.slopes)?;
+            self.tweeter.copy_from_slice(c.tweeter);
+            self.woofer.copy_from_slice(c.woofer);
+            let (ct, cw) = self
+                .controller
+                .clip_to_stroke(design.tweeter.stroke(), design.woofer.stroke())?;
+            stats.tweeter_clipped = ct;
+            stats.woofer_clipped = cw;
+            self.tweeter.copy_from_slice(self.controller.tweeter());
+            self.woofer.copy_from_slice(self.controller.woofer());
+        }
+        self.times.control += lap(&mut clock);
+        (stats.tweeter_peak_fraction, stats.tweeter_rms_fraction) =
+            stroke_use(&self.tweeter, design.tweeter.stroke());
+        (stats.woofer_peak_fraction, stats.woofer_rms_fraction) =
+            stroke_use(&self.woofer, design.woofer.stroke());
+        self.plant.advance(&self.tweeter, &self.woofer);
+
+        // The shared modes on each mirror, as applied next frame.
+        mat_vec(
+            &mut self.c_w,
+            self.woofer_pinv.as_ref(),
+            self.plant.applied_woofer(),
+        );
+        mat_vec(
+            &mut self.c_t,
+            self.tweeter_shared.as_ref(),
+            self.plant.applied_tweeter(),
+        );
+        stats.fighting_m = self.fighting();
+        if self.k >= self.options.settle_frames {
+            for (j, (&w, &t)) in self.c_w.iter().zip(&self.c_t).enumerate() {
+                self.history_w[j].push(w);
+                self.history_t[j].push(t);
+            }
+            if (self.k - self.options.settle_frames).is_multiple_of(self.options.psf_every) {
+                self.imager.add_frame(&self.residual)?;
+            }
+        }
+        self.times.metrics += lap(&mut clock);
+        let frame = self.k;
+        self.k += 1;
+        Ok(FrameView {
+            frame,
+            slopes: &self.slopes,
+            tweeter: &self.tweeter,
+            woofer: &self.woofer,
+            stats,
+        })
+    }
+
+    /// The fighting amplitude of the controller's state (see the [module documentation](self)).
+    fn fighting(&mut self) -> f64 {
+        if self.options.open_loop {
+            return 0.0;
+        }
+        mat_vec(&mut self.cmd_w, self.woofer_pinv.as_ref(), &self.woofer);
+        mat_vec(&mut self.cmd_t, self.tweeter_shared.as_ref(), &self.tweeter);
+        let g = self.controller.gains();
+        let (alpha, gamma) = (g.alpha, g.gamma_tweeter);
+        let v = self.controller.filter();
+        let f = |j: usize| -> f64 {
+            let (t, w) = (self.cmd_t[j], self.cmd_w[j]);
+            match self.options.strategy {
+                Strategy::WooferTweeter => {
+                    ((alpha - gamma) * t + (gamma - 1.0) * w + v[j]) / (2.0 * gamma - alpha - 1.0)
+                }
+                Strategy::NaiveSplit => (w - t) / 2.0,
+                Strategy::StaticSplit => t,
+                Strategy::TweeterOnly => 0.0,
+            }
+        };
+        (0..self.cmd_w.len())
+            .map(|j| f(j).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    }
+
+    /// Runs every frame, calling `each` after each one (for telemetry and progress; it may stop
+    /// the run early, e.g. on Ctrl-C, by returning `ControlFlow::Break`), and summarises the frames
+    /// run. A run stopped before the loop settled is an error.
+    pub fn run(
+        mut self,
+        mut each: impl FnMut(&FrameView<'_>) -> ControlFlow<()>,
+    ) -> Result<Outcome> {
+        let start = Instant::now();
+        let mut frames = Vec::with_capacity(self.options.frames);
+        while self.k < self.options.frames {
+            let view = self.step()?;
+            let flow = each(&view);
+            frames.push(view.stats);
+            if flow.is_break() {
+                break;
+            }
+        }
+        let seconds = start.elapsed().as_secs_f64();
+        if frames.len() <= self.options.settle_frames {
+            return Err(Error::invalid(
+                "simulation",
+                format!("stopped after {} frames", frames.len()),
+                format!(
+                    "needs more than the {} frames left to settle for statistics",
+                    self.options.settle_frames
+                ),
+            ));
+        }
+        self.finish(frames, seconds)
+    }
+
+    fn finish(self, frames: Vec<FrameStats>, seconds: f64) -> Result<Outcome> {
+        let mut o = self.options;
+        o.frames = frames.len();
+        let per_frame = |t: f64| 1e6 * t / frames.len() as f64;
+        let stage_us = StageTimes {
+            atmosphere_and_mirrors: per_frame(self.times.atmosphere_and_mirrors),
+            sensor: per_frame(self.times.sensor),
+            control: per_frame(self.times.control),
+            metrics: per_frame(self.times.metrics),
+        };
+        let settled = &frames[o.settle_frames..];
+        let n = settled.len() as f64;
+        let quad = |f: fn(&FrameStats) -> f64| {
+            (settled.iter().map(|s| f(s).powi(2)).sum::<f64>() / n).sqrt()
+        };
+        let peak = |f: fn(&FrameStats) -> f64| settled.iter().map(f).fold(0.0, f64::max);
+        let residual = quad(|s| s.residual_rms_m);
+        let lambda = o.science_wavelength_m;
+        let sigma = 2.0 * std::f64::consts::PI * residual / lambda;
+        let (nat, naw) = (self.tweeter.len() as f64, self.woofer.len() as f64);
+        let var_w: f64 = self.history_w.iter().flatten().map(|c| c * c).sum();
+        let var_t: f64 = self.history_t.iter().flatten().map(|c| c * c).sum();
+        let summary = Summary {
+            strategy: if o.open_loop {
+                "open-loop".into()
+            } else {
+                o.strategy.name().into()
+            },
+            frames: o.frames,
+            settle_frames: o.settle_frames,
+            residual_rms_nm: residual * 1e9,
+            open_loop_rms_nm: quad(|s| s.open_loop_rms_m) * 1e9,
+            science_wavelength_m: lambda,
+            strehl_marechal: (-sigma * sigma).exp(),
+            strehl_psf: self.imager.strehl()?,
+            psf_fwhm_rad: self.imager.fwhm()?,
+            tweeter_stroke_peak_fraction: peak(|s| s.tweeter_peak_fraction),
+            tweeter_stroke_rms_fraction: quad(|s| s.tweeter_rms_fraction),
+            woofer_stroke_peak_fraction: peak(|s| s.woofer_peak_fraction),
+            woofer_stroke_rms_fraction: quad(|s| s.woofer_rms_fraction),
+            tweeter_clipped_fraction: settled
+                .iter()
+                .map(|s| s.tweeter_clipped as f64)
+                .sum::<f64>()
+                / (n * nat),
+            woofer_clipped_fraction: settled.iter().map(|s| s.woofer_clipped as f64).sum::<f64>()
+                / (n * naw),
+            woofer_shared_variance_fraction: if var_w + var_t > 0.0 {
+                var_w / (var_w + var_t)
+            } else {
+                0.0
+            },
+            fighting_rms_nm: quad(|s| s.fighting_m) * 1e9,
+            fighting_peak_nm: peak(|s| s.fighting_m) * 1e9,
+            frames_per_second: o.frames as f64 / seconds,
+            stage_us,
+        };
+        let rate = 1.0 / self.period;
+        let spectra = SharedSpectra {
+            modes: self.history_w.len(),
+            frequency_hz: welch_frequencies(settled.len(), rate),
+            woofer: welch_sum(&self.history_w, rate),
+            tweeter: welch_sum(&self.history_t, rate),
+        };
+        Ok(Outcome {
+            summary,
+            frames,
+            spectra,
+            psf: self.imager.long_exposure()?,
+            psf_diffraction: self.imager.diffraction_limited(),
+            psf_pixel_rad: self.imager.pixel_scale(),
+            last_tweeter: self.tweeter,
+            last_woofer: self.woofer,
+        })
+    }
+}
+
+/// The diffractive sensor's camera of a design from its `[sensor.lenslets]` table: the pixel scale
+/// defaults to Nyquist λ/(2d) for a subaperture of side d, and the flux comes from the guide star's
+/// R magnitude over one subaperture in one frame ([`photons_per_frame`]); no magnitude means
+/// noise-free spots (an effectively infinite flux).
+pub fn lenslets(cfg: &LensletsConfig, design: &Design) -> Result<Lenslets> {
+    let d = design.sensor.subaperture_size();
+    let centroid = match (cfg.centroid.as_str(), cfg.centroid_parameter) {
+        ("cog", _) => Centroid::CenterOfGravity,
+        ("thresholded", p) => Centroid::Thresholded {
+            fraction: p.unwrap_or(0.1),
+        },
+        ("weighted", p) => Centroid::Weighted {
+            fwhm_pixels: p.unwrap_or(4.0),
+        },
+        (other, _) => {
+            return Err(Error::invalid(
+                "sensor.lenslets.centroid",
+                format!("\"{other}\""),
+                "must be one of cog, thresholded, weighted",
+            ));
+        }
+    };
+    let photons = match cfg.magnitude {
+        Some(m) => photons_per_frame(
+            m,
+            Band::R,
+            cfg.bandwidth_m,
+            d * d,
+            cfg.throughput,
+            1.0 / design.params.rate_hz,
+        )?,
+        None => MAX_PHOTONS_PER_SUBAPERTURE,
+    };
+    let l = Lenslets {
+        wavelength_m: cfg.wavelength_m,
+        pixels_per_subaperture: cfg.pixels_per_subaperture,
+        pixel_scale_rad: cfg
+            .pixel_scale_arcsec
+            .map_or(cfg.wavelength_m / (2.0 * d), |a| (a / 3600.0).to_radians()),
+        photons_per_subaperture: photons,
+        read_noise_electrons: if cfg.magnitude.is_some() {
+            cfg.read_noise_electrons
+        } else {
+            0.0
+        },
+        centroid,
+    };
+    l.validate()?;
+    Ok(l)
+}
+
+/// (peak, RMS) of |command| / stroke.
+fn stroke_use(commands: &[f64], stroke: &[f64]) -> (f64, f64) {
+    let mut peak = 0.0f64;
+    let mut ss = 0.0;
+    for (a, s) in commands.iter().zip(stroke) {
+        let f = a.abs() / s;
+        peak = peak.max(f);
+        ss += f * f;
+    }
+    (peak, (ss / commands.len().max(1) as f64).sqrt())
+}
+
+/// y = M x, allocation-free.
+fn mat_vec(y: &mut [f64], m: faer::MatRef<'_, f64>, x: &[f64]) {
+    matmul(
+        ColMut::from_slice_mut(y).as_mat_mut(),
+        Accum::Replace,
+        m,
+        ColRef::from_slice(x).as_mat(),
+        1.0,
+        Par::Seq,
+    );
+}
+
+/// Welch segment length for `n` samples: the largest power of two with at least 8 half-overlapping
+/// segments, at most 1024 and at least 16 (or `n` itself when shorter).
+fn welch_segment(n: usize) -> usize {
+    let mut l = 16usize;
+    while l * 2 <= 1024 && l * 2 * 9 / 2 <= n {
+        l *= 2;
+    }
+    l.min(n.max(2))
+}
+
+/// The frequencies of [`welch_sum`]: k·rate/L for k = 1 … L/2.
+fn welch_frequencies(n: usize, rate: f64) -> Vec<f64> {
+    let l = welch_segment(n);
+    (1..=l / 2).map(|k| k as f64 * rate / l as f64).collect()
+}
+
+/// One-sided Welch PSD (Hann window, half-overlapping segments, mean removed per segment), summed
+/// over the series, without the zero frequency; units of the series² per Hz.
+fn welch_sum(series: &[Vec<f64>], rate: f64) -> Vec<f64> {
+    let n = series.first().map_or(0, Vec::len);
+    let l = welch_segment(n);
+    let mut psd = vec![0.0; l / 2];
+    if n < l {
+        return psd;
+    }
+    let window: Vec<f64> = (0..l)
+        .map(|i| 0.5 - 0.5 * (2.0 * std::f64::consts::PI * i as f64 / l as f64).cos())
+        .collect();
+    let power: f64 = window.iter().map(|w| w * w).sum();
+    let fft = FftPlanner::new().plan_fft_forward(l);
+    let mut buf = vec![Complex64::ZERO; l];
+    let mut segments = 0usize;
+    for x in series {
+        let mut start = 0;
+        while start + l <= n {
+            let seg = &x[start..start + l];
+            let mean = seg.iter().sum::<f64>() / l as f64;
+            for ((b, &v), &w) in buf.iter_mut().zip(seg).zip(&window) {
+                *b = Complex64::new((v - mean) * w, 0.0);
+            }
+            fft.process(&mut buf);
+            for (k, p) in psd.iter_mut().enumerate() {
+                // One-sided: twice the power at 0 < f < Nyquist.
+                let two = if k + 1 == l / 2 { 1.0 } else { 2.0 };
+                *p += two * buf[k + 1].norm_sqr() / (rate * power);
+            }
+            segments += 1;
+            start += l / 2;
+        }
+    }
+    let per_series = (segments / series.len().max(1)).max(1) as f64;
+    psd.iter_mut().for_each(|p| *p /= per_series);
+    psd
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    use crate::config::SystemConfig;
+
+    /// A small woofer-tweeter system (1.5 m, 48-point pupil, 12×12 tweeter, 5×5 woofer, 8×8
+    /// sensor) that builds in well under a second.
+    fn small(tweeter_stroke: f64, gamma: f64) -> (Design, AtmosphereConfig) {
+        let text = format!(
+            r#"
+[telescope]
+diameter_m = 1.5
+obstruction_m = 0.3
+[pupil]
+grid = 48
+[tweeter]
+layout = "square"
+actuators_across = 12
+pitch_m = 0.13636
+stroke_m = {tweeter_stroke}
+[tweeter.influence]
+kind = "gaussian"
+coupling = 0.15
+[woofer]
+layout = "square"
+actuators_across = 5
+pitch_m = 0.375
+stroke_m = 1e-5
+time_constant_s = 0.005
+[woofer.influence]
+kind = "gaussian"
+coupling = 0.25
+[modes]
+gram_schmidt = true
+[sensor]
+subapertures_across = 8
+[control]
+alpha = 0.82
+gamma = {gamma}
+gain = 0.4
+rate_hz = 1000.0
+[atmosphere]
+r0_m = 0.1
+seed = 3
+[[atmosphere.layers]]
+weight = 1.0
+wind_speed_mps = 10.0
+"#
+        );
+        let cfg = SystemConfig::from_toml_str(&text, "test").unwrap();
+        let atm = cfg.atmosphere.clone().unwrap();
+        (Design::build(&cfg).unwrap(), atm)
+    }
+
+    fn run(d: &Design, atm: &AtmosphereConfig, strategy: Strategy, open: bool) -> Outcome {
+        let mut o = Options::new(600);
+        o.settle_frames = 100;
+        o.strategy = strategy;
+        o.open_loop = open;
+        o.psf_every = 10;
+        Simulation::new(d, atm, o)
+            .unwrap()
+            .run(|_| ControlFlow::Continue(()))
+            .unwrap()
+    }
+
+    /// The paper's claims on a small system: the loop corrects, the woofer takes the shared
+    /// modes, nothing clips, and the fighting mode stays at rounding level.
+    #[test]
+    fn woofer_tweeter_loop_corrects_and_the_woofer_takes_the_shared_modes() {
+        crate::use_sequential_linear_algebra();
+        let (d, atm) = small(1e-5, 0.99);
+        let open = run(&d, &atm, Strategy::WooferTweeter, true).summary;
+        let wt = run(&d, &atm, Strategy::WooferTweeter, false);
+        let s = &wt.summary;
+        eprintln!("{s:?}");
+        assert!(s.residual_rms_nm < 0.25 * open.residual_rms_nm, "{s:?}");
+        assert_eq!(open.open_loop_rms_nm, s.open_loop_rms_nm, "same turbulence");
+        assert!(s.woofer_shared_variance_fraction > 0.95, "{s:?}");
+        assert_eq!(s.tweeter_clipped_fraction, 0.0);
+        assert!(
+            s.fighting_peak_nm < 1e-6,
+            "fighting {} nm",
+            s.fighting_peak_nm
+        );
+        assert!(s.strehl_psf > open.strehl_psf && s.strehl_psf <= 1.0);
+        // Maréchal and the PSF agree for a good correction.
+        assert!((s.strehl_psf - s.strehl_marechal).abs() < 0.1, "{s:?}");
+        assert_eq!(wt.frames.len(), 600);
+        // Same seeds, same run.
+        let again = run(&d, &atm, Strategy::WooferTweeter, false);
+        assert_eq!(again.summary.residual_rms_nm, s.residual_rms_nm);
+    }
+
+    /// Each strategy splits the shared modes as its name says.
+    #[test]
+    fn strategies_split_the_shared_modes_as_named() {
+        crate::use_sequential_linear_algebra();
+        let (d, atm) = small(1e-5, 0.99);
+        let only = run(&d, &atm, Strategy::TweeterOnly, false).summary;
+        assert_eq!(only.woofer_stroke_peak_fraction, 0.0);
+        assert_eq!(only.woofer_shared_variance_fraction, 0.0);
+        let naive = run(&d, &atm, Strategy::NaiveSplit, false).summary;
+        assert!(
+            (naive.woofer_shared_variance_fraction - 0.5).abs() < 0.1,
+            "{naive:?}"
+        );
+        assert!(
+            naive.fighting_peak_nm < 1e-6,
+            "no clip, no fighting: {naive:?}"
+        );
+        let fixed = run(&d, &atm, Strategy::StaticSplit, false).summary;
+        assert!(fixed.woofer_shared_variance_fraction > 0.999, "{fixed:?}");
+        for s in [&only, &naive, &fixed] {
+            assert!(s.residual_rms_nm < 0.3 * s.open_loop_rms_nm, "{s:?}");
+        }
+    }
+
+    /// With γ = 1 and a tweeter that clips, the naive split's fighting mode is excited and never
+    /// decays; clipping is counted.
+    #[test]
+    fn a_clipping_naive_split_fights() {
+        crate::use_sequential_linear_algebra();
+        let (d, atm) = small(1.5e-7, 1.0);
+        let naive = run(&d, &atm, Strategy::NaiveSplit, false);
+        let s = &naive.summary;
+        assert!(s.tweeter_clipped_fraction > 0.0, "{s:?}");
+        assert!(s.fighting_rms_nm > 1.0, "{s:?}");
+        // Once excited, it stays: no decay at γ = 1 while the clip persists.
+        let last = naive.frames.last().unwrap().fighting_m * 1e9;
+        assert!(
+            last > 0.5 * s.fighting_peak_nm,
+            "{last} vs peak {}",
+            s.fighting_peak_nm
+        );
+    }
+
+    #[test]
+    fn a_run_shorter_than_its_settling_is_refused() {
+        let (d, atm) = small(1e-5, 0.99);
+        let mut o = Options::new(100);
+        o.settle_frames = 100;
+        let e = Simulation::new(&d, &atm, o).unwrap_err().to_string();
+        assert!(e.contains("frames = 100"), "{e}");
+    }
+
+    #[test]
+    fn welch_psd_integrates_to_the_variance_and_finds_a_sinusoid() {
+        // A sinusoid of amplitude a at 50 Hz sampled at 1 kHz: variance a²/2, peak at 50 Hz.
+        let rate = 1000.0;
+        let a = 3.0;
+        let x: Vec<f64> = (0..8192)
+            .map(|k| a * (2.0 * std::f64::consts::PI * 50.0 * k as f64 / rate).sin())
+            .collect();
+        let f = welch_frequencies(x.len(), rate);
+        let p = welch_sum(std::slice::from_ref(&x), rate);
+        let df = f[1] - f[0];
+        let total: f64 = p.iter().sum::<f64>() * df;
+        assert!((total / (a * a / 2.0) - 1.0).abs() < 0.02, "∫PSD = {total}");
+        let imax = (0..p.len()).max_by(|&i, &j| p[i].total_cmp(&p[j])).unwrap();
+        assert!((f[imax] - 50.0).abs() <= df, "peak at {} Hz", f[imax]);
+    }
+
+    #[test]
+    fn stroke_use_is_peak_and_rms_of_the_fractions() {
+        let (peak, rms) = stroke_use(&[1.0, -2.0, 0.0, 0.0], &[2.0, 4.0, 1.0, 1.0]);
+        assert_eq!(peak, 0.5);
+        assert!((rms - (0.5f64 / 4.0).sqrt()).abs() < 1e-15);
+    }
+}
