@@ -11,10 +11,10 @@ use std::path::{Path, PathBuf};
 use clap::{Args, Subcommand};
 use serde_json::json;
 use wtao::io::output::check_writable;
+use wtao::io::telemetry::{BinarySink, FitsSink, TelemetrySink};
 use wtao::rtc::bench::{BenchConfig, BenchReport, run_controller};
 use wtao::rtc::kernel::Precision;
 use wtao::rtc::{RtController, RtDesign, Shape, Stability, Strokes};
-use wtao::io::telemetry::{BinarySink, FitsSink, TelemetrySink};
 
 use crate::{Failure, plot};
 

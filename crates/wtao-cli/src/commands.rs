@@ -3,14 +3,14 @@
 use std::path::Path;
 
 use serde_json::{Value, json};
-use wtao::io::output::{check_writable, write_atomic};
 use wtao::control::response::{self, Disturbance, Frame};
 use wtao::control::stability::{LoopParams, Spectrum, StateSpace, is_stable_radius, response_time};
 use wtao::control::stability_map::{Axis, StabilityMap};
+use wtao::io::output::{check_writable, write_atomic};
 
+use wtao::config::presets;
 use wtao::config::{Basis, SystemConfig};
 use wtao::design::{Design, FIT_WARNING, SENSED_WARNING, Which, mirror_basis, write_modes};
-use wtao::config::presets;
 
 use crate::{BasisArg, Command, Failure, MirrorArg, SystemArgs, plot};
 

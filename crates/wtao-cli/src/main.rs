@@ -10,7 +10,8 @@ mod simulate_cmd;
 use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
-use wtao::control::law::{Gains, check_range};
+use wtao::control::law::Gains;
+use wtao::control::ranges::{self, Range};
 use wtao::control::stability::LoopParams;
 
 /// Woofer-tweeter adaptive-optics control (Gavel & Norton 2014): stability, responses and maps.
@@ -185,25 +186,25 @@ enum MirrorArg {
 #[derive(Args, Debug, Clone)]
 struct LoopArgs {
     /// Crossover low-pass pole α, in [0, 1).
-    #[arg(long, default_value_t = 0.82, value_parser = unit_open, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = 0.82, value_parser = alpha, allow_negative_numbers = true)]
     alpha: f64,
     /// Woofer lag β = exp(−T/τ), in [0, 1).
-    #[arg(long, default_value_t = 0.82, value_parser = unit_open, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = 0.82, value_parser = beta, allow_negative_numbers = true)]
     beta: f64,
     /// Integrator leak γ, in [0, 1] (the tweeter's, and the woofer's unless --gamma-woofer).
-    #[arg(long, default_value_t = 1.0, value_parser = unit_closed, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = 1.0, value_parser = leak, allow_negative_numbers = true)]
     gamma: f64,
     /// Feedback gain g, in [0, 4] (the tweeter's, and the woofer's unless --gain-woofer).
     #[arg(long, default_value_t = 1.0, value_parser = gain, allow_negative_numbers = true)]
     gain: f64,
     /// Woofer integrator leak γ_w, in [0, 1].
-    #[arg(long, value_parser = unit_closed, allow_negative_numbers = true)]
+    #[arg(long, value_parser = leak, allow_negative_numbers = true)]
     gamma_woofer: Option<f64>,
     /// Woofer feedback gain g_w, in [0, 4].
     #[arg(long, value_parser = gain, allow_negative_numbers = true)]
     gain_woofer: Option<f64>,
     /// Extra frames of delay between correction and measurement, 0 to 64.
-    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u8).range(0..=64))]
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u8).range(0..=ranges::MAX_DELAY as i64))]
     delay: u8,
     /// Frame rate in Hz.
     #[arg(long, default_value_t = 1000.0, value_parser = rate, allow_negative_numbers = true)]
@@ -232,23 +233,30 @@ pub(crate) fn number(s: &str) -> Result<f64, String> {
         .map_err(|_| format!("`{s}` is not a number"))
 }
 
-fn ranged(s: &str, lo: f64, hi: f64, hi_inclusive: bool) -> Result<f64, String> {
+/// A flag's value checked against the library's range for it (clap names the flag).
+fn ranged(s: &str, range: Range) -> Result<f64, String> {
     let x = number(s)?;
-    check_range("value", x, lo, hi, hi_inclusive)
-        .map_err(|e| e.to_string().trim_start_matches("value = ").to_string())?;
-    Ok(x)
+    if range.contains(x) {
+        Ok(x)
+    } else {
+        Err(format!("{x} is not allowed: {}", range.allowed()))
+    }
 }
 
-fn unit_open(s: &str) -> Result<f64, String> {
-    ranged(s, 0.0, 1.0, false)
+fn alpha(s: &str) -> Result<f64, String> {
+    ranged(s, ranges::ALPHA)
 }
 
-pub(crate) fn unit_closed(s: &str) -> Result<f64, String> {
-    ranged(s, 0.0, 1.0, true)
+fn beta(s: &str) -> Result<f64, String> {
+    ranged(s, ranges::BETA)
+}
+
+pub(crate) fn leak(s: &str) -> Result<f64, String> {
+    ranged(s, ranges::LEAK)
 }
 
 pub(crate) fn gain(s: &str) -> Result<f64, String> {
-    ranged(s, 0.0, 4.0, true)
+    ranged(s, ranges::GAIN)
 }
 
 pub(crate) fn finite(s: &str) -> Result<f64, String> {
@@ -261,16 +269,11 @@ pub(crate) fn finite(s: &str) -> Result<f64, String> {
 }
 
 pub(crate) fn non_negative(s: &str) -> Result<f64, String> {
-    ranged(s, 0.0, f64::MAX, true)
+    ranged(s, Range::new(0.0, true, f64::INFINITY, false))
 }
 
 fn rate(s: &str) -> Result<f64, String> {
-    let x = number(s)?;
-    if x.is_finite() && x > 0.0 {
-        Ok(x)
-    } else {
-        Err(format!("{x} is not allowed: must be a finite rate > 0 Hz"))
-    }
+    ranged(s, ranges::RATE_HZ)
 }
 
 fn count(s: &str, min: usize) -> Result<usize, String> {

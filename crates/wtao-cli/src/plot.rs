@@ -5,12 +5,12 @@ use std::path::Path;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
-use wtao::modes::ModeBasis;
-use wtao::io::output::{commit_temp, discard_temp, temp_path};
-use wtao::optics::pupil::Pupil;
 use wtao::control::response::{self, Disturbance, Frame, FrequencyPoint};
 use wtao::control::stability::LoopParams;
 use wtao::control::stability_map::StabilityMap;
+use wtao::io::output::{commit_temp, discard_temp, temp_path};
+use wtao::modes::ModeBasis;
+use wtao::optics::pupil::Pupil;
 
 use crate::Failure;
 

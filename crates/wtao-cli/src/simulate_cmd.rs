@@ -11,12 +11,12 @@ use serde_json::{Value, json};
 use wtao::atmosphere::{REFERENCE_WAVELENGTH, phase_screen as fft_screen};
 use wtao::config::{AtmosphereConfig, LayerConfig, STRATEGIES, SystemConfig};
 use wtao::control::law::Strategy;
+use wtao::control::response;
 use wtao::design::Design;
 use wtao::io::fits::{self, Hdu, Key};
 use wtao::io::output::{check_writable, write_atomic};
-use wtao::control::response;
-use wtao::simulation::{Options, Outcome, Simulation, Summary};
 use wtao::io::telemetry::{FitsSink, RecordLayout, Telemetry};
+use wtao::simulation::{Options, Outcome, Simulation, Summary};
 
 use crate::commands::load_system;
 use crate::{Failure, SystemArgs, report};
@@ -49,11 +49,11 @@ pub struct SimulateArgs {
     /// noise, centroiding; the TOML's [sensor.lenslets] or its defaults) at this flux.
     #[arg(long, value_name = "MAG", value_parser = crate::finite, allow_negative_numbers = true)]
     magnitude: Option<f64>,
-    /// Loop gain of both mirrors, overriding the TOML's [control].gain (0 to 2, exclusive).
-    #[arg(long, value_parser = loop_gain, allow_negative_numbers = true)]
+    /// Loop gain of both mirrors, overriding the TOML's [control].gain, in [0, 4].
+    #[arg(long, value_parser = crate::gain, allow_negative_numbers = true)]
     gain: Option<f64>,
-    /// Integrator leak of both mirrors, overriding the TOML's [control].gamma (0 to 1].
-    #[arg(long, value_parser = crate::unit_closed, allow_negative_numbers = true)]
+    /// Integrator leak of both mirrors, overriding the TOML's [control].gamma, in [0, 1].
+    #[arg(long, value_parser = crate::leak, allow_negative_numbers = true)]
     gamma: Option<f64>,
     /// Report folder (PNG plots, telemetry FITS, frames CSV, summary JSON).
     #[arg(long, value_name = "DIR", default_value = "wtao-report")]
@@ -96,15 +96,6 @@ fn positive(s: &str) -> Result<f64, String> {
         Ok(x)
     } else {
         Err(format!("{x} is not allowed: must be a finite number > 0"))
-    }
-}
-
-fn loop_gain(s: &str) -> Result<f64, String> {
-    let x = crate::number(s)?;
-    if x > 0.0 && x < 2.0 {
-        Ok(x)
-    } else {
-        Err(format!("{x} is not allowed: must be in (0, 2)"))
     }
 }
 

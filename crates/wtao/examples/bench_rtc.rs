@@ -5,9 +5,9 @@
 
 use std::path::Path;
 
+use wtao::io::telemetry::{BinarySink, FitsSink, TelemetrySink};
 use wtao::rtc::Shape;
 use wtao::rtc::bench::{BenchConfig, run};
-use wtao::io::telemetry::{BinarySink, FitsSink, TelemetrySink};
 
 fn main() -> wtao::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();

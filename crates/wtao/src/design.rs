@@ -17,16 +17,16 @@ use std::time::Instant;
 use faer::Mat;
 use faer::sparse::SparseColMatRef;
 
-use crate::sensing::calibration::{self, PushPull, SimulatedBench};
 use crate::config::{self, Basis, Calibration, Poke, SystemConfig};
 use crate::control::law::{Gains, Matrices};
-use crate::optics::mirror::{self, Mirror, Stroke};
-use crate::modes::{self, CrossFit, ModeBasis, Truncation, Turbulence};
-use crate::optics::pupil::{Pupil, Spiders};
-use crate::sensing::reconstructor::{self, ActuatorPenalty, Diagnostics, Method};
-use crate::sensing::shack_hartmann::ShackHartmann;
 use crate::control::stability::{Eigenvalue, LoopParams, Spectrum, StateSpace};
 use crate::io::fits;
+use crate::modes::{self, CrossFit, ModeBasis, Truncation, Turbulence};
+use crate::optics::mirror::{self, Mirror, Stroke};
+use crate::optics::pupil::{Pupil, Spiders};
+use crate::sensing::calibration::{self, PushPull, SimulatedBench};
+use crate::sensing::reconstructor::{self, ActuatorPenalty, Diagnostics, Method};
+use crate::sensing::shack_hartmann::ShackHartmann;
 use crate::{Error, Result};
 
 /// Wavelength at which r0 is given in the configuration (m).

@@ -604,11 +604,18 @@ impl RtDesign {
         };
         gains.validate().map_err(header)?;
         let beta = key("BETA")?;
-        crate::control::law::check_range("BETA", beta, 0.0, 1.0, false).map_err(header)?;
+        crate::control::ranges::BETA
+            .check("BETA", beta)
+            .map_err(header)?;
         let delay = c.key_i64("DELAY")?;
-        if !(0..=64).contains(&delay) {
-            return Err(header(Error::invalid("DELAY", delay, "must be in [0, 64]")));
+        if delay < 0 {
+            return Err(header(Error::invalid(
+                "DELAY",
+                delay,
+                "must be an integer in [0, 64]",
+            )));
         }
+        crate::control::ranges::check_delay("DELAY", delay as usize).map_err(header)?;
         let rate_hz = c.key_f64("RATE").ok();
         let strokes = match (c.key_f64("STROKE_T"), c.key_f64("STROKE_W")) {
             (Ok(tweeter), Ok(woofer)) => Some(Strokes { tweeter, woofer }),
@@ -669,7 +676,7 @@ fn check_options(strokes: &Strokes, options: &RtOptions) -> Result<()> {
             ));
         }
     }
-    crate::control::law::check_range("beta", options.beta, 0.0, 1.0, false)?;
+    crate::control::ranges::BETA.check("beta", options.beta)?;
     if !(1..=64).contains(&options.threads) {
         return Err(Error::invalid(
             "threads",

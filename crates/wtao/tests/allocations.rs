@@ -10,10 +10,10 @@ use faer::Mat;
 use wtao::atmosphere::{Atmosphere, Layer, VonKarman};
 use wtao::control::law::{Controller, Gains, Matrices};
 use wtao::control::plant::Plant;
+use wtao::io::telemetry::{Record, RecordLayout, Telemetry, TelemetrySink};
 use wtao::optics::pupil::Pupil;
 use wtao::rtc::kernel::Precision;
 use wtao::rtc::{RtController, RtOptions, Shape, Strokes};
-use wtao::io::telemetry::{Record, RecordLayout, Telemetry, TelemetrySink};
 
 struct Counting;
 static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);

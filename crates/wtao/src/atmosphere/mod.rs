@@ -107,8 +107,8 @@ use rand_distr::StandardNormal;
 use rustfft::num_complex::Complex;
 use rustfft::{Fft, FftPlanner};
 
-use crate::optics::pupil::{MAX_GRID, Pupil};
 use crate::modes::zernike::gamma;
+use crate::optics::pupil::{MAX_GRID, Pupil};
 use crate::{Error, Result};
 
 /// The wavelength (m) at which r0 is given and phase is expressed: 500 nm.

@@ -608,17 +608,17 @@ pub struct ControlConfig {
     /// Woofer lag β, in [0, 1). Default exp(−T/τ) from `woofer.time_constant_s` and `rate_hz`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub beta: Option<f64>,
-    /// Integrator leak γ (of the tweeter, and of the woofer unless `gamma_woofer`), in (0, 1].
+    /// Integrator leak γ (of the tweeter, and of the woofer unless `gamma_woofer`), in [0, 1] (`control::ranges::LEAK`).
     pub gamma: f64,
-    /// Loop gain g (of the tweeter, and of the woofer unless `gain_woofer`), in (0, 2).
+    /// Loop gain g (of the tweeter, and of the woofer unless `gain_woofer`), in [0, 4] (`control::ranges::GAIN`; stability is the closed-loop analysis's answer).
     pub gain: f64,
-    /// Woofer integrator leak, in (0, 1]. Default `gamma`.
+    /// Woofer integrator leak, in [0, 1]. Default `gamma`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gamma_woofer: Option<f64>,
-    /// Woofer loop gain, in (0, 2). Default `gain`.
+    /// Woofer loop gain, in [0, 4]. Default `gain`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gain_woofer: Option<f64>,
-    /// Frames of delay beyond the paper's one (0 to 100). Default 0.
+    /// Frames of delay beyond the paper's one (0 to 64, `control::ranges::MAX_DELAY`). Default 0.
     #[serde(default)]
     pub delay_frames: u32,
     /// Frame rate 1/T, Hz (> 0).
@@ -1156,43 +1156,35 @@ impl SystemConfig {
 
     fn validate_control(&self, v: &Check) -> Result<()> {
         let c = &self.control;
-        v.positive("control.rate_hz", c.rate_hz)?;
-        let unit = |k: &str, x: f64| {
-            if (0.0..1.0).contains(&x) {
+        use crate::control::ranges::{ALPHA, BETA, GAIN, LEAK, MAX_DELAY, RATE_HZ, Range};
+        let within = |k: &str, x: f64, r: Range| {
+            if r.contains(x) {
                 Ok(())
             } else {
-                Err(v.err(k, x, "must be in [0, 1)"))
+                Err(v.err(k, x, r.allowed()))
             }
         };
-        let leak = |k: &str, x: f64| {
-            if x > 0.0 && x <= 1.0 {
-                Ok(())
-            } else {
-                Err(v.err(k, x, "must be in (0, 1]"))
-            }
-        };
-        let gain = |k: &str, x: f64| {
-            if x > 0.0 && x < 2.0 {
-                Ok(())
-            } else {
-                Err(v.err(k, x, "must be in (0, 2)"))
-            }
-        };
+        within("control.rate_hz", c.rate_hz, RATE_HZ)?;
         if let Some(a) = c.alpha {
-            unit("control.alpha", a)?;
+            within("control.alpha", a, ALPHA)?;
         }
         if let Some(b) = c.beta {
-            unit("control.beta", b)?;
+            within("control.beta", b, BETA)?;
         }
-        leak("control.gamma", c.gamma)?;
-        gain("control.gain", c.gain)?;
+        within("control.gamma", c.gamma, LEAK)?;
+        within("control.gain", c.gain, GAIN)?;
         if let Some(g) = c.gamma_woofer {
-            leak("control.gamma_woofer", g)?;
+            within("control.gamma_woofer", g, LEAK)?;
         }
         if let Some(g) = c.gain_woofer {
-            gain("control.gain_woofer", g)?;
+            within("control.gain_woofer", g, GAIN)?;
         }
-        v.int_range("control.delay_frames", c.delay_frames as usize, 0, 100)?;
+        v.int_range(
+            "control.delay_frames",
+            c.delay_frames as usize,
+            0,
+            MAX_DELAY,
+        )?;
         Ok(())
     }
 
@@ -1911,8 +1903,14 @@ direction_deg = 90.0
                 "sensor.valid_fraction",
                 "(0, 1]",
             ),
-            ("gamma = 0.99", "gamma = 1.2", "control.gamma", "(0, 1]"),
-            ("gain = 0.4", "gain = 2.5", "control.gain", "(0, 2)"),
+            ("gamma = 0.99", "gamma = 1.2", "control.gamma", "[0, 1]"),
+            ("gain = 0.4", "gain = 4.5", "control.gain", "[0, 4]"),
+            (
+                "gain = 0.4",
+                "gain = 0.4\ndelay_frames = 80",
+                "control.delay_frames",
+                "[0, 64]",
+            ),
             (
                 "rate_hz = 1000.0",
                 "rate_hz = 0.0",

@@ -36,6 +36,7 @@
 use faer::linalg::matmul::matmul;
 use faer::{Accum, ColMut, ColRef, Mat, MatRef, Par};
 
+use crate::control::ranges::{ALPHA, GAIN, LEAK};
 use crate::{Error, Result};
 
 /// A_t H_t† above this many entries (elt-like: 6400 × 8800) is multiplied on faer's parallel
@@ -80,32 +81,12 @@ impl Gains {
 
     /// Checks every parameter's range; the error names the parameter, its value and the range.
     pub fn validate(&self) -> Result<()> {
-        check_range("alpha", self.alpha, 0.0, 1.0, false)?;
-        check_range("gamma", self.gamma_tweeter, 0.0, 1.0, true)?;
-        check_range("gamma-woofer", self.gamma_woofer, 0.0, 1.0, true)?;
-        check_range("gain", self.gain_tweeter, 0.0, 4.0, true)?;
-        check_range("gain-woofer", self.gain_woofer, 0.0, 4.0, true)?;
+        ALPHA.check("alpha", self.alpha)?;
+        LEAK.check("gamma", self.gamma_tweeter)?;
+        LEAK.check("gamma-woofer", self.gamma_woofer)?;
+        GAIN.check("gain", self.gain_tweeter)?;
+        GAIN.check("gain-woofer", self.gain_woofer)?;
         Ok(())
-    }
-}
-
-/// Checks `lo <= value < hi` (or `<= hi` when `hi_inclusive`), refusing NaN and infinities; the
-/// error names `name` and the interval.
-pub fn check_range(name: &str, value: f64, lo: f64, hi: f64, hi_inclusive: bool) -> Result<()> {
-    let upper_ok = if hi_inclusive {
-        value <= hi
-    } else {
-        value < hi
-    };
-    if value.is_finite() && value >= lo && upper_ok {
-        Ok(())
-    } else {
-        let close = if hi_inclusive { ']' } else { ')' };
-        Err(Error::invalid(
-            name,
-            value,
-            format!("must be in [{lo}, {hi}{close}"),
-        ))
     }
 }
 

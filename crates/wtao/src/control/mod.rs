@@ -2,6 +2,7 @@
 //!
 //! - [`law`]: the woofer-tweeter law (eqs. filterState2, wooferState, tweeterState), its
 //!   strategies, and the folded form that simulation and real time both run;
+//! - [`ranges`]: the allowed range of each loop parameter, shared by TOML, library and flags;
 //! - [`plant`]: the woofer's lag β (eq. wooferLag) and the loop delay;
 //! - [`stability`]: the closed-loop matrix T = F + G C (eq. overlapDynamics), its eigenvalues and
 //!   their controllability;
@@ -10,6 +11,7 @@
 
 pub mod law;
 pub mod plant;
+pub mod ranges;
 pub mod response;
 pub mod stability;
 pub mod stability_map;

@@ -11,10 +11,9 @@
 //! paper's model, s_k = H_t A_t† a_t,k-1 + H_w A_w† ā_w,k-1.
 
 use crate::Result;
-use crate::control::law::check_range;
+use crate::control::ranges::{BETA, check_delay};
 
-/// The largest extra delay accepted, in frames.
-pub const MAX_DELAY: usize = 64;
+pub use crate::control::ranges::MAX_DELAY;
 
 /// Woofer lag and loop delay over actuator vectors. [`advance`](Plant::advance) allocates nothing.
 #[derive(Clone, Debug)]
@@ -33,14 +32,8 @@ impl Plant {
     /// A plant at rest for `tweeter` and `woofer` actuators, woofer lag `beta` in [0, 1) and
     /// `delay` extra frames (at most [`MAX_DELAY`]).
     pub fn new(tweeter: usize, woofer: usize, beta: f64, delay: usize) -> Result<Self> {
-        check_range("beta", beta, 0.0, 1.0, false)?;
-        if delay > MAX_DELAY {
-            return Err(crate::Error::invalid(
-                "delay",
-                delay,
-                format!("must be an integer in [0, {MAX_DELAY}] frames"),
-            ));
-        }
+        BETA.check("beta", beta)?;
+        check_delay("delay", delay)?;
         Ok(Plant {
             beta,
             delay,

@@ -33,8 +33,8 @@
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par, c64};
 
-use crate::control::law::{Gains, Matrices, check_range};
-use crate::control::plant::MAX_DELAY;
+use crate::control::law::{Gains, Matrices};
+use crate::control::ranges::{BETA, RATE_HZ, check_delay};
 use crate::{Error, Result};
 
 /// Everything the loop's dynamics depend on besides the matrices.
@@ -64,21 +64,9 @@ impl LoopParams {
     /// Checks every parameter; the error names the parameter, its value and the range.
     pub fn validate(&self) -> Result<()> {
         self.gains.validate()?;
-        check_range("beta", self.beta, 0.0, 1.0, false)?;
-        if self.delay > MAX_DELAY {
-            return Err(Error::invalid(
-                "delay",
-                self.delay,
-                format!("must be an integer in [0, {MAX_DELAY}] frames"),
-            ));
-        }
-        if !(self.rate_hz.is_finite() && self.rate_hz > 0.0) {
-            return Err(Error::invalid(
-                "rate",
-                self.rate_hz,
-                "must be a finite frame rate > 0 Hz",
-            ));
-        }
+        BETA.check("beta", self.beta)?;
+        check_delay("delay", self.delay)?;
+        RATE_HZ.check("rate", self.rate_hz)?;
         Ok(())
     }
 

@@ -6,8 +6,8 @@
 
 use rayon::prelude::*;
 
-use crate::control::law::check_range;
-use crate::control::plant::MAX_DELAY;
+use crate::control::ranges::{ALPHA, BETA, GAIN, LEAK, MAX_DELAY, check_delay};
+
 use crate::control::stability::{LoopParams, StateSpace};
 use crate::{Error, Result};
 
@@ -91,11 +91,19 @@ impl Param {
     fn check(&self, flag: &str, value: f64) -> Result<()> {
         let name = format!("{flag} {}", self.name());
         match self {
-            Param::Gain | Param::GainWoofer => check_range(&name, value, 0.0, 4.0, true),
-            Param::Gamma | Param::GammaWoofer => check_range(&name, value, 0.0, 1.0, true),
-            Param::Alpha | Param::Beta => check_range(&name, value, 0.0, 1.0, false),
+            Param::Gain | Param::GainWoofer => GAIN.check(&name, value).map(drop),
+            Param::Gamma | Param::GammaWoofer => LEAK.check(&name, value).map(drop),
+            Param::Alpha => ALPHA.check(&name, value).map(drop),
+            Param::Beta => BETA.check(&name, value).map(drop),
             Param::Delay => {
-                check_range(&name, value, 0.0, MAX_DELAY as f64, true)?;
+                if !(value.is_finite() && value >= 0.0) {
+                    return Err(Error::invalid(
+                        &name,
+                        value,
+                        format!("must be an integer in [0, {MAX_DELAY}]"),
+                    ));
+                }
+                check_delay(&name, value as usize)?;
                 if value.fract() != 0.0 {
                     return Err(Error::invalid(
                         name,

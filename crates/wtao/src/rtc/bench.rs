@@ -17,7 +17,9 @@ use super::kernel::{LINE, Line, Precision, read_sum};
 use super::pool::{Job, Pool};
 use super::{RtController, RtOptions, Shape, Strokes};
 use crate::control::law::Gains;
-use crate::io::telemetry::{FLAG_REJECTED, RecordLayout, Telemetry, TelemetrySink, TelemetrySummary};
+use crate::io::telemetry::{
+    FLAG_REJECTED, RecordLayout, Telemetry, TelemetrySink, TelemetrySummary,
+};
 use crate::{Error, Result};
 
 /// A small, fast, seeded generator for synthetic matrices and slopes (not for physics).

@@ -58,8 +58,8 @@ use rustfft::num_complex::Complex64;
 use crate::atmosphere::{Atmosphere, Layer, VonKarman};
 use crate::config::{AtmosphereConfig, LensletsConfig};
 use crate::control::law::{Controller, Strategy};
-use crate::design::Design;
 use crate::control::plant::Plant;
+use crate::design::Design;
 use crate::optics::psf::Imager;
 use crate::sensing::diffractive::{
     Band, Centroid, DiffractiveShackHartmann, Lenslets, MAX_PHOTONS_PER_SUBAPERTURE,
