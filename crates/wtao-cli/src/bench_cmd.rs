@@ -104,11 +104,8 @@ enum Source<'a> {
     Preset(&'static str, Shape),
 }
 
-/// Strokes of a design that has none in its header: ±1 m, far beyond any mirror (no clipping).
-const NO_STROKE: Strokes = Strokes {
-    tweeter: 1.0,
-    woofer: 1.0,
-};
+/// Stroke of a design that has none in its header: ±1 m, far beyond any mirror (no clipping).
+const NO_STROKE_M: f64 = 1.0;
 
 fn rtc(a: &RtcArgs) -> Result<(), Failure> {
     // Every input and output checked before any work.
@@ -154,12 +151,13 @@ fn rtc(a: &RtcArgs) -> Result<(), Failure> {
     let (report, label) = match source {
         Source::Design(path) => {
             let design = RtDesign::read(path)?;
-            let strokes = design.strokes.unwrap_or_else(|| {
+            let shape = Shape::of(design.matrices.dims()?);
+            let strokes = design.strokes.clone().unwrap_or_else(|| {
                 notes.push(
                     "the design file has no STROKE_T / STROKE_W keys: strokes of ±1 m used (no clipping)"
                         .to_string(),
                 );
-                NO_STROKE
+                Strokes::uniform(shape, NO_STROKE_M, NO_STROKE_M)
             });
             let mut options = design.options();
             options.threads = cfg.threads;

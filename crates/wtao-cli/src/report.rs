@@ -5,6 +5,7 @@ use std::path::Path;
 use plotters::coord::ranged1d::ValueFormatter;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
+use wtao::control::law::Strategy;
 use wtao::design::Design;
 use wtao::optics::mirror::Mirror;
 use wtao::optics::psf::radial_profile;
@@ -55,7 +56,7 @@ pub fn plots(
         &out.frames,
     )?;
     psf(&dir.join("psf.png"), design, out)?;
-    if s.strategy == "open-loop" {
+    if s.strategy == Strategy::OpenLoop {
         return Ok(()); // the mirrors stay flat: nothing else to show
     }
     time_series(

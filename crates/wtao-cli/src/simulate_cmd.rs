@@ -1,28 +1,23 @@
 //! `wtao simulate` and `wtao phase-screen`.
 
-use std::ops::ControlFlow;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use serde_json::{Value, json};
 use wtao::atmosphere::{REFERENCE_WAVELENGTH, phase_screen as fft_screen};
-use wtao::config::{AtmosphereConfig, LayerConfig, STRATEGIES, SystemConfig};
-use wtao::control::law::Strategy;
-use wtao::control::response;
+use wtao::control::response::design_crossover_hz;
 use wtao::design::Design;
 use wtao::io::fits::{self, Hdu, Key};
-use wtao::io::output::{check_writable, write_atomic};
-use wtao::io::telemetry::{FitsSink, RecordLayout, Telemetry};
-use wtao::simulation::{Options, Outcome, Simulation, Summary};
+use wtao::io::output::check_writable;
+use wtao::sensing::diffractive::MAX_PHOTONS_PER_SUBAPERTURE;
+use wtao::simulation::Summary;
+use wtao::simulation::report::{self, SummaryFile, prepare_folder};
+use wtao::simulation::run::{Overrides, Plan, faint_star_warning, run};
 
 use crate::commands::load_system;
-use crate::{Failure, SystemArgs, report};
-
-/// Below this spot SNR (every pixel read), `simulate` warns unless the centroid is thresholded.
-const SNR_WARNING: f64 = 5.0;
+use crate::{Failure, SystemArgs};
 
 /// Flags of `wtao simulate`.
 #[derive(Args, Debug, Clone)]
@@ -110,91 +105,25 @@ fn outer_scale(s: &str) -> Result<f64, String> {
     }
 }
 
-/// One strategy of a run: the paper's law and its variants, or the loop left open.
-fn options_for(name: &str, cfg: &SystemConfig, frames: usize) -> Result<Options, Failure> {
-    let sim = &cfg.simulation;
-    let mut o = Options::new(frames);
-    o.settle_frames = if frames == sim.frames {
-        sim.settle_frames
-    } else {
-        sim.settle_frames.min(frames / 10)
-    };
-    o.seed = sim.seed;
-    o.science_wavelength_m = sim.science_wavelength_m;
-    o.psf_every = sim.psf_every;
-    o.slope_noise_rad = cfg.sensor.slope_noise_rad;
-    if name == "open-loop" {
-        o.open_loop = true;
-    } else {
-        o.strategy = Strategy::parse("--strategy", name)?;
+impl SimulateArgs {
+    fn overrides(&self) -> Overrides {
+        Overrides {
+            frames: self.frames,
+            seed: self.seed,
+            strategy: self.strategy.clone(),
+            r0_m: self.r0,
+            wind_mps: self.wind,
+            magnitude: self.magnitude,
+            gain: self.gain,
+            gamma: self.gamma,
+        }
     }
-    Ok(o)
-}
-
-/// The atmosphere of the run: the TOML's (or the default one 10 m/s layer at r0 = 0.12 m), with
-/// the flags' overrides.
-fn atmosphere(cfg: &SystemConfig, args: &SimulateArgs) -> AtmosphereConfig {
-    let mut a = cfg.atmosphere.clone().unwrap_or(AtmosphereConfig {
-        r0_m: 0.12,
-        l0_m: f64::INFINITY,
-        seed: 1,
-        layers: vec![LayerConfig {
-            weight: 1.0,
-            altitude_m: 0.0,
-            wind_speed_mps: 10.0,
-            direction_deg: 0.0,
-        }],
-    });
-    if let Some(r0) = args.r0 {
-        a.r0_m = r0;
-    }
-    if let Some(v) = args.wind {
-        a.layers.iter_mut().for_each(|l| l.wind_speed_mps = v);
-    }
-    if let Some(seed) = args.seed {
-        a.seed = seed;
-    }
-    a
 }
 
 pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
-    let (mut cfg, label) = load_system(&args.system)?;
-    if let Some(g) = args.gain {
-        cfg.control.gain = g;
-        cfg.control.gain_woofer = None;
-    }
-    if let Some(g) = args.gamma {
-        cfg.control.gamma = g;
-        cfg.control.gamma_woofer = None;
-    }
-    if let Some(m) = args.magnitude {
-        cfg.sensor
-            .lenslets
-            .get_or_insert_with(Default::default)
-            .magnitude = Some(m);
-    }
-    cfg.validate("the command line")?;
-    let strategy = args
-        .strategy
-        .clone()
-        .unwrap_or_else(|| cfg.simulation.strategy.clone());
-    let names: Vec<&str> = if strategy == "all" {
-        STRATEGIES.to_vec()
-    } else if STRATEGIES.contains(&strategy.as_str()) {
-        vec![strategy.as_str()]
-    } else {
-        return Err(Failure::Usage(format!(
-            "--strategy = \"{strategy}\" is not allowed: must be one of {}, or all",
-            STRATEGIES.join(", ")
-        )));
-    };
-    let frames = args.frames.unwrap_or(cfg.simulation.frames);
-    let options: Vec<Options> = names
-        .iter()
-        .map(|n| options_for(n, &cfg, frames))
-        .collect::<Result<_, _>>()?;
-    let atmosphere = atmosphere(&cfg, args);
-    prepare_folder(&args.out)?;
+    let (cfg, label) = load_system(&args.system)?;
+    let plan = Plan::new(cfg, &args.overrides(), "the command line")?;
+    prepare_folder(&args.out, "--out")?;
     // Ctrl-C ends the run at the current frame: the report and telemetry cover the frames run.
     let stop = Arc::new(AtomicBool::new(false));
     {
@@ -205,36 +134,92 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
     if !args.json {
         eprintln!("wtao simulate: {label}: building the design …");
     }
-    let design = Design::build(&cfg)?;
-    let lenslets = cfg
-        .sensor
-        .lenslets
-        .as_ref()
-        .map(|l| wtao::simulation::lenslets(l, &design))
-        .transpose()?;
-    if let Some(l) = &lenslets {
-        let snr = l.snr();
-        let thresholded = matches!(
-            l.centroid,
-            wtao::sensing::diffractive::Centroid::Thresholded { .. }
-        );
-        if snr < SNR_WARNING && !thresholded {
-            eprintln!(
-                "warning: a full subaperture's spot has SNR {snr:.1} ({:.0} photo-electrons against the read noise of all {} pixels): slopes that weigh every pixel are mostly noise and the loop may diverge (on shaneao at magnitude 10 it does, at gain 0.4 and at 0.1); sensor.lenslets.centroid = \"thresholded\" reads only the spot's bright pixels",
-                l.photons_per_subaperture,
-                l.pixels_per_subaperture * l.pixels_per_subaperture
-            );
-        }
+    let design = Design::build(&plan.config)?;
+    let lenslets = plan.lenslets(&design)?;
+    if let Some(w) = lenslets.as_ref().and_then(faint_star_warning) {
+        eprintln!("warning: {w}");
     }
-    let options: Vec<Options> = options
-        .into_iter()
-        .map(|mut o| {
-            o.lenslets = lenslets;
-            o
-        })
-        .collect();
-    let atm_line = format!(
-        "r0 = {} m at 500 nm, L0 = {} m, {} layer(s), wind {} m/s, seed {}",
+    let threads = args.threads.map_or_else(
+        || std::thread::available_parallelism().map_or(1, |n| n.get()),
+        usize::from,
+    );
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| Failure::Runtime(format!("could not start {threads} threads: {e}")))?;
+    let single = plan.strategies.len() == 1;
+    let bar = progress(plan.frames, args.json || !single);
+    if !args.json && !single {
+        eprintln!(
+            "running {} strategies of {} frames on {threads} thread(s) …",
+            plan.strategies.len(),
+            plan.frames
+        );
+    }
+    let telemetry = args.out.join("telemetry.fits");
+    let runs = pool.install(|| {
+        run(
+            &plan,
+            &design,
+            threads,
+            &stop,
+            single.then_some(telemetry.as_path()),
+            &|k| {
+                if k % 50 == 0 {
+                    bar.set_position(k as u64);
+                }
+            },
+        )
+    })?;
+    bar.finish_and_clear();
+    if let (Some(t), false) = (&runs.telemetry, args.json) {
+        eprintln!(
+            "telemetry: {} of {} frames written to {}{}",
+            t.written,
+            t.recorded,
+            telemetry.display(),
+            if t.dropped > 0 {
+                format!(", {} dropped (the disk fell behind)", t.dropped)
+            } else {
+                String::new()
+            }
+        );
+    }
+    if runs.interrupted && !args.json {
+        eprintln!("interrupted: the report covers the frames run before Ctrl-C");
+    }
+    let crossover = design_crossover_hz(&design.params);
+    let period = 1.0 / design.params.rate_hz;
+    for out in &runs.outcomes {
+        let dir = if single {
+            args.out.clone()
+        } else {
+            let d = args.out.join(out.summary.strategy.name());
+            prepare_folder(&d, "--out")?;
+            d
+        };
+        report::write_files(&dir, out, &plan.atmosphere, period, runs.interrupted)?;
+        crate::report::plots(&dir, &design, out, crossover)?;
+    }
+    let summaries: Vec<&Summary> = runs.outcomes.iter().map(|o| &o.summary).collect();
+    if args.json {
+        let files: Vec<SummaryFile> = summaries
+            .iter()
+            .map(|s| SummaryFile::new(s, &plan.atmosphere, runs.interrupted))
+            .collect();
+        let text = if let [one] = &files[..] {
+            one.to_json()
+        } else {
+            serde_json::to_string_pretty(&files).unwrap_or_default()
+        };
+        println!("{text}");
+        return Ok(());
+    }
+    let cfg = &plan.config;
+    let atmosphere = &plan.atmosphere;
+    println!("wtao simulate: {label} ({})", cfg.description);
+    println!(
+        "  atmosphere: r0 = {} m at 500 nm, L0 = {} m, {} layer(s), wind {} m/s, seed {}",
         atmosphere.r0_m,
         atmosphere.l0_m,
         atmosphere.layers.len(),
@@ -246,170 +231,49 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             .join("/"),
         atmosphere.seed
     );
-    let threads = args.threads.map_or_else(
-        || std::thread::available_parallelism().map_or(1, |n| n.get()),
-        usize::from,
+    match &lenslets {
+        Some(l) => println!(
+            "  sensor: diffractive Shack-Hartmann at {} nm, {} px/subaperture of {:.3}\", {} photons/subaperture/frame, {} e⁻ read noise, {:?}",
+            l.wavelength_m * 1e9,
+            l.pixels_per_subaperture,
+            l.pixel_scale_rad.to_degrees() * 3600.0,
+            if l.photons_per_subaperture >= MAX_PHOTONS_PER_SUBAPERTURE {
+                "unlimited (noise-free)".to_string()
+            } else {
+                format!("{:.0}", l.photons_per_subaperture)
+            },
+            l.read_noise_electrons,
+            l.centroid
+        ),
+        None => println!(
+            "  sensor: geometric Shack-Hartmann, {} rad slope noise",
+            cfg.sensor.slope_noise_rad
+        ),
+    }
+    let p = &design.params;
+    println!(
+        "  loop: {} Hz, gain {}, leak {}, α = {}, β = {:.3}, delay {} frame(s); crossover {}",
+        p.rate_hz,
+        p.gains.gain_tweeter,
+        p.gains.gamma_tweeter,
+        p.gains.alpha,
+        p.beta,
+        p.delay,
+        crossover.map_or("–".into(), |f| format!("{f:.1} Hz"))
     );
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .map_err(|e| Failure::Runtime(format!("could not start {threads} threads: {e}")))?;
-    let outcomes: Vec<Outcome> = if options.len() == 1 {
-        let o = options[0];
-        let sim = Simulation::new(&design, &atmosphere, o)?;
-        let bar = progress(o.frames, args.json);
-        // Every frame's slopes and commands, drained to FITS by the telemetry thread.
-        let dims = design.matrices.dims()?;
-        let layout = RecordLayout {
-            slopes: dims.slopes,
-            tweeter: dims.tweeter_actuators,
-            woofer: dims.woofer_actuators,
-        };
-        let path = args.out.join("telemetry.fits");
-        let mut telemetry = Telemetry::start(layout, 4096, Box::new(FitsSink::new(&path)?))?;
-        let (mut s32, mut t32, mut w32) = (
-            vec![0f32; layout.slopes],
-            vec![0f32; layout.tweeter],
-            vec![0f32; layout.woofer],
-        );
-        let mut failed = None;
-        let out = pool.install(|| {
-            sim.run(|v| {
-                let flow = if stop.load(Ordering::Relaxed) {
-                    ControlFlow::Break(())
-                } else {
-                    ControlFlow::Continue(())
-                };
-                if v.frame % 50 == 0 {
-                    bar.set_position(v.frame as u64);
-                }
-                let copy = |dst: &mut [f32], src: &[f64]| {
-                    dst.iter_mut().zip(src).for_each(|(d, s)| *d = *s as f32)
-                };
-                copy(&mut s32, v.slopes);
-                copy(&mut t32, v.tweeter);
-                copy(&mut w32, v.woofer);
-                if let Err(e) = telemetry.record(v.frame as u64, 0, 0, &s32, &t32, &w32) {
-                    failed.get_or_insert(e);
-                }
-                flow
-            })
-        });
-        // Whatever happened, close the telemetry so what was written is a valid file.
-        let t = telemetry.finish();
-        let out = out?;
-        let t = t?;
-        bar.finish_and_clear();
-        if let Some(e) = failed {
-            return Err(e.into());
-        }
-        if !args.json {
-            eprintln!(
-                "telemetry: {} of {} frames written to {}{}",
-                t.written,
-                t.recorded,
-                path.display(),
-                if t.dropped > 0 {
-                    format!(", {} dropped (the disk fell behind)", t.dropped)
-                } else {
-                    String::new()
-                }
-            );
-        }
-        vec![out]
-    } else {
-        if !args.json {
-            eprintln!(
-                "running {} strategies of {frames} frames on {threads} thread(s) …",
-                options.len()
-            );
-        }
-        use rayon::prelude::*;
-        pool.install(|| {
-            options
-                .par_iter()
-                .map(|&o| {
-                    Simulation::new(&design, &atmosphere, o)?.run(|_| {
-                        if stop.load(Ordering::Relaxed) {
-                            ControlFlow::Break(())
-                        } else {
-                            ControlFlow::Continue(())
-                        }
-                    })
-                })
-                .collect::<wtao::Result<Vec<_>>>()
-        })?
-    };
-    if stop.load(Ordering::Relaxed) && !args.json {
-        eprintln!("interrupted: the report covers the frames run before Ctrl-C");
-    }
-    let crossover = crossover_hz(&design);
-    for out in &outcomes {
-        let dir = if outcomes.len() == 1 {
-            args.out.clone()
-        } else {
-            let d = args.out.join(&out.summary.strategy);
-            prepare_folder(&d)?;
-            d
-        };
-        write_report(&dir, &design, &atmosphere, out, crossover)?;
-    }
-    let summaries: Vec<&Summary> = outcomes.iter().map(|o| &o.summary).collect();
-    if args.json {
-        let v: Vec<Value> = summaries
-            .iter()
-            .map(|s| summary_json(s, &atmosphere))
-            .collect();
-        let v = if v.len() == 1 {
-            v.into_iter().next().unwrap_or(Value::Null)
-        } else {
-            Value::Array(v)
-        };
-        println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
-    } else {
-        println!("wtao simulate: {label} ({})", cfg.description);
-        println!("  atmosphere: {atm_line}");
-        match &lenslets {
-            Some(l) => println!(
-                "  sensor: diffractive Shack-Hartmann at {} nm, {} px/subaperture of {:.3}\", {} photons/subaperture/frame, {} e⁻ read noise, {:?}",
-                l.wavelength_m * 1e9,
-                l.pixels_per_subaperture,
-                l.pixel_scale_rad.to_degrees() * 3600.0,
-                if l.photons_per_subaperture
-                    >= wtao::sensing::diffractive::MAX_PHOTONS_PER_SUBAPERTURE
-                {
-                    "unlimited (noise-free)".to_string()
-                } else {
-                    format!("{:.0}", l.photons_per_subaperture)
-                },
-                l.read_noise_electrons,
-                l.centroid
-            ),
-            None => println!(
-                "  sensor: geometric Shack-Hartmann, {} rad slope noise",
-                cfg.sensor.slope_noise_rad
-            ),
-        }
+    print_table(&summaries);
+    for s in &summaries {
+        let t = &s.stage_us;
         println!(
-            "  loop: {} Hz, gain {}, leak {}, α = {}, β = {:.3}, delay {} frame(s); crossover {}",
-            design.params.rate_hz,
-            design.params.gains.gain_tweeter,
-            design.params.gains.gamma_tweeter,
-            design.params.gains.alpha,
-            design.params.beta,
-            design.params.delay,
-            crossover.map_or("–".into(), |f| format!("{f:.1} Hz"))
+            "  {:<15} µs per frame: atmosphere and mirrors {:.0}, sensor {:.0}, control {:.0}, metrics and PSF {:.0}",
+            s.strategy.name(),
+            t.atmosphere_and_mirrors,
+            t.sensor,
+            t.control,
+            t.metrics
         );
-        print_table(&summaries);
-        for s in &summaries {
-            let t = &s.stage_us;
-            println!(
-                "  {:<15} µs per frame: atmosphere and mirrors {:.0}, sensor {:.0}, control {:.0}, metrics and PSF {:.0}",
-                s.strategy, t.atmosphere_and_mirrors, t.sensor, t.control, t.metrics
-            );
-        }
-        println!("  report: {}", args.out.display());
     }
+    println!("  report: {}", args.out.display());
     Ok(())
 }
 
@@ -424,62 +288,6 @@ fn progress(frames: usize, quiet: bool) -> ProgressBar {
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar
-}
-
-/// The shared-mode crossover of the design's loop (where woofer and tweeter shares are equal).
-fn crossover_hz(design: &Design) -> Option<f64> {
-    let f = response::log_frequencies(design.params.rate_hz, 400).ok()?;
-    let fr = response::shared_mode_frequency_response(&design.params, &f).ok()?;
-    response::crossover_hz(&fr)
-}
-
-/// Creates the report folder if needed; refuses a path that is a file.
-fn prepare_folder(dir: &Path) -> Result<(), Failure> {
-    if dir.exists() && !dir.is_dir() {
-        return Err(Failure::Usage(format!(
-            "--out = {} is not allowed: it is a file, not a folder",
-            dir.display()
-        )));
-    }
-    std::fs::create_dir_all(dir).map_err(|e| {
-        Failure::Usage(format!(
-            "--out = {} is not allowed: cannot create the folder: {e}",
-            dir.display()
-        ))
-    })
-}
-
-fn summary_json(s: &Summary, a: &AtmosphereConfig) -> Value {
-    json!({
-        "strategy": s.strategy,
-        "frames": s.frames,
-        "settle_frames": s.settle_frames,
-        "r0_m": a.r0_m,
-        "residual_rms_nm": s.residual_rms_nm,
-        "open_loop_rms_nm": s.open_loop_rms_nm,
-        "strehl": {
-            "wavelength_m": s.science_wavelength_m,
-            "psf": s.strehl_psf,
-            "marechal": s.strehl_marechal,
-        },
-        "psf_fwhm_arcsec": s.psf_fwhm_rad.to_degrees() * 3600.0,
-        "woofer_stroke_peak_fraction": s.woofer_stroke_peak_fraction,
-        "woofer_stroke_rms_fraction": s.woofer_stroke_rms_fraction,
-        "tweeter_stroke_peak_fraction": s.tweeter_stroke_peak_fraction,
-        "tweeter_stroke_rms_fraction": s.tweeter_stroke_rms_fraction,
-        "tweeter_clipped_fraction": s.tweeter_clipped_fraction,
-        "woofer_clipped_fraction": s.woofer_clipped_fraction,
-        "woofer_shared_variance_fraction": s.woofer_shared_variance_fraction,
-        "fighting_rms_nm": s.fighting_rms_nm,
-        "fighting_peak_nm": s.fighting_peak_nm,
-        "frames_per_second": s.frames_per_second,
-        "stage_us_per_frame": {
-            "atmosphere_and_mirrors": s.stage_us.atmosphere_and_mirrors,
-            "sensor": s.stage_us.sensor,
-            "control": s.stage_us.control,
-            "metrics_and_psf": s.stage_us.metrics,
-        },
-    })
 }
 
 fn print_table(rows: &[&Summary]) {
@@ -515,7 +323,7 @@ fn print_table(rows: &[&Summary]) {
     for s in rows {
         println!(
             "  {:<15} {:>9.1} {:>9.3} {:>9.3} {:>7.1}% {:>7.1}% {:>8.1e} {:>9.1}% {:>8.2} {:>9.1} {:>7.0}",
-            s.strategy,
+            s.strategy.name(),
             s.residual_rms_nm,
             s.strehl_psf,
             s.strehl_marechal,
@@ -528,66 +336,6 @@ fn print_table(rows: &[&Summary]) {
             s.frames_per_second
         );
     }
-}
-
-/// The report folder: summary.json, frames.csv, telemetry FITS and the PNG plots.
-fn write_report(
-    dir: &Path,
-    design: &Design,
-    atmosphere: &AtmosphereConfig,
-    out: &Outcome,
-    crossover: Option<f64>,
-) -> Result<(), Failure> {
-    let s = &out.summary;
-    let text = serde_json::to_string_pretty(&summary_json(s, atmosphere)).unwrap_or_default();
-    write_atomic(&dir.join("summary.json"), |w| writeln!(w, "{text}"))?;
-    let period = 1.0 / design.params.rate_hz;
-    write_atomic(&dir.join("frames.csv"), |w| {
-        writeln!(
-            w,
-            "frame,time_s,residual_rms_nm,open_loop_rms_nm,tweeter_peak_fraction,woofer_peak_fraction,\
-             tweeter_rms_fraction,woofer_rms_fraction,tweeter_clipped,woofer_clipped,fighting_nm"
-        )?;
-        for (k, f) in out.frames.iter().enumerate() {
-            writeln!(
-                w,
-                "{k},{:.6},{:.4},{:.4},{:.6},{:.6},{:.6},{:.6},{},{},{:.5}",
-                k as f64 * period,
-                f.residual_rms_m * 1e9,
-                f.open_loop_rms_m * 1e9,
-                f.tweeter_peak_fraction,
-                f.woofer_peak_fraction,
-                f.tweeter_rms_fraction,
-                f.woofer_rms_fraction,
-                f.tweeter_clipped,
-                f.woofer_clipped,
-                f.fighting_m * 1e9
-            )?;
-        }
-        Ok(())
-    })?;
-    let m = out.psf.len().isqrt();
-    let pixel_arcsec = out.psf_pixel_rad.to_degrees() * 3600.0;
-    fits::write(
-        &dir.join("psf.fits"),
-        &[
-            Key::str("STRATEGY", &s.strategy, "control strategy"),
-            Key::float("WAVELEN", s.science_wavelength_m, "[m] science wavelength"),
-            Key::float("PIXSCALE", pixel_arcsec, "[arcsec] image pixel"),
-            Key::float(
-                "STREHL",
-                s.strehl_psf,
-                "long-exposure peak / diffraction peak",
-            ),
-        ],
-        &[
-            Hdu::array("PSF", &[m, m], &out.psf, "")?
-                .comment("long-exposure PSF, peak of the diffraction-limited PSF = 1"),
-            Hdu::array("PSF_DL", &[m, m], &out.psf_diffraction, "")?
-                .comment("diffraction-limited PSF of the same pupil"),
-        ],
-    )?;
-    report::plots(dir, design, out, crossover)
 }
 
 pub fn phase_screen(args: &PhaseScreenArgs) -> Result<(), Failure> {

@@ -19,17 +19,19 @@ fn main() {
     divan::main();
 }
 
-const STROKES: Strokes = Strokes {
-    tweeter: 10.0,
-    woofer: 10.0,
-};
-
 fn controller(shape: Shape, threads: usize, precision: Precision) -> RtController {
     let mut o = RtOptions::new(0.82, 0);
     o.threads = threads;
     o.precision = precision;
     o.spin = Duration::from_millis(5);
-    RtController::synthetic(shape, Gains::paper(0.82, 0.99, 0.4), STROKES, o, 1).unwrap()
+    RtController::synthetic(
+        shape,
+        Gains::paper(0.82, 0.99, 0.4),
+        Strokes::uniform(shape, 10.0, 10.0),
+        o,
+        1,
+    )
+    .unwrap()
 }
 
 fn slopes(n: usize) -> Vec<f32> {

@@ -53,19 +53,31 @@ use std::time::Duration;
 
 use faer::Mat;
 
-use crate::control::law::{Gains, Matrices};
+use faer::Par;
+
+use crate::control::law::{FoldedLaw, Gains, Matrices, Strategy};
 use crate::control::stability::{LoopParams, StateSpace, is_stable_radius};
 use crate::{Error, Result};
 use kernel::{PackedMatrix, Precision};
 use pool::{Job, Pool};
 
-/// Stroke limits of the two mirrors: commands are clipped to ±stroke (surface metres).
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// Stroke limits per actuator: commands are clipped to ±stroke (surface metres).
+#[derive(Clone, Debug, PartialEq)]
 pub struct Strokes {
-    /// Tweeter stroke (surface metres, ±), e.g. 1.75e-6 for ShaneAO's MEMS.
-    pub tweeter: f64,
-    /// Woofer stroke (surface metres, ±).
-    pub woofer: f64,
+    /// Per tweeter actuator (surface metres, ±), e.g. 1.75e-6 for ShaneAO's MEMS.
+    pub tweeter: Vec<f64>,
+    /// Per woofer actuator (surface metres, ±).
+    pub woofer: Vec<f64>,
+}
+
+impl Strokes {
+    /// The same stroke on every actuator of each mirror of `shape`.
+    pub fn uniform(shape: Shape, tweeter: f64, woofer: f64) -> Strokes {
+        Strokes {
+            tweeter: vec![tweeter; shape.tweeter_actuators],
+            woofer: vec![woofer; shape.woofer_actuators],
+        }
+    }
 }
 
 /// What to do with the closed-loop stability analysis at construction.
@@ -171,6 +183,16 @@ impl Shape {
         }
     }
 
+    /// The real-time sizes of a designed system.
+    pub fn of(d: crate::control::law::Dims) -> Shape {
+        Shape {
+            slopes: d.slopes,
+            tweeter_actuators: d.tweeter_actuators,
+            woofer_actuators: d.woofer_actuators,
+            woofer_modes: d.woofer_modes,
+        }
+    }
+
     /// Rows of the stacked matrix: tweeter actuators + woofer actuators + woofer modes.
     pub fn rows(&self) -> usize {
         self.tweeter_actuators + self.woofer_actuators + self.woofer_modes
@@ -256,7 +278,7 @@ impl RtController {
         options: RtOptions,
     ) -> Result<RtController> {
         gains.validate()?;
-        let d = m.dims()?;
+        m.dims()?;
         check_options(&strokes, &options)?;
         let stability = match options.stability {
             StabilityCheck::Skip => Stability::Unchecked,
@@ -288,19 +310,27 @@ impl RtController {
                 }
             }
         };
-        let shape = Shape {
-            slopes: d.slopes,
-            tweeter_actuators: d.tweeter_actuators,
-            woofer_actuators: d.woofer_actuators,
-            woofer_modes: d.woofer_modes,
-        };
-        let proj = &m.m_w * &m.c_wt * &m.recon; // M_w C_wt H_t†
-        let r_t = &m.a_t * &m.recon; // A_t H_t†
-        let r_w = &m.a_w * &proj; // A_w M_w C_wt H_t†
-        let k = &m.a_t * &m.m_t * m.c_wt.transpose(); // A_t M_t C_wtᵀ
-        let stacked = stack(&shape, gains, &r_t, &r_w, &proj, &k);
-        let matrix = PackedMatrix::from_mat(stacked.as_ref(), options.precision)?;
-        Self::from_packed(shape, matrix, gains, strokes, options, stability)
+        let law = FoldedLaw::new(m, gains, Strategy::WooferTweeter, Par::Seq)?;
+        Self::from_folded(&law, strokes, options, stability)
+    }
+
+    /// The controller of a folded law (any [`Strategy`]), without a stability analysis
+    /// ([`Stability::Unchecked`]): for callers that have analysed the loop themselves or mean to
+    /// run it either way, as the closed-loop simulation does. `options.stability` is not used.
+    pub fn from_law(law: &FoldedLaw, strokes: Strokes, options: RtOptions) -> Result<RtController> {
+        check_options(&strokes, &options)?;
+        Self::from_folded(law, strokes, options, Stability::Unchecked)
+    }
+
+    fn from_folded(
+        law: &FoldedLaw,
+        strokes: Strokes,
+        options: RtOptions,
+        stability: Stability,
+    ) -> Result<RtController> {
+        let shape = Shape::of(law.dims());
+        let matrix = PackedMatrix::from_mat(law.stacked(), options.precision)?;
+        Self::from_packed(shape, matrix, law.gains(), strokes, options, stability)
     }
 
     /// A controller on a random stacked matrix of `shape` (entries uniform, scaled so y has the
@@ -377,12 +407,22 @@ impl RtController {
                 blocks,
             }
         };
+        if strokes.tweeter.len() != nat || strokes.woofer.len() != naw {
+            return Err(Error::shape(
+                "strokes (tweeter, woofer actuators) given to RtController",
+                format!("{nat}, {naw}"),
+                format!("{}, {}", strokes.tweeter.len(), strokes.woofer.len()),
+            ));
+        }
         let leak: Vec<f32> = std::iter::repeat_n(gains.gamma_tweeter as f32, nat)
             .chain(std::iter::repeat_n(gains.gamma_woofer as f32, naw))
             .chain(std::iter::repeat_n(gains.alpha as f32, nw))
             .collect();
-        let limit: Vec<f32> = std::iter::repeat_n(strokes.tweeter as f32, nat)
-            .chain(std::iter::repeat_n(strokes.woofer as f32, naw))
+        let limit: Vec<f32> = strokes
+            .tweeter
+            .iter()
+            .chain(&strokes.woofer)
+            .map(|&s| s as f32)
             .collect();
         Ok(RtController {
             shape,
@@ -498,8 +538,8 @@ impl RtController {
     }
 
     /// The stroke limits.
-    pub fn strokes(&self) -> Strokes {
-        self.strokes
+    pub fn strokes(&self) -> &Strokes {
+        &self.strokes
     }
 
     /// The stacked matrix S as stored (see the [module documentation](self)).
@@ -617,8 +657,9 @@ impl RtDesign {
         }
         crate::control::ranges::check_delay("DELAY", delay as usize).map_err(header)?;
         let rate_hz = c.key_f64("RATE").ok();
+        let shape = Shape::of(matrices.dims()?);
         let strokes = match (c.key_f64("STROKE_T"), c.key_f64("STROKE_W")) {
-            (Ok(tweeter), Ok(woofer)) => Some(Strokes { tweeter, woofer }),
+            (Ok(tweeter), Ok(woofer)) => Some(Strokes::uniform(shape, tweeter, woofer)),
             _ => None,
         };
         Ok(RtDesign {
@@ -654,20 +695,24 @@ impl RtController {
     /// `strokes` is given (an error naming the keys if neither).
     pub fn from_design_file(path: &Path, strokes: Option<Strokes>) -> Result<RtController> {
         let design = RtDesign::read(path)?;
-        let strokes = strokes.or(design.strokes).ok_or_else(|| Error::Fits {
-            path: path.to_path_buf(),
-            hdu: "PRIMARY".into(),
-            problem: "no header keys STROKE_T and STROKE_W (surface m); give the strokes".into(),
-        })?;
+        let strokes = strokes
+            .or_else(|| design.strokes.clone())
+            .ok_or_else(|| Error::Fits {
+                path: path.to_path_buf(),
+                hdu: "PRIMARY".into(),
+                problem: "no header keys STROKE_T and STROKE_W (surface m); give the strokes"
+                    .into(),
+            })?;
         RtController::from_design(&design, strokes, design.options())
     }
 }
 
 fn check_options(strokes: &Strokes, options: &RtOptions) -> Result<()> {
-    for (name, s) in [
-        ("tweeter stroke", strokes.tweeter),
-        ("woofer stroke", strokes.woofer),
-    ] {
+    let each = |name, v: &[f64]| v.iter().map(move |&s| (name, s)).collect::<Vec<_>>();
+    for (name, s) in each("tweeter stroke", &strokes.tweeter)
+        .into_iter()
+        .chain(each("woofer stroke", &strokes.woofer))
+    {
         if !(s > 0.0 && (s as f32).is_finite()) {
             return Err(Error::invalid(
                 name,
@@ -729,38 +774,6 @@ fn load(x: &mut [f32], s: &[f32], v: &[f32]) -> bool {
     }
     rest[..v.len()].copy_from_slice(v);
     bad == 0
-}
-
-/// The stacked matrix of the module documentation, in f64.
-fn stack(
-    shape: &Shape,
-    g: Gains,
-    r_t: &Mat<f64>,
-    r_w: &Mat<f64>,
-    proj: &Mat<f64>,
-    k: &Mat<f64>,
-) -> Mat<f64> {
-    let (nat, naw, ns) = (
-        shape.tweeter_actuators,
-        shape.woofer_actuators,
-        shape.slopes,
-    );
-    let ft = (1.0 - g.alpha) * g.gain_tweeter;
-    Mat::from_fn(shape.rows(), shape.cols(), |i, j| {
-        if i < nat {
-            if j < ns {
-                g.gain_tweeter * r_t[(i, j)]
-            } else {
-                k[(i, j - ns)]
-            }
-        } else if j >= ns {
-            0.0
-        } else if i < nat + naw {
-            g.gain_woofer * r_w[(i - nat, j)]
-        } else {
-            ft * proj[(i - nat - naw, j)]
-        }
-    })
 }
 
 #[cfg(test)]

@@ -119,10 +119,7 @@ fn rtc_step_and_telemetry_record_do_not_allocate() {
         woofer_actuators: 52,
         woofer_modes: 52,
     };
-    let strokes = Strokes {
-        tweeter: 1e-3,
-        woofer: 1e-3,
-    };
+    let strokes = Strokes::uniform(shape, 1e-3, 1e-3);
     let gains = Gains::paper(0.82, 0.99, 0.4);
     let slopes: Vec<f32> = (0..shape.slopes).map(|i| (i as f32).cos()).collect();
     let mut bad = slopes.clone();
@@ -135,7 +132,7 @@ fn rtc_step_and_telemetry_record_do_not_allocate() {
         let mut o = RtOptions::new(0.82, 0);
         o.threads = threads;
         o.precision = precision;
-        let mut rt = RtController::synthetic(shape, gains, strokes, o, 3).unwrap();
+        let mut rt = RtController::synthetic(shape, gains, strokes.clone(), o, 3).unwrap();
         let layout = RecordLayout {
             slopes: shape.slopes,
             tweeter: shape.tweeter_actuators,

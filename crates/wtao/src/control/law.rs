@@ -27,30 +27,19 @@
 //! naive-split     no hand-over (K = 0): both mirrors integrate the shared modes
 //! static-split    no hand-over, and the tweeter's reconstructor loses the shared modes:
 //!                 a_t,k = γ_t a_t,k-1 − g_t A_t (I − M_t C_wtᵀ M_w C_wt) c_k
+//! open-loop       no correction: both mirrors stay flat
 //! ```
 //!
-//! **Saturation.** [`Controller::clip_to_stroke`] clips the two integrators' states to the
-//! mirrors' strokes after a step (anti-windup: the integrator never runs past what the mirror can
-//! do) and counts the clipped actuators.
+//! **One law.** [`FoldedLaw`] folds these equations and the strategy into one stacked product,
+//! once. The f32 [`crate::rtc::RtController`] applies it in simulation and in real time, with the
+//! stroke clip (anti-windup) and the guards; the f64 [`Controller`] applies it without them, as
+//! the reference oracle of the tests and in the one-mode analyses.
 
 use faer::linalg::matmul::matmul;
-use faer::{Accum, ColMut, ColRef, Mat, MatRef, Par};
+use faer::{Accum, Mat, MatRef, Par};
 
 use crate::control::ranges::{ALPHA, GAIN, LEAK};
 use crate::{Error, Result};
-
-/// A_t H_t† above this many entries (elt-like: 6400 × 8800) is multiplied on faer's parallel
-/// path: a product of tens of milliseconds, where thread wake-ups cost nothing (shaneao's
-/// 1024 × 392 stays sequential).
-const PARALLEL_ENTRIES: usize = 10_000_000;
-
-fn par_for(entries: usize) -> Par {
-    if entries > PARALLEL_ENTRIES {
-        Par::rayon(0)
-    } else {
-        Par::Seq
-    }
-}
 
 /// The scalar parameters of the control law.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -249,7 +238,8 @@ impl Matrices {
 
 /// How the reconstructed modes are shared between the two mirrors; see the
 /// [module documentation](self).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum Strategy {
     /// The paper's law: woofer integrator, tweeter integrator and the low-pass hand-over.
     #[default]
@@ -260,15 +250,18 @@ pub enum Strategy {
     NaiveSplit,
     /// The shared modes go to the woofer only and the rest to the tweeter, with no hand-over.
     StaticSplit,
+    /// No correction: both mirrors stay flat (the uncorrected reference of a comparison).
+    OpenLoop,
 }
 
 impl Strategy {
     /// Every strategy, in the order of the comparison table.
-    pub const ALL: [Strategy; 4] = [
+    pub const ALL: [Strategy; 5] = [
         Strategy::WooferTweeter,
         Strategy::TweeterOnly,
         Strategy::NaiveSplit,
         Strategy::StaticSplit,
+        Strategy::OpenLoop,
     ];
 
     /// The name used on the command line and in TOML.
@@ -278,7 +271,13 @@ impl Strategy {
             Strategy::TweeterOnly => "tweeter-only",
             Strategy::NaiveSplit => "naive-split",
             Strategy::StaticSplit => "static-split",
+            Strategy::OpenLoop => "open-loop",
         }
+    }
+
+    /// The names of [`Strategy::ALL`], comma-separated (for error messages and help).
+    pub fn names() -> String {
+        Strategy::ALL.map(|s| s.name()).join(", ")
     }
 
     /// The strategy called `name`; `key` names the flag or TOML key in the error.
@@ -290,15 +289,151 @@ impl Strategy {
                 Error::invalid(
                     key,
                     format!("\"{name}\""),
-                    "must be one of woofer-tweeter, tweeter-only, naive-split, static-split",
+                    format!("must be one of {}", Strategy::names()),
                 )
             })
+    }
+
+    /// The strategies `name` stands for: one, or every one for `"all"`.
+    pub fn parse_choice(key: &str, name: &str) -> Result<Vec<Strategy>> {
+        if name == "all" {
+            return Ok(Strategy::ALL.to_vec());
+        }
+        Strategy::parse(key, name).map(|s| vec![s]).map_err(|_| {
+            Error::invalid(
+                key,
+                format!("\"{name}\""),
+                format!("must be one of {}, or all", Strategy::names()),
+            )
+        })
     }
 }
 
 impl std::fmt::Display for Strategy {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(self.name())
+    }
+}
+
+/// The law of one strategy folded into one product per frame. Every right-hand side of the
+/// [module documentation](self)'s equations is linear in x_k = [s_k; v_k-1], so a frame is
+///
+/// ```text
+/// z_k = λ ∘ z_k-1 − S x_k,     z = [a_t; a_w; v],   λ = [γ_t …; γ_w …; α …]
+///
+///       ┌ g_t A_t H_t†               A_t M_t C_wtᵀ ┐   tweeter actuators
+///   S = │ g_w A_w M_w C_wt H_t†      0             │   woofer actuators
+///       └ (1−α) g_t M_w C_wt H_t†    0             ┘   woofer modes
+///            n_s columns (slopes)     n_w columns (v_k-1)
+/// ```
+///
+/// with the blocks of the [`Strategy`] switched off: tweeter-only zeroes every woofer row and
+/// the hand-back A_t M_t C_wtᵀ; naive-split zeroes the hand-back; static-split zeroes it and
+/// replaces A_t H_t† by A_t (I − M_t C_wtᵀ M_w C_wt) H_t†; open loop zeroes S. This is the one
+/// place the law is written: the f64 [`Controller`] and the f32 [`crate::rtc::RtController`]
+/// (what simulation and real time run) both apply it.
+#[derive(Clone, Debug)]
+pub struct FoldedLaw {
+    dims: Dims,
+    gains: Gains,
+    strategy: Strategy,
+    stacked: Mat<f64>,
+    leak: Vec<f64>,
+}
+
+impl FoldedLaw {
+    /// Folds `m` for `strategy` with `gains`; the products run on `par` (faer's parallelism:
+    /// the caller decides; A_t H_t† is the large one). Shapes and gains are checked here, once.
+    pub fn new(m: &Matrices, gains: Gains, strategy: Strategy, par: Par) -> Result<FoldedLaw> {
+        gains.validate()?;
+        let d = m.dims()?;
+        let (nat, naw, nw, ns) = (
+            d.tweeter_actuators,
+            d.woofer_actuators,
+            d.woofer_modes,
+            d.slopes,
+        );
+        let mut stacked = Mat::zeros(nat + naw + nw, ns + nw);
+        let Gains {
+            alpha,
+            gain_tweeter: gt,
+            gain_woofer: gw,
+            ..
+        } = gains;
+        if strategy != Strategy::OpenLoop {
+            // g_t A_t H_t†
+            matmul(
+                stacked.as_mut().submatrix_mut(0, 0, nat, ns),
+                Accum::Replace,
+                m.a_t.as_ref(),
+                m.recon.as_ref(),
+                gt,
+                par,
+            );
+        }
+        if matches!(
+            strategy,
+            Strategy::WooferTweeter | Strategy::NaiveSplit | Strategy::StaticSplit
+        ) {
+            let p = &m.m_w * &m.c_wt * &m.recon; // M_w C_wt H_t†
+            let k = &m.a_t * &m.m_t * m.c_wt.transpose(); // A_t M_t C_wtᵀ
+            let rows = stacked.as_mut().submatrix_mut(nat, 0, naw + nw, ns);
+            let (woofer, mut filter) = rows.split_at_row_mut(naw);
+            matmul(woofer, Accum::Replace, m.a_w.as_ref(), p.as_ref(), gw, par);
+            filter.copy_from(&p * ((1.0 - alpha) * gt));
+            match strategy {
+                Strategy::WooferTweeter => {
+                    stacked.as_mut().submatrix_mut(0, ns, nat, nw).copy_from(&k)
+                }
+                // g_t A_t (I − M_t C_wtᵀ M_w C_wt) H_t† = g_t (A_t H_t† − K P)
+                Strategy::StaticSplit => matmul(
+                    stacked.as_mut().submatrix_mut(0, 0, nat, ns),
+                    Accum::Add,
+                    k.as_ref(),
+                    p.as_ref(),
+                    -gt,
+                    par,
+                ),
+                _ => {}
+            }
+        }
+        let leak = std::iter::repeat_n(gains.gamma_tweeter, nat)
+            .chain(std::iter::repeat_n(gains.gamma_woofer, naw))
+            .chain(std::iter::repeat_n(alpha, nw))
+            .collect();
+        Ok(FoldedLaw {
+            dims: d,
+            gains,
+            strategy,
+            stacked,
+            leak,
+        })
+    }
+
+    /// The stacked matrix S: (tweeter actuators + woofer actuators + woofer modes) × (slopes +
+    /// woofer modes).
+    pub fn stacked(&self) -> MatRef<'_, f64> {
+        self.stacked.as_ref()
+    }
+
+    /// λ per row of S: γ_t per tweeter actuator, γ_w per woofer actuator, α per woofer mode.
+    pub fn leak(&self) -> &[f64] {
+        &self.leak
+    }
+
+    /// The sizes of the matrices folded.
+    pub fn dims(&self) -> Dims {
+        self.dims
+    }
+
+    /// The gains folded in.
+    pub fn gains(&self) -> Gains {
+        self.gains
+    }
+
+    /// The strategy folded in.
+    pub fn strategy(&self) -> Strategy {
+        self.strategy
     }
 }
 
@@ -311,205 +446,112 @@ pub struct Commands<'a> {
     pub woofer: &'a [f64],
 }
 
-/// The woofer-tweeter controller: it owns its folded matrices and its state, and takes one slope
-/// vector per [`step`](Controller::step). This is the f64 reference law; `step` allocates nothing.
+/// The [`FoldedLaw`] applied in f64, one slope vector per [`step`](Controller::step), with no
+/// stroke limit: the **reference oracle** that the f32 real-time controller is tested against,
+/// and the controller of the one-mode analyses ([`crate::control::response`]). Simulation and
+/// real time run [`crate::rtc::RtController`]. `step` allocates nothing.
 #[derive(Clone, Debug)]
 pub struct Controller {
-    gains: Gains,
-    /// R_t = A_t H_t† (tweeter actuators × slopes).
-    r_t: Mat<f64>,
-    /// P = M_w C_wt H_t† (woofer modes × slopes).
-    p: Mat<f64>,
-    /// A_w (woofer actuators × woofer modes).
-    a_w: Mat<f64>,
-    /// K = A_t M_t C_wtᵀ (tweeter actuators × woofer modes): the crossover's hand-back.
-    k: Mat<f64>,
-    a_t_state: Vec<f64>,
-    a_w_state: Vec<f64>,
-    v: Vec<f64>,
-    u: Vec<f64>,
+    law: FoldedLaw,
+    /// x_k = [s_k; v_k-1].
+    x: Vec<f64>,
+    /// S x_k.
+    y: Vec<f64>,
+    /// z_k = [a_t; a_w; v].
+    state: Vec<f64>,
 }
 
 impl Controller {
-    /// The paper's law ([`Strategy::WooferTweeter`]): folds the matrix products once and starts at
-    /// rest. Shapes and gains are checked here, once.
+    /// The paper's law ([`Strategy::WooferTweeter`]), at rest.
     pub fn new(m: &Matrices, gains: Gains) -> Result<Self> {
         Self::with_strategy(m, gains, Strategy::WooferTweeter)
     }
 
-    /// The law with the blocks of `strategy` switched off (see the [module documentation](self)).
+    /// The law with the blocks of `strategy` switched off, at rest (folded on one thread).
     pub fn with_strategy(m: &Matrices, gains: Gains, strategy: Strategy) -> Result<Self> {
-        gains.validate()?;
-        let d = m.dims()?;
-        let mut p = &m.m_w * &m.c_wt * &m.recon;
-        let mut r_t = &m.a_t * &m.recon;
-        let mut k = &m.a_t * &m.m_t * m.c_wt.transpose();
-        match strategy {
-            Strategy::WooferTweeter => {}
-            Strategy::TweeterOnly => {
-                p.fill(0.0);
-                k.fill(0.0);
-            }
-            Strategy::NaiveSplit => k.fill(0.0),
-            Strategy::StaticSplit => {
-                // A_t (I − M_t C_wtᵀ M_w C_wt) H_t† = R_t − K P
-                r_t -= &k * &p;
-                k.fill(0.0);
-            }
-        }
-        Ok(Controller {
+        Ok(Self::from_law(FoldedLaw::new(
+            m,
             gains,
-            r_t,
-            p,
-            a_w: m.a_w.clone(),
-            k,
-            a_t_state: vec![0.0; d.tweeter_actuators],
-            a_w_state: vec![0.0; d.woofer_actuators],
-            v: vec![0.0; d.woofer_modes],
-            u: vec![0.0; d.woofer_modes],
-        })
+            strategy,
+            Par::Seq,
+        )?))
+    }
+
+    /// The controller of an already folded law, at rest.
+    pub fn from_law(law: FoldedLaw) -> Self {
+        let (rows, cols) = (law.stacked.nrows(), law.stacked.ncols());
+        Controller {
+            law,
+            x: vec![0.0; cols],
+            y: vec![0.0; rows],
+            state: vec![0.0; rows],
+        }
     }
 
     /// One frame of the law: takes the slopes s_k, updates the state, returns the new commands.
     /// A slope vector of the wrong length is refused (the state is left unchanged).
     pub fn step(&mut self, slopes: &[f64]) -> Result<Commands<'_>> {
-        if slopes.len() != self.r_t.ncols() {
+        let Dims {
+            slopes: ns,
+            tweeter_actuators: nat,
+            woofer_actuators: naw,
+            ..
+        } = self.law.dims;
+        if slopes.len() != ns {
             return Err(Error::shape(
                 "slope vector given to Controller::step",
-                self.r_t.ncols(),
+                ns,
                 slopes.len(),
             ));
         }
-        let Gains {
-            alpha,
-            gamma_tweeter,
-            gamma_woofer,
-            gain_tweeter,
-            gain_woofer,
-        } = self.gains;
-        let s = ColRef::from_slice(slopes).as_mat();
-        // u_k = M_w C_wt H_t† s_k
-        matmul(
-            col(&mut self.u),
-            Accum::Replace,
-            self.p.as_ref(),
-            s,
-            1.0,
-            Par::Seq,
-        );
-        // a_t,k = γ_t a_t,k-1 − g_t A_t H_t† s_k − A_t M_t C_wtᵀ v_k-1  (v still holds v_k-1)
-        scale(&mut self.a_t_state, gamma_tweeter);
-        matmul(
-            col(&mut self.a_t_state),
-            Accum::Add,
-            self.r_t.as_ref(),
-            s,
-            -gain_tweeter,
-            par_for(self.r_t.nrows() * self.r_t.ncols()),
-        );
-        matvec_add(&mut self.a_t_state, self.k.as_ref(), &self.v, -1.0);
-        // a_w,k = γ_w a_w,k-1 − g_w A_w u_k
-        scale(&mut self.a_w_state, gamma_woofer);
-        matvec_add(
-            &mut self.a_w_state,
-            self.a_w.as_ref(),
-            &self.u,
-            -gain_woofer,
-        );
-        // v_k = α v_k-1 − (1−α) g_t u_k
-        for (v, u) in self.v.iter_mut().zip(&self.u) {
-            *v = alpha * *v - (1.0 - alpha) * gain_tweeter * u;
+        self.x[..ns].copy_from_slice(slopes);
+        self.x[ns..].copy_from_slice(&self.state[nat + naw..]);
+        crate::math::mat_vec(&mut self.y, self.law.stacked(), &self.x, 1.0, false);
+        for ((z, y), l) in self.state.iter_mut().zip(&self.y).zip(&self.law.leak) {
+            *z = l * *z - y;
         }
         Ok(Commands {
-            tweeter: &self.a_t_state,
-            woofer: &self.a_w_state,
+            tweeter: self.tweeter(),
+            woofer: self.woofer(),
         })
-    }
-
-    /// Clips the integrators' states (the commands just returned by [`Controller::step`]) to
-    /// ±stroke per actuator, in place, so the next frame integrates from what the mirrors can do
-    /// (anti-windup); a non-finite command becomes 0. Returns the clipped (tweeter, woofer) counts.
-    pub fn clip_to_stroke(
-        &mut self,
-        tweeter_stroke: &[f64],
-        woofer_stroke: &[f64],
-    ) -> Result<(usize, usize)> {
-        if tweeter_stroke.len() != self.a_t_state.len() {
-            return Err(Error::shape(
-                "tweeter strokes given to Controller::clip_to_stroke",
-                self.a_t_state.len(),
-                tweeter_stroke.len(),
-            ));
-        }
-        if woofer_stroke.len() != self.a_w_state.len() {
-            return Err(Error::shape(
-                "woofer strokes given to Controller::clip_to_stroke",
-                self.a_w_state.len(),
-                woofer_stroke.len(),
-            ));
-        }
-        Ok((
-            crate::optics::mirror::clip_to(&mut self.a_t_state, tweeter_stroke),
-            crate::optics::mirror::clip_to(&mut self.a_w_state, woofer_stroke),
-        ))
     }
 
     /// Returns to rest: all integrators and the crossover filter at zero.
     pub fn reset(&mut self) {
-        for x in self
-            .a_t_state
-            .iter_mut()
-            .chain(&mut self.a_w_state)
-            .chain(&mut self.v)
-        {
-            *x = 0.0;
-        }
+        self.state.fill(0.0);
+    }
+
+    /// The folded law this controller applies.
+    pub fn law(&self) -> &FoldedLaw {
+        &self.law
     }
 
     /// The gains this controller runs with.
     pub fn gains(&self) -> Gains {
-        self.gains
+        self.law.gains
     }
 
     /// The number of slopes `step` expects.
     pub fn slopes(&self) -> usize {
-        self.r_t.ncols()
+        self.law.dims.slopes
     }
 
     /// The current tweeter commands a_t,k.
     pub fn tweeter(&self) -> &[f64] {
-        &self.a_t_state
+        &self.state[..self.law.dims.tweeter_actuators]
     }
 
     /// The current woofer commands a_w,k.
     pub fn woofer(&self) -> &[f64] {
-        &self.a_w_state
+        let nat = self.law.dims.tweeter_actuators;
+        &self.state[nat..nat + self.law.dims.woofer_actuators]
     }
 
     /// The crossover filter state v_k (woofer modes).
     pub fn filter(&self) -> &[f64] {
-        &self.v
+        let d = self.law.dims;
+        &self.state[d.tweeter_actuators + d.woofer_actuators..]
     }
-}
-
-fn col(x: &mut [f64]) -> faer::MatMut<'_, f64> {
-    ColMut::from_slice_mut(x).as_mat_mut()
-}
-
-fn scale(x: &mut [f64], by: f64) {
-    x.iter_mut().for_each(|x| *x *= by);
-}
-
-/// y += alpha · M x, allocation-free.
-fn matvec_add(y: &mut [f64], m: MatRef<'_, f64>, x: &[f64], alpha: f64) {
-    matmul(
-        col(y),
-        Accum::Add,
-        m,
-        ColRef::from_slice(x).as_mat(),
-        alpha,
-        Par::Seq,
-    );
 }
 
 /// The woofer's lag coefficient β = exp(−T/τ) for a time constant τ and a frame rate 1/T
@@ -561,27 +603,42 @@ mod tests {
         }
     }
 
-    /// The law written out with plain loops over the unfolded matrices: the obviously-correct reference.
+    /// The law written out with plain loops over the unfolded matrices, each strategy as the
+    /// module documentation words it: the obviously-correct reference.
     fn reference_step(
         m: &Matrices,
         g: Gains,
+        strategy: Strategy,
         at: &mut [f64],
         aw: &mut [f64],
         v: &mut [f64],
         s: &[f64],
     ) {
+        if strategy == Strategy::OpenLoop {
+            return;
+        }
         let mv = |a: &Mat<f64>, x: &[f64]| -> Vec<f64> {
             (0..a.nrows())
                 .map(|i| (0..a.ncols()).map(|j| a[(i, j)] * x[j]).sum())
                 .collect()
         };
-        let c = mv(&m.recon, s);
-        let u = mv(&m.m_w, &mv(&m.c_wt, &c));
+        let mut c = mv(&m.recon, s);
+        let mut u = mv(&m.m_w, &mv(&m.c_wt, &c));
+        if strategy == Strategy::TweeterOnly {
+            u.fill(0.0);
+        }
+        if strategy == Strategy::StaticSplit {
+            // c − M_t C_wtᵀ M_w C_wt c
+            let shared = mv(&m.m_t, &mv(&m.c_wt.transpose().to_owned(), &u));
+            c.iter_mut().zip(&shared).for_each(|(c, s)| *c -= s);
+        }
+        let hand_back = strategy == Strategy::WooferTweeter;
         let ct_from_v = mv(&m.m_t, &mv(&m.c_wt.transpose().to_owned(), v));
         let at_c = mv(&m.a_t, &c);
         let at_v = mv(&m.a_t, &ct_from_v);
         for i in 0..at.len() {
-            at[i] = g.gamma_tweeter * at[i] - g.gain_tweeter * at_c[i] - at_v[i];
+            let back = if hand_back { at_v[i] } else { 0.0 };
+            at[i] = g.gamma_tweeter * at[i] - g.gain_tweeter * at_c[i] - back;
         }
         let aw_u = mv(&m.a_w, &u);
         for i in 0..aw.len() {
@@ -593,7 +650,7 @@ mod tests {
     }
 
     #[test]
-    fn folded_law_matches_the_paper_equations_term_by_term() {
+    fn folded_law_matches_the_paper_equations_term_by_term_for_every_strategy() {
         let m = system(12, 6, 3, 9, 5);
         let gains = Gains {
             alpha: 0.8,
@@ -602,32 +659,55 @@ mod tests {
             gain_tweeter: 0.4,
             gain_woofer: 0.3,
         };
-        let mut c = Controller::new(&m, gains).unwrap();
-        let (mut at, mut aw, mut v) = (vec![0.0; 9], vec![0.0; 5], vec![0.0; 3]);
-        for k in 0..50 {
-            let s: Vec<f64> = random(12, 1, 100 + k).col(0).iter().copied().collect();
-            let out = c.step(&s).unwrap();
-            let (t, w) = (out.tweeter.to_vec(), out.woofer.to_vec());
-            reference_step(&m, gains, &mut at, &mut aw, &mut v, &s);
-            for (x, y) in t
-                .iter()
-                .zip(&at)
-                .chain(w.iter().zip(&aw))
-                .chain(c.filter().iter().zip(&v))
-            {
-                assert!(
-                    (x - y).abs() < 1e-12 * (1.0 + y.abs()),
-                    "frame {k}: {x} vs {y}"
-                );
+        for strategy in Strategy::ALL {
+            let mut c = Controller::with_strategy(&m, gains, strategy).unwrap();
+            let (mut at, mut aw, mut v) = (vec![0.0; 9], vec![0.0; 5], vec![0.0; 3]);
+            for k in 0..50 {
+                let s: Vec<f64> = random(12, 1, 100 + k).col(0).iter().copied().collect();
+                let out = c.step(&s).unwrap();
+                let (t, w) = (out.tweeter.to_vec(), out.woofer.to_vec());
+                reference_step(&m, gains, strategy, &mut at, &mut aw, &mut v, &s);
+                for (x, y) in t
+                    .iter()
+                    .zip(&at)
+                    .chain(w.iter().zip(&aw))
+                    .chain(c.filter().iter().zip(&v))
+                {
+                    assert!(
+                        (x - y).abs() < 1e-12 * (1.0 + y.abs()),
+                        "{strategy}, frame {k}: {x} vs {y}"
+                    );
+                }
             }
+            if strategy == Strategy::OpenLoop {
+                assert!(c.tweeter().iter().chain(c.woofer()).all(|&x| x == 0.0));
+            }
+            c.reset();
+            assert!(
+                c.tweeter()
+                    .iter()
+                    .chain(c.woofer())
+                    .chain(c.filter())
+                    .all(|&x| x == 0.0)
+            );
         }
-        c.reset();
+    }
+
+    #[test]
+    fn every_strategy_name_parses_back_and_all_means_each() {
+        for s in Strategy::ALL {
+            assert_eq!(Strategy::parse("--strategy", s.name()).unwrap(), s);
+        }
+        assert_eq!(
+            Strategy::parse_choice("--strategy", "all").unwrap(),
+            Strategy::ALL
+        );
+        let e = Strategy::parse_choice("--strategy", "both")
+            .unwrap_err()
+            .to_string();
         assert!(
-            c.tweeter()
-                .iter()
-                .chain(c.woofer())
-                .chain(c.filter())
-                .all(|&x| x == 0.0)
+            e.starts_with("--strategy = \"both\"") && e.ends_with("or all"),
+            "{e}"
         );
     }
 

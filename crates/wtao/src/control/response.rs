@@ -221,6 +221,14 @@ pub fn crossover_hz(response: &[FrequencyPoint]) -> Option<f64> {
     first_crossing(response, |p| p.tweeter.norm().ln() - p.woofer.norm().ln())
 }
 
+/// The crossover frequency of a loop's shared mode, from its response at 400 log-spaced
+/// frequencies ([`log_frequencies`], [`crossover_hz`]); `None` if there is none or the
+/// parameters are out of range.
+pub fn design_crossover_hz(params: &LoopParams) -> Option<f64> {
+    let f = log_frequencies(params.rate_hz, 400).ok()?;
+    crossover_hz(&shared_mode_frequency_response(params, &f).ok()?)
+}
+
 /// The rejection bandwidth: the first frequency at which |e/d| reaches 1/√2 (−3 dB).
 pub fn rejection_bandwidth_hz(response: &[FrequencyPoint]) -> Option<f64> {
     first_crossing(response, |p| {

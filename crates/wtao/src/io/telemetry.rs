@@ -803,10 +803,7 @@ mod tests {
             woofer_actuators: 8,
             woofer_modes: 6,
         };
-        let strokes = Strokes {
-            tweeter: 1.0,
-            woofer: 1.0,
-        };
+        let strokes = Strokes::uniform(shape, 1.0, 1.0);
         RtController::synthetic(
             shape,
             Gains::paper(0.8, 0.99, 0.4),

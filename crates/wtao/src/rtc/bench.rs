@@ -190,10 +190,7 @@ pub fn run(cfg: &BenchConfig, sink: Option<Box<dyn TelemetrySink>>) -> Result<Be
         return Err(Error::invalid("frames", 0, "must be at least 1"));
     }
     let gains = Gains::paper(0.82, 0.99, 0.4);
-    let strokes = Strokes {
-        tweeter: 10.0,
-        woofer: 10.0,
-    };
+    let strokes = Strokes::uniform(cfg.shape, 10.0, 10.0);
     let mut options = RtOptions::new(0.82, 0);
     options.threads = cfg.threads;
     options.precision = cfg.precision;

@@ -68,10 +68,14 @@ fn mv_into(y: &mut [f64], a: &Mat<f64>, x: &[f64], accum: Accum) {
     );
 }
 
-const BIG: Strokes = Strokes {
-    tweeter: 1.0,
-    woofer: 1.0,
-};
+/// ±1 m on every actuator of `m`'s mirrors: far beyond any command (no clipping).
+fn big(m: &Matrices) -> Strokes {
+    uniform(m, 1.0, 1.0)
+}
+
+fn uniform(m: &Matrices, tweeter: f64, woofer: f64) -> Strokes {
+    Strokes::uniform(Shape::of(m.dims().unwrap()), tweeter, woofer)
+}
 
 /// Runs the f64 reference law in closed loop with the plant, feeds the same slopes to the f32
 /// controller, and returns the worst per-frame error of each mirror's commands relative to the
@@ -90,7 +94,7 @@ fn compare(
     options.precision = precision;
     options.threads = threads;
     options.spin = Duration::from_micros(100);
-    let mut rt = RtController::new(&d.m, gains, BIG, options).unwrap();
+    let mut rt = RtController::new(&d.m, gains, big(&d.m), options).unwrap();
     assert!(matches!(rt.stability(), Stability::Stable { radius } if radius < 1.0));
     let mut plant = Plant::new(nat, naw, beta, 0).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(99);
@@ -195,7 +199,7 @@ fn small() -> (Matrices, Gains) {
 #[test]
 fn rtc_non_finite_slopes_are_rejected_and_commands_held() {
     let (m, gains) = small();
-    let mut rt = RtController::new(&m, gains, BIG, RtOptions::new(0.82, 0)).unwrap();
+    let mut rt = RtController::new(&m, gains, big(&m), RtOptions::new(0.82, 0)).unwrap();
     let s: Vec<f32> = (0..40).map(|i| (i as f32 * 0.37).sin()).collect();
     let (t, w) = rt.step(&s).unwrap();
     let (t, w) = (t.to_vec(), w.to_vec());
@@ -236,7 +240,7 @@ fn rtc_non_finite_slopes_are_rejected_and_commands_held() {
 #[test]
 fn rtc_wrong_slope_length_is_an_error_not_a_panic() {
     let (m, gains) = small();
-    let mut rt = RtController::new(&m, gains, BIG, RtOptions::new(0.82, 0)).unwrap();
+    let mut rt = RtController::new(&m, gains, big(&m), RtOptions::new(0.82, 0)).unwrap();
     let e = rt.step(&[0.0; 39]).unwrap_err().to_string();
     assert!(e.contains("40") && e.contains("39"), "{e}");
     assert_eq!(rt.counters().frames, 0);
@@ -245,10 +249,7 @@ fn rtc_wrong_slope_length_is_an_error_not_a_panic() {
 #[test]
 fn rtc_clips_to_stroke_in_the_state_and_counts_per_mirror() {
     let (m, gains) = small();
-    let strokes = Strokes {
-        tweeter: 1e-9,
-        woofer: 1e-3,
-    };
+    let strokes = uniform(&m, 1e-9, 1e-3);
     let mut rt = RtController::new(&m, gains, strokes, RtOptions::new(0.82, 0)).unwrap();
     let s = vec![0.5f32; 40];
     for _ in 0..50 {
@@ -278,13 +279,13 @@ fn rtc_unstable_design_is_refused_unless_forced() {
     let (m, _) = small();
     // Gain 2.5 puts the isolated tweeter modes at γ − g = −1.51: outside the unit circle.
     let gains = Gains::paper(0.82, 0.99, 2.5);
-    let e = RtController::new(&m, gains, BIG, RtOptions::new(0.82, 0))
+    let e = RtController::new(&m, gains, big(&m), RtOptions::new(0.82, 0))
         .unwrap_err()
         .to_string();
     assert!(e.contains("spectral radius") && e.contains("force"), "{e}");
     let mut forced = RtOptions::new(0.82, 0);
     forced.stability = StabilityCheck::Force;
-    let rt = RtController::new(&m, gains, BIG, forced).unwrap();
+    let rt = RtController::new(&m, gains, big(&m), forced).unwrap();
     match rt.stability() {
         Stability::ForcedUnstable { radius } => assert!(radius > 1.4, "{radius}"),
         s => panic!("{s:?}"),
@@ -292,13 +293,13 @@ fn rtc_unstable_design_is_refused_unless_forced() {
     assert!(rt.stability().is_forced());
     // A delay of two frames makes the same design unstable at a gain that is stable without it.
     let gains = Gains::paper(0.82, 0.99, 0.9);
-    let rt = RtController::new(&m, gains, BIG, RtOptions::new(0.82, 0)).unwrap();
+    let rt = RtController::new(&m, gains, big(&m), RtOptions::new(0.82, 0)).unwrap();
     assert!(!rt.stability().is_forced());
-    let e = RtController::new(&m, gains, BIG, RtOptions::new(0.82, 2));
+    let e = RtController::new(&m, gains, big(&m), RtOptions::new(0.82, 2));
     assert!(e.is_err(), "{:?}", e.map(|r| r.stability()));
     let mut skip = RtOptions::new(0.82, 2);
     skip.stability = StabilityCheck::Skip;
-    let rt = RtController::new(&m, gains, BIG, skip).unwrap();
+    let rt = RtController::new(&m, gains, big(&m), skip).unwrap();
     assert_eq!(rt.stability(), Stability::Unchecked);
 }
 
@@ -308,20 +309,17 @@ fn rtc_bad_options_are_named() {
     let mut o = RtOptions::new(0.82, 0);
     o.threads = 0;
     assert!(
-        RtController::new(&m, gains, BIG, o)
+        RtController::new(&m, gains, big(&m), o)
             .unwrap_err()
             .to_string()
             .starts_with("threads")
     );
-    let s = Strokes {
-        tweeter: -1.0,
-        woofer: 1.0,
-    };
+    let s = uniform(&m, -1.0, 1.0);
     let e = RtController::new(&m, gains, s, RtOptions::new(0.82, 0))
         .unwrap_err()
         .to_string();
     assert!(e.starts_with("tweeter stroke"), "{e}");
-    let e = RtController::new(&m, gains, BIG, RtOptions::new(1.0, 0))
+    let e = RtController::new(&m, gains, big(&m), RtOptions::new(1.0, 0))
         .unwrap_err()
         .to_string();
     assert!(e.starts_with("beta"), "{e}");
@@ -336,10 +334,18 @@ fn rtc_synthetic_controller_steps_on_several_threads() {
         woofer_modes: 9,
     };
     let gains = Gains::paper(0.82, 0.99, 0.4);
-    let mut one = RtController::synthetic(shape, gains, BIG, RtOptions::new(0.82, 0), 5).unwrap();
+    let mut one = RtController::synthetic(
+        shape,
+        gains,
+        Strokes::uniform(shape, 1.0, 1.0),
+        RtOptions::new(0.82, 0),
+        5,
+    )
+    .unwrap();
     let mut o = RtOptions::new(0.82, 0);
     o.threads = 3;
-    let mut three = RtController::synthetic(shape, gains, BIG, o, 5).unwrap();
+    let mut three =
+        RtController::synthetic(shape, gains, Strokes::uniform(shape, 1.0, 1.0), o, 5).unwrap();
     assert_eq!(three.threads(), 3);
     for k in 0..200 {
         let s: Vec<f32> = (0..301)
@@ -413,11 +419,8 @@ mod design_file {
         let d = RtDesign::read(&path).unwrap();
         assert_eq!((d.gains, d.beta, d.delay), (gains, 0.82, 0));
         assert_eq!(d.rate_hz, Some(1000.0));
-        let strokes = Strokes {
-            tweeter: 1.75e-6,
-            woofer: 1e-5,
-        };
-        assert_eq!(d.strokes, Some(strokes));
+        let strokes = uniform(&m, 1.75e-6, 1e-5);
+        assert_eq!(d.strokes, Some(strokes.clone()));
         let mut from_file = RtController::from_design_file(&path, None).unwrap();
         assert!(matches!(from_file.stability(), Stability::Stable { .. }));
         let mut direct = RtController::new(&m, gains, strokes, RtOptions::new(0.82, 0)).unwrap();
@@ -429,8 +432,8 @@ mod design_file {
             assert_eq!((&a0[..], &a1[..]), direct.step(&s).unwrap(), "frame {k}");
         }
         // Strokes given by the caller win over the header's.
-        let big = RtController::from_design_file(&path, Some(BIG)).unwrap();
-        assert_eq!(big.strokes(), BIG);
+        let big_strokes = RtController::from_design_file(&path, Some(big(&m))).unwrap();
+        assert_eq!(big_strokes.strokes(), &big(&m));
     }
 
     #[test]
@@ -498,7 +501,7 @@ mod design_file {
             .unwrap_err()
             .to_string();
         assert!(e.contains("STROKE_T") && e.contains("PRIMARY"), "{e}");
-        assert!(RtController::from_design_file(&path, Some(BIG)).is_ok());
+        assert!(RtController::from_design_file(&path, Some(big(&m))).is_ok());
         // A gain out of range in the header.
         let mut p = params(gains);
         p.gain = 7.0;

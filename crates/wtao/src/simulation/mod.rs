@@ -6,10 +6,15 @@
 //! d_k  = atmosphere at t = kT                          (optical path, m, on the pupil points)
 //! e_k  = d_k − R_t a_t,applied − R_w ā_w,applied        the residual (R: OPD influence, ×2 inside)
 //! s_k  = G (−e_k) + n_k                                  slopes of the correction minus d_k
-//! a_t,k, a_w,k = law(s_k)                                one step of the chosen Strategy
-//! clip a_t,k, a_w,k to stroke, in the integrator state   anti-windup, counted per mirror
+//! a_t,k, a_w,k = law(s_k)                                one step of the chosen Strategy,
+//! clip a_t,k, a_w,k to stroke, in the integrator state   by the real-time controller (f32)
 //! plant: woofer lag β, d extra frames of delay           what is applied during frame k+1
 //! ```
+//!
+//! The law is run by [`crate::rtc::RtController`], the controller a bench runs: the
+//! [`crate::control::law::FoldedLaw`] of the strategy in f32, one stacked product per frame, the
+//! clip to each actuator's stroke in the integrators' state (anti-windup, counted per mirror),
+//! and its guards (a non-finite frame is rejected and the commands held).
 //!
 //! The sensor is the geometric Shack-Hartmann of the design with Gaussian slope noise of the
 //! configured RMS, or, given [`Options::lenslets`], the diffractive one of
@@ -36,20 +41,21 @@
 //! woofer-tweeter   z = (α−γ) c_t + (γ−1) c_w + v,   f = z / (2γ − α − 1)   (γ = γ_t)
 //! naive-split      f = (c_w − c_t) / 2
 //! static-split     f = c_t        (the tweeter's shared content, never driven)
-//! tweeter-only     f = 0
+//! tweeter-only     f = 0        (and open loop)
 //! ```
 //!
 //! with c_t = M_w C_wt A_t† a_t,k and c_w = A_w† a_w,k the commands' shared-mode coefficients and
-//! v the crossover state. The amplitude is √(Σ_j f_j²). It is exactly 0 (to rounding) while
-//! nothing clips and the leaks are equal; for the woofer-tweeter law with γ = 1 it is the paper's
+//! v the crossover state. The amplitude is √(Σ_j f_j²). It is 0 (to the f32 rounding of the state, about
+//! 1e-7 of the commands) while nothing clips and the leaks are equal; for the woofer-tweeter law with γ = 1 it is the paper's
 //! invariant v_k = (1−α) c_t,k. With unequal leaks it is a diagnostic, not an invariant.
+
+pub mod report;
+pub mod run;
 
 use std::ops::ControlFlow;
 use std::time::Instant;
 
-use faer::Mat;
-use faer::linalg::matmul::matmul;
-use faer::{Accum, ColMut, ColRef, Par};
+use faer::{Mat, Par};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rustfft::FftPlanner;
@@ -57,10 +63,12 @@ use rustfft::num_complex::Complex64;
 
 use crate::atmosphere::{Atmosphere, Layer, VonKarman};
 use crate::config::{AtmosphereConfig, LensletsConfig};
-use crate::control::law::{Controller, Strategy};
+use crate::control::law::{FoldedLaw, Strategy};
 use crate::control::plant::Plant;
 use crate::design::Design;
+use crate::math::mat_vec;
 use crate::optics::psf::Imager;
+use crate::rtc::{RtController, RtOptions, Strokes};
 use crate::sensing::diffractive::{
     Band, Centroid, DiffractiveShackHartmann, Lenslets, MAX_PHOTONS_PER_SUBAPERTURE,
     photons_per_frame,
@@ -78,10 +86,12 @@ pub struct Options {
     pub frames: usize,
     /// Frames left out of the statistics while the loop closes.
     pub settle_frames: usize,
-    /// How the two mirrors share the modes.
+    /// How the two mirrors share the modes ([`Strategy::OpenLoop`]: they stay flat).
     pub strategy: Strategy,
-    /// Leave the loop open (the mirrors stay flat): the uncorrected reference.
-    pub open_loop: bool,
+    /// Threads for one run: above 1, the tweeter's surface is formed beside the atmosphere and
+    /// the woofer in each frame (rayon::join, in the caller's pool) and the law is folded on
+    /// faer's parallel path. The control law itself runs on one thread.
+    pub threads: usize,
     /// Seed of the slope noise (the atmosphere has its own in [`AtmosphereConfig::seed`]).
     pub seed: u64,
     /// Additive slope noise, RMS per slope, radians.
@@ -104,7 +114,7 @@ impl Options {
             frames,
             settle_frames: 200.min(frames / 10),
             strategy: Strategy::WooferTweeter,
-            open_loop: false,
+            threads: 1,
             seed: 1,
             slope_noise_rad: 0.0,
             science_wavelength_m: 1.65e-6,
@@ -160,6 +170,8 @@ pub struct FrameStats {
     pub woofer_clipped: usize,
     /// Fighting amplitude on the shared modes, metres RMS of optical path.
     pub fighting_m: f64,
+    /// The controller rejected this frame (a non-finite slope or result): the commands held.
+    pub rejected: bool,
 }
 
 /// The frame just run, borrowed from the simulation (for telemetry).
@@ -167,12 +179,12 @@ pub struct FrameStats {
 pub struct FrameView<'a> {
     /// Frame index k.
     pub frame: usize,
-    /// The slopes s_k given to the controller (radians).
-    pub slopes: &'a [f64],
+    /// The slopes s_k given to the controller (radians), in the controller's f32.
+    pub slopes: &'a [f32],
     /// The tweeter commands after the step and the clip (surface metres).
-    pub tweeter: &'a [f64],
+    pub tweeter: &'a [f32],
     /// The woofer commands after the step and the clip (surface metres).
-    pub woofer: &'a [f64],
+    pub woofer: &'a [f32],
     /// The frame's measurements.
     pub stats: FrameStats,
 }
@@ -180,8 +192,8 @@ pub struct FrameView<'a> {
 /// The whole run's figures, over the settled frames.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Summary {
-    /// Strategy run ("open-loop" when the loop was open).
-    pub strategy: String,
+    /// Strategy run.
+    pub strategy: Strategy,
     /// Frames run.
     pub frames: usize,
     /// Frames left out of the statistics.
@@ -216,6 +228,8 @@ pub struct Summary {
     pub fighting_rms_nm: f64,
     /// Largest fighting amplitude, nm.
     pub fighting_peak_nm: f64,
+    /// Frames the controller rejected (a non-finite slope or result), over the whole run.
+    pub rejected_frames: usize,
     /// Frames per second of the loop (all work included), wall clock.
     pub frames_per_second: f64,
     /// Mean time per frame of each stage, µs.
@@ -283,7 +297,8 @@ pub struct Simulation<'d> {
     design: &'d Design,
     options: Options,
     atmosphere: Atmosphere,
-    controller: Controller,
+    /// The law as deployed: f32, one stacked product, clip in the state, guards.
+    controller: RtController,
     plant: Plant,
     imager: Imager,
     diffractive: Option<DiffractiveShackHartmann>,
@@ -300,8 +315,15 @@ pub struct Simulation<'d> {
     tweeter_surface: Vec<f64>,
     sensed: Vec<f64>,
     slopes: Vec<f64>,
+    /// The slopes as the controller takes them.
+    slopes32: Vec<f32>,
+    /// The commands as the controller gave them, and in f64 for the plant and the metrics.
+    tweeter32: Vec<f32>,
+    woofer32: Vec<f32>,
     tweeter: Vec<f64>,
     woofer: Vec<f64>,
+    /// The crossover state v_k, in f64 (for the fighting amplitude).
+    filter: Vec<f64>,
     c_w: Vec<f64>,
     c_t: Vec<f64>,
     /// The commands' shared-mode coefficients (for the fighting amplitude).
@@ -351,7 +373,18 @@ impl<'d> Simulation<'d> {
         let m = &design.matrices;
         let d = m.dims()?;
         let p = &design.params;
-        let controller = Controller::with_strategy(m, p.gains, options.strategy)?;
+        let par = if options.threads > 1 {
+            Par::rayon(options.threads)
+        } else {
+            Par::Seq
+        };
+        let law = FoldedLaw::new(m, p.gains, options.strategy, par)?;
+        let strokes = Strokes {
+            tweeter: design.tweeter.stroke().to_vec(),
+            woofer: design.woofer.stroke().to_vec(),
+        };
+        let controller = RtController::from_law(&law, strokes, RtOptions::new(p.beta, p.delay))?;
+        drop(law);
         let plant = Plant::new(d.tweeter_actuators, d.woofer_actuators, p.beta, p.delay)?;
         let imager = Imager::new(
             pupil,
@@ -384,8 +417,12 @@ impl<'d> Simulation<'d> {
             tweeter_surface: vec![0.0; n],
             sensed: vec![0.0; n],
             slopes: vec![0.0; d.slopes],
+            slopes32: vec![0.0; d.slopes],
+            tweeter32: vec![0.0; d.tweeter_actuators],
+            woofer32: vec![0.0; d.woofer_actuators],
             tweeter: vec![0.0; d.tweeter_actuators],
             woofer: vec![0.0; d.woofer_actuators],
+            filter: vec![0.0; d.woofer_modes],
             c_w: vec![0.0; d.woofer_modes],
             c_t: vec![0.0; d.woofer_modes],
             cmd_w: vec![0.0; d.woofer_modes],
@@ -419,7 +456,7 @@ impl<'d> Simulation<'d> {
                 .add_opd(plant.applied_woofer(), -1.0, residual)
         };
         let mut tweeter = || design.tweeter.opd(plant.applied_tweeter(), surface);
-        let (a, b) = if rayon::current_num_threads() > 1 {
+        let (a, b) = if self.options.threads > 1 {
             rayon::join(air_and_woofer, tweeter)
         } else {
             (air_and_woofer(), tweeter())
@@ -449,21 +486,19 @@ impl<'d> Simulation<'d> {
             &mut self.rng,
         )?;
         self.times.sensor += lap(&mut clock);
-        if self.options.open_loop {
-            self.tweeter.fill(0.0);
-            self.woofer.fill(0.0);
-        } else {
-            let c = self.controller.step(&self.slopes)?;
-            self.tweeter.copy_from_slice(c.tweeter);
-            self.woofer.copy_from_slice(c.woofer);
-            let (ct, cw) = self
-                .controller
-                .clip_to_stroke(design.tweeter.stroke(), design.woofer.stroke())?;
-            stats.tweeter_clipped = ct;
-            stats.woofer_clipped = cw;
-            self.tweeter.copy_from_slice(self.controller.tweeter());
-            self.woofer.copy_from_slice(self.controller.woofer());
+        for (x, &s) in self.slopes32.iter_mut().zip(&self.slopes) {
+            *x = s as f32;
         }
+        let (t, w) = self.controller.step(&self.slopes32)?;
+        self.tweeter32.copy_from_slice(t);
+        self.woofer32.copy_from_slice(w);
+        let counters = self.controller.counters();
+        stats.tweeter_clipped = counters.last_tweeter_clipped as usize;
+        stats.woofer_clipped = counters.last_woofer_clipped as usize;
+        stats.rejected = counters.last_rejected;
+        widen(&mut self.tweeter, &self.tweeter32);
+        widen(&mut self.woofer, &self.woofer32);
+        widen(&mut self.filter, self.controller.filter());
         self.times.control += lap(&mut clock);
         (stats.tweeter_peak_fraction, stats.tweeter_rms_fraction) =
             stroke_use(&self.tweeter, design.tweeter.stroke());
@@ -476,11 +511,15 @@ impl<'d> Simulation<'d> {
             &mut self.c_w,
             self.woofer_pinv.as_ref(),
             self.plant.applied_woofer(),
+            1.0,
+            false,
         );
         mat_vec(
             &mut self.c_t,
             self.tweeter_shared.as_ref(),
             self.plant.applied_tweeter(),
+            1.0,
+            false,
         );
         stats.fighting_m = self.fighting();
         if self.k >= self.options.settle_frames {
@@ -497,23 +536,32 @@ impl<'d> Simulation<'d> {
         self.k += 1;
         Ok(FrameView {
             frame,
-            slopes: &self.slopes,
-            tweeter: &self.tweeter,
-            woofer: &self.woofer,
+            slopes: &self.slopes32,
+            tweeter: &self.tweeter32,
+            woofer: &self.woofer32,
             stats,
         })
     }
 
     /// The fighting amplitude of the controller's state (see the [module documentation](self)).
     fn fighting(&mut self) -> f64 {
-        if self.options.open_loop {
-            return 0.0;
-        }
-        mat_vec(&mut self.cmd_w, self.woofer_pinv.as_ref(), &self.woofer);
-        mat_vec(&mut self.cmd_t, self.tweeter_shared.as_ref(), &self.tweeter);
+        mat_vec(
+            &mut self.cmd_w,
+            self.woofer_pinv.as_ref(),
+            &self.woofer,
+            1.0,
+            false,
+        );
+        mat_vec(
+            &mut self.cmd_t,
+            self.tweeter_shared.as_ref(),
+            &self.tweeter,
+            1.0,
+            false,
+        );
         let g = self.controller.gains();
         let (alpha, gamma) = (g.alpha, g.gamma_tweeter);
-        let v = self.controller.filter();
+        let v = &self.filter;
         let f = |j: usize| -> f64 {
             let (t, w) = (self.cmd_t[j], self.cmd_w[j]);
             match self.options.strategy {
@@ -522,7 +570,7 @@ impl<'d> Simulation<'d> {
                 }
                 Strategy::NaiveSplit => (w - t) / 2.0,
                 Strategy::StaticSplit => t,
-                Strategy::TweeterOnly => 0.0,
+                Strategy::TweeterOnly | Strategy::OpenLoop => 0.0,
             }
         };
         (0..self.cmd_w.len())
@@ -585,11 +633,7 @@ impl<'d> Simulation<'d> {
         let var_w: f64 = self.history_w.iter().flatten().map(|c| c * c).sum();
         let var_t: f64 = self.history_t.iter().flatten().map(|c| c * c).sum();
         let summary = Summary {
-            strategy: if o.open_loop {
-                "open-loop".into()
-            } else {
-                o.strategy.name().into()
-            },
+            strategy: o.strategy,
             frames: o.frames,
             settle_frames: o.settle_frames,
             residual_rms_nm: residual * 1e9,
@@ -616,6 +660,7 @@ impl<'d> Simulation<'d> {
             },
             fighting_rms_nm: quad(|s| s.fighting_m) * 1e9,
             fighting_peak_nm: peak(|s| s.fighting_m) * 1e9,
+            rejected_frames: frames.iter().filter(|f| f.rejected).count(),
             frames_per_second: o.frames as f64 / seconds,
             stage_us,
         };
@@ -702,16 +747,11 @@ fn stroke_use(commands: &[f64], stroke: &[f64]) -> (f64, f64) {
     (peak, (ss / commands.len().max(1) as f64).sqrt())
 }
 
-/// y = M x, allocation-free.
-fn mat_vec(y: &mut [f64], m: faer::MatRef<'_, f64>, x: &[f64]) {
-    matmul(
-        ColMut::from_slice_mut(y).as_mat_mut(),
-        Accum::Replace,
-        m,
-        ColRef::from_slice(x).as_mat(),
-        1.0,
-        Par::Seq,
-    );
+/// f64 copies of the controller's f32 values.
+fn widen(dst: &mut [f64], src: &[f32]) {
+    dst.iter_mut()
+        .zip(src)
+        .for_each(|(d, &s)| *d = f64::from(s));
 }
 
 /// Welch segment length for `n` samples: the largest power of two with at least 8 half-overlapping
@@ -824,11 +864,10 @@ wind_speed_mps = 10.0
         (Design::build(&cfg).unwrap(), atm)
     }
 
-    fn run(d: &Design, atm: &AtmosphereConfig, strategy: Strategy, open: bool) -> Outcome {
+    fn run(d: &Design, atm: &AtmosphereConfig, strategy: Strategy) -> Outcome {
         let mut o = Options::new(600);
         o.settle_frames = 100;
         o.strategy = strategy;
-        o.open_loop = open;
         o.psf_every = 10;
         Simulation::new(d, atm, o)
             .unwrap()
@@ -842,16 +881,17 @@ wind_speed_mps = 10.0
     fn woofer_tweeter_loop_corrects_and_the_woofer_takes_the_shared_modes() {
         crate::use_sequential_linear_algebra();
         let (d, atm) = small(1e-5, 0.99);
-        let open = run(&d, &atm, Strategy::WooferTweeter, true).summary;
-        let wt = run(&d, &atm, Strategy::WooferTweeter, false);
+        let open = run(&d, &atm, Strategy::OpenLoop).summary;
+        let wt = run(&d, &atm, Strategy::WooferTweeter);
         let s = &wt.summary;
         eprintln!("{s:?}");
         assert!(s.residual_rms_nm < 0.25 * open.residual_rms_nm, "{s:?}");
         assert_eq!(open.open_loop_rms_nm, s.open_loop_rms_nm, "same turbulence");
         assert!(s.woofer_shared_variance_fraction > 0.95, "{s:?}");
         assert_eq!(s.tweeter_clipped_fraction, 0.0);
+        // Zero but for the f32 rounding of the controller's state (≈ 1e-7 of the commands).
         assert!(
-            s.fighting_peak_nm < 1e-6,
+            s.fighting_peak_nm < 1e-5 * s.open_loop_rms_nm,
             "fighting {} nm",
             s.fighting_peak_nm
         );
@@ -860,7 +900,7 @@ wind_speed_mps = 10.0
         assert!((s.strehl_psf - s.strehl_marechal).abs() < 0.1, "{s:?}");
         assert_eq!(wt.frames.len(), 600);
         // Same seeds, same run.
-        let again = run(&d, &atm, Strategy::WooferTweeter, false);
+        let again = run(&d, &atm, Strategy::WooferTweeter);
         assert_eq!(again.summary.residual_rms_nm, s.residual_rms_nm);
     }
 
@@ -869,19 +909,19 @@ wind_speed_mps = 10.0
     fn strategies_split_the_shared_modes_as_named() {
         crate::use_sequential_linear_algebra();
         let (d, atm) = small(1e-5, 0.99);
-        let only = run(&d, &atm, Strategy::TweeterOnly, false).summary;
+        let only = run(&d, &atm, Strategy::TweeterOnly).summary;
         assert_eq!(only.woofer_stroke_peak_fraction, 0.0);
         assert_eq!(only.woofer_shared_variance_fraction, 0.0);
-        let naive = run(&d, &atm, Strategy::NaiveSplit, false).summary;
+        let naive = run(&d, &atm, Strategy::NaiveSplit).summary;
         assert!(
             (naive.woofer_shared_variance_fraction - 0.5).abs() < 0.1,
             "{naive:?}"
         );
         assert!(
-            naive.fighting_peak_nm < 1e-6,
-            "no clip, no fighting: {naive:?}"
+            naive.fighting_peak_nm < 1e-5 * naive.open_loop_rms_nm,
+            "no clip, no fighting (but f32 rounding): {naive:?}"
         );
-        let fixed = run(&d, &atm, Strategy::StaticSplit, false).summary;
+        let fixed = run(&d, &atm, Strategy::StaticSplit).summary;
         assert!(fixed.woofer_shared_variance_fraction > 0.999, "{fixed:?}");
         for s in [&only, &naive, &fixed] {
             assert!(s.residual_rms_nm < 0.3 * s.open_loop_rms_nm, "{s:?}");
@@ -894,7 +934,7 @@ wind_speed_mps = 10.0
     fn a_clipping_naive_split_fights() {
         crate::use_sequential_linear_algebra();
         let (d, atm) = small(1.5e-7, 1.0);
-        let naive = run(&d, &atm, Strategy::NaiveSplit, false);
+        let naive = run(&d, &atm, Strategy::NaiveSplit);
         let s = &naive.summary;
         assert!(s.tweeter_clipped_fraction > 0.0, "{s:?}");
         assert!(s.fighting_rms_nm > 1.0, "{s:?}");

@@ -1,0 +1,263 @@
+//! A simulation request as a front end makes it (the CLI's flags, Python's keyword arguments):
+//! the system, the overrides on top of its TOML, and the strategies to run, turned into runs of
+//! [`Simulation`] with their telemetry. Every front end gets the same policy from here: the
+//! default atmosphere, the settling window, the faint-star warning, strategies side by side.
+
+use std::ops::ControlFlow;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use rayon::prelude::*;
+
+use crate::Result;
+use crate::config::{AtmosphereConfig, SystemConfig};
+use crate::control::law::Strategy;
+use crate::design::Design;
+use crate::io::telemetry::{FitsSink, RecordLayout, Telemetry, TelemetrySummary};
+use crate::sensing::diffractive::{Centroid, Lenslets};
+use crate::simulation::{Options, Outcome, Simulation};
+
+/// Below this spot SNR (every pixel read), a run warns unless the centroid is thresholded.
+pub const SNR_WARNING: f64 = 5.0;
+
+/// What a caller may set on top of a system's TOML; `None` keeps the TOML's value.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Overrides {
+    /// Frames to run (`[simulation].frames`).
+    pub frames: Option<usize>,
+    /// Seed of the turbulence (`[atmosphere].seed`).
+    pub seed: Option<u64>,
+    /// A strategy's name, or `all` (`[simulation].strategy`).
+    pub strategy: Option<String>,
+    /// Fried parameter at 500 nm, m (`[atmosphere].r0_m`).
+    pub r0_m: Option<f64>,
+    /// Wind speed of every layer, m/s.
+    pub wind_mps: Option<f64>,
+    /// Guide-star R magnitude: the diffractive sensor at this flux (`[sensor.lenslets]`).
+    pub magnitude: Option<f64>,
+    /// Loop gain of both mirrors (`[control].gain`).
+    pub gain: Option<f64>,
+    /// Integrator leak of both mirrors (`[control].gamma`).
+    pub gamma: Option<f64>,
+}
+
+/// A validated request: the system with the overrides applied, its atmosphere, the strategies
+/// and the frame count. `source` names where the overrides came from in errors.
+#[derive(Clone, Debug)]
+pub struct Plan {
+    /// The system, overrides applied and validated.
+    pub config: SystemConfig,
+    /// The turbulence of the run.
+    pub atmosphere: AtmosphereConfig,
+    /// The strategies to run, in the order of the comparison table.
+    pub strategies: Vec<Strategy>,
+    /// Frames per run.
+    pub frames: usize,
+}
+
+impl Plan {
+    /// Applies `o` to `config` and validates the result (errors name the key or `source`).
+    pub fn new(mut config: SystemConfig, o: &Overrides, source: &str) -> Result<Plan> {
+        if let Some(g) = o.gain {
+            config.control.gain = g;
+            config.control.gain_woofer = None;
+        }
+        if let Some(g) = o.gamma {
+            config.control.gamma = g;
+            config.control.gamma_woofer = None;
+        }
+        if let Some(m) = o.magnitude {
+            config
+                .sensor
+                .lenslets
+                .get_or_insert_with(Default::default)
+                .magnitude = Some(m);
+        }
+        config.validate(source)?;
+        let name = o
+            .strategy
+            .clone()
+            .unwrap_or_else(|| config.simulation.strategy.clone());
+        let key = if o.strategy.is_some() {
+            "--strategy"
+        } else {
+            "simulation.strategy"
+        };
+        let strategies = Strategy::parse_choice(key, &name)?;
+        let mut atmosphere = config.atmosphere.clone().unwrap_or_default();
+        if let Some(r0) = o.r0_m {
+            atmosphere.r0_m = r0;
+        }
+        if let Some(v) = o.wind_mps {
+            atmosphere
+                .layers
+                .iter_mut()
+                .for_each(|l| l.wind_speed_mps = v);
+        }
+        if let Some(seed) = o.seed {
+            atmosphere.seed = seed;
+        }
+        Ok(Plan {
+            frames: o.frames.unwrap_or(config.simulation.frames),
+            config,
+            atmosphere,
+            strategies,
+        })
+    }
+
+    /// The diffractive sensor's camera of `design`, when the system has `[sensor.lenslets]`.
+    pub fn lenslets(&self, design: &Design) -> Result<Option<Lenslets>> {
+        self.config
+            .sensor
+            .lenslets
+            .as_ref()
+            .map(|l| crate::simulation::lenslets(l, design))
+            .transpose()
+    }
+
+    /// The options of one strategy's run. The settling window is the TOML's when the run has
+    /// the TOML's length, and at most a tenth of the run otherwise.
+    pub fn options(&self, strategy: Strategy, lenslets: Option<Lenslets>) -> Options {
+        let sim = &self.config.simulation;
+        let mut o = Options::new(self.frames);
+        o.settle_frames = if self.frames == sim.frames {
+            sim.settle_frames
+        } else {
+            sim.settle_frames.min(self.frames / 10)
+        };
+        o.strategy = strategy;
+        o.seed = sim.seed;
+        o.science_wavelength_m = sim.science_wavelength_m;
+        o.psf_every = sim.psf_every;
+        o.slope_noise_rad = self.config.sensor.slope_noise_rad;
+        o.lenslets = lenslets;
+        o
+    }
+}
+
+/// The warning for a camera whose spots are too faint for a centroid that weighs every pixel,
+/// or `None`.
+pub fn faint_star_warning(l: &Lenslets) -> Option<String> {
+    let snr = l.snr();
+    let thresholded = matches!(l.centroid, Centroid::Thresholded { .. });
+    (snr < SNR_WARNING && !thresholded).then(|| {
+        format!(
+            "a full subaperture's spot has SNR {snr:.1} ({:.0} photo-electrons against the read \
+             noise of all {} pixels): slopes that weigh every pixel are mostly noise and the loop \
+             may diverge (on shaneao at magnitude 10 it does, at gain 0.4 and at 0.1); \
+             sensor.lenslets.centroid = \"thresholded\" reads only the spot's bright pixels",
+            l.photons_per_subaperture,
+            l.pixels_per_subaperture * l.pixels_per_subaperture
+        )
+    })
+}
+
+/// What [`run`] produced.
+#[derive(Debug)]
+pub struct Runs {
+    /// One outcome per strategy of the plan, in its order.
+    pub outcomes: Vec<Outcome>,
+    /// The telemetry written, for a single run with a telemetry file.
+    pub telemetry: Option<TelemetrySummary>,
+    /// Whether `stop` ended the runs early.
+    pub interrupted: bool,
+}
+
+/// Runs every strategy of `plan` on `design` in the caller's rayon pool (strategies side by side;
+/// a single run uses the pool inside its frames when `threads` > 1). A single run records every
+/// frame's slopes and commands to `telemetry` (FITS) when given. `stop` ends the runs at the
+/// current frame (the outcomes cover the frames run); `progress` is told each frame of a single
+/// run.
+pub fn run(
+    plan: &Plan,
+    design: &Design,
+    threads: usize,
+    stop: &AtomicBool,
+    telemetry: Option<&Path>,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<Runs> {
+    let lenslets = plan.lenslets(design)?;
+    let flow = || {
+        if stop.load(Ordering::Relaxed) {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    };
+    if let [strategy] = plan.strategies[..] {
+        let mut o = plan.options(strategy, lenslets);
+        o.threads = threads;
+        let sim = Simulation::new(design, &plan.atmosphere, o)?;
+        let Some(path) = telemetry else {
+            let out = sim.run(|v| {
+                progress(v.frame);
+                flow()
+            })?;
+            return Ok(Runs {
+                outcomes: vec![out],
+                telemetry: None,
+                interrupted: stop.load(Ordering::Relaxed),
+            });
+        };
+        let dims = design.matrices.dims()?;
+        let layout = RecordLayout {
+            slopes: dims.slopes,
+            tweeter: dims.tweeter_actuators,
+            woofer: dims.woofer_actuators,
+        };
+        let mut telemetry = Telemetry::start(layout, 4096, Box::new(FitsSink::new(path)?))?;
+        let mut failed = None;
+        let out = sim.run(|v| {
+            progress(v.frame);
+            let flags = u32::from(v.stats.rejected) * crate::io::telemetry::FLAG_REJECTED;
+            if let Err(e) =
+                telemetry.record(v.frame as u64, 0, flags, v.slopes, v.tweeter, v.woofer)
+            {
+                failed.get_or_insert(e);
+            }
+            flow()
+        });
+        // Whatever happened, close the telemetry so what was written is a valid file.
+        let summary = telemetry.finish();
+        let out = out?;
+        let summary = summary?;
+        if let Some(e) = failed {
+            return Err(e);
+        }
+        return Ok(Runs {
+            outcomes: vec![out],
+            telemetry: Some(summary),
+            interrupted: stop.load(Ordering::Relaxed),
+        });
+    }
+    let outcomes = plan
+        .strategies
+        .par_iter()
+        .map(|&s| {
+            Simulation::new(design, &plan.atmosphere, plan.options(s, lenslets))?.run(|_| flow())
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(Runs {
+        outcomes,
+        telemetry: None,
+        interrupted: stop.load(Ordering::Relaxed),
+    })
+}
+
+impl Default for AtmosphereConfig {
+    /// One ground layer at 10 m/s, r0 = 0.12 m at 500 nm, Kolmogorov (L0 infinite), seed 1: the
+    /// atmosphere of a system whose TOML has none.
+    fn default() -> AtmosphereConfig {
+        AtmosphereConfig {
+            r0_m: 0.12,
+            l0_m: f64::INFINITY,
+            seed: 1,
+            layers: vec![crate::config::LayerConfig {
+                weight: 1.0,
+                altitude_m: 0.0,
+                wind_speed_mps: 10.0,
+                direction_deg: 0.0,
+            }],
+        }
+    }
+}
