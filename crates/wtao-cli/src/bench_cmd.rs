@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use clap::{Args, Subcommand};
 use serde_json::json;
 use wtao::io::output::check_writable;
-use wtao::io::telemetry::{BinarySink, FitsSink, TelemetrySink};
+use wtao::io::telemetry::sink_for_path;
 use wtao::rtc::bench::{BenchConfig, BenchReport, run_controller};
 use wtao::rtc::kernel::Precision;
 use wtao::rtc::{RtController, RtDesign, Shape, Stability, Strokes};
@@ -81,22 +81,6 @@ pub fn run(command: BenchCommand) -> Result<(), Failure> {
 }
 
 /// Which sink a telemetry file name asks for (checked before any work).
-fn sink_for(path: &Path) -> Result<Box<dyn TelemetrySink>, Failure> {
-    check_writable(path, "--telemetry")?;
-    let ext = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .map(str::to_ascii_lowercase);
-    match ext.as_deref() {
-        Some("fits" | "fit" | "fts") => Ok(Box::new(FitsSink::new(path)?)),
-        Some("tlm") => Ok(Box::new(BinarySink::new(path)?)),
-        _ => Err(Failure::Usage(format!(
-            "--telemetry = {} is not allowed: must end in .fits (FITS binary table) or .tlm (wtao binary)",
-            path.display()
-        ))),
-    }
-}
-
 /// Where the benchmarked controller comes from.
 #[derive(Clone, Copy)]
 enum Source<'a> {
@@ -120,7 +104,11 @@ fn rtc(a: &RtcArgs) -> Result<(), Failure> {
         }
     }
     // Creates no file yet: the sink's file appears (atomically) when the run finishes.
-    let sink = a.telemetry.as_deref().map(sink_for).transpose()?;
+    let sink = a
+        .telemetry
+        .as_deref()
+        .map(|p| sink_for_path(p, "--telemetry"))
+        .transpose()?;
     let source = match (&a.design, a.preset.as_deref()) {
         (Some(path), _) => Source::Design(path),
         (None, None | Some("shaneao")) => Source::Preset("shaneao", Shape::shaneao()),

@@ -2,9 +2,10 @@
 
 use std::path::Path;
 
-use serde_json::{Value, json};
 use wtao::control::response::{self, Disturbance, Frame};
-use wtao::control::stability::{LoopParams, Spectrum, StateSpace, is_stable_radius, response_time};
+use wtao::control::stability::{
+    LoopParams, ModalStability, Spectrum, is_stable_radius, response_time,
+};
 use wtao::control::stability_map::{Axis, StabilityMap};
 use wtao::io::output::{check_writable, write_atomic};
 
@@ -107,44 +108,6 @@ fn check_outputs(csv: &Path, plot_path: Option<&Path>) -> Result<(), Failure> {
     Ok(())
 }
 
-fn describe(p: &LoopParams) -> String {
-    let g = &p.gains;
-    let split = |t: f64, w: f64| {
-        if t == w {
-            format!("{t}")
-        } else {
-            format!("{t} (woofer {w})")
-        }
-    };
-    format!(
-        "α = {}, β = {}, γ = {}, g = {}, d = {}, {} Hz",
-        g.alpha,
-        p.beta,
-        split(g.gamma_tweeter, g.gamma_woofer),
-        split(g.gain_tweeter, g.gain_woofer),
-        p.delay,
-        p.rate_hz
-    )
-}
-
-fn spectrum_json(s: &Spectrum, period_s: f64) -> Value {
-    let eig: Vec<Value> = s
-        .eigenvalues
-        .iter()
-        .map(|e| json!([e.value.re, e.value.im]))
-        .collect();
-    let unc: Vec<Value> = s.uncontrollable().map(|v| json!([v.re, v.im])).collect();
-    json!({
-        "eigenvalues": eig,
-        "controllable": s.eigenvalues.iter().map(|e| e.controllable).collect::<Vec<_>>(),
-        "uncontrollable_eigenvalues": unc,
-        "spectral_radius": s.spectral_radius(),
-        "controllable_spectral_radius": s.controllable_spectral_radius(),
-        "response_time_s": response_time(s.controllable_spectral_radius(), period_s),
-        "response_time_all_s": response_time(s.spectral_radius(), period_s),
-    })
-}
-
 fn print_spectrum(title: &str, s: &Spectrum, period_s: f64) {
     println!("{title}");
     println!("  {:>24}  {:>9}  controllable", "eigenvalue λ", "|λ|");
@@ -174,25 +137,14 @@ fn print_spectrum(title: &str, s: &Spectrum, period_s: f64) {
 }
 
 fn stability(p: &LoopParams, as_json: bool) -> Result<(), Failure> {
-    let shared = StateSpace::shared_mode(p)?.spectrum()?;
-    let isolated = StateSpace::isolated_mode(p)?.spectrum()?;
-    let stable = shared.stable() && isolated.stable();
+    let modal = ModalStability::new(p)?;
+    let (shared, isolated, stable) = (&modal.shared, &modal.isolated, modal.stable());
     let period = p.period_s();
     if as_json {
-        let g = &p.gains;
-        let out = json!({
-            "parameters": {
-                "alpha": g.alpha, "beta": p.beta, "gamma": g.gamma_tweeter, "gamma_woofer": g.gamma_woofer,
-                "gain": g.gain_tweeter, "gain_woofer": g.gain_woofer, "delay": p.delay, "rate_hz": p.rate_hz,
-            },
-            "shared": spectrum_json(&shared, period),
-            "isolated": spectrum_json(&isolated, period),
-            "stable": stable,
-        });
-        println!("{out}");
+        println!("{}", modal.report().to_json());
         return Ok(());
     }
-    println!("wtao stability: {}", describe(p));
+    println!("wtao stability: {}", p);
     let delay_note = if p.delay > 0 {
         format!(" + {} delay state(s)", p.delay)
     } else {
@@ -200,12 +152,12 @@ fn stability(p: &LoopParams, as_json: bool) -> Result<(), Failure> {
     };
     print_spectrum(
         &format!("shared mode, state [c_t∈w, c_w, v, c̄_w]{delay_note}:"),
-        &shared,
+        shared,
         period,
     );
     print_spectrum(
         &format!("isolated tweeter mode, state [c_t∉w]{delay_note}:"),
-        &isolated,
+        isolated,
         period,
     );
     let unc: Vec<String> = shared
@@ -252,7 +204,7 @@ fn step_response(
         }
         Ok(())
     })?;
-    println!("wtao step-response: {}", describe(p));
+    println!("wtao step-response: {}", p);
     println!(
         "disturbance: step {} + {} sin(2π·{} Hz·t); {} frames; noise {} rms (seed {})",
         disturbance.step, disturbance.sine_amp, disturbance.sine_hz, frames, noise_rms, seed
@@ -303,7 +255,7 @@ fn transfer(
     let crossover = response::crossover_hz(&fr);
     let bandwidth = response::rejection_bandwidth_hz(&fr);
     let hz = |x: Option<f64>| x.map_or("none".to_string(), |f| format!("{f:.2} Hz"));
-    println!("wtao transfer: {}", describe(p));
+    println!("wtao transfer: {}", p);
     println!(
         "  woofer-tweeter crossover (|c̄_w/d| = |c_t/d|): {}",
         hz(crossover)
@@ -360,7 +312,7 @@ fn stability_map(
         "wtao stability-map: {} × {} around {}",
         x.param.name(),
         y.param.name(),
-        describe(base)
+        base
     );
     println!(
         "  {} of {} grid points stable (controllable spectral radius < 1)",
@@ -522,7 +474,7 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
     match (&spectrum, slow_spectrum(&d)) {
         (Some(spectrum), _) => println!(
             "  closed loop ({}): full T of {} states: spectral radius {:.6}, controllable {:.6} → {}",
-            describe(p),
+            p,
             spectrum.eigenvalues.len(),
             spectrum.spectral_radius(),
             spectrum.controllable_spectral_radius(),
@@ -534,7 +486,7 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
         ),
         (None, reason) => println!(
             "  closed loop ({}): not analysed here: {}; `wtao stability --config FILE` analyses it anyway",
-            describe(p),
+            p,
             reason.unwrap_or_default()
         ),
     }
@@ -568,24 +520,18 @@ fn design_stability(system: &SystemArgs, as_json: bool) -> Result<(), Failure> {
     let d = Design::build(&cfg)?;
     let full = d.spectrum()?;
     let p = &d.params;
-    let shared = StateSpace::shared_mode(p)?.spectrum()?;
-    let isolated = StateSpace::isolated_mode(p)?.spectrum()?;
     let period = p.period_s();
+    let modal = ModalStability::new(p)?;
     if as_json {
-        let out = json!({
-            "system": label,
-            "full": spectrum_json(&full, period),
-            "shared": spectrum_json(&shared, period),
-            "isolated": spectrum_json(&isolated, period),
-            "stable": full.stable(),
-        });
-        println!("{out}");
+        let mut report = modal.report();
+        report.system = Some(label);
+        report.full = Some(full.report(period));
+        report.stable = full.stable();
+        println!("{}", report.to_json());
         return Ok(());
     }
-    println!("wtao stability: {label}: {}", describe(p));
-    let modal = shared
-        .controllable_spectral_radius()
-        .max(isolated.controllable_spectral_radius());
+    println!("wtao stability: {label}: {}", p);
+    let modal = modal.controllable_spectral_radius();
     println!(
         "  full closed-loop T over [a_t, a_w, v, ā_w] ({} states): spectral radius {:.6}, controllable {:.6} (response time {})",
         full.eigenvalues.len(),

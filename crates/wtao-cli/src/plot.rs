@@ -281,36 +281,6 @@ fn radius_color(r: f64) -> RGBColor {
     lerp((250.0, 140.0, 40.0), (120.0, 0.0, 20.0), (r - 1.0) / 0.5)
 }
 
-/// Segments of the level-`level` contour of a grid (marching squares), in grid-index coordinates.
-fn contour_segments(map: &StabilityMap, level: f64) -> Vec<[(f64, f64); 2]> {
-    let mut out = vec![];
-    for iy in 0..map.y.n - 1 {
-        for ix in 0..map.x.n - 1 {
-            let c = [
-                (ix as f64, iy as f64, map.at(ix, iy)),
-                (ix as f64 + 1.0, iy as f64, map.at(ix + 1, iy)),
-                (ix as f64 + 1.0, iy as f64 + 1.0, map.at(ix + 1, iy + 1)),
-                (ix as f64, iy as f64 + 1.0, map.at(ix, iy + 1)),
-            ];
-            let mut pts = vec![];
-            for e in 0..4 {
-                let (a, b) = (c[e], c[(e + 1) % 4]);
-                if (a.2 < level) != (b.2 < level) {
-                    let t = (level - a.2) / (b.2 - a.2);
-                    pts.push((a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1)));
-                }
-            }
-            // Two crossings: one segment; four (a saddle): pair them in order around the cell.
-            for pair in pts.chunks(2) {
-                if let [p, q] = pair {
-                    out.push([*p, *q]);
-                }
-            }
-        }
-    }
-    out
-}
-
 /// Heat map of the controllable spectral radius with the |λ| = 1 contour.
 pub fn stability_map(path: &Path, base: &LoopParams, map: &StabilityMap) -> Result<(), Failure> {
     render(path, (1000, 800), |root| {
@@ -353,7 +323,7 @@ pub fn stability_map(path: &Path, base: &LoopParams, map: &StabilityMap) -> Resu
             })
         }))?;
         let to_xy = |(i, j): (f64, f64)| (x.min + i * dx, y.min + j * dy);
-        let segs = contour_segments(map, 1.0);
+        let segs = map.contour(1.0);
         let mut first = true;
         for s in segs {
             let series = chart.draw_series(LineSeries::new(s.map(to_xy), BLACK.stroke_width(3)))?;
@@ -559,32 +529,6 @@ pub fn latency_histogram(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use wtao::control::stability_map::{Axis, Param};
-
-    #[test]
-    fn contour_of_a_linear_field_is_a_straight_line_at_the_level() {
-        let x = Axis {
-            param: Param::Gain,
-            min: 0.0,
-            max: 1.0,
-            n: 5,
-        };
-        let y = Axis {
-            param: Param::Alpha,
-            min: 0.0,
-            max: 0.5,
-            n: 3,
-        };
-        // r = 0.5 + ix·0.25: the level 1 lies at ix = 2, on every row.
-        let radius = (0..15).map(|i| 0.5 + (i % 5) as f64 * 0.25).collect();
-        let segs = contour_segments(&StabilityMap { x, y, radius }, 1.0);
-        assert_eq!(segs.len(), 2, "one cell per row pair crosses the level");
-        for s in segs {
-            for (i, _) in s {
-                assert!((i - 2.0).abs() < 1e-12);
-            }
-        }
-    }
 
     #[test]
     fn colours_separate_stable_from_unstable() {

@@ -347,6 +347,179 @@ impl Spectrum {
     }
 }
 
+/// The paper's modal form of a loop (eq. overlapDynamics): the shared-mode system and the
+/// isolated tweeter mode, each with the loop's delay states. The loop is stable when both are.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModalStability {
+    /// The loop analysed.
+    pub params: LoopParams,
+    /// State [c_t∈w, c_w, v, c̄_w] (+ delay states).
+    pub shared: Spectrum,
+    /// State [c_t∉w] (+ delay states).
+    pub isolated: Spectrum,
+}
+
+impl ModalStability {
+    /// Both modal spectra of `params`.
+    pub fn new(params: &LoopParams) -> Result<ModalStability> {
+        Ok(ModalStability {
+            params: *params,
+            shared: StateSpace::shared_mode(params)?.spectrum()?,
+            isolated: StateSpace::isolated_mode(params)?.spectrum()?,
+        })
+    }
+
+    /// The worse controllable spectral radius of the two modes.
+    pub fn controllable_spectral_radius(&self) -> f64 {
+        self.shared
+            .controllable_spectral_radius()
+            .max(self.isolated.controllable_spectral_radius())
+    }
+
+    /// Whether every controllable eigenvalue of both modes is inside the unit circle.
+    pub fn stable(&self) -> bool {
+        self.shared.stable() && self.isolated.stable()
+    }
+
+    /// The report of `wtao stability --json`.
+    pub fn report(&self) -> StabilityReport {
+        let period = self.params.period_s();
+        StabilityReport {
+            system: None,
+            parameters: ParametersReport::new(&self.params),
+            full: None,
+            shared: self.shared.report(period),
+            isolated: self.isolated.report(period),
+            stable: self.stable(),
+        }
+    }
+}
+
+/// `wtao stability --json`: the loop's parameters, its modal spectra, the full T of a designed
+/// system when there is one, and the verdict (the full T's when present, else the modal form's).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct StabilityReport {
+    /// The system analysed (a file or preset), for a designed system.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub system: Option<String>,
+    /// The loop parameters.
+    pub parameters: ParametersReport,
+    /// The full closed-loop T of a designed system.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub full: Option<SpectrumReport>,
+    /// The shared-mode system.
+    pub shared: SpectrumReport,
+    /// The isolated tweeter mode.
+    pub isolated: SpectrumReport,
+    /// Whether the loop is stable.
+    pub stable: bool,
+}
+
+impl StabilityReport {
+    /// As JSON on one line.
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).unwrap_or_default()
+    }
+}
+
+/// The loop parameters, as named on the command line.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct ParametersReport {
+    /// Crossover pole α.
+    pub alpha: f64,
+    /// Woofer lag β.
+    pub beta: f64,
+    /// Tweeter leak γ.
+    pub gamma: f64,
+    /// Woofer leak.
+    pub gamma_woofer: f64,
+    /// Tweeter gain g.
+    pub gain: f64,
+    /// Woofer gain.
+    pub gain_woofer: f64,
+    /// Extra frames of delay.
+    pub delay: usize,
+    /// Frame rate, Hz.
+    pub rate_hz: f64,
+}
+
+impl ParametersReport {
+    /// The parameters of `p`.
+    pub fn new(p: &LoopParams) -> ParametersReport {
+        let g = &p.gains;
+        ParametersReport {
+            alpha: g.alpha,
+            beta: p.beta,
+            gamma: g.gamma_tweeter,
+            gamma_woofer: g.gamma_woofer,
+            gain: g.gain_tweeter,
+            gain_woofer: g.gain_woofer,
+            delay: p.delay,
+            rate_hz: p.rate_hz,
+        }
+    }
+}
+
+/// One spectrum: eigenvalues as `[re, im]`, largest |λ| first, which are controllable, the radii
+/// and the response times τ_r = −T / ln|λ| (`None` when |λ| ≥ 1).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct SpectrumReport {
+    /// Eigenvalues as `[re, im]`.
+    pub eigenvalues: Vec<[f64; 2]>,
+    /// Whether each eigenvalue is controllable from the sensor input.
+    pub controllable: Vec<bool>,
+    /// The uncontrollable eigenvalues as `[re, im]`.
+    pub uncontrollable_eigenvalues: Vec<[f64; 2]>,
+    /// max |λ|.
+    pub spectral_radius: f64,
+    /// max |λ| over the controllable eigenvalues.
+    pub controllable_spectral_radius: f64,
+    /// Response time of the controllable eigenvalues, s.
+    pub response_time_s: Option<f64>,
+    /// Response time of all eigenvalues, s.
+    pub response_time_all_s: Option<f64>,
+}
+
+impl Spectrum {
+    /// The report of this spectrum for a loop of frame period `period_s`.
+    pub fn report(&self, period_s: f64) -> SpectrumReport {
+        let pair = |v: c64| [v.re, v.im];
+        SpectrumReport {
+            eigenvalues: self.eigenvalues.iter().map(|e| pair(e.value)).collect(),
+            controllable: self.eigenvalues.iter().map(|e| e.controllable).collect(),
+            uncontrollable_eigenvalues: self.uncontrollable().map(pair).collect(),
+            spectral_radius: self.spectral_radius(),
+            controllable_spectral_radius: self.controllable_spectral_radius(),
+            response_time_s: response_time(self.controllable_spectral_radius(), period_s),
+            response_time_all_s: response_time(self.spectral_radius(), period_s),
+        }
+    }
+}
+
+impl std::fmt::Display for LoopParams {
+    /// `α = …, β = …, γ = … (woofer …), g = …, d = …, … Hz`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let g = &self.gains;
+        let split = |t: f64, w: f64| {
+            if t == w {
+                format!("{t}")
+            } else {
+                format!("{t} (woofer {w})")
+            }
+        };
+        write!(
+            f,
+            "α = {}, β = {}, γ = {}, g = {}, d = {}, {} Hz",
+            g.alpha,
+            self.beta,
+            split(g.gamma_tweeter, g.gamma_woofer),
+            split(g.gain_tweeter, g.gain_woofer),
+            self.delay,
+            self.rate_hz
+        )
+    }
+}
+
 /// True when a spectral radius is inside the unit circle by more than [`UNIT_CIRCLE_TOL`].
 pub fn is_stable_radius(radius: f64) -> bool {
     radius < 1.0 - UNIT_CIRCLE_TOL

@@ -237,6 +237,36 @@ impl StabilityMap {
     pub fn at(&self, ix: usize, iy: usize) -> f64 {
         self.radius[iy * self.x.n + ix]
     }
+
+    /// Segments of the level-`level` contour of a grid (marching squares), in grid-index coordinates.
+    pub fn contour(&self, level: f64) -> Vec<[(f64, f64); 2]> {
+        let mut out = vec![];
+        for iy in 0..self.y.n - 1 {
+            for ix in 0..self.x.n - 1 {
+                let c = [
+                    (ix as f64, iy as f64, self.at(ix, iy)),
+                    (ix as f64 + 1.0, iy as f64, self.at(ix + 1, iy)),
+                    (ix as f64 + 1.0, iy as f64 + 1.0, self.at(ix + 1, iy + 1)),
+                    (ix as f64, iy as f64 + 1.0, self.at(ix, iy + 1)),
+                ];
+                let mut pts = vec![];
+                for e in 0..4 {
+                    let (a, b) = (c[e], c[(e + 1) % 4]);
+                    if (a.2 < level) != (b.2 < level) {
+                        let t = (level - a.2) / (b.2 - a.2);
+                        pts.push((a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1)));
+                    }
+                }
+                // Two crossings: one segment; four (a saddle): pair them in order around the cell.
+                for pair in pts.chunks(2) {
+                    if let [p, q] = pair {
+                        out.push([*p, *q]);
+                    }
+                }
+            }
+        }
+        out
+    }
 }
 
 /// The loop's controllable spectral radius: the worse of the shared and isolated modes.
@@ -252,6 +282,31 @@ pub fn controllable_radius(p: &LoopParams) -> Result<f64> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn contour_of_a_linear_field_is_a_straight_line_at_the_level() {
+        let x = Axis {
+            param: Param::Gain,
+            min: 0.0,
+            max: 1.0,
+            n: 5,
+        };
+        let y = Axis {
+            param: Param::Alpha,
+            min: 0.0,
+            max: 0.5,
+            n: 3,
+        };
+        // r = 0.5 + ix·0.25: the level 1 lies at ix = 2, on every row.
+        let radius = (0..15).map(|i| 0.5 + (i % 5) as f64 * 0.25).collect();
+        let segs = StabilityMap { x, y, radius }.contour(1.0);
+        assert_eq!(segs.len(), 2, "one cell per row pair crosses the level");
+        for s in segs {
+            for (i, _) in s {
+                assert!((i - 2.0).abs() < 1e-12);
+            }
+        }
+    }
+
     use super::*;
 
     #[test]

@@ -436,6 +436,26 @@ pub fn read_binary(path: &Path, mut f: impl FnMut(Record<'_>)) -> Result<RecordL
     Ok(layout)
 }
 
+/// The sink a telemetry file's name asks for: `.fits` (also `.fit`, `.fts`) a FITS binary table
+/// ([`FitsSink`]), `.tlm` the wtao binary format ([`BinarySink`]). The path is checked writable
+/// first; `flag` names the option or key that gave it in errors.
+pub fn sink_for_path(path: &Path, flag: &str) -> Result<Box<dyn TelemetrySink>> {
+    crate::io::output::check_writable(path, flag)?;
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    match ext.as_deref() {
+        Some("fits" | "fit" | "fts") => Ok(Box::new(FitsSink::new(path)?)),
+        Some("tlm") => Ok(Box::new(BinarySink::new(path)?)),
+        _ => Err(Error::invalid(
+            flag,
+            path.display(),
+            "must end in .fits (FITS binary table) or .tlm (wtao binary)",
+        )),
+    }
+}
+
 /// `EXTNAME` of the table a [`FitsSink`] writes.
 pub const FITS_TABLE: &str = "TELEMETRY";
 
