@@ -8,9 +8,10 @@ use wtao::control::stability::{LoopParams, Spectrum, StateSpace, is_stable_radiu
 use wtao::control::stability_map::{Axis, StabilityMap};
 use wtao::io::output::{check_writable, write_atomic};
 
+use wtao::config::SystemConfig;
 use wtao::config::presets;
-use wtao::config::{Basis, SystemConfig};
 use wtao::design::{Design, FIT_WARNING, SENSED_WARNING, Which, mirror_basis, write_modes};
+use wtao::modes::Basis;
 
 use crate::{BasisArg, Command, Failure, MirrorArg, SystemArgs, plot};
 
@@ -401,7 +402,7 @@ fn slow_spectrum(d: &Design) -> Option<String> {
     let c = &d.config;
     let splits = d.params.delay == 0
         && c.modes.gram_schmidt
-        && c.reconstructor.kind == wtao::config::ReconstructorKind::LeastSquares;
+        && c.reconstructor.kind == wtao::sensing::reconstructor::ReconstructorKind::LeastSquares;
     let n = d.tweeter_modes.n_modes();
     (!splits && n > SLOW_SPECTRUM_MODES).then(|| {
         format!(

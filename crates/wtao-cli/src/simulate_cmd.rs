@@ -8,8 +8,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{Value, json};
+use wtao::atmosphere::AtmosphereConfig;
 use wtao::atmosphere::{REFERENCE_WAVELENGTH, phase_screen as fft_screen};
-use wtao::config::{AtmosphereConfig, LayerConfig, STRATEGIES, SystemConfig};
+use wtao::config::{STRATEGIES, SystemConfig};
 use wtao::control::law::Strategy;
 use wtao::control::response;
 use wtao::design::Design;
@@ -134,17 +135,7 @@ fn options_for(name: &str, cfg: &SystemConfig, frames: usize) -> Result<Options,
 /// The atmosphere of the run: the TOML's (or the default one 10 m/s layer at r0 = 0.12 m), with
 /// the flags' overrides.
 fn atmosphere(cfg: &SystemConfig, args: &SimulateArgs) -> AtmosphereConfig {
-    let mut a = cfg.atmosphere.clone().unwrap_or(AtmosphereConfig {
-        r0_m: 0.12,
-        l0_m: f64::INFINITY,
-        seed: 1,
-        layers: vec![LayerConfig {
-            weight: 1.0,
-            altitude_m: 0.0,
-            wind_speed_mps: 10.0,
-            direction_deg: 0.0,
-        }],
-    });
+    let mut a = cfg.atmosphere.clone().unwrap_or_default();
     if let Some(r0) = args.r0 {
         a.r0_m = r0;
     }

@@ -17,14 +17,18 @@ use std::time::Instant;
 use faer::Mat;
 use faer::sparse::SparseColMatRef;
 
-use crate::config::{self, Basis, Calibration, Poke, SystemConfig};
-use crate::control::law::{Gains, Matrices};
+use crate::config::SystemConfig;
+use crate::control::law::Matrices;
 use crate::control::stability::{Eigenvalue, LoopParams, Spectrum, StateSpace};
 use crate::io::fits;
 use crate::modes::{self, CrossFit, ModeBasis, Truncation, Turbulence};
+use crate::modes::{Basis, BasisConfig};
 use crate::optics::mirror::{self, Mirror, Stroke};
+use crate::optics::mirror::{InfluenceConfig, MirrorConfig};
 use crate::optics::pupil::{Pupil, Spiders};
 use crate::sensing::calibration::{self, PushPull, SimulatedBench};
+use crate::sensing::calibration::{CalibrationConfig, Poke};
+use crate::sensing::reconstructor::ReconstructorKind;
 use crate::sensing::reconstructor::{self, ActuatorPenalty, Diagnostics, Method};
 use crate::sensing::shack_hartmann::ShackHartmann;
 use crate::{Error, Result};
@@ -194,14 +198,14 @@ impl Design {
         // Each mirror's space keeps its natural modes above MODE_SPACE_THRESHOLD, but never fewer
         // than its basis is asked for.
         let needed_t = match cfg.modes.tweeter.truncation() {
-            config::Truncation::Count(n) => n,
+            Some(Truncation::Count(n)) => n,
             _ => cfg.default_tweeter_modes(sensor.n_slopes()),
         }
         .max(r_w.ncols());
         let t_space = mode_space(&r_t, &pupil, needed_t)?;
         stages.mark("tweeter natural modes");
         let needed_w = match cfg.modes.woofer.truncation() {
-            config::Truncation::Count(n) => n + 1, // piston is dropped afterwards
+            Some(Truncation::Count(n)) => n + 1, // piston is dropped afterwards
             _ => 0,
         };
         let w_space = mode_space(&r_w, &pupil, needed_w)?;
@@ -237,7 +241,7 @@ impl Design {
             let petals = Mat::<f64>::from_fn(pupil.n_valid(), petals.len(), |i, k| petals[k][i]);
             // The Gram–Schmidt leaves out piston and the petals, directions of the tweeter's space.
             let explicit = match cfg.modes.tweeter.truncation() {
-                config::Truncation::Count(n) => Some(n),
+                Some(Truncation::Count(n)) => Some(n),
                 _ => None,
             };
             let n_t = explicit.unwrap_or_else(|| {
@@ -338,19 +342,7 @@ impl Design {
             c_wt: cross_fit.c_wt.clone(),
         };
         matrices.dims()?;
-        let cp = cfg.control_params();
-        let params = LoopParams {
-            gains: Gains {
-                alpha: cp.alpha,
-                gamma_tweeter: cp.gamma,
-                gamma_woofer: cp.gamma_woofer,
-                gain_tweeter: cp.gain,
-                gain_woofer: cp.gain_woofer,
-            },
-            beta: cp.beta,
-            delay: cp.delay_frames as usize,
-            rate_hz: cp.rate_hz,
-        };
+        let params = cfg.control_params();
         params.validate()?;
         let report = Report {
             valid_subapertures: sensor.valid_subapertures().len(),
@@ -510,7 +502,7 @@ impl Design {
                 "[m] woofer stroke, surface, +/- (smallest actuator's)",
             ),
         ];
-        fits::write_design(path, &self.config.control_params(), &extra, &hdus)?;
+        fits::write_design(path, self.config.control_params(), &extra, &hdus)?;
         Ok(skipped)
     }
 }
@@ -677,7 +669,7 @@ pub fn mirror_basis(
         Truncation::All,
     )?;
     let points: Vec<(f64, f64)> = pupil.positions().iter().map(|p| (p[0], p[1])).collect();
-    let bc = config::BasisConfig {
+    let bc = BasisConfig {
         basis,
         count: Some(count.unwrap_or(if basis == Basis::Zernike {
             21
@@ -753,25 +745,13 @@ fn influence_cube(
     Ok(Some(cube))
 }
 
-fn build_mirror(m: &config::MirrorConfig, pupil: &Pupil, which: &str) -> Result<Mirror> {
-    let layout = match m.layout {
-        config::Layout::Square => mirror::Layout::Square {
-            n: m.actuators_across,
-        },
-        config::Layout::SquareMinusCorners => mirror::Layout::SquareMinusCorners {
-            n: m.actuators_across,
-            per_corner: m.removed_per_corner,
-        },
-        config::Layout::Circular => mirror::Layout::Circular {
-            n: m.actuators_across,
-            radius: m.pitch_m * m.actuators_across as f64 / 2.0,
-        },
-    };
+fn build_mirror(m: &MirrorConfig, pupil: &Pupil, which: &str) -> Result<Mirror> {
+    let layout = &m.layout;
     let stroke = Stroke::Uniform(m.stroke_m);
-    match m.influence.model() {
-        config::Influence::Gaussian { coupling } => Mirror::new(
+    match &m.influence {
+        &InfluenceConfig::Gaussian { coupling } => Mirror::new(
             pupil,
-            &layout,
+            layout,
             m.pitch_m,
             mirror::Influence::Gaussian {
                 coupling,
@@ -779,7 +759,7 @@ fn build_mirror(m: &config::MirrorConfig, pupil: &Pupil, which: &str) -> Result<
             },
             &stroke,
         ),
-        config::Influence::Measured { file } => {
+        InfluenceConfig::Measured { file } => {
             let path = file;
             let n_act = layout.positions(m.pitch_m)?.len();
             let cube =
@@ -792,7 +772,7 @@ fn build_mirror(m: &config::MirrorConfig, pupil: &Pupil, which: &str) -> Result<
                 })?;
             Mirror::new(
                 pupil,
-                &layout,
+                layout,
                 m.pitch_m,
                 mirror::Influence::Measured {
                     maps: &cube.data,
@@ -805,7 +785,7 @@ fn build_mirror(m: &config::MirrorConfig, pupil: &Pupil, which: &str) -> Result<
 }
 
 fn select_basis(
-    b: &config::BasisConfig,
+    b: &BasisConfig,
     space: &ModeBasis,
     points: &[(f64, f64)],
     pupil: &Pupil,
@@ -814,9 +794,8 @@ fn select_basis(
     key: &str,
 ) -> Result<ModeBasis> {
     let truncation = match b.truncation() {
-        config::Truncation::Count(n) => Truncation::Count(n),
-        config::Truncation::Threshold(t) => Truncation::Relative(t),
-        config::Truncation::Default => Truncation::Count(default_count.min(space.n_modes())),
+        Some(t) => t,
+        None => Truncation::Count(default_count.min(space.n_modes())),
     };
     match b.basis {
         Basis::Natural => space.truncated(truncation),
@@ -854,8 +833,8 @@ fn interaction_matrices(
     t_modes: &ModeBasis,
     w_modes: &ModeBasis,
 ) -> Result<(Mat<f64>, Mat<f64>)> {
-    match cfg.sensor.calibration.method() {
-        Calibration::Measured { file } => {
+    match &cfg.sensor.calibration {
+        CalibrationConfig::Measured { file } => {
             let path = file;
             let h_t = fits::read_interaction_matrix(
                 path,
@@ -871,7 +850,7 @@ fn interaction_matrices(
             )?;
             Ok((h_t, h_w))
         }
-        Calibration::PushPull {
+        &CalibrationConfig::PushPull {
             poke,
             amplitude_m,
             noise_rad,
@@ -933,10 +912,8 @@ fn build_reconstructor(
     turbulence: Option<&Turbulence>,
 ) -> Result<reconstructor::Reconstructor> {
     let r = &cfg.reconstructor;
-    let relative = matches!(
-        cfg.reconstructor_method(),
-        config::Reconstructor::Tikhonov { .. }
-    ) || r.waffle_penalty > 0.0
+    let relative = matches!(r.kind, ReconstructorKind::Tikhonov { .. })
+        || r.waffle_penalty > 0.0
         || r.piston_penalty > 0.0;
     // λ_max(HᵀH): the configuration's relative weights are in its units (an SVD of H_t, only
     // when a relative weight needs it).
@@ -951,22 +928,18 @@ fn build_reconstructor(
     } else {
         1.0
     };
-    let method = match cfg.reconstructor_method() {
-        config::Reconstructor::LeastSquares => Method::LeastSquares,
-        config::Reconstructor::Tsvd { threshold } => Method::TruncatedSvd { threshold },
-        config::Reconstructor::Tikhonov { lambda } => Method::Tikhonov {
+    let method = match r.kind {
+        ReconstructorKind::LeastSquares => Method::LeastSquares,
+        ReconstructorKind::Tsvd { threshold } => Method::TruncatedSvd { threshold },
+        ReconstructorKind::Tikhonov { lambda } => Method::Tikhonov {
             lambda: lambda * scale,
         },
-        config::Reconstructor::Map {
-            noise_rad,
-            r0_m: _,
-            l0_m: _,
-        } => {
+        ReconstructorKind::Map => {
             let turb = turbulence.ok_or_else(|| {
                 Error::invalid("reconstructor.kind", "map", "needs an [atmosphere] table")
             })?;
             Method::MinimumVariance {
-                noise_rms: noise_rad,
+                noise_rms: cfg.sensor.slope_noise_rad,
                 covariance: modes::modal_covariance(t_modes, points, turb)?,
             }
         }
@@ -1252,7 +1225,7 @@ mod tests {
         crate::use_sequential_linear_algebra();
         let build = |exclude: bool| {
             let mut cfg: SystemConfig = crate::config::presets::get("shaneao").unwrap();
-            cfg.telescope.spiders = Some(config::SpiderConfig {
+            cfg.telescope.spiders = Some(crate::optics::pupil::SpiderConfig {
                 count: 4,
                 width_m: 0.2,
                 angle_deg: 45.0,
@@ -1288,9 +1261,9 @@ mod tests {
     fn a_tweeter_that_cannot_fit_the_woofer_is_reported() {
         let mut cfg: SystemConfig = crate::config::presets::get("shaneao").unwrap();
         // A 6×6 tweeter behind an 8×8 woofer: the woofer's finer modes are beyond it.
-        cfg.tweeter.actuators_across = 6;
+        cfg.tweeter.layout = mirror::Layout::Square { n: 6 };
         cfg.tweeter.pitch_m = cfg.telescope.diameter_m / 5.0;
-        cfg.tweeter.influence.coupling = Some(0.3);
+        cfg.tweeter.influence = InfluenceConfig::Gaussian { coupling: 0.3 };
         cfg.modes.tweeter.count = Some(30);
         cfg.modes.woofer.count = Some(30);
         cfg.validate("test").unwrap();

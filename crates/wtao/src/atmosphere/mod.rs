@@ -107,6 +107,7 @@ use rand_distr::StandardNormal;
 use rustfft::num_complex::Complex;
 use rustfft::{Fft, FftPlanner};
 
+use crate::config::Check;
 use crate::modes::zernike::gamma;
 use crate::optics::pupil::{MAX_GRID, Pupil};
 use crate::{Error, Result};
@@ -1290,6 +1291,107 @@ impl Atmosphere {
                 let v1 = data[i1] + pt.dq * (data[i1 + 1] - data[i1]);
                 *o += scale * (v0 + ds * (v1 - v0));
             }
+        }
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Configuration: `[atmosphere]`
+// ---------------------------------------------------------------------------------------------
+
+/// `[atmosphere]`: frozen-flow turbulence layers.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AtmosphereConfig {
+    /// Fried parameter at 500 nm, m (> 0).
+    pub r0_m: f64,
+    /// Outer scale L0, m (> 0; `inf` for pure Kolmogorov). Default inf.
+    #[serde(default = "infinite")]
+    pub l0_m: f64,
+    /// Seed of the phase screens. Default 1.
+    #[serde(default = "one")]
+    pub seed: u64,
+    /// The layers (at least one); their weights sum to 1.
+    pub layers: Vec<LayerConfig>,
+}
+
+fn infinite() -> f64 {
+    f64::INFINITY
+}
+
+fn one() -> u64 {
+    1
+}
+
+/// `[[atmosphere.layers]]`: one turbulent layer.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LayerConfig {
+    /// Fraction of the total Cn² in this layer, in (0, 1]; the layers' weights sum to 1.
+    pub weight: f64,
+    /// Altitude, m (≥ 0). Default 0.
+    #[serde(default)]
+    pub altitude_m: f64,
+    /// Wind speed, m/s (≥ 0).
+    pub wind_speed_mps: f64,
+    /// Wind direction from +x, degrees. Default 0.
+    #[serde(default)]
+    pub direction_deg: f64,
+}
+
+impl Default for AtmosphereConfig {
+    /// One ground layer of Kolmogorov turbulence, r0 = 0.12 m, wind 10 m/s along +x, seed 1.
+    fn default() -> Self {
+        AtmosphereConfig {
+            r0_m: 0.12,
+            l0_m: f64::INFINITY,
+            seed: 1,
+            layers: vec![LayerConfig {
+                weight: 1.0,
+                altitude_m: 0.0,
+                wind_speed_mps: 10.0,
+                direction_deg: 0.0,
+            }],
+        }
+    }
+}
+
+impl AtmosphereConfig {
+    /// Checks r0, L0 and every layer; the weights must sum to 1.
+    pub(crate) fn validate(&self, v: &Check) -> Result<()> {
+        v.positive("atmosphere.r0_m", self.r0_m)?;
+        if self.l0_m.is_nan() || self.l0_m <= 0.0 {
+            return Err(v.err(
+                "atmosphere.l0_m",
+                self.l0_m,
+                "must be > 0 (inf for pure Kolmogorov)",
+            ));
+        }
+        if self.layers.is_empty() {
+            return Err(v.err(
+                "atmosphere.layers",
+                "[]",
+                "give at least one [[atmosphere.layers]]",
+            ));
+        }
+        let mut sum = 0.0;
+        for (i, l) in self.layers.iter().enumerate() {
+            let key = |k: &str| format!("atmosphere.layers[{i}].{k}");
+            if !(l.weight > 0.0 && l.weight <= 1.0) {
+                return Err(v.err(&key("weight"), l.weight, "must be in (0, 1]"));
+            }
+            sum += l.weight;
+            v.at_least(&key("altitude_m"), l.altitude_m, 0.0)?;
+            v.at_least(&key("wind_speed_mps"), l.wind_speed_mps, 0.0)?;
+            v.finite(&key("direction_deg"), l.direction_deg)?;
+        }
+        if (sum - 1.0).abs() > 1e-3 {
+            return Err(v.err(
+                "atmosphere.layers",
+                format!("weights summing to {sum}"),
+                "the layers' weights must sum to 1",
+            ));
         }
         Ok(())
     }

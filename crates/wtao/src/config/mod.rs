@@ -45,7 +45,7 @@
 //! let cfg = SystemConfig::from_toml_str(text, "example.toml").unwrap();
 //! let p = cfg.control_params();
 //! assert!((p.beta - (-0.2f64).exp()).abs() < 1e-12); // β = exp(−T/τ), T = 1 ms, τ = 5 ms
-//! assert_eq!(p.alpha, p.beta); // α defaults to β, as the paper suggests
+//! assert_eq!(p.gains.alpha, p.beta); // α defaults to β, as the paper suggests
 //! assert_eq!(cfg.woofer.actuator_count(), 25);
 //! ```
 
@@ -57,6 +57,15 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use toml::de::{DeTable, DeValue};
 
+use crate::atmosphere::AtmosphereConfig;
+use crate::control::config::ControlConfig;
+use crate::control::stability::LoopParams;
+use crate::modes::ModesConfig;
+use crate::optics::mirror::{InfluenceConfig, MirrorConfig};
+use crate::optics::pupil::{PupilConfig, TelescopeConfig};
+use crate::sensing::calibration::CalibrationConfig;
+use crate::sensing::reconstructor::ReconstructorConfig;
+use crate::sensing::shack_hartmann::SensorConfig;
 use crate::{Error, Result};
 
 /// A whole system: telescope, pupil sampling, the two mirrors, mode spaces, sensor, reconstructor, control
@@ -151,6 +160,10 @@ fn default_psf_every() -> usize {
     5
 }
 
+fn one() -> u64 {
+    1
+}
+
 /// The strategies `[simulation].strategy` and `--strategy` accept.
 pub const STRATEGIES: [&str; 5] = [
     "woofer-tweeter",
@@ -159,534 +172,6 @@ pub const STRATEGIES: [&str; 5] = [
     "static-split",
     "open-loop",
 ];
-
-/// `[telescope]`: the aperture.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct TelescopeConfig {
-    /// Primary mirror diameter D, m. Required, > 0.
-    pub diameter_m: f64,
-    /// Central obstruction diameter, m; 0 for none. Default 0; must be < `diameter_m`.
-    #[serde(default)]
-    pub obstruction_m: f64,
-    /// Spider vanes holding the secondary. Default: none.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub spiders: Option<SpiderConfig>,
-}
-
-/// `[telescope.spiders]`: straight vanes through the centre.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SpiderConfig {
-    /// Number of vanes, evenly spaced in angle (1 to 16).
-    pub count: u32,
-    /// Width of each vane, m (> 0, less than the diameter).
-    pub width_m: f64,
-    /// Angle of the first vane from the +x axis, degrees. Default 0.
-    #[serde(default)]
-    pub angle_deg: f64,
-}
-
-/// `[pupil]`: the square grid of N × N points over the aperture on which all pupil integrals are sums.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PupilConfig {
-    /// Points across the diameter D (8 to 2048; at least 2 per subaperture).
-    pub grid: usize,
-}
-
-/// Actuator layouts of a deformable mirror (TOML strings `"square"`, `"square-minus-corners"`,
-/// `"circular"`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Layout {
-    /// A full n × n grid.
-    Square,
-    /// An n × n grid with a triangle of `removed_per_corner` actuators cut from each corner (ALPAO DM52:
-    /// 8 × 8 minus 3 per corner = 52).
-    SquareMinusCorners,
-    /// The actuators of the n × n grid whose centres lie within (n/2)·pitch of the centre.
-    Circular,
-}
-
-impl std::fmt::Display for Layout {
-    /// The TOML spelling.
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Layout::Square => "square",
-            Layout::SquareMinusCorners => "square-minus-corners",
-            Layout::Circular => "circular",
-        })
-    }
-}
-
-/// `[tweeter]` and `[woofer]`: a deformable mirror as seen from the pupil.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct MirrorConfig {
-    /// Actuator layout.
-    pub layout: Layout,
-    /// Actuators across the grid, n (2 to 256).
-    pub actuators_across: usize,
-    /// Actuators cut from each corner for `square-minus-corners`: a triangular number 1, 3, 6, 10, ...
-    /// (so each cut is a symmetric staircase). Default 0; only allowed with that layout.
-    #[serde(default)]
-    pub removed_per_corner: usize,
-    /// Actuator pitch projected on the primary mirror, m (> 0). The actuators, each covering one pitch,
-    /// must cover the pupil: n × pitch ≥ D for a square grid.
-    pub pitch_m: f64,
-    /// Stroke limit of each actuator, surface metres, ± from flat (> 0).
-    pub stroke_m: f64,
-    /// First-order response time τ of the mirror, s (≥ 0); gives β = exp(−T/τ) of eq. wooferLag.
-    /// Default 0 (instantaneous, as the paper assumes for the tweeter).
-    #[serde(default)]
-    pub time_constant_s: f64,
-    /// Influence functions.
-    pub influence: InfluenceConfig,
-}
-
-/// How a mirror's influence functions are modelled (TOML `kind = "gaussian"` or `"measured"`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum InfluenceKind {
-    /// Gaussian `exp(ln(coupling)·(r/pitch)²)`: height `coupling` at one pitch from the actuator.
-    Gaussian,
-    /// Measured influence functions from a FITS cube (n_act × N × N, see [`crate::io::fits`]).
-    Measured,
-}
-
-/// `[tweeter.influence]` / `[woofer.influence]`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct InfluenceConfig {
-    /// Gaussian or measured.
-    pub kind: InfluenceKind,
-    /// Gaussian only: the influence function's height at one pitch, relative to its peak, in (0, 1).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub coupling: Option<f64>,
-    /// Measured only: the FITS cube (n_act × N × N, on the pupil grid). A relative path is taken from the
-    /// folder of the TOML file ([`SystemConfig::load`]) or the working folder.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub file: Option<PathBuf>,
-}
-
-/// A validated influence-function model, from [`InfluenceConfig::model`].
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Influence<'a> {
-    /// Gaussian with this coupling at one pitch.
-    Gaussian {
-        /// Height at one pitch relative to the peak, in (0, 1).
-        coupling: f64,
-    },
-    /// Measured, in this FITS file.
-    Measured {
-        /// The FITS cube.
-        file: &'a Path,
-    },
-}
-
-/// Modal bases (TOML `"natural"`, `"zernike"`, `"kl"`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
-pub enum Basis {
-    /// Eigenvectors of M_ij = ∫ r_i r_j over the pupil, by decreasing eigenvalue (the paper's choice).
-    #[default]
-    Natural,
-    /// Zernike polynomials, Noll order and normalisation (unit RMS on the full disk).
-    Zernike,
-    /// Karhunen–Loève modes of Kolmogorov turbulence on the mirror's space (needs `[atmosphere]`).
-    Kl,
-}
-
-/// `[modes]`: the mode spaces of the two mirrors.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ModesConfig {
-    /// The tweeter's basis. Default: natural modes, about half as many as valid slopes.
-    #[serde(default)]
-    pub tweeter: BasisConfig,
-    /// The woofer's basis. Default: natural modes, as many as the woofer has actuators.
-    #[serde(default)]
-    pub woofer: BasisConfig,
-    /// Make the woofer's modes an orthonormal subset of the tweeter's by Gram–Schmidt of [the woofer modes
-    /// fitted by the tweeter, then the tweeter's own modes], so that C_wt = [I 0]. Default true.
-    #[serde(default = "yes")]
-    pub gram_schmidt: bool,
-    /// With Gram–Schmidt and two or more spider vanes: the tweeter's own modes leave out the
-    /// petal pistons (the segments between the vanes), which the sensor cannot see, so that the
-    /// reconstructor does not turn slope residuals into them. Default true.
-    #[serde(default = "yes")]
-    pub exclude_petals: bool,
-}
-
-fn yes() -> bool {
-    true
-}
-
-impl Default for ModesConfig {
-    fn default() -> Self {
-        ModesConfig {
-            tweeter: BasisConfig::default(),
-            woofer: BasisConfig::default(),
-            gram_schmidt: true,
-            exclude_petals: true,
-        }
-    }
-}
-
-/// `[modes.tweeter]` / `[modes.woofer]`: a basis and its truncation.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
-#[serde(deny_unknown_fields)]
-pub struct BasisConfig {
-    /// Which basis. Default natural.
-    #[serde(default = "natural")]
-    pub basis: Basis,
-    /// Keep the first `count` modes (≥ 1, at most the mirror's actuators). Default: see [`ModesConfig`].
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub count: Option<usize>,
-    /// Or keep the modes whose eigenvalue is at least `threshold` × the largest, in (0, 1); natural and KL
-    /// only, and not together with `count`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub threshold: Option<f64>,
-}
-
-fn natural() -> Basis {
-    Basis::Natural
-}
-
-/// How a basis is truncated, from [`BasisConfig::truncation`].
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Truncation {
-    /// The first n modes.
-    Count(usize),
-    /// Modes with eigenvalue ≥ this fraction of the largest.
-    Threshold(f64),
-    /// The default: about half the valid slopes (tweeter) or all actuators (woofer), see
-    /// [`SystemConfig::default_tweeter_modes`].
-    Default,
-}
-
-/// `[sensor]`: a geometric Shack-Hartmann sensor.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SensorConfig {
-    /// Subapertures across D (2 to 512).
-    pub subapertures_across: usize,
-    /// A subaperture is valid when at least this fraction of it is illuminated, in (0, 1]. Default 0.5.
-    #[serde(default = "half")]
-    pub valid_fraction: f64,
-    /// Additive slope noise, RMS per slope, rad of wavefront tilt (m/m). Default 0.
-    #[serde(default)]
-    pub slope_noise_rad: f64,
-    /// How the interaction matrices are obtained. Default: push-pull of each mode, see
-    /// [`CalibrationConfig`].
-    #[serde(default)]
-    pub calibration: CalibrationConfig,
-    /// The lenslet camera of a diffractive sensor for `wtao simulate` (spots, photon and read
-    /// noise, centroiding). Default: none, the simulation uses the geometric sensor (the design
-    /// always calibrates with the geometric one).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub lenslets: Option<LensletsConfig>,
-}
-
-/// `[sensor.lenslets]`: the diffractive Shack-Hartmann's camera and guide star.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct LensletsConfig {
-    /// Sensing wavelength, m. Default 0.7e-6 (R band).
-    #[serde(default = "default_wfs_wavelength")]
-    pub wavelength_m: f64,
-    /// Detector pixels across a subaperture (2 to 64). Default 8.
-    #[serde(default = "default_pixels")]
-    pub pixels_per_subaperture: usize,
-    /// Detector pixel on the sky, arcsec. Default: Nyquist for the spot, λ/(2d).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub pixel_scale_arcsec: Option<f64>,
-    /// Guide-star magnitude in the R band (Bessell zero point). Default: none, noise-free spots.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub magnitude: Option<f64>,
-    /// Sensor pass band, m. Default 0.3e-6.
-    #[serde(default = "default_bandwidth")]
-    pub bandwidth_m: f64,
-    /// End-to-end throughput (optics × quantum efficiency), in (0, 1]. Default 0.3.
-    #[serde(default = "default_throughput")]
-    pub throughput: f64,
-    /// Read noise, electrons RMS per pixel (≥ 0). Default 3.
-    #[serde(default = "default_read_noise")]
-    pub read_noise_electrons: f64,
-    /// `"cog"`, `"thresholded"` or `"weighted"`. Default `"cog"`.
-    #[serde(default = "default_centroid")]
-    pub centroid: String,
-    /// Threshold as a fraction of the peak (thresholded, default 0.1) or weighting FWHM in pixels
-    /// (weighted, default 4).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub centroid_parameter: Option<f64>,
-}
-
-impl Default for LensletsConfig {
-    fn default() -> Self {
-        LensletsConfig {
-            wavelength_m: default_wfs_wavelength(),
-            pixels_per_subaperture: default_pixels(),
-            pixel_scale_arcsec: None,
-            magnitude: None,
-            bandwidth_m: default_bandwidth(),
-            throughput: default_throughput(),
-            read_noise_electrons: default_read_noise(),
-            centroid: default_centroid(),
-            centroid_parameter: None,
-        }
-    }
-}
-
-fn default_wfs_wavelength() -> f64 {
-    0.7e-6
-}
-
-fn default_pixels() -> usize {
-    8
-}
-
-fn default_bandwidth() -> f64 {
-    0.3e-6
-}
-
-fn default_throughput() -> f64 {
-    0.3
-}
-
-fn default_read_noise() -> f64 {
-    3.0
-}
-
-fn default_centroid() -> String {
-    "cog".into()
-}
-
-fn half() -> f64 {
-    0.5
-}
-
-/// How the interaction matrices are obtained (TOML `"push-pull"` or `"measured"`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
-pub enum CalibrationKind {
-    /// Poke each mode (or actuator) by ± amplitude through the sensor model.
-    #[default]
-    PushPull,
-    /// Load H_T and H_W (slopes × modes) from a FITS file measured on a bench.
-    Measured,
-}
-
-/// What a push-pull calibration pokes (TOML `"modes"` or `"actuators"`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
-pub enum Poke {
-    /// Each mode in turn (gives H directly).
-    #[default]
-    Modes,
-    /// Each actuator in turn (H = H_act · A).
-    Actuators,
-}
-
-/// `[sensor.calibration]`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
-#[serde(deny_unknown_fields)]
-pub struct CalibrationConfig {
-    /// Push-pull (default) or measured.
-    #[serde(default)]
-    pub kind: CalibrationKind,
-    /// Push-pull only: poke modes (default) or actuators.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub poke: Option<Poke>,
-    /// Push-pull only: poke amplitude, surface m (> 0, within both strokes). Default 1e-7.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub amplitude_m: Option<f64>,
-    /// Push-pull only: slope noise during calibration, RMS rad (≥ 0). Default 0.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub noise_rad: Option<f64>,
-    /// Push-pull only: seed of the calibration noise. Default 1.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub seed: Option<u64>,
-    /// Measured only: FITS file with image HDUs `H_T` and `H_W` (slopes × modes).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub file: Option<PathBuf>,
-}
-
-/// A validated calibration method, from [`CalibrationConfig::method`].
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Calibration<'a> {
-    /// Push-pull through the sensor model.
-    PushPull {
-        /// What is poked.
-        poke: Poke,
-        /// Poke amplitude, surface m.
-        amplitude_m: f64,
-        /// Calibration slope noise, RMS rad.
-        noise_rad: f64,
-        /// Seed of that noise.
-        seed: u64,
-    },
-    /// Measured matrices in this FITS file.
-    Measured {
-        /// File with HDUs `H_T` and `H_W`.
-        file: &'a Path,
-    },
-}
-
-/// Reconstructor variants of eq. H (TOML `"least-squares"`, `"tsvd"`, `"tikhonov"`, `"map"`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
-pub enum ReconstructorKind {
-    /// P = I, Q = 0.
-    #[default]
-    LeastSquares,
-    /// Truncated SVD: singular values below `threshold` × the largest are dropped.
-    Tsvd,
-    /// Q = λ·λ_max(HᵀH)·I.
-    Tikhonov,
-    /// Minimum variance / MAP: P = (σ² I)⁻¹ from `sensor.slope_noise_rad`, Q = Kolmogorov covariance⁻¹ of
-    /// the modes at the atmosphere's r0.
-    Map,
-}
-
-/// `[reconstructor]`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
-#[serde(deny_unknown_fields)]
-pub struct ReconstructorConfig {
-    /// Which variant. Default least squares.
-    #[serde(default)]
-    pub kind: ReconstructorKind,
-    /// TSVD only (required there): relative singular-value cut-off, in (0, 1).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub threshold: Option<f64>,
-    /// Tikhonov only (required there): λ relative to the largest eigenvalue of HᵀH, > 0.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub lambda: Option<f64>,
-    /// Actuator penalty on the waffle pattern, relative to λ_max(HᵀH), ≥ 0. Default 0.
-    #[serde(default)]
-    pub waffle_penalty: f64,
-    /// Actuator penalty on piston, relative to λ_max(HᵀH), ≥ 0. Default 0.
-    #[serde(default)]
-    pub piston_penalty: f64,
-}
-
-/// A validated reconstructor choice, from [`SystemConfig::reconstructor_method`].
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Reconstructor {
-    /// P = I, Q = 0.
-    LeastSquares,
-    /// Truncated SVD with this relative threshold.
-    Tsvd {
-        /// Relative singular-value cut-off.
-        threshold: f64,
-    },
-    /// Q = λ·λ_max(HᵀH)·I.
-    Tikhonov {
-        /// Relative weight.
-        lambda: f64,
-    },
-    /// MAP with this slope noise and turbulence.
-    Map {
-        /// Slope noise RMS, rad.
-        noise_rad: f64,
-        /// Fried parameter at 500 nm, m.
-        r0_m: f64,
-        /// Outer scale, m (∞ for Kolmogorov).
-        l0_m: f64,
-    },
-}
-
-/// `[control]`: the controller of eqs. filterState2, wooferState, tweeterState with the leak γ and gain g
-/// of the stability section.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ControlConfig {
-    /// Crossover low-pass pole α, in [0, 1). Default: β (the paper matches α to the woofer).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub alpha: Option<f64>,
-    /// Woofer lag β, in [0, 1). Default exp(−T/τ) from `woofer.time_constant_s` and `rate_hz`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub beta: Option<f64>,
-    /// Integrator leak γ (of the tweeter, and of the woofer unless `gamma_woofer`), in [0, 1] (`control::ranges::LEAK`).
-    pub gamma: f64,
-    /// Loop gain g (of the tweeter, and of the woofer unless `gain_woofer`), in [0, 4] (`control::ranges::GAIN`; stability is the closed-loop analysis's answer).
-    pub gain: f64,
-    /// Woofer integrator leak, in [0, 1]. Default `gamma`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub gamma_woofer: Option<f64>,
-    /// Woofer loop gain, in [0, 4]. Default `gain`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub gain_woofer: Option<f64>,
-    /// Frames of delay beyond the paper's one (0 to 64, `control::ranges::MAX_DELAY`). Default 0.
-    #[serde(default)]
-    pub delay_frames: u32,
-    /// Frame rate 1/T, Hz (> 0).
-    pub rate_hz: f64,
-}
-
-/// The controller parameters with every default resolved, from [`SystemConfig::control_params`].
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ControlParams {
-    /// Crossover pole α.
-    pub alpha: f64,
-    /// Woofer lag β.
-    pub beta: f64,
-    /// Tweeter leak γ.
-    pub gamma: f64,
-    /// Tweeter gain g.
-    pub gain: f64,
-    /// Woofer leak.
-    pub gamma_woofer: f64,
-    /// Woofer gain.
-    pub gain_woofer: f64,
-    /// Extra frames of delay.
-    pub delay_frames: u32,
-    /// Frame rate, Hz.
-    pub rate_hz: f64,
-    /// Frame period T = 1/rate, s.
-    pub period_s: f64,
-}
-
-/// `[atmosphere]`: frozen-flow turbulence layers.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct AtmosphereConfig {
-    /// Fried parameter at 500 nm, m (> 0).
-    pub r0_m: f64,
-    /// Outer scale L0, m (> 0; `inf` for pure Kolmogorov). Default inf.
-    #[serde(default = "infinite")]
-    pub l0_m: f64,
-    /// Seed of the phase screens. Default 1.
-    #[serde(default = "one")]
-    pub seed: u64,
-    /// The layers (at least one); their weights sum to 1.
-    pub layers: Vec<LayerConfig>,
-}
-
-fn infinite() -> f64 {
-    f64::INFINITY
-}
-
-fn one() -> u64 {
-    1
-}
-
-/// `[[atmosphere.layers]]`: one turbulent layer.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct LayerConfig {
-    /// Fraction of the total Cn² in this layer, in (0, 1]; the layers' weights sum to 1.
-    pub weight: f64,
-    /// Altitude, m (≥ 0). Default 0.
-    #[serde(default)]
-    pub altitude_m: f64,
-    /// Wind speed, m/s (≥ 0).
-    pub wind_speed_mps: f64,
-    /// Wind direction from +x, degrees. Default 0.
-    #[serde(default)]
-    pub direction_deg: f64,
-}
 
 impl SystemConfig {
     /// Parses and validates a TOML system description. `source_name` (a file name or preset name) is
@@ -725,120 +210,47 @@ impl SystemConfig {
     }
 
     fn rebase_paths(&mut self, base: &Path) {
-        let rebase = |p: &mut Option<PathBuf>| {
-            if let Some(path) = p.as_mut()
-                && path.is_relative()
-            {
+        let rebase = |path: &mut PathBuf| {
+            if path.is_relative() {
                 *path = base.join(&*path);
             }
         };
-        rebase(&mut self.tweeter.influence.file);
-        rebase(&mut self.woofer.influence.file);
-        rebase(&mut self.sensor.calibration.file);
+        for m in [&mut self.tweeter, &mut self.woofer] {
+            if let InfluenceConfig::Measured { file } = &mut m.influence {
+                rebase(file);
+            }
+        }
+        if let CalibrationConfig::Measured { file } = &mut self.sensor.calibration {
+            rebase(file);
+        }
     }
 
     /// Checks every key and every size relation; `file` names the source in errors. Called by the loaders.
     pub fn validate(&self, file: &str) -> Result<()> {
         let v = Check { file };
-        let t = &self.telescope;
-        v.positive("telescope.diameter_m", t.diameter_m)?;
-        v.at_least("telescope.obstruction_m", t.obstruction_m, 0.0)?;
-        if t.obstruction_m >= t.diameter_m {
-            return Err(v.err(
-                "telescope.obstruction_m",
-                t.obstruction_m,
-                format!(
-                    "must be smaller than telescope.diameter_m = {} m",
-                    t.diameter_m
-                ),
-            ));
-        }
-        if let Some(s) = &t.spiders {
-            v.int_range("telescope.spiders.count", s.count as usize, 1, 16)?;
-            v.positive("telescope.spiders.width_m", s.width_m)?;
-            if s.width_m >= t.diameter_m {
-                return Err(v.err(
-                    "telescope.spiders.width_m",
-                    s.width_m,
-                    format!(
-                        "must be smaller than telescope.diameter_m = {} m",
-                        t.diameter_m
-                    ),
-                ));
-            }
-            v.finite("telescope.spiders.angle_deg", s.angle_deg)?;
-        }
-
-        v.int_range("pupil.grid", self.pupil.grid, 8, 2048)?;
-
-        self.validate_mirror(&v, "tweeter", &self.tweeter)?;
-        self.validate_mirror(&v, "woofer", &self.woofer)?;
-
+        self.telescope.validate(&v)?;
+        self.pupil.validate(&v)?;
+        let (d, grid) = (self.telescope.diameter_m, self.pupil.grid);
+        self.tweeter.validate(&v, "tweeter", d, grid)?;
+        self.woofer.validate(&v, "woofer", d, grid)?;
         let s = &self.sensor;
-        v.int_range("sensor.subapertures_across", s.subapertures_across, 2, 512)?;
-        if self.pupil.grid < 2 * s.subapertures_across {
-            return Err(v.err(
-                "pupil.grid",
-                self.pupil.grid,
-                format!(
-                    "gives {:.2} points per subaperture with sensor.subapertures_across = {}; at least 2 are \
-                     needed (pupil.grid ≥ {})",
-                    self.pupil.grid as f64 / s.subapertures_across as f64,
-                    s.subapertures_across,
-                    2 * s.subapertures_across
-                ),
-            ));
-        }
-        if !(s.valid_fraction > 0.0 && s.valid_fraction <= 1.0) {
-            return Err(v.err(
-                "sensor.valid_fraction",
-                s.valid_fraction,
-                "must be in (0, 1]",
-            ));
-        }
-        v.at_least("sensor.slope_noise_rad", s.slope_noise_rad, 0.0)?;
-        self.validate_calibration(&v)?;
-
-        self.validate_modes(&v)?;
-        self.validate_reconstructor(&v)?;
-        self.validate_control(&v)?;
-        if let Some(l) = &self.sensor.lenslets {
-            v.positive("sensor.lenslets.wavelength_m", l.wavelength_m)?;
-            v.int_range(
-                "sensor.lenslets.pixels_per_subaperture",
-                l.pixels_per_subaperture,
-                2,
-                64,
-            )?;
-            if let Some(p) = l.pixel_scale_arcsec {
-                v.positive("sensor.lenslets.pixel_scale_arcsec", p)?;
-            }
-            if let Some(m) = l.magnitude {
-                v.finite("sensor.lenslets.magnitude", m)?;
-            }
-            v.positive("sensor.lenslets.bandwidth_m", l.bandwidth_m)?;
-            if !(l.throughput > 0.0 && l.throughput <= 1.0) {
-                return Err(v.err(
-                    "sensor.lenslets.throughput",
-                    l.throughput,
-                    "must be in (0, 1]",
-                ));
-            }
-            v.at_least(
-                "sensor.lenslets.read_noise_electrons",
-                l.read_noise_electrons,
-                0.0,
-            )?;
-            if !["cog", "thresholded", "weighted"].contains(&l.centroid.as_str()) {
-                return Err(v.err(
-                    "sensor.lenslets.centroid",
-                    format!("\"{}\"", l.centroid),
-                    "must be one of cog, thresholded, weighted",
-                ));
-            }
-            if let Some(p) = l.centroid_parameter {
-                v.positive("sensor.lenslets.centroid_parameter", p)?;
-            }
+        s.validate(&v, grid)?;
+        s.calibration.validate(
+            &v,
+            [self.tweeter.stroke_m, self.woofer.stroke_m],
+            [self.modes.tweeter.count, self.modes.woofer.count],
+        )?;
+        self.modes.validate(
+            &v,
+            [self.tweeter.actuator_count(), self.woofer.actuator_count()],
+            s.subapertures_across,
+            self.atmosphere.is_some(),
+        )?;
+        self.reconstructor
+            .validate(&v, self.atmosphere.is_some(), s.slope_noise_rad)?;
+        self.control.validate(&v)?;
+        if let Some(l) = &s.lenslets {
+            l.validate(&v)?;
         }
         let sim = &self.simulation;
         v.int_range("simulation.frames", sim.frames, 1, 10_000_000)?;
@@ -865,376 +277,16 @@ impl SystemConfig {
         }
         v.int_range("simulation.psf_every", sim.psf_every, 1, 1_000_000)?;
         if let Some(a) = &self.atmosphere {
-            validate_atmosphere(&v, a)?;
+            a.validate(&v)?;
         }
         Ok(())
     }
 
-    fn validate_mirror(&self, v: &Check, name: &str, m: &MirrorConfig) -> Result<()> {
-        let key = |k: &str| format!("{name}.{k}");
-        v.int_range(&key("actuators_across"), m.actuators_across, 2, 256)?;
-        v.positive(&key("pitch_m"), m.pitch_m)?;
-        v.positive(&key("stroke_m"), m.stroke_m)?;
-        v.at_least(&key("time_constant_s"), m.time_constant_s, 0.0)?;
-        let n = m.actuators_across;
-        match m.layout {
-            Layout::SquareMinusCorners => {
-                let k = m.removed_per_corner;
-                let Some(side) = triangular_side(k) else {
-                    return Err(v.err(
-                        &key("removed_per_corner"),
-                        k,
-                        "must be a triangular number 1, 3, 6, 10, ... (a symmetric staircase cut)",
-                    ));
-                };
-                if side == 0 || 2 * side > n {
-                    return Err(v.err(
-                        &key("removed_per_corner"),
-                        k,
-                        format!(
-                            "must be at least 1 and the cuts must not meet: a staircase of {side} rows fits \
-                             only up to {} rows on a grid {n} across",
-                            n / 2
-                        ),
-                    ));
-                }
-            }
-            _ if m.removed_per_corner != 0 => {
-                return Err(v.err(
-                    &key("removed_per_corner"),
-                    m.removed_per_corner,
-                    format!(
-                        "only applies to layout = \"square-minus-corners\" (this mirror is \"{}\")",
-                        m.layout
-                    ),
-                ));
-            }
-            _ => {}
-        }
-        let covered = m.covered_diameter_m();
-        let d = self.telescope.diameter_m;
-        if covered < d * (1.0 - 1e-9) {
-            return Err(v.err(
-                &key("pitch_m"),
-                m.pitch_m,
-                format!(
-                    "the {} actuators ({n} across, {}) cover a disk of only {covered:.4} m, less than \
-                     telescope.diameter_m = {d} m; pitch_m must be at least {:.6} m",
-                    m.actuator_count(),
-                    m.layout,
-                    m.pitch_m * d / covered
-                ),
-            ));
-        }
-        let inf = &m.influence;
-        match inf.kind {
-            InfluenceKind::Gaussian => {
-                let Some(c) = inf.coupling else {
-                    return Err(v.err(
-                        &key("influence.coupling"),
-                        "(missing)",
-                        "required for kind = \"gaussian\": the height at one pitch, in (0, 1)",
-                    ));
-                };
-                if !(c > 0.0 && c < 1.0) {
-                    return Err(v.err(&key("influence.coupling"), c, "must be in (0, 1)"));
-                }
-                if let Some(f) = &inf.file {
-                    return Err(v.err(
-                        &key("influence.file"),
-                        f.display(),
-                        "only applies to kind = \"measured\"",
-                    ));
-                }
-            }
-            InfluenceKind::Measured => {
-                let Some(f) = &inf.file else {
-                    return Err(v.err(
-                        &key("influence.file"),
-                        "(missing)",
-                        "required for kind = \"measured\": a FITS cube n_act × N × N",
-                    ));
-                };
-                if !f.is_file() {
-                    return Err(v.err(&key("influence.file"), f.display(), "no such file"));
-                }
-                let want = [m.actuator_count(), self.pupil.grid, self.pupil.grid];
-                check_cube(v, &key("influence.file"), f, want, name)?;
-                if let Some(c) = inf.coupling {
-                    return Err(v.err(
-                        &key("influence.coupling"),
-                        c,
-                        "only applies to kind = \"gaussian\"",
-                    ));
-                }
-            }
-        }
-        Ok(())
-    }
-
-    fn validate_calibration(&self, v: &Check) -> Result<()> {
-        let c = &self.sensor.calibration;
-        match c.kind {
-            CalibrationKind::PushPull => {
-                if let Some(f) = &c.file {
-                    return Err(v.err(
-                        "sensor.calibration.file",
-                        f.display(),
-                        "only applies to kind = \"measured\"",
-                    ));
-                }
-                if let Some(a) = c.amplitude_m {
-                    v.positive("sensor.calibration.amplitude_m", a)?;
-                }
-                let a = c.amplitude_m.unwrap_or(DEFAULT_POKE_M);
-                let limit = self.tweeter.stroke_m.min(self.woofer.stroke_m);
-                if a > limit {
-                    return Err(v.err(
-                        "sensor.calibration.amplitude_m",
-                        a,
-                        format!(
-                            "must be within both strokes (tweeter.stroke_m = {}, woofer.stroke_m = {})",
-                            self.tweeter.stroke_m, self.woofer.stroke_m
-                        ),
-                    ));
-                }
-                if let Some(n) = c.noise_rad {
-                    v.at_least("sensor.calibration.noise_rad", n, 0.0)?;
-                }
-            }
-            CalibrationKind::Measured => {
-                let Some(f) = &c.file else {
-                    return Err(v.err(
-                        "sensor.calibration.file",
-                        "(missing)",
-                        "required for kind = \"measured\": a FITS file with HDUs H_T and H_W",
-                    ));
-                };
-                if !f.is_file() {
-                    return Err(v.err("sensor.calibration.file", f.display(), "no such file"));
-                }
-                check_interaction_file(v, f, &self.modes)?;
-                for (k, set) in [
-                    ("poke", c.poke.is_some()),
-                    ("amplitude_m", c.amplitude_m.is_some()),
-                    ("noise_rad", c.noise_rad.is_some()),
-                    ("seed", c.seed.is_some()),
-                ] {
-                    if set {
-                        return Err(v.err(
-                            &format!("sensor.calibration.{k}"),
-                            "(set)",
-                            "only applies to kind = \"push-pull\"",
-                        ));
-                    }
-                }
-            }
-        }
-        Ok(())
-    }
-
-    fn validate_modes(&self, v: &Check) -> Result<()> {
-        let max_slopes = 2 * self.sensor.subapertures_across * self.sensor.subapertures_across;
-        for (name, b, mirror) in [
-            ("tweeter", &self.modes.tweeter, &self.tweeter),
-            ("woofer", &self.modes.woofer, &self.woofer),
-        ] {
-            let acts = mirror.actuator_count();
-            if b.count.is_some() && b.threshold.is_some() {
-                return Err(v.err(
-                    &format!("modes.{name}.threshold"),
-                    b.threshold.unwrap_or_default(),
-                    "give count or threshold, not both",
-                ));
-            }
-            if let Some(n) = b.count {
-                if n == 0 || n > acts {
-                    return Err(v.err(
-                        &format!("modes.{name}.count"),
-                        n,
-                        format!("must be in [1, {acts}]: the {name} has {acts} actuators, so it cannot have more modes"),
-                    ));
-                }
-                if n > max_slopes {
-                    return Err(v.err(
-                        &format!("modes.{name}.count"),
-                        n,
-                        format!(
-                            "must not exceed the {max_slopes} slopes of a {0} × {0} sensor",
-                            self.sensor.subapertures_across
-                        ),
-                    ));
-                }
-            }
-            if let Some(t) = b.threshold {
-                if b.basis == Basis::Zernike {
-                    return Err(v.err(
-                        &format!("modes.{name}.threshold"),
-                        t,
-                        "Zernike modes have no eigenvalues: give count",
-                    ));
-                }
-                if !(t > 0.0 && t < 1.0) {
-                    return Err(v.err(&format!("modes.{name}.threshold"), t, "must be in (0, 1)"));
-                }
-            }
-            if b.basis == Basis::Kl && self.atmosphere.is_none() {
-                return Err(v.err(
-                    &format!("modes.{name}.basis"),
-                    "\"kl\"",
-                    "KL modes need an [atmosphere] section (r0, L0)",
-                ));
-            }
-        }
-        if let (Some(nw), Some(nt)) = (self.modes.woofer.count, self.modes.tweeter.count)
-            && nw > nt
-        {
-            return Err(v.err(
-                "modes.woofer.count",
-                nw,
-                format!("must not exceed modes.tweeter.count = {nt}: the woofer's modes must be a subset of the tweeter's"),
-            ));
-        }
-        Ok(())
-    }
-
-    fn validate_reconstructor(&self, v: &Check) -> Result<()> {
-        let r = &self.reconstructor;
-        let only = |k: &str, kind: &str| {
-            v.err(
-                &format!("reconstructor.{k}"),
-                "(set)",
-                format!("only applies to kind = \"{kind}\""),
-            )
-        };
-        match r.kind {
-            ReconstructorKind::Tsvd => {
-                let Some(t) = r.threshold else {
-                    return Err(v.err(
-                        "reconstructor.threshold",
-                        "(missing)",
-                        "required for kind = \"tsvd\": relative cut-off in (0, 1)",
-                    ));
-                };
-                if !(t > 0.0 && t < 1.0) {
-                    return Err(v.err("reconstructor.threshold", t, "must be in (0, 1)"));
-                }
-            }
-            _ if r.threshold.is_some() => return Err(only("threshold", "tsvd")),
-            _ => {}
-        }
-        match r.kind {
-            ReconstructorKind::Tikhonov => {
-                let Some(l) = r.lambda else {
-                    return Err(v.err(
-                        "reconstructor.lambda",
-                        "(missing)",
-                        "required for kind = \"tikhonov\": relative weight > 0",
-                    ));
-                };
-                v.positive("reconstructor.lambda", l)?;
-            }
-            _ if r.lambda.is_some() => return Err(only("lambda", "tikhonov")),
-            _ => {}
-        }
-        if r.kind == ReconstructorKind::Map {
-            if self.atmosphere.is_none() {
-                return Err(v.err("reconstructor.kind", "\"map\"", "the MAP reconstructor needs an [atmosphere] section (r0 for the mode covariance)"));
-            }
-            if self.sensor.slope_noise_rad <= 0.0 {
-                return Err(v.err(
-                    "sensor.slope_noise_rad",
-                    self.sensor.slope_noise_rad,
-                    "must be > 0 for reconstructor.kind = \"map\" (P is the inverse noise covariance)",
-                ));
-            }
-        }
-        v.at_least("reconstructor.waffle_penalty", r.waffle_penalty, 0.0)?;
-        v.at_least("reconstructor.piston_penalty", r.piston_penalty, 0.0)?;
-        Ok(())
-    }
-
-    fn validate_control(&self, v: &Check) -> Result<()> {
-        let c = &self.control;
-        use crate::control::ranges::{ALPHA, BETA, GAIN, LEAK, MAX_DELAY, RATE_HZ, Range};
-        let within = |k: &str, x: f64, r: Range| {
-            if r.contains(x) {
-                Ok(())
-            } else {
-                Err(v.err(k, x, r.allowed()))
-            }
-        };
-        within("control.rate_hz", c.rate_hz, RATE_HZ)?;
-        if let Some(a) = c.alpha {
-            within("control.alpha", a, ALPHA)?;
-        }
-        if let Some(b) = c.beta {
-            within("control.beta", b, BETA)?;
-        }
-        within("control.gamma", c.gamma, LEAK)?;
-        within("control.gain", c.gain, GAIN)?;
-        if let Some(g) = c.gamma_woofer {
-            within("control.gamma_woofer", g, LEAK)?;
-        }
-        if let Some(g) = c.gain_woofer {
-            within("control.gain_woofer", g, GAIN)?;
-        }
-        v.int_range(
-            "control.delay_frames",
-            c.delay_frames as usize,
-            0,
-            MAX_DELAY,
-        )?;
-        Ok(())
-    }
-
-    /// The controller parameters with defaults resolved: β = exp(−T/τ_woofer) unless given (0 when τ = 0),
-    /// α = β unless given, woofer leak and gain = the tweeter's unless given.
-    pub fn control_params(&self) -> ControlParams {
-        let c = &self.control;
-        let period_s = 1.0 / c.rate_hz;
-        let tau = self.woofer.time_constant_s;
-        let beta = c.beta.unwrap_or(if tau > 0.0 {
-            (-period_s / tau).exp()
-        } else {
-            0.0
-        });
-        ControlParams {
-            alpha: c.alpha.unwrap_or(beta),
-            beta,
-            gamma: c.gamma,
-            gain: c.gain,
-            gamma_woofer: c.gamma_woofer.unwrap_or(c.gamma),
-            gain_woofer: c.gain_woofer.unwrap_or(c.gain),
-            delay_frames: c.delay_frames,
-            rate_hz: c.rate_hz,
-            period_s,
-        }
-    }
-
-    /// The validated reconstructor choice with its parameters.
-    pub fn reconstructor_method(&self) -> Reconstructor {
-        let r = &self.reconstructor;
-        match r.kind {
-            ReconstructorKind::LeastSquares => Reconstructor::LeastSquares,
-            ReconstructorKind::Tsvd => Reconstructor::Tsvd {
-                threshold: r.threshold.unwrap_or(f64::NAN),
-            },
-            ReconstructorKind::Tikhonov => Reconstructor::Tikhonov {
-                lambda: r.lambda.unwrap_or(f64::NAN),
-            },
-            ReconstructorKind::Map => {
-                let (r0_m, l0_m) = self
-                    .atmosphere
-                    .as_ref()
-                    .map_or((f64::NAN, f64::NAN), |a| (a.r0_m, a.l0_m));
-                Reconstructor::Map {
-                    noise_rad: self.sensor.slope_noise_rad,
-                    r0_m,
-                    l0_m,
-                }
-            }
-        }
+    /// The loop parameters with defaults resolved ([`ControlConfig::loop_params`] with the woofer's
+    /// time constant): β = exp(−T/τ_woofer) unless given, α = β unless given, woofer leak and gain =
+    /// the tweeter's unless given.
+    pub fn control_params(&self) -> LoopParams {
+        self.control.loop_params(self.woofer.time_constant_s)
     }
 
     /// The default tweeter mode count for a sensor with `valid_slopes` slopes: half of them (at least 1),
@@ -1244,143 +296,63 @@ impl SystemConfig {
     }
 }
 
-/// Default push-pull poke amplitude, surface m.
-pub const DEFAULT_POKE_M: f64 = 1e-7;
+/// The flat controller parameters the design file's header once came from; kept only for the RTC's
+/// tests, which build one: use [`LoopParams`] ([`SystemConfig::control_params`]).
+#[doc(hidden)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControlParams {
+    /// Crossover pole α.
+    pub alpha: f64,
+    /// Woofer lag β.
+    pub beta: f64,
+    /// Tweeter leak γ.
+    pub gamma: f64,
+    /// Tweeter gain g.
+    pub gain: f64,
+    /// Woofer leak.
+    pub gamma_woofer: f64,
+    /// Woofer gain.
+    pub gain_woofer: f64,
+    /// Extra frames of delay.
+    pub delay_frames: u32,
+    /// Frame rate, Hz.
+    pub rate_hz: f64,
+    /// Frame period T = 1/rate, s (unused: T is 1/rate).
+    pub period_s: f64,
+}
 
-impl CalibrationConfig {
-    /// The validated calibration method with its defaults resolved.
-    pub fn method(&self) -> Calibration<'_> {
-        match (&self.kind, &self.file) {
-            (CalibrationKind::Measured, Some(file)) => Calibration::Measured { file },
-            _ => Calibration::PushPull {
-                poke: self.poke.unwrap_or_default(),
-                amplitude_m: self.amplitude_m.unwrap_or(DEFAULT_POKE_M),
-                noise_rad: self.noise_rad.unwrap_or(0.0),
-                seed: self.seed.unwrap_or(1),
+impl From<&ControlParams> for LoopParams {
+    fn from(p: &ControlParams) -> Self {
+        LoopParams {
+            gains: crate::control::law::Gains {
+                alpha: p.alpha,
+                gamma_tweeter: p.gamma,
+                gamma_woofer: p.gamma_woofer,
+                gain_tweeter: p.gain,
+                gain_woofer: p.gain_woofer,
             },
+            beta: p.beta,
+            delay: p.delay_frames as usize,
+            rate_hz: p.rate_hz,
         }
     }
 }
 
-impl InfluenceConfig {
-    /// The validated influence model (call on a validated configuration).
-    pub fn model(&self) -> Influence<'_> {
-        match (&self.kind, &self.file) {
-            (InfluenceKind::Measured, Some(file)) => Influence::Measured { file },
-            _ => Influence::Gaussian {
-                coupling: self.coupling.unwrap_or(f64::NAN),
-            },
-        }
-    }
+/// Marks a serde error raised for one key of the table being read (see [`keyed_error`]).
+const KEYED: char = '\u{1e}';
+
+/// The message of a serde error about `key` of the table being read (its value and what is
+/// allowed); [`toml_error`] turns it into [`Error::Config`] naming the dotted key.
+pub(crate) fn keyed_error(
+    key: &str,
+    value: impl std::fmt::Display,
+    allowed: impl std::fmt::Display,
+) -> String {
+    format!("{KEYED}{key}{KEYED}{value}{KEYED}{allowed}")
 }
 
-impl BasisConfig {
-    /// How this basis is truncated.
-    pub fn truncation(&self) -> Truncation {
-        match (self.count, self.threshold) {
-            (Some(n), _) => Truncation::Count(n),
-            (None, Some(t)) => Truncation::Threshold(t),
-            (None, None) => Truncation::Default,
-        }
-    }
-}
-
-impl MirrorConfig {
-    /// Actuator centres on the pupil, metres from the pupil centre, `[x, y]`. Order: the n × n grid
-    /// row by row (y slowest, x fastest, both increasing), skipping actuators the layout removes. This is
-    /// the actuator order of influence matrices and measured cubes.
-    pub fn actuator_positions(&self) -> Vec<[f64; 2]> {
-        let n = self.actuators_across;
-        let c = (n as f64 - 1.0) / 2.0;
-        let side = triangular_side(self.removed_per_corner).unwrap_or(0);
-        let mut out = Vec::with_capacity(n * n);
-        for j in 0..n {
-            for i in 0..n {
-                let keep = match self.layout {
-                    Layout::Square => true,
-                    Layout::SquareMinusCorners => {
-                        let (a, b) = (i.min(n - 1 - i), j.min(n - 1 - j));
-                        a + b >= side
-                    }
-                    Layout::Circular => {
-                        let (x, y) = (i as f64 - c, j as f64 - c);
-                        (x * x + y * y).sqrt() <= n as f64 / 2.0 + 1e-9
-                    }
-                };
-                if keep {
-                    out.push([(i as f64 - c) * self.pitch_m, (j as f64 - c) * self.pitch_m]);
-                }
-            }
-        }
-        out
-    }
-
-    /// Number of actuators the layout keeps.
-    pub fn actuator_count(&self) -> usize {
-        self.actuator_positions().len()
-    }
-
-    /// Diameter of the largest centred disk the actuators cover, m: the disk inscribed in the convex hull
-    /// of the actuator centres, grown by half a pitch (each actuator covers one pitch). n × pitch for a
-    /// square grid.
-    pub fn covered_diameter_m(&self) -> f64 {
-        let hull = convex_hull(self.actuator_positions());
-        if hull.len() < 3 {
-            return 0.0;
-        }
-        let mut r = f64::INFINITY;
-        for k in 0..hull.len() {
-            let (p, q) = (hull[k], hull[(k + 1) % hull.len()]);
-            let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
-            let len = (dx * dx + dy * dy).sqrt();
-            // Distance from the origin to the edge's line.
-            r = r.min((p[0] * dy - p[1] * dx).abs() / len);
-        }
-        2.0 * (r + self.pitch_m / 2.0)
-    }
-}
-
-/// The side t of a staircase of k = t(t+1)/2 actuators, if k is triangular.
-fn triangular_side(k: usize) -> Option<usize> {
-    let mut t = 0;
-    while t * (t + 1) / 2 < k {
-        t += 1;
-    }
-    (t * (t + 1) / 2 == k).then_some(t)
-}
-
-/// Andrew's monotone chain; counter-clockwise, no collinear points.
-fn convex_hull(mut pts: Vec<[f64; 2]>) -> Vec<[f64; 2]> {
-    pts.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
-    pts.dedup();
-    if pts.len() < 3 {
-        return pts;
-    }
-    let cross = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| {
-        (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-    };
-    let mut hull: Vec<[f64; 2]> = Vec::with_capacity(2 * pts.len());
-    for pass in 0..2 {
-        let start = hull.len();
-        let iter: Box<dyn Iterator<Item = &[f64; 2]>> = if pass == 0 {
-            Box::new(pts.iter())
-        } else {
-            Box::new(pts.iter().rev())
-        };
-        for &p in iter {
-            while hull.len() >= start + 2
-                && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 1e-12
-            {
-                hull.pop();
-            }
-            hull.push(p);
-        }
-        hull.pop();
-    }
-    hull
-}
-
-fn shape_text(shape: &[usize]) -> String {
+/// `a × b × c`.
+pub(crate) fn shape_text(shape: &[usize]) -> String {
     shape
         .iter()
         .map(|n| n.to_string())
@@ -1388,120 +360,18 @@ fn shape_text(shape: &[usize]) -> String {
         .join(" × ")
 }
 
-/// A measured influence cube must hold actuators × grid × grid (read from its headers only).
-fn check_cube(v: &Check, key: &str, f: &Path, want: [usize; 3], mirror: &str) -> Result<()> {
-    let shapes = crate::io::fits::image_shapes(f)
-        .map_err(|e| v.err(key, f.display(), format!("cannot be read: {e}")))?;
-    match shapes.iter().find(|(_, s)| s.len() == 3) {
-        Some((_, s)) if s[..] == want => Ok(()),
-        Some((hdu, s)) => Err(v.err(
-            key,
-            f.display(),
-            format!(
-                "its cube {hdu} is {}; the {mirror} needs {} ({mirror} actuators × pupil.grid × \
-                 pupil.grid)",
-                shape_text(s),
-                shape_text(&want)
-            ),
-        )),
-        None => Err(v.err(
-            key,
-            f.display(),
-            "holds no 3-D image HDU (actuators × N × N)",
-        )),
-    }
-}
-
-/// A measured calibration file must hold 2-D `H_T` and `H_W` with as many slopes each, and as many
-/// columns as the configured mode counts (where given).
-fn check_interaction_file(v: &Check, f: &Path, modes: &ModesConfig) -> Result<()> {
-    let key = "sensor.calibration.file";
-    let shapes = crate::io::fits::image_shapes(f)
-        .map_err(|e| v.err(key, f.display(), format!("cannot be read: {e}")))?;
-    let mut rows = None;
-    for (hdu, count) in [("H_T", modes.tweeter.count), ("H_W", modes.woofer.count)] {
-        let Some((_, s)) = shapes.iter().find(|(n, _)| n.eq_ignore_ascii_case(hdu)) else {
-            return Err(v.err(
-                key,
-                f.display(),
-                format!("has no HDU {hdu} (slopes × modes)"),
-            ));
-        };
-        let &[r, c] = &s[..] else {
-            return Err(v.err(
-                key,
-                f.display(),
-                format!("HDU {hdu} is {}, not slopes × modes", shape_text(s)),
-            ));
-        };
-        if let Some(n) = count
-            && n != c
-        {
-            let mirror = if hdu == "H_T" { "tweeter" } else { "woofer" };
-            return Err(v.err(
-                key,
-                f.display(),
-                format!("HDU {hdu} is {r} × {c}: {c} modes, but modes.{mirror}.count = {n}"),
-            ));
-        }
-        match rows {
-            Some(r0) if r0 != r => {
-                return Err(v.err(
-                    key,
-                    f.display(),
-                    format!("H_T has {r0} slopes but H_W has {r}: they must be measured on the same sensor"),
-                ));
-            }
-            _ => rows = Some(r),
-        }
-    }
-    Ok(())
-}
-
-fn validate_atmosphere(v: &Check, a: &AtmosphereConfig) -> Result<()> {
-    v.positive("atmosphere.r0_m", a.r0_m)?;
-    if a.l0_m.is_nan() || a.l0_m <= 0.0 {
-        return Err(v.err(
-            "atmosphere.l0_m",
-            a.l0_m,
-            "must be > 0 (inf for pure Kolmogorov)",
-        ));
-    }
-    if a.layers.is_empty() {
-        return Err(v.err(
-            "atmosphere.layers",
-            "[]",
-            "give at least one [[atmosphere.layers]]",
-        ));
-    }
-    let mut sum = 0.0;
-    for (i, l) in a.layers.iter().enumerate() {
-        let key = |k: &str| format!("atmosphere.layers[{i}].{k}");
-        if !(l.weight > 0.0 && l.weight <= 1.0) {
-            return Err(v.err(&key("weight"), l.weight, "must be in (0, 1]"));
-        }
-        sum += l.weight;
-        v.at_least(&key("altitude_m"), l.altitude_m, 0.0)?;
-        v.at_least(&key("wind_speed_mps"), l.wind_speed_mps, 0.0)?;
-        v.finite(&key("direction_deg"), l.direction_deg)?;
-    }
-    if (sum - 1.0).abs() > 1e-3 {
-        return Err(v.err(
-            "atmosphere.layers",
-            format!("weights summing to {sum}"),
-            "the layers' weights must sum to 1",
-        ));
-    }
-    Ok(())
-}
-
 /// Builds [`Error::Config`] for one file.
-struct Check<'a> {
-    file: &'a str,
+pub(crate) struct Check<'a> {
+    pub(crate) file: &'a str,
 }
 
 impl Check<'_> {
-    fn err(&self, key: &str, value: impl std::fmt::Display, allowed: impl Into<String>) -> Error {
+    pub(crate) fn err(
+        &self,
+        key: &str,
+        value: impl std::fmt::Display,
+        allowed: impl Into<String>,
+    ) -> Error {
         Error::Config {
             file: self.file.to_string(),
             key: key.to_string(),
@@ -1510,7 +380,7 @@ impl Check<'_> {
         }
     }
 
-    fn finite(&self, key: &str, x: f64) -> Result<()> {
+    pub(crate) fn finite(&self, key: &str, x: f64) -> Result<()> {
         if x.is_finite() {
             Ok(())
         } else {
@@ -1518,7 +388,7 @@ impl Check<'_> {
         }
     }
 
-    fn positive(&self, key: &str, x: f64) -> Result<()> {
+    pub(crate) fn positive(&self, key: &str, x: f64) -> Result<()> {
         if x > 0.0 && x.is_finite() {
             Ok(())
         } else {
@@ -1526,7 +396,7 @@ impl Check<'_> {
         }
     }
 
-    fn at_least(&self, key: &str, x: f64, min: f64) -> Result<()> {
+    pub(crate) fn at_least(&self, key: &str, x: f64, min: f64) -> Result<()> {
         if x >= min && x.is_finite() {
             Ok(())
         } else {
@@ -1534,7 +404,7 @@ impl Check<'_> {
         }
     }
 
-    fn int_range(&self, key: &str, n: usize, lo: usize, hi: usize) -> Result<()> {
+    pub(crate) fn int_range(&self, key: &str, n: usize, lo: usize, hi: usize) -> Result<()> {
         if (lo..=hi).contains(&n) {
             Ok(())
         } else {
@@ -1551,6 +421,25 @@ fn toml_error(text: &str, file: &str, e: &toml::de::Error) -> Error {
         (Some(span), Ok(doc)) => locate(doc.get_ref(), span.clone(), text),
         _ => (String::new(), String::new()),
     };
+    // An error of a table's conversion (see `keyed_error`) is reported on its table: name the key.
+    if let Some(at) = message.find(KEYED) {
+        let mut parts = message[at + KEYED.len_utf8()..].splitn(3, KEYED);
+        let (field, value, allowed) = (
+            parts.next().unwrap_or_default(),
+            parts.next().unwrap_or_default(),
+            parts.next().unwrap_or_default(),
+        );
+        return Error::Config {
+            file: file.to_string(),
+            key: if key.is_empty() {
+                field.to_string()
+            } else {
+                format!("{key}.{field}")
+            },
+            value: value.to_string(),
+            allowed: allowed.to_string(),
+        };
+    }
     // A missing field is reported on its table: name the field itself.
     if let Some(field) = backticked(&message, "missing field `") {
         key = if key.is_empty() {
@@ -1564,6 +453,13 @@ fn toml_error(text: &str, file: &str, e: &toml::de::Error) -> Error {
             value: "(missing)".into(),
             allowed: message,
         };
+    }
+    // An unknown field inside a tagged enum is reported on its table: name the field itself.
+    if let Some(field) = backticked(&message, "unknown field `")
+        && !key.is_empty()
+        && key.rsplit('.').next() != Some(field.as_str())
+    {
+        key = format!("{key}.{field}");
     }
     if key.is_empty() {
         key = match &span {
@@ -1677,6 +573,9 @@ fn walk_value(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::modes::Truncation;
+    use crate::sensing::calibration::Poke;
+    use crate::sensing::reconstructor::ReconstructorKind;
 
     const GOOD: &str = r#"
 description = "test system"
@@ -1765,16 +664,16 @@ direction_deg = 90.0
         let p = cfg.control_params();
         assert!((p.beta - (-0.2f64).exp()).abs() < 1e-15);
         assert!((p.beta - 0.8187).abs() < 1e-4, "the paper's β ≈ 0.82");
-        assert_eq!(p.alpha, p.beta);
-        assert_eq!((p.gamma_woofer, p.gain_woofer), (0.99, 0.4));
-        assert_eq!(p.period_s, 1e-3);
+        assert_eq!(p.gains.alpha, p.beta);
+        assert_eq!((p.gains.gamma_woofer, p.gains.gain_woofer), (0.99, 0.4));
+        assert_eq!(p.period_s(), 1e-3);
         assert_eq!(
-            cfg.reconstructor_method(),
-            Reconstructor::Tsvd { threshold: 1e-3 }
+            cfg.reconstructor.kind,
+            ReconstructorKind::Tsvd { threshold: 1e-3 }
         );
         assert_eq!(
-            cfg.sensor.calibration.method(),
-            Calibration::PushPull {
+            cfg.sensor.calibration,
+            CalibrationConfig::PushPull {
                 poke: Poke::Modes,
                 amplitude_m: 1e-7,
                 noise_rad: 0.0,
@@ -1782,10 +681,10 @@ direction_deg = 90.0
             }
         );
         assert_eq!(
-            cfg.tweeter.influence.model(),
-            Influence::Gaussian { coupling: 0.15 }
+            cfg.tweeter.influence,
+            InfluenceConfig::Gaussian { coupling: 0.15 }
         );
-        assert_eq!(cfg.modes.tweeter.truncation(), Truncation::Count(200));
+        assert_eq!(cfg.modes.tweeter.truncation(), Some(Truncation::Count(200)));
         assert!(cfg.modes.gram_schmidt);
         assert_eq!(
             cfg.atmosphere.as_ref().unwrap().layers[1].altitude_m,
@@ -2087,47 +986,12 @@ direction_deg = 90.0
             "{e}"
         );
         let cfg = parse(&with("kind = \"tsvd\"\nthreshold = 1e-3", "kind = \"map\"")).unwrap();
+        assert_eq!(cfg.reconstructor.kind, ReconstructorKind::Map);
+        let a = cfg.atmosphere.as_ref().unwrap();
         assert_eq!(
-            cfg.reconstructor_method(),
-            Reconstructor::Map {
-                noise_rad: 1e-7,
-                r0_m: 0.12,
-                l0_m: 30.0
-            }
+            (cfg.sensor.slope_noise_rad, a.r0_m, a.l0_m),
+            (1e-7, 0.12, 30.0)
         );
-    }
-
-    #[test]
-    fn layouts_count_and_cover_as_documented() {
-        let m = |layout, n, k| MirrorConfig {
-            layout,
-            actuators_across: n,
-            removed_per_corner: k,
-            pitch_m: 1.0,
-            stroke_m: 1.0,
-            time_constant_s: 0.0,
-            influence: InfluenceConfig {
-                kind: InfluenceKind::Gaussian,
-                coupling: Some(0.2),
-                file: None,
-            },
-        };
-        assert_eq!(m(Layout::Square, 32, 0).actuator_count(), 1024);
-        assert_eq!(m(Layout::SquareMinusCorners, 8, 3).actuator_count(), 52);
-        assert_eq!(m(Layout::SquareMinusCorners, 8, 1).actuator_count(), 60);
-        assert_eq!(m(Layout::Circular, 8, 0).actuator_count(), 52);
-        assert!((m(Layout::Square, 32, 0).covered_diameter_m() - 32.0).abs() < 1e-12);
-        // 8 × 8 minus 3 per corner: the cut's edge x + y = 5 pitches lies 5/√2 from the centre, farther
-        // than the 3.5 pitches of the sides, so the sides limit: 2 (3.5 + 0.5) = 8.
-        assert!((m(Layout::SquareMinusCorners, 8, 3).covered_diameter_m() - 8.0).abs() < 1e-12);
-        // 8 × 8 minus 6 per corner: the cut edge x + y = 4 lies 4/√2 = 2.83 from the centre.
-        let d = m(Layout::SquareMinusCorners, 8, 6).covered_diameter_m();
-        assert!((d - 2.0 * (4.0 / 2f64.sqrt() + 0.5)).abs() < 1e-12, "{d}");
-        let pos = m(Layout::Square, 3, 0).actuator_positions();
-        assert_eq!(pos[0], [-1.0, -1.0]);
-        assert_eq!(pos[1], [0.0, -1.0], "x fastest");
-        assert_eq!(triangular_side(6), Some(3));
-        assert_eq!(triangular_side(5), None);
     }
 
     #[test]
@@ -2214,9 +1078,9 @@ direction_deg = 90.0
         std::fs::write(&path, &text).unwrap();
         let cfg = SystemConfig::load(&path).unwrap();
         assert_eq!(
-            cfg.tweeter.influence.model(),
-            Influence::Measured {
-                file: &dir.path().join("cube.fits")
+            cfg.tweeter.influence,
+            InfluenceConfig::Measured {
+                file: dir.path().join("cube.fits")
             }
         );
         std::fs::write(&path, with("gain = 0.4", "gain = -1.0")).unwrap();

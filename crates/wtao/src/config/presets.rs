@@ -94,8 +94,8 @@ mod tests {
     fn elt_like_is_sized_for_scaling() {
         let cfg = get("elt-like").unwrap();
         assert!((cfg.telescope.diameter_m - 40.0).abs() < 2.0);
-        assert_eq!(cfg.tweeter.actuators_across, 80);
-        assert_eq!(cfg.woofer.actuators_across, 20);
+        assert_eq!(cfg.tweeter.layout.side(), 80);
+        assert_eq!(cfg.woofer.layout.side(), 20);
         assert_eq!(cfg.sensor.subapertures_across, 80);
         assert_eq!(cfg.pupil.grid, 3 * 80);
     }

@@ -9,6 +9,7 @@
 //! - [`response`]: step and frequency responses of a shared mode (the paper's Figure 3);
 //! - [`stability_map`]: the controllable spectral radius over a grid of two loop parameters.
 
+pub mod config;
 pub mod law;
 pub mod plant;
 pub mod ranges;

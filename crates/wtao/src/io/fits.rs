@@ -50,7 +50,7 @@ use fitsio_pure::header::Card;
 use fitsio_pure::image_writer::ImageWriter;
 use fitsio_pure::value::Value;
 
-use crate::config::ControlParams;
+use crate::control::stability::LoopParams;
 use crate::{Error, Result};
 
 /// The value of a header key.
@@ -157,21 +157,22 @@ const RESERVED: [&str; 12] = [
 
 /// The controller parameters as primary-header keys: `ALPHA`, `BETA`, `GAMMA`, `GAIN`, `GAMMA_W`,
 /// `GAIN_W`, `DELAY`, `RATE`.
-pub fn control_keys(p: &ControlParams) -> Vec<Key> {
+pub fn control_keys(p: &LoopParams) -> Vec<Key> {
+    let g = &p.gains;
     vec![
         Key::float(
             "ALPHA",
-            p.alpha,
+            g.alpha,
             "crossover low-pass pole alpha (filterState2)",
         ),
         Key::float("BETA", p.beta, "woofer lag beta = exp(-T/tau) (wooferLag)"),
-        Key::float("GAMMA", p.gamma, "tweeter integrator leak gamma"),
-        Key::float("GAIN", p.gain, "tweeter loop gain g"),
-        Key::float("GAMMA_W", p.gamma_woofer, "woofer integrator leak"),
-        Key::float("GAIN_W", p.gain_woofer, "woofer loop gain"),
+        Key::float("GAMMA", g.gamma_tweeter, "tweeter integrator leak gamma"),
+        Key::float("GAIN", g.gain_tweeter, "tweeter loop gain g"),
+        Key::float("GAMMA_W", g.gamma_woofer, "woofer integrator leak"),
+        Key::float("GAIN_W", g.gain_woofer, "woofer loop gain"),
         Key::int(
             "DELAY",
-            i64::from(p.delay_frames),
+            p.delay as i64,
             "frames of delay beyond the paper's one",
         ),
         Key::float("RATE", p.rate_hz, "frame rate [Hz]"),
@@ -410,11 +411,11 @@ pub fn write(path: &Path, primary_keys: &[Key], hdus: &[Hdu<'_>]) -> Result<()> 
 /// header, then `hdus` (named as in the module table).
 pub fn write_design(
     path: &Path,
-    params: &ControlParams,
+    params: impl Into<LoopParams>,
     extra_keys: &[Key],
     hdus: &[Hdu<'_>],
 ) -> Result<()> {
-    let mut keys = control_keys(params);
+    let mut keys = control_keys(&params.into());
     keys.extend_from_slice(extra_keys);
     write(path, &keys, hdus)
 }
@@ -997,17 +998,18 @@ pub fn read_interaction_matrix(
 mod tests {
     use super::*;
 
-    fn params() -> ControlParams {
-        ControlParams {
-            alpha: 0.82,
+    fn params() -> LoopParams {
+        LoopParams {
+            gains: crate::control::law::Gains {
+                alpha: 0.82,
+                gamma_tweeter: 0.99,
+                gamma_woofer: 0.995,
+                gain_tweeter: 0.4,
+                gain_woofer: 0.3,
+            },
             beta: (-0.2f64).exp(),
-            gamma: 0.99,
-            gain: 0.4,
-            gamma_woofer: 0.995,
-            gain_woofer: 0.3,
-            delay_frames: 1,
+            delay: 1,
             rate_hz: 1000.0,
-            period_s: 1e-3,
         }
     }
 
@@ -1057,7 +1059,7 @@ mod tests {
         let d = design();
         write_design(
             &path,
-            &params(),
+            params(),
             &[Key::str("PRESET", "shaneao", "system")],
             &hdus(&d),
         )
@@ -1076,7 +1078,7 @@ mod tests {
             "names are case-insensitive"
         );
         let p = params();
-        assert_eq!(c.key_f64("ALPHA").unwrap(), p.alpha);
+        assert_eq!(c.key_f64("ALPHA").unwrap(), p.gains.alpha);
         assert_eq!(
             c.key_f64("BETA").unwrap(),
             p.beta,
@@ -1138,7 +1140,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("design.fits");
         let d = design();
-        write_design(&path, &params(), &[], &hdus(&d)).unwrap();
+        write_design(&path, params(), &[], &hdus(&d)).unwrap();
         let bytes = std::fs::read(&path).unwrap();
         let cut = dir.path().join("cut.fits");
         // Cut inside a data unit, at an HDU boundary, and inside the first block.
@@ -1168,7 +1170,7 @@ mod tests {
         let d = design();
         let mut h = hdus(&d);
         h.retain(|h| h.name != "RECON");
-        write_design(&path, &params(), &[], &h).unwrap();
+        write_design(&path, params(), &[], &h).unwrap();
         let e = read_design(&path, &DESIGN_HDUS).unwrap_err().to_string();
         assert!(
             e.contains("RECON: no such HDU") && e.contains("H_T (6 × 4)"),
@@ -1185,7 +1187,7 @@ mod tests {
         let mut d = design();
         // C_WT with 3 woofer modes where H_W has 2.
         d.mats[6].1 = Mat::zeros(3, 4);
-        write_design(&path, &params(), &[], &hdus(&d)).unwrap();
+        write_design(&path, params(), &[], &hdus(&d)).unwrap();
         let e = read_design(&path, &DESIGN_HDUS).unwrap_err().to_string();
         assert!(
             e.contains("C_WT") && e.contains("H_W") && e.contains("6 × 2") && e.contains("3 × 4"),
@@ -1195,7 +1197,7 @@ mod tests {
         let d = design();
         let mut h = hdus(&d);
         h[8] = Hdu::array("INFL_T", &[5, 16], &d.infl_t, "m/m").unwrap();
-        write_design(&path, &params(), &[], &h).unwrap();
+        write_design(&path, params(), &[], &h).unwrap();
         let e = read_design(&path, &[]).unwrap_err().to_string();
         assert!(
             e.contains("INFL_T") && e.contains("3 axes") && e.contains("5 × 16"),
@@ -1208,7 +1210,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("bench.fits");
         let d = design();
-        write_design(&path, &params(), &[], &hdus(&d)).unwrap();
+        write_design(&path, params(), &[], &hdus(&d)).unwrap();
         let cube = read_influence_cube(&path, None, 5, 4).unwrap();
         assert_eq!((cube.name.as_str(), cube.data.len()), ("INFL_T", 80));
         let w = read_influence_cube(&path, Some("INFL_W"), 3, 4).unwrap();
@@ -1328,7 +1330,7 @@ mod tests {
         let d = design();
         write_design(
             &dir.join("design.fits"),
-            &params(),
+            params(),
             &[Key::str("PRESET", "test", "system")],
             &hdus(&d),
         )

@@ -55,6 +55,7 @@
 pub mod zernike;
 
 use crate::atmosphere::bessel_k;
+use crate::config::Check;
 use crate::{Error, Result};
 use faer::linalg::matmul::matmul;
 use faer::sparse::{SparseColMat, SparseColMatRef, Triplet};
@@ -1499,6 +1500,159 @@ fn transpose(buf: &mut [Complex64], p: usize) {
         for j in i + 1..p {
             buf.swap(i * p + j, j * p + i);
         }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Configuration: `[modes]`
+// ---------------------------------------------------------------------------------------------
+
+/// Modal bases (TOML `"natural"`, `"zernike"`, `"kl"`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Basis {
+    /// Eigenvectors of M_ij = ∫ r_i r_j over the pupil, by decreasing eigenvalue (the paper's choice).
+    #[default]
+    Natural,
+    /// Zernike polynomials, Noll order and normalisation (unit RMS on the full disk).
+    Zernike,
+    /// Karhunen–Loève modes of Kolmogorov turbulence on the mirror's space (needs `[atmosphere]`).
+    Kl,
+}
+
+/// `[modes]`: the mode spaces of the two mirrors.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModesConfig {
+    /// The tweeter's basis. Default: natural modes, about half as many as valid slopes.
+    #[serde(default)]
+    pub tweeter: BasisConfig,
+    /// The woofer's basis. Default: natural modes, as many as the woofer has actuators.
+    #[serde(default)]
+    pub woofer: BasisConfig,
+    /// Make the woofer's modes an orthonormal subset of the tweeter's by Gram–Schmidt of [the woofer modes
+    /// fitted by the tweeter, then the tweeter's own modes], so that C_wt = [I 0]. Default true.
+    #[serde(default = "yes")]
+    pub gram_schmidt: bool,
+    /// With Gram–Schmidt and two or more spider vanes: the tweeter's own modes leave out the
+    /// petal pistons (the segments between the vanes), which the sensor cannot see, so that the
+    /// reconstructor does not turn slope residuals into them. Default true.
+    #[serde(default = "yes")]
+    pub exclude_petals: bool,
+}
+
+fn yes() -> bool {
+    true
+}
+
+impl Default for ModesConfig {
+    fn default() -> Self {
+        ModesConfig {
+            tweeter: BasisConfig::default(),
+            woofer: BasisConfig::default(),
+            gram_schmidt: true,
+            exclude_petals: true,
+        }
+    }
+}
+
+/// `[modes.tweeter]` / `[modes.woofer]`: a basis and its truncation.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct BasisConfig {
+    /// Which basis. Default natural.
+    #[serde(default)]
+    pub basis: Basis,
+    /// Keep the first `count` modes (≥ 1, at most the mirror's actuators). Default: see [`ModesConfig`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub count: Option<usize>,
+    /// Or keep the modes whose eigenvalue is at least `threshold` × the largest, in (0, 1); natural and KL
+    /// only, and not together with `count`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub threshold: Option<f64>,
+}
+
+impl BasisConfig {
+    /// How this basis is truncated: [`Truncation::Count`] or [`Truncation::Relative`], or `None` for
+    /// the default (about half the valid slopes for the tweeter, every actuator for the woofer; see
+    /// [`crate::config::SystemConfig::default_tweeter_modes`]).
+    pub fn truncation(&self) -> Option<Truncation> {
+        match (self.count, self.threshold) {
+            (Some(n), _) => Some(Truncation::Count(n)),
+            (None, Some(t)) => Some(Truncation::Relative(t)),
+            (None, None) => None,
+        }
+    }
+}
+
+impl ModesConfig {
+    /// Checks both bases against their mirrors' actuator counts `actuators` (tweeter, woofer), the
+    /// `slopes` of a full sensor `across` subapertures wide, and whether there is an atmosphere.
+    pub(crate) fn validate(
+        &self,
+        v: &Check,
+        actuators: [usize; 2],
+        across: usize,
+        has_atmosphere: bool,
+    ) -> Result<()> {
+        let max_slopes = 2 * across * across;
+        for ((name, b), acts) in [("tweeter", &self.tweeter), ("woofer", &self.woofer)]
+            .into_iter()
+            .zip(actuators)
+        {
+            if b.count.is_some() && b.threshold.is_some() {
+                return Err(v.err(
+                    &format!("modes.{name}.threshold"),
+                    b.threshold.unwrap_or_default(),
+                    "give count or threshold, not both",
+                ));
+            }
+            if let Some(n) = b.count {
+                if n == 0 || n > acts {
+                    return Err(v.err(
+                        &format!("modes.{name}.count"),
+                        n,
+                        format!("must be in [1, {acts}]: the {name} has {acts} actuators, so it cannot have more modes"),
+                    ));
+                }
+                if n > max_slopes {
+                    return Err(v.err(
+                        &format!("modes.{name}.count"),
+                        n,
+                        format!("must not exceed the {max_slopes} slopes of a {across} × {across} sensor"),
+                    ));
+                }
+            }
+            if let Some(t) = b.threshold {
+                if b.basis == Basis::Zernike {
+                    return Err(v.err(
+                        &format!("modes.{name}.threshold"),
+                        t,
+                        "Zernike modes have no eigenvalues: give count",
+                    ));
+                }
+                if !(t > 0.0 && t < 1.0) {
+                    return Err(v.err(&format!("modes.{name}.threshold"), t, "must be in (0, 1)"));
+                }
+            }
+            if b.basis == Basis::Kl && !has_atmosphere {
+                return Err(v.err(
+                    &format!("modes.{name}.basis"),
+                    "\"kl\"",
+                    "KL modes need an [atmosphere] section (r0, L0)",
+                ));
+            }
+        }
+        if let (Some(nw), Some(nt)) = (self.woofer.count, self.tweeter.count)
+            && nw > nt
+        {
+            return Err(v.err(
+                "modes.woofer.count",
+                nw,
+                format!("must not exceed modes.tweeter.count = {nt}: the woofer's modes must be a subset of the tweeter's"),
+            ));
+        }
+        Ok(())
     }
 }
 

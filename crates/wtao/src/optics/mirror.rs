@@ -50,6 +50,7 @@
 use faer::Mat;
 use faer::sparse::{SparseColMat, SymbolicSparseColMat};
 
+use crate::config::{Check, shape_text};
 use crate::optics::pupil::Pupil;
 use crate::{Error, Result};
 
@@ -556,6 +557,316 @@ fn measured_columns(pupil: &Pupil, n_act: usize, maps: &[f64], cutoff: f64) -> R
     Ok(cols)
 }
 
+impl std::fmt::Display for Layout {
+    /// The TOML spelling (`layout = "..."` of `[tweeter]` / `[woofer]`).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Layout::Square { .. } => "square",
+            Layout::SquareMinusCorners { .. } => "square-minus-corners",
+            Layout::Circular { .. } => "circular",
+        })
+    }
+}
+
+impl Layout {
+    /// Sites per side n of the underlying lattice.
+    pub fn side(&self) -> usize {
+        match *self {
+            Layout::Square { n }
+            | Layout::SquareMinusCorners { n, .. }
+            | Layout::Circular { n, .. } => n,
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Configuration: `[tweeter]` and `[woofer]`
+// ---------------------------------------------------------------------------------------------
+
+/// `[tweeter]` and `[woofer]`: a deformable mirror as seen from the pupil.
+///
+/// In TOML the layout is flat: `layout = "square" | "square-minus-corners" | "circular"`,
+/// `actuators_across = n` and, for `square-minus-corners` only, `removed_per_corner` (a triangular
+/// number 1, 3, 6, 10, ...). A circular layout keeps the sites within n·pitch/2 of the axis.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "MirrorToml", into = "MirrorToml")]
+pub struct MirrorConfig {
+    /// Actuator layout (n across: 2 to 256).
+    pub layout: Layout,
+    /// Actuator pitch projected on the primary mirror, m (> 0). The actuators, each covering one pitch,
+    /// must cover the pupil: n × pitch ≥ D for a square grid.
+    pub pitch_m: f64,
+    /// Stroke limit of each actuator, surface metres, ± from flat (> 0).
+    pub stroke_m: f64,
+    /// First-order response time τ of the mirror, s (≥ 0); gives β = exp(−T/τ) of eq. wooferLag.
+    /// Default 0 (instantaneous, as the paper assumes for the tweeter).
+    pub time_constant_s: f64,
+    /// Influence functions.
+    pub influence: InfluenceConfig,
+}
+
+/// `[tweeter.influence]` / `[woofer.influence]`: how a mirror's influence functions are modelled.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum InfluenceConfig {
+    /// Gaussian `exp(ln(coupling)·(r/pitch)²)`: height `coupling` at one pitch from the actuator.
+    Gaussian {
+        /// The influence function's height at one pitch, relative to its peak, in (0, 1).
+        coupling: f64,
+    },
+    /// Measured influence functions from a FITS cube (n_act × N × N on the pupil grid, see
+    /// [`crate::io::fits`]). A relative path is taken from the folder of the TOML file
+    /// ([`crate::config::SystemConfig::load`]) or the working folder.
+    Measured {
+        /// The FITS cube.
+        file: std::path::PathBuf,
+    },
+}
+
+/// The TOML form of [`MirrorConfig`].
+#[derive(serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MirrorToml {
+    layout: String,
+    actuators_across: usize,
+    #[serde(default)]
+    removed_per_corner: usize,
+    pitch_m: f64,
+    stroke_m: f64,
+    #[serde(default)]
+    time_constant_s: f64,
+    influence: InfluenceConfig,
+}
+
+impl TryFrom<MirrorToml> for MirrorConfig {
+    type Error = String;
+
+    fn try_from(t: MirrorToml) -> std::result::Result<Self, String> {
+        let n = t.actuators_across;
+        let layout = match t.layout.as_str() {
+            "square-minus-corners" => Layout::SquareMinusCorners {
+                n,
+                per_corner: t.removed_per_corner,
+            },
+            "square" | "circular" if t.removed_per_corner != 0 => {
+                return Err(crate::config::keyed_error(
+                    "removed_per_corner",
+                    t.removed_per_corner,
+                    format!(
+                        "only applies to layout = \"square-minus-corners\" (this mirror is \"{}\")",
+                        t.layout
+                    ),
+                ));
+            }
+            "square" => Layout::Square { n },
+            "circular" => Layout::Circular {
+                n,
+                radius: t.pitch_m * n as f64 / 2.0,
+            },
+            other => {
+                return Err(crate::config::keyed_error(
+                    "layout",
+                    format!("\"{other}\""),
+                    "must be one of square, square-minus-corners, circular",
+                ));
+            }
+        };
+        Ok(MirrorConfig {
+            layout,
+            pitch_m: t.pitch_m,
+            stroke_m: t.stroke_m,
+            time_constant_s: t.time_constant_s,
+            influence: t.influence,
+        })
+    }
+}
+
+impl From<MirrorConfig> for MirrorToml {
+    fn from(m: MirrorConfig) -> Self {
+        MirrorToml {
+            layout: m.layout.to_string(),
+            actuators_across: m.layout.side(),
+            removed_per_corner: match m.layout {
+                Layout::SquareMinusCorners { per_corner, .. } => per_corner,
+                _ => 0,
+            },
+            pitch_m: m.pitch_m,
+            stroke_m: m.stroke_m,
+            time_constant_s: m.time_constant_s,
+            influence: m.influence,
+        }
+    }
+}
+
+impl MirrorConfig {
+    /// Actuator centres on the pupil ([`Layout::positions`] at this pitch); empty for a layout
+    /// that [`MirrorConfig::validate`] refuses.
+    pub fn actuator_positions(&self) -> Vec<[f64; 2]> {
+        self.layout.positions(self.pitch_m).unwrap_or_default()
+    }
+
+    /// Number of actuators the layout keeps.
+    pub fn actuator_count(&self) -> usize {
+        self.actuator_positions().len()
+    }
+
+    /// Diameter of the largest centred disk the actuators cover, m: the disk inscribed in the convex hull
+    /// of the actuator centres, grown by half a pitch (each actuator covers one pitch). n × pitch for a
+    /// square grid.
+    pub fn covered_diameter_m(&self) -> f64 {
+        let hull = convex_hull(self.actuator_positions());
+        if hull.len() < 3 {
+            return 0.0;
+        }
+        let mut r = f64::INFINITY;
+        for k in 0..hull.len() {
+            let (p, q) = (hull[k], hull[(k + 1) % hull.len()]);
+            let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
+            let len = (dx * dx + dy * dy).sqrt();
+            // Distance from the origin to the edge's line.
+            r = r.min((p[0] * dy - p[1] * dx).abs() / len);
+        }
+        2.0 * (r + self.pitch_m / 2.0)
+    }
+
+    /// Checks the mirror `name` (`"tweeter"` or `"woofer"`): its ranges, its corner cuts, that it
+    /// covers a telescope of `diameter_m`, and a measured cube against `grid` × `grid`.
+    pub(crate) fn validate(
+        &self,
+        v: &Check,
+        name: &str,
+        diameter_m: f64,
+        grid: usize,
+    ) -> Result<()> {
+        let key = |k: &str| format!("{name}.{k}");
+        let n = self.layout.side();
+        v.int_range(&key("actuators_across"), n, 2, 256)?;
+        v.positive(&key("pitch_m"), self.pitch_m)?;
+        v.positive(&key("stroke_m"), self.stroke_m)?;
+        v.at_least(&key("time_constant_s"), self.time_constant_s, 0.0)?;
+        if let Layout::SquareMinusCorners { per_corner: k, .. } = self.layout {
+            let Some(side) = triangular_side(k) else {
+                return Err(v.err(
+                    &key("removed_per_corner"),
+                    k,
+                    "must be a triangular number 1, 3, 6, 10, ... (a symmetric staircase cut)",
+                ));
+            };
+            if side == 0 || 2 * side > n {
+                return Err(v.err(
+                    &key("removed_per_corner"),
+                    k,
+                    format!(
+                        "must be at least 1 and the cuts must not meet: a staircase of {side} rows fits \
+                         only up to {} rows on a grid {n} across",
+                        n / 2
+                    ),
+                ));
+            }
+        }
+        let covered = self.covered_diameter_m();
+        let d = diameter_m;
+        if covered < d * (1.0 - 1e-9) {
+            return Err(v.err(
+                &key("pitch_m"),
+                self.pitch_m,
+                format!(
+                    "the {} actuators ({n} across, {}) cover a disk of only {covered:.4} m, less than \
+                     telescope.diameter_m = {d} m; pitch_m must be at least {:.6} m",
+                    self.actuator_count(),
+                    self.layout,
+                    self.pitch_m * d / covered
+                ),
+            ));
+        }
+        match &self.influence {
+            InfluenceConfig::Gaussian { coupling: c } => {
+                if !(*c > 0.0 && *c < 1.0) {
+                    return Err(v.err(&key("influence.coupling"), c, "must be in (0, 1)"));
+                }
+            }
+            InfluenceConfig::Measured { file: f } => {
+                if !f.is_file() {
+                    return Err(v.err(&key("influence.file"), f.display(), "no such file"));
+                }
+                let want = [self.actuator_count(), grid, grid];
+                check_cube(v, &key("influence.file"), f, want, name)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The side t of a staircase of k = t(t+1)/2 actuators, if k is triangular.
+fn triangular_side(k: usize) -> Option<usize> {
+    let mut t = 0;
+    while t * (t + 1) / 2 < k {
+        t += 1;
+    }
+    (t * (t + 1) / 2 == k).then_some(t)
+}
+
+/// Andrew's monotone chain; counter-clockwise, no collinear points.
+fn convex_hull(mut pts: Vec<[f64; 2]>) -> Vec<[f64; 2]> {
+    pts.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
+    pts.dedup();
+    if pts.len() < 3 {
+        return pts;
+    }
+    let cross = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| {
+        (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+    };
+    let mut hull: Vec<[f64; 2]> = Vec::with_capacity(2 * pts.len());
+    for pass in 0..2 {
+        let start = hull.len();
+        let iter: Box<dyn Iterator<Item = &[f64; 2]>> = if pass == 0 {
+            Box::new(pts.iter())
+        } else {
+            Box::new(pts.iter().rev())
+        };
+        for &p in iter {
+            while hull.len() >= start + 2
+                && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 1e-12
+            {
+                hull.pop();
+            }
+            hull.push(p);
+        }
+        hull.pop();
+    }
+    hull
+}
+
+/// A measured influence cube must hold actuators × grid × grid (read from its headers only).
+fn check_cube(
+    v: &Check,
+    key: &str,
+    f: &std::path::Path,
+    want: [usize; 3],
+    mirror: &str,
+) -> Result<()> {
+    let shapes = crate::io::fits::image_shapes(f)
+        .map_err(|e| v.err(key, f.display(), format!("cannot be read: {e}")))?;
+    match shapes.iter().find(|(_, s)| s.len() == 3) {
+        Some((_, s)) if s[..] == want => Ok(()),
+        Some((hdu, s)) => Err(v.err(
+            key,
+            f.display(),
+            format!(
+                "its cube {hdu} is {}; the {mirror} needs {} ({mirror} actuators × pupil.grid × \
+                 pupil.grid)",
+                shape_text(s),
+                shape_text(&want)
+            ),
+        )),
+        None => Err(v.err(
+            key,
+            f.display(),
+            "holds no 3-D image HDU (actuators × N × N)",
+        )),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -565,6 +876,35 @@ mod tests {
             coupling,
             cutoff: DEFAULT_CUTOFF,
         }
+    }
+
+    #[test]
+    fn configured_layouts_count_and_cover_as_documented() {
+        let m = |layout| MirrorConfig {
+            layout,
+            pitch_m: 1.0,
+            stroke_m: 1.0,
+            time_constant_s: 0.0,
+            influence: InfluenceConfig::Gaussian { coupling: 0.2 },
+        };
+        let cut = |n, per_corner| m(Layout::SquareMinusCorners { n, per_corner });
+        assert_eq!(m(Layout::Square { n: 32 }).actuator_count(), 1024);
+        assert_eq!(cut(8, 3).actuator_count(), 52);
+        assert_eq!(cut(8, 1).actuator_count(), 60);
+        let circular = m(Layout::Circular { n: 8, radius: 4.0 });
+        assert_eq!(circular.actuator_count(), 52);
+        assert!((m(Layout::Square { n: 32 }).covered_diameter_m() - 32.0).abs() < 1e-12);
+        // 8 × 8 minus 3 per corner: the cut's edge x + y = 5 pitches lies 5/√2 from the centre, farther
+        // than the 3.5 pitches of the sides, so the sides limit: 2 (3.5 + 0.5) = 8.
+        assert!((cut(8, 3).covered_diameter_m() - 8.0).abs() < 1e-12);
+        // 8 × 8 minus 6 per corner: the cut edge x + y = 4 lies 4/√2 = 2.83 from the centre.
+        let d = cut(8, 6).covered_diameter_m();
+        assert!((d - 2.0 * (4.0 / 2f64.sqrt() + 0.5)).abs() < 1e-12, "{d}");
+        let pos = m(Layout::Square { n: 3 }).actuator_positions();
+        assert_eq!(pos[0], [-1.0, -1.0]);
+        assert_eq!(pos[1], [0.0, -1.0], "x fastest");
+        assert_eq!(triangular_side(6), Some(3));
+        assert_eq!(triangular_side(5), None);
     }
 
     #[test]

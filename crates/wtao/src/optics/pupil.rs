@@ -31,6 +31,7 @@
 //! assert!((pupil.integrate(&ones).unwrap() - pupil.area()).abs() < 1e-12);
 //! ```
 
+use crate::config::Check;
 use crate::{Error, Result};
 
 /// Largest grid size accepted (points per side): 8192² points is already 0.5 GiB per f64 image.
@@ -505,6 +506,86 @@ fn quadrature_weights(
     }
     weights.iter_mut().for_each(|x| *x *= p * p);
     weights
+}
+
+// ---------------------------------------------------------------------------------------------
+// Configuration: `[telescope]` and `[pupil]`
+// ---------------------------------------------------------------------------------------------
+
+/// `[telescope]`: the aperture.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TelescopeConfig {
+    /// Primary mirror diameter D, m. Required, > 0.
+    pub diameter_m: f64,
+    /// Central obstruction diameter, m; 0 for none. Default 0; must be < `diameter_m`.
+    #[serde(default)]
+    pub obstruction_m: f64,
+    /// Spider vanes holding the secondary. Default: none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub spiders: Option<SpiderConfig>,
+}
+
+/// `[telescope.spiders]`: straight vanes through the centre.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SpiderConfig {
+    /// Number of vanes, evenly spaced in angle (1 to 16).
+    pub count: u32,
+    /// Width of each vane, m (> 0, less than the diameter).
+    pub width_m: f64,
+    /// Angle of the first vane from the +x axis, degrees. Default 0.
+    #[serde(default)]
+    pub angle_deg: f64,
+}
+
+/// `[pupil]`: the square grid of N × N points over the aperture on which all pupil integrals are sums.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PupilConfig {
+    /// Points across the diameter D (8 to 2048; at least 2 per subaperture).
+    pub grid: usize,
+}
+
+impl TelescopeConfig {
+    /// Checks `[telescope]` (and its spiders) on its own.
+    pub(crate) fn validate(&self, v: &Check) -> Result<()> {
+        v.positive("telescope.diameter_m", self.diameter_m)?;
+        v.at_least("telescope.obstruction_m", self.obstruction_m, 0.0)?;
+        if self.obstruction_m >= self.diameter_m {
+            return Err(v.err(
+                "telescope.obstruction_m",
+                self.obstruction_m,
+                format!(
+                    "must be smaller than telescope.diameter_m = {} m",
+                    self.diameter_m
+                ),
+            ));
+        }
+        if let Some(s) = &self.spiders {
+            v.int_range("telescope.spiders.count", s.count as usize, 1, 16)?;
+            v.positive("telescope.spiders.width_m", s.width_m)?;
+            if s.width_m >= self.diameter_m {
+                return Err(v.err(
+                    "telescope.spiders.width_m",
+                    s.width_m,
+                    format!(
+                        "must be smaller than telescope.diameter_m = {} m",
+                        self.diameter_m
+                    ),
+                ));
+            }
+            v.finite("telescope.spiders.angle_deg", s.angle_deg)?;
+        }
+        Ok(())
+    }
+}
+
+impl PupilConfig {
+    /// Checks `[pupil]` on its own (the sensor checks the points per subaperture).
+    pub(crate) fn validate(&self, v: &Check) -> Result<()> {
+        v.int_range("pupil.grid", self.grid, 8, 2048)
+    }
 }
 
 #[cfg(test)]

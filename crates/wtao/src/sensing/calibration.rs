@@ -46,6 +46,7 @@ use faer::{Accum, Mat, MatRef, Par};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use crate::config::{Check, shape_text};
 use crate::optics::mirror::Mirror;
 use crate::sensing::shack_hartmann::{ShackHartmann, add_gaussian_noise};
 use crate::{Error, Result};
@@ -252,6 +253,251 @@ pub fn model_interaction_matrix(
         Par::Seq,
     );
     Ok(h)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Configuration: `[sensor.calibration]`
+// ---------------------------------------------------------------------------------------------
+
+/// Default push-pull poke amplitude, surface m.
+pub const DEFAULT_POKE_M: f64 = 1e-7;
+
+/// What a push-pull calibration pokes (TOML `"modes"` or `"actuators"`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Poke {
+    /// Each mode in turn (gives H directly).
+    #[default]
+    Modes,
+    /// Each actuator in turn (H = H_act · A).
+    Actuators,
+}
+
+/// `[sensor.calibration]`: how the interaction matrices are obtained (TOML `kind = "push-pull"`, the
+/// default, or `"measured"`; the other keys apply to one kind only).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "CalibrationToml", into = "CalibrationToml")]
+pub enum CalibrationConfig {
+    /// Poke each mode (or actuator) by ± `amplitude_m` through the sensor model ([`push_pull`]).
+    PushPull {
+        /// What is poked. Default modes.
+        poke: Poke,
+        /// Poke amplitude, surface m (> 0, within both strokes). Default [`DEFAULT_POKE_M`].
+        amplitude_m: f64,
+        /// Slope noise during calibration, RMS rad (≥ 0). Default 0.
+        noise_rad: f64,
+        /// Seed of the calibration noise. Default 1.
+        seed: u64,
+    },
+    /// Load H_T and H_W (slopes × modes) from a FITS file measured on a bench.
+    Measured {
+        /// FITS file with image HDUs `H_T` and `H_W`.
+        file: std::path::PathBuf,
+    },
+}
+
+impl Default for CalibrationConfig {
+    fn default() -> Self {
+        CalibrationConfig::PushPull {
+            poke: Poke::Modes,
+            amplitude_m: DEFAULT_POKE_M,
+            noise_rad: 0.0,
+            seed: 1,
+        }
+    }
+}
+
+/// The TOML form of [`CalibrationConfig`].
+#[derive(serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CalibrationToml {
+    #[serde(default = "push_pull_kind")]
+    kind: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    poke: Option<Poke>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    amplitude_m: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    noise_rad: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    seed: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    file: Option<std::path::PathBuf>,
+}
+
+fn push_pull_kind() -> String {
+    "push-pull".into()
+}
+
+impl TryFrom<CalibrationToml> for CalibrationConfig {
+    type Error = String;
+
+    fn try_from(t: CalibrationToml) -> std::result::Result<Self, String> {
+        use crate::config::keyed_error;
+        match t.kind.as_str() {
+            "push-pull" => {
+                if let Some(f) = &t.file {
+                    return Err(keyed_error(
+                        "file",
+                        f.display(),
+                        "only applies to kind = \"measured\"",
+                    ));
+                }
+                Ok(CalibrationConfig::PushPull {
+                    poke: t.poke.unwrap_or_default(),
+                    amplitude_m: t.amplitude_m.unwrap_or(DEFAULT_POKE_M),
+                    noise_rad: t.noise_rad.unwrap_or(0.0),
+                    seed: t.seed.unwrap_or(1),
+                })
+            }
+            "measured" => {
+                for (k, set) in [
+                    ("poke", t.poke.is_some()),
+                    ("amplitude_m", t.amplitude_m.is_some()),
+                    ("noise_rad", t.noise_rad.is_some()),
+                    ("seed", t.seed.is_some()),
+                ] {
+                    if set {
+                        return Err(keyed_error(
+                            k,
+                            "(set)",
+                            "only applies to kind = \"push-pull\"",
+                        ));
+                    }
+                }
+                let Some(file) = t.file else {
+                    return Err(keyed_error(
+                        "file",
+                        "(missing)",
+                        "required for kind = \"measured\": a FITS file with HDUs H_T and H_W",
+                    ));
+                };
+                Ok(CalibrationConfig::Measured { file })
+            }
+            other => Err(keyed_error(
+                "kind",
+                format!("\"{other}\""),
+                "must be one of push-pull, measured",
+            )),
+        }
+    }
+}
+
+impl From<CalibrationConfig> for CalibrationToml {
+    fn from(c: CalibrationConfig) -> Self {
+        match c {
+            CalibrationConfig::PushPull {
+                poke,
+                amplitude_m,
+                noise_rad,
+                seed,
+            } => CalibrationToml {
+                kind: push_pull_kind(),
+                poke: Some(poke),
+                amplitude_m: Some(amplitude_m),
+                noise_rad: Some(noise_rad),
+                seed: Some(seed),
+                file: None,
+            },
+            CalibrationConfig::Measured { file } => CalibrationToml {
+                kind: "measured".into(),
+                poke: None,
+                amplitude_m: None,
+                noise_rad: None,
+                seed: None,
+                file: Some(file),
+            },
+        }
+    }
+}
+
+impl CalibrationConfig {
+    /// Checks `[sensor.calibration]`: a poke within both mirrors' `strokes` (surface m, tweeter then
+    /// woofer), or a measured file whose H_T and H_W fit the mode counts `counts` (where given).
+    pub(crate) fn validate(
+        &self,
+        v: &Check,
+        strokes: [f64; 2],
+        counts: [Option<usize>; 2],
+    ) -> Result<()> {
+        match self {
+            CalibrationConfig::PushPull {
+                amplitude_m: a,
+                noise_rad,
+                ..
+            } => {
+                v.positive("sensor.calibration.amplitude_m", *a)?;
+                let limit = strokes[0].min(strokes[1]);
+                if *a > limit {
+                    return Err(v.err(
+                        "sensor.calibration.amplitude_m",
+                        a,
+                        format!(
+                            "must be within both strokes (tweeter.stroke_m = {}, woofer.stroke_m = {})",
+                            strokes[0], strokes[1]
+                        ),
+                    ));
+                }
+                v.at_least("sensor.calibration.noise_rad", *noise_rad, 0.0)
+            }
+            CalibrationConfig::Measured { file: f } => {
+                if !f.is_file() {
+                    return Err(v.err("sensor.calibration.file", f.display(), "no such file"));
+                }
+                check_interaction_file(v, f, counts)
+            }
+        }
+    }
+}
+
+/// A measured calibration file must hold 2-D `H_T` and `H_W` with as many slopes each, and as many
+/// columns as the configured mode counts (tweeter, woofer; where given).
+fn check_interaction_file(
+    v: &Check,
+    f: &std::path::Path,
+    counts: [Option<usize>; 2],
+) -> Result<()> {
+    let key = "sensor.calibration.file";
+    let shapes = crate::io::fits::image_shapes(f)
+        .map_err(|e| v.err(key, f.display(), format!("cannot be read: {e}")))?;
+    let mut rows = None;
+    for (hdu, count) in [("H_T", counts[0]), ("H_W", counts[1])] {
+        let Some((_, s)) = shapes.iter().find(|(n, _)| n.eq_ignore_ascii_case(hdu)) else {
+            return Err(v.err(
+                key,
+                f.display(),
+                format!("has no HDU {hdu} (slopes × modes)"),
+            ));
+        };
+        let &[r, c] = &s[..] else {
+            return Err(v.err(
+                key,
+                f.display(),
+                format!("HDU {hdu} is {}, not slopes × modes", shape_text(s)),
+            ));
+        };
+        if let Some(n) = count
+            && n != c
+        {
+            let mirror = if hdu == "H_T" { "tweeter" } else { "woofer" };
+            return Err(v.err(
+                key,
+                f.display(),
+                format!("HDU {hdu} is {r} × {c}: {c} modes, but modes.{mirror}.count = {n}"),
+            ));
+        }
+        match rows {
+            Some(r0) if r0 != r => {
+                return Err(v.err(
+                    key,
+                    f.display(),
+                    format!("H_T has {r0} slopes but H_W has {r}: they must be measured on the same sensor"),
+                ));
+            }
+            _ => rows = Some(r),
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

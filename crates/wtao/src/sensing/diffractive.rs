@@ -126,6 +126,7 @@ use rand::{Rng, RngExt};
 use rand_distr::{Poisson, StandardNormal};
 
 use super::shack_hartmann::{ShackHartmann, span};
+use crate::config::Check;
 use crate::optics::pupil::Pupil;
 use crate::{Error, Result};
 
@@ -847,6 +848,243 @@ fn complex_axpy(
     for (((cr, ci), &r), &i) in acc_re.iter_mut().zip(acc_im.iter_mut()).zip(xr).zip(xi) {
         *cr += ar * r - ai * i;
         *ci += ar * i + ai * r;
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Configuration: `[sensor.lenslets]`
+// ---------------------------------------------------------------------------------------------
+
+/// `[sensor.lenslets]`: the diffractive Shack-Hartmann's camera and guide star.
+///
+/// In TOML the centroid is `centroid = "cog" | "thresholded" | "weighted"` with, for the last two,
+/// `centroid_parameter`: the threshold as a fraction of the peak (default 0.1) or the weighting FWHM
+/// in pixels (default 4).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "LensletsToml", into = "LensletsToml")]
+pub struct LensletsConfig {
+    /// Sensing wavelength, m. Default 0.7e-6 (R band).
+    pub wavelength_m: f64,
+    /// Detector pixels across a subaperture (2 to 64). Default 8.
+    pub pixels_per_subaperture: usize,
+    /// Detector pixel on the sky, arcsec. Default: Nyquist for the spot, λ/(2d).
+    pub pixel_scale_arcsec: Option<f64>,
+    /// Guide-star magnitude in the R band (Bessell zero point). Default: none, noise-free spots.
+    pub magnitude: Option<f64>,
+    /// Sensor pass band, m. Default 0.3e-6.
+    pub bandwidth_m: f64,
+    /// End-to-end throughput (optics × quantum efficiency), in (0, 1]. Default 0.3.
+    pub throughput: f64,
+    /// Read noise, electrons RMS per pixel (≥ 0). Default 3.
+    pub read_noise_electrons: f64,
+    /// The centroid estimator. Default centre of gravity.
+    pub centroid: Centroid,
+}
+
+impl Default for LensletsConfig {
+    fn default() -> Self {
+        LensletsConfig {
+            wavelength_m: 0.7e-6,
+            pixels_per_subaperture: 8,
+            pixel_scale_arcsec: None,
+            magnitude: None,
+            bandwidth_m: 0.3e-6,
+            throughput: 0.3,
+            read_noise_electrons: 3.0,
+            centroid: Centroid::CenterOfGravity,
+        }
+    }
+}
+
+/// The TOML form of [`LensletsConfig`].
+#[derive(serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LensletsToml {
+    #[serde(default = "default_wfs_wavelength")]
+    wavelength_m: f64,
+    #[serde(default = "default_pixels")]
+    pixels_per_subaperture: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pixel_scale_arcsec: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    magnitude: Option<f64>,
+    #[serde(default = "default_bandwidth")]
+    bandwidth_m: f64,
+    #[serde(default = "default_throughput")]
+    throughput: f64,
+    #[serde(default = "default_read_noise")]
+    read_noise_electrons: f64,
+    #[serde(default = "default_centroid")]
+    centroid: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    centroid_parameter: Option<f64>,
+}
+
+fn default_wfs_wavelength() -> f64 {
+    LensletsConfig::default().wavelength_m
+}
+
+fn default_pixels() -> usize {
+    LensletsConfig::default().pixels_per_subaperture
+}
+
+fn default_bandwidth() -> f64 {
+    LensletsConfig::default().bandwidth_m
+}
+
+fn default_throughput() -> f64 {
+    LensletsConfig::default().throughput
+}
+
+fn default_read_noise() -> f64 {
+    LensletsConfig::default().read_noise_electrons
+}
+
+fn default_centroid() -> String {
+    "cog".into()
+}
+
+impl TryFrom<LensletsToml> for LensletsConfig {
+    type Error = String;
+
+    fn try_from(t: LensletsToml) -> std::result::Result<Self, String> {
+        use crate::config::keyed_error;
+        let p = t.centroid_parameter;
+        let centroid = match t.centroid.as_str() {
+            "cog" => {
+                if let Some(p) = p {
+                    return Err(keyed_error(
+                        "centroid_parameter",
+                        p,
+                        "only applies to centroid = \"thresholded\" or \"weighted\"",
+                    ));
+                }
+                Centroid::CenterOfGravity
+            }
+            "thresholded" => Centroid::Thresholded {
+                fraction: p.unwrap_or(0.1),
+            },
+            "weighted" => Centroid::Weighted {
+                fwhm_pixels: p.unwrap_or(4.0),
+            },
+            other => {
+                return Err(keyed_error(
+                    "centroid",
+                    format!("\"{other}\""),
+                    "must be one of cog, thresholded, weighted",
+                ));
+            }
+        };
+        Ok(LensletsConfig {
+            wavelength_m: t.wavelength_m,
+            pixels_per_subaperture: t.pixels_per_subaperture,
+            pixel_scale_arcsec: t.pixel_scale_arcsec,
+            magnitude: t.magnitude,
+            bandwidth_m: t.bandwidth_m,
+            throughput: t.throughput,
+            read_noise_electrons: t.read_noise_electrons,
+            centroid,
+        })
+    }
+}
+
+impl From<LensletsConfig> for LensletsToml {
+    fn from(l: LensletsConfig) -> Self {
+        let (centroid, centroid_parameter) = match l.centroid {
+            Centroid::CenterOfGravity => ("cog", None),
+            Centroid::Thresholded { fraction } => ("thresholded", Some(fraction)),
+            Centroid::Weighted { fwhm_pixels } => ("weighted", Some(fwhm_pixels)),
+        };
+        LensletsToml {
+            wavelength_m: l.wavelength_m,
+            pixels_per_subaperture: l.pixels_per_subaperture,
+            pixel_scale_arcsec: l.pixel_scale_arcsec,
+            magnitude: l.magnitude,
+            bandwidth_m: l.bandwidth_m,
+            throughput: l.throughput,
+            read_noise_electrons: l.read_noise_electrons,
+            centroid: centroid.into(),
+            centroid_parameter,
+        }
+    }
+}
+
+impl LensletsConfig {
+    /// Checks `[sensor.lenslets]` key by key.
+    pub(crate) fn validate(&self, v: &Check) -> Result<()> {
+        v.positive("sensor.lenslets.wavelength_m", self.wavelength_m)?;
+        v.int_range(
+            "sensor.lenslets.pixels_per_subaperture",
+            self.pixels_per_subaperture,
+            2,
+            64,
+        )?;
+        if let Some(p) = self.pixel_scale_arcsec {
+            v.positive("sensor.lenslets.pixel_scale_arcsec", p)?;
+        }
+        if let Some(m) = self.magnitude {
+            v.finite("sensor.lenslets.magnitude", m)?;
+        }
+        v.positive("sensor.lenslets.bandwidth_m", self.bandwidth_m)?;
+        if !(self.throughput > 0.0 && self.throughput <= 1.0) {
+            return Err(v.err(
+                "sensor.lenslets.throughput",
+                self.throughput,
+                "must be in (0, 1]",
+            ));
+        }
+        v.at_least(
+            "sensor.lenslets.read_noise_electrons",
+            self.read_noise_electrons,
+            0.0,
+        )?;
+        match self.centroid {
+            Centroid::Thresholded { fraction: p } | Centroid::Weighted { fwhm_pixels: p } => {
+                v.positive("sensor.lenslets.centroid_parameter", p)
+            }
+            Centroid::CenterOfGravity => Ok(()),
+        }
+    }
+}
+
+impl Lenslets {
+    /// The camera of a `[sensor.lenslets]` table for subapertures of side `subaperture_size` m read
+    /// at `rate_hz`: the pixel scale defaults to Nyquist λ/(2d), and the flux comes from the guide
+    /// star's R magnitude over one subaperture in one frame ([`photons_per_frame`]); no magnitude
+    /// means noise-free spots (an effectively infinite flux).
+    pub fn from_config(
+        cfg: &LensletsConfig,
+        subaperture_size: f64,
+        rate_hz: f64,
+    ) -> Result<Lenslets> {
+        let d = subaperture_size;
+        let photons = match cfg.magnitude {
+            Some(m) => photons_per_frame(
+                m,
+                Band::R,
+                cfg.bandwidth_m,
+                d * d,
+                cfg.throughput,
+                1.0 / rate_hz,
+            )?,
+            None => MAX_PHOTONS_PER_SUBAPERTURE,
+        };
+        let l = Lenslets {
+            wavelength_m: cfg.wavelength_m,
+            pixels_per_subaperture: cfg.pixels_per_subaperture,
+            pixel_scale_rad: cfg
+                .pixel_scale_arcsec
+                .map_or(cfg.wavelength_m / (2.0 * d), |a| (a / 3600.0).to_radians()),
+            photons_per_subaperture: photons,
+            read_noise_electrons: if cfg.magnitude.is_some() {
+                cfg.read_noise_electrons
+            } else {
+                0.0
+            },
+            centroid: cfg.centroid,
+        };
+        l.validate()?;
+        Ok(l)
     }
 }
 

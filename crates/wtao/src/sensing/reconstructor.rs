@@ -27,6 +27,7 @@
 //! `trace(H† H†ᵀ)` (the coefficient error variance per unit slope noise variance, for white
 //! noise), and the number of modes kept.
 
+use crate::config::Check;
 use crate::{Error, Result};
 use faer::linalg::solvers::Solve;
 use faer::{Mat, MatRef, Side};
@@ -533,6 +534,179 @@ pub fn waffle_pattern(positions: &[(f64, f64)]) -> Result<Vec<f64>> {
         .zip(&iy)
         .map(|(i, j)| if (i + j) % 2 == 0 { 1.0 } else { -1.0 })
         .collect())
+}
+
+// ---------------------------------------------------------------------------------------------
+// Configuration: `[reconstructor]`
+// ---------------------------------------------------------------------------------------------
+
+/// The variant of eq. H a configuration asks for (TOML `kind = "least-squares"`, the default,
+/// `"tsvd"` with `threshold`, `"tikhonov"` with `lambda`, or `"map"`).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum ReconstructorKind {
+    /// P = I, Q = 0.
+    #[default]
+    LeastSquares,
+    /// Truncated SVD: singular values below `threshold` × the largest are dropped.
+    Tsvd {
+        /// Relative singular-value cut-off, in (0, 1).
+        threshold: f64,
+    },
+    /// Q = λ·λ_max(HᵀH)·I.
+    Tikhonov {
+        /// λ relative to the largest eigenvalue of HᵀH, > 0.
+        lambda: f64,
+    },
+    /// Minimum variance / MAP: P = (σ² I)⁻¹ from `sensor.slope_noise_rad`, Q = the von Kármán
+    /// covariance⁻¹ of the modes at the atmosphere's r0 and L0.
+    Map,
+}
+
+impl ReconstructorKind {
+    /// The TOML spelling of the kind.
+    pub fn name(&self) -> &'static str {
+        match self {
+            ReconstructorKind::LeastSquares => "least-squares",
+            ReconstructorKind::Tsvd { .. } => "tsvd",
+            ReconstructorKind::Tikhonov { .. } => "tikhonov",
+            ReconstructorKind::Map => "map",
+        }
+    }
+}
+
+/// `[reconstructor]`.
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "ReconstructorToml", into = "ReconstructorToml")]
+pub struct ReconstructorConfig {
+    /// Which variant, with its parameter. Default least squares.
+    pub kind: ReconstructorKind,
+    /// Actuator penalty on the waffle pattern, relative to λ_max(HᵀH), ≥ 0. Default 0.
+    pub waffle_penalty: f64,
+    /// Actuator penalty on piston, relative to λ_max(HᵀH), ≥ 0. Default 0.
+    pub piston_penalty: f64,
+}
+
+/// The TOML form of [`ReconstructorConfig`].
+#[derive(serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ReconstructorToml {
+    #[serde(default = "least_squares")]
+    kind: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    threshold: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    lambda: Option<f64>,
+    #[serde(default)]
+    waffle_penalty: f64,
+    #[serde(default)]
+    piston_penalty: f64,
+}
+
+fn least_squares() -> String {
+    "least-squares".into()
+}
+
+impl TryFrom<ReconstructorToml> for ReconstructorConfig {
+    type Error = String;
+
+    fn try_from(t: ReconstructorToml) -> std::result::Result<Self, String> {
+        use crate::config::keyed_error;
+        let only = |k: &str, kind: &str| {
+            keyed_error(k, "(set)", format!("only applies to kind = \"{kind}\""))
+        };
+        let kind = match t.kind.as_str() {
+            "least-squares" => ReconstructorKind::LeastSquares,
+            "tsvd" => ReconstructorKind::Tsvd {
+                threshold: t.threshold.ok_or_else(|| {
+                    keyed_error(
+                        "threshold",
+                        "(missing)",
+                        "required for kind = \"tsvd\": relative cut-off in (0, 1)",
+                    )
+                })?,
+            },
+            "tikhonov" => ReconstructorKind::Tikhonov {
+                lambda: t.lambda.ok_or_else(|| {
+                    keyed_error(
+                        "lambda",
+                        "(missing)",
+                        "required for kind = \"tikhonov\": relative weight > 0",
+                    )
+                })?,
+            },
+            "map" => ReconstructorKind::Map,
+            other => {
+                return Err(keyed_error(
+                    "kind",
+                    format!("\"{other}\""),
+                    "must be one of least-squares, tsvd, tikhonov, map",
+                ));
+            }
+        };
+        if t.threshold.is_some() && !matches!(kind, ReconstructorKind::Tsvd { .. }) {
+            return Err(only("threshold", "tsvd"));
+        }
+        if t.lambda.is_some() && !matches!(kind, ReconstructorKind::Tikhonov { .. }) {
+            return Err(only("lambda", "tikhonov"));
+        }
+        Ok(ReconstructorConfig {
+            kind,
+            waffle_penalty: t.waffle_penalty,
+            piston_penalty: t.piston_penalty,
+        })
+    }
+}
+
+impl From<ReconstructorConfig> for ReconstructorToml {
+    fn from(r: ReconstructorConfig) -> Self {
+        let (threshold, lambda) = match r.kind {
+            ReconstructorKind::Tsvd { threshold } => (Some(threshold), None),
+            ReconstructorKind::Tikhonov { lambda } => (None, Some(lambda)),
+            _ => (None, None),
+        };
+        ReconstructorToml {
+            kind: r.kind.name().into(),
+            threshold,
+            lambda,
+            waffle_penalty: r.waffle_penalty,
+            piston_penalty: r.piston_penalty,
+        }
+    }
+}
+
+impl ReconstructorConfig {
+    /// Checks `[reconstructor]`; MAP needs an atmosphere (`has_atmosphere`) and a slope noise
+    /// `slope_noise_rad` > 0 (P is its inverse covariance).
+    pub(crate) fn validate(
+        &self,
+        v: &Check,
+        has_atmosphere: bool,
+        slope_noise_rad: f64,
+    ) -> Result<()> {
+        match self.kind {
+            ReconstructorKind::Tsvd { threshold: t } => {
+                if !(t > 0.0 && t < 1.0) {
+                    return Err(v.err("reconstructor.threshold", t, "must be in (0, 1)"));
+                }
+            }
+            ReconstructorKind::Tikhonov { lambda } => v.positive("reconstructor.lambda", lambda)?,
+            ReconstructorKind::Map => {
+                if !has_atmosphere {
+                    return Err(v.err("reconstructor.kind", "\"map\"", "the MAP reconstructor needs an [atmosphere] section (r0 for the mode covariance)"));
+                }
+                if slope_noise_rad <= 0.0 {
+                    return Err(v.err(
+                        "sensor.slope_noise_rad",
+                        slope_noise_rad,
+                        "must be > 0 for reconstructor.kind = \"map\" (P is the inverse noise covariance)",
+                    ));
+                }
+            }
+            ReconstructorKind::LeastSquares => {}
+        }
+        v.at_least("reconstructor.waffle_penalty", self.waffle_penalty, 0.0)?;
+        v.at_least("reconstructor.piston_penalty", self.piston_penalty, 0.0)
+    }
 }
 
 #[cfg(test)]

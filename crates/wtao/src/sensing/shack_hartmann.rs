@@ -57,7 +57,10 @@ use faer::sparse::{SparseColMat, Triplet};
 use rand::{Rng, RngExt};
 use rand_distr::StandardNormal;
 
+use crate::config::Check;
 use crate::optics::pupil::Pupil;
+use crate::sensing::calibration::CalibrationConfig;
+use crate::sensing::diffractive::LensletsConfig;
 use crate::{Error, Result};
 
 /// A geometric Shack-Hartmann sensor on a pupil; see the [module documentation](self).
@@ -378,6 +381,71 @@ fn runs_gradient(
     }
     merged.retain(|&(_, c)| c.abs() > 1e-12 * (1.0 / p));
     Some(merged)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Configuration: `[sensor]`
+// ---------------------------------------------------------------------------------------------
+
+/// `[sensor]`: a geometric Shack-Hartmann sensor.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorConfig {
+    /// Subapertures across D (2 to 512).
+    pub subapertures_across: usize,
+    /// A subaperture is valid when at least this fraction of it is illuminated, in (0, 1]. Default 0.5.
+    #[serde(default = "half")]
+    pub valid_fraction: f64,
+    /// Additive slope noise, RMS per slope, rad of wavefront tilt (m/m). Default 0.
+    #[serde(default)]
+    pub slope_noise_rad: f64,
+    /// How the interaction matrices are obtained. Default: push-pull of each mode, see
+    /// [`CalibrationConfig`].
+    #[serde(default)]
+    pub calibration: CalibrationConfig,
+    /// The lenslet camera of a diffractive sensor for `wtao simulate` (spots, photon and read
+    /// noise, centroiding). Default: none, the simulation uses the geometric sensor (the design
+    /// always calibrates with the geometric one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lenslets: Option<LensletsConfig>,
+}
+
+fn half() -> f64 {
+    0.5
+}
+
+impl SensorConfig {
+    /// Checks `[sensor]` against a pupil of `grid` points across (at least 2 per subaperture), and its
+    /// lenslets; the calibration is checked by [`CalibrationConfig::validate`].
+    pub(crate) fn validate(&self, v: &Check, grid: usize) -> Result<()> {
+        v.int_range(
+            "sensor.subapertures_across",
+            self.subapertures_across,
+            2,
+            512,
+        )?;
+        if grid < 2 * self.subapertures_across {
+            return Err(v.err(
+                "pupil.grid",
+                grid,
+                format!(
+                    "gives {:.2} points per subaperture with sensor.subapertures_across = {}; at least 2 are \
+                     needed (pupil.grid ≥ {})",
+                    grid as f64 / self.subapertures_across as f64,
+                    self.subapertures_across,
+                    2 * self.subapertures_across
+                ),
+            ));
+        }
+        if !(self.valid_fraction > 0.0 && self.valid_fraction <= 1.0) {
+            return Err(v.err(
+                "sensor.valid_fraction",
+                self.valid_fraction,
+                "must be in (0, 1]",
+            ));
+        }
+        v.at_least("sensor.slope_noise_rad", self.slope_noise_rad, 0.0)
+    }
 }
 
 #[cfg(test)]

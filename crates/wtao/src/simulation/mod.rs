@@ -55,16 +55,13 @@ use rand_chacha::ChaCha8Rng;
 use rustfft::FftPlanner;
 use rustfft::num_complex::Complex64;
 
+use crate::atmosphere::AtmosphereConfig;
 use crate::atmosphere::{Atmosphere, Layer, VonKarman};
-use crate::config::{AtmosphereConfig, LensletsConfig};
 use crate::control::law::{Controller, Strategy};
 use crate::control::plant::Plant;
 use crate::design::Design;
 use crate::optics::psf::Imager;
-use crate::sensing::diffractive::{
-    Band, Centroid, DiffractiveShackHartmann, Lenslets, MAX_PHOTONS_PER_SUBAPERTURE,
-    photons_per_frame,
-};
+use crate::sensing::diffractive::{DiffractiveShackHartmann, Lenslets, LensletsConfig};
 use crate::{Error, Result};
 
 /// Outer scale used when the configuration asks for pure Kolmogorov turbulence (`l0_m = inf`):
@@ -639,55 +636,10 @@ impl<'d> Simulation<'d> {
     }
 }
 
-/// The diffractive sensor's camera of a design from its `[sensor.lenslets]` table: the pixel scale
-/// defaults to Nyquist λ/(2d) for a subaperture of side d, and the flux comes from the guide star's
-/// R magnitude over one subaperture in one frame ([`photons_per_frame`]); no magnitude means
-/// noise-free spots (an effectively infinite flux).
+/// The diffractive sensor's camera of a design from its `[sensor.lenslets]` table:
+/// [`Lenslets::from_config`] at the design's subaperture size and frame rate.
 pub fn lenslets(cfg: &LensletsConfig, design: &Design) -> Result<Lenslets> {
-    let d = design.sensor.subaperture_size();
-    let centroid = match (cfg.centroid.as_str(), cfg.centroid_parameter) {
-        ("cog", _) => Centroid::CenterOfGravity,
-        ("thresholded", p) => Centroid::Thresholded {
-            fraction: p.unwrap_or(0.1),
-        },
-        ("weighted", p) => Centroid::Weighted {
-            fwhm_pixels: p.unwrap_or(4.0),
-        },
-        (other, _) => {
-            return Err(Error::invalid(
-                "sensor.lenslets.centroid",
-                format!("\"{other}\""),
-                "must be one of cog, thresholded, weighted",
-            ));
-        }
-    };
-    let photons = match cfg.magnitude {
-        Some(m) => photons_per_frame(
-            m,
-            Band::R,
-            cfg.bandwidth_m,
-            d * d,
-            cfg.throughput,
-            1.0 / design.params.rate_hz,
-        )?,
-        None => MAX_PHOTONS_PER_SUBAPERTURE,
-    };
-    let l = Lenslets {
-        wavelength_m: cfg.wavelength_m,
-        pixels_per_subaperture: cfg.pixels_per_subaperture,
-        pixel_scale_rad: cfg
-            .pixel_scale_arcsec
-            .map_or(cfg.wavelength_m / (2.0 * d), |a| (a / 3600.0).to_radians()),
-        photons_per_subaperture: photons,
-        read_noise_electrons: if cfg.magnitude.is_some() {
-            cfg.read_noise_electrons
-        } else {
-            0.0
-        },
-        centroid,
-    };
-    l.validate()?;
-    Ok(l)
+    Lenslets::from_config(cfg, design.sensor.subaperture_size(), design.params.rate_hz)
 }
 
 /// (peak, RMS) of |command| / stroke.

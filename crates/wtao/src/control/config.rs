@@ -1,0 +1,96 @@
+//! `[control]`: the controller of eqs. filterState2, wooferState, tweeterState with the leak γ and
+//! gain g of the stability section, as configured; [`ControlConfig::loop_params`] resolves the
+//! defaults into [`LoopParams`].
+
+use serde::{Deserialize, Serialize};
+
+use crate::Result;
+use crate::config::Check;
+use crate::control::law::Gains;
+use crate::control::ranges::{ALPHA, BETA, GAIN, LEAK, MAX_DELAY, RATE_HZ, Range};
+use crate::control::stability::LoopParams;
+
+/// `[control]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlConfig {
+    /// Crossover low-pass pole α, in [0, 1). Default: β (the paper matches α to the woofer).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub alpha: Option<f64>,
+    /// Woofer lag β, in [0, 1). Default exp(−T/τ) from `woofer.time_constant_s` and `rate_hz`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub beta: Option<f64>,
+    /// Integrator leak γ (of the tweeter, and of the woofer unless `gamma_woofer`), in [0, 1] (`control::ranges::LEAK`).
+    pub gamma: f64,
+    /// Loop gain g (of the tweeter, and of the woofer unless `gain_woofer`), in [0, 4] (`control::ranges::GAIN`; stability is the closed-loop analysis's answer).
+    pub gain: f64,
+    /// Woofer integrator leak, in [0, 1]. Default `gamma`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gamma_woofer: Option<f64>,
+    /// Woofer loop gain, in [0, 4]. Default `gain`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gain_woofer: Option<f64>,
+    /// Frames of delay beyond the paper's one (0 to 64, `control::ranges::MAX_DELAY`). Default 0.
+    #[serde(default)]
+    pub delay_frames: u32,
+    /// Frame rate 1/T, Hz (> 0).
+    pub rate_hz: f64,
+}
+
+impl ControlConfig {
+    /// Checks every key against its [`crate::control::ranges`] constant.
+    pub(crate) fn validate(&self, v: &Check) -> Result<()> {
+        let within = |k: &str, x: f64, r: Range| {
+            if r.contains(x) {
+                Ok(())
+            } else {
+                Err(v.err(k, x, r.allowed()))
+            }
+        };
+        within("control.rate_hz", self.rate_hz, RATE_HZ)?;
+        if let Some(a) = self.alpha {
+            within("control.alpha", a, ALPHA)?;
+        }
+        if let Some(b) = self.beta {
+            within("control.beta", b, BETA)?;
+        }
+        within("control.gamma", self.gamma, LEAK)?;
+        within("control.gain", self.gain, GAIN)?;
+        if let Some(g) = self.gamma_woofer {
+            within("control.gamma_woofer", g, LEAK)?;
+        }
+        if let Some(g) = self.gain_woofer {
+            within("control.gain_woofer", g, GAIN)?;
+        }
+        v.int_range(
+            "control.delay_frames",
+            self.delay_frames as usize,
+            0,
+            MAX_DELAY,
+        )
+    }
+
+    /// The loop parameters with defaults resolved for a woofer of time constant `woofer_tau_s`:
+    /// β = exp(−T/τ) (eq. wooferLag) unless given (0 when τ = 0), α = β unless given, woofer leak
+    /// and gain = the tweeter's unless given.
+    pub fn loop_params(&self, woofer_tau_s: f64) -> LoopParams {
+        let period_s = 1.0 / self.rate_hz;
+        let beta = self.beta.unwrap_or(if woofer_tau_s > 0.0 {
+            (-period_s / woofer_tau_s).exp()
+        } else {
+            0.0
+        });
+        LoopParams {
+            gains: Gains {
+                alpha: self.alpha.unwrap_or(beta),
+                gamma_tweeter: self.gamma,
+                gamma_woofer: self.gamma_woofer.unwrap_or(self.gamma),
+                gain_tweeter: self.gain,
+                gain_woofer: self.gain_woofer.unwrap_or(self.gain),
+            },
+            beta,
+            delay: self.delay_frames as usize,
+            rate_hz: self.rate_hz,
+        }
+    }
+}
