@@ -17,11 +17,12 @@ use std::time::Instant;
 use faer::Mat;
 use faer::sparse::SparseColMatRef;
 
+use crate::atmosphere::VonKarman;
 use crate::config::SystemConfig;
 use crate::control::law::Matrices;
 use crate::control::stability::{Eigenvalue, LoopParams, Spectrum, StateSpace};
 use crate::io::fits;
-use crate::modes::{self, CrossFit, ModeBasis, Truncation, Turbulence};
+use crate::modes::{self, CrossFit, ModeBasis, Truncation};
 use crate::modes::{Basis, BasisConfig};
 use crate::optics::mirror::{self, Mirror, Stroke};
 use crate::optics::mirror::{InfluenceConfig, MirrorConfig};
@@ -32,9 +33,6 @@ use crate::sensing::reconstructor::ReconstructorKind;
 use crate::sensing::reconstructor::{self, ActuatorPenalty, Diagnostics, Method};
 use crate::sensing::shack_hartmann::ShackHartmann;
 use crate::{Error, Result};
-
-/// Wavelength at which r0 is given in the configuration (m).
-pub const R0_WAVELENGTH_M: f64 = 0.5e-6;
 
 /// Largest influence cube written to a design file, in values (2²⁵ values = 256 MiB of f64).
 pub const MAX_INFLUENCE_CUBE: usize = 1 << 25;
@@ -190,7 +188,7 @@ impl Design {
             cfg.sensor.valid_fraction,
         )?;
         let points: Vec<(f64, f64)> = pupil.positions().iter().map(|p| (p[0], p[1])).collect();
-        let turbulence = turbulence(cfg);
+        let turbulence = turbulence(cfg)?;
         stages.mark("pupil, mirrors, sensor");
 
         let r_t = tweeter.opd_influence().as_ref();
@@ -678,7 +676,7 @@ pub fn mirror_basis(
         })),
         threshold: None,
     };
-    let turbulence = turbulence(cfg);
+    let turbulence = turbulence(cfg)?;
     let b = select_basis(
         &bc,
         &space,
@@ -708,13 +706,14 @@ pub fn write_modes(path: &Path, pupil: &Pupil, basis: &ModeBasis) -> Result<()> 
     fits::write_mode_cube(path, cube.as_ref(), n, "m", &keys)
 }
 
-fn turbulence(cfg: &SystemConfig) -> Option<Turbulence> {
-    cfg.atmosphere.as_ref().map(|a| Turbulence {
-        r0: a.r0_m,
-        wavelength: R0_WAVELENGTH_M,
-        // A finite outer scale keeps piston-like covariances finite; 10 km is Kolmogorov in practice.
-        outer_scale: if a.l0_m.is_finite() { a.l0_m } else { 1e4 },
-    })
+fn turbulence(cfg: &SystemConfig) -> Result<Option<VonKarman>> {
+    cfg.atmosphere
+        .as_ref()
+        .map(|a| {
+            // A finite outer scale keeps piston-like covariances finite; 10 km is Kolmogorov in practice.
+            VonKarman::new(a.r0_m, if a.l0_m.is_finite() { a.l0_m } else { 1e4 })
+        })
+        .transpose()
 }
 
 fn influence_cube(
@@ -789,7 +788,7 @@ fn select_basis(
     space: &ModeBasis,
     points: &[(f64, f64)],
     pupil: &Pupil,
-    turbulence: Option<&Turbulence>,
+    turbulence: Option<&VonKarman>,
     default_count: usize,
     key: &str,
 ) -> Result<ModeBasis> {
@@ -909,7 +908,7 @@ fn build_reconstructor(
     t_modes: &ModeBasis,
     tweeter: &Mirror,
     points: &[(f64, f64)],
-    turbulence: Option<&Turbulence>,
+    turbulence: Option<&VonKarman>,
 ) -> Result<reconstructor::Reconstructor> {
     let r = &cfg.reconstructor;
     let relative = matches!(r.kind, ReconstructorKind::Tikhonov { .. })

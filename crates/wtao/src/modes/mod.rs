@@ -54,7 +54,7 @@
 
 pub mod zernike;
 
-use crate::atmosphere::bessel_k;
+use crate::atmosphere::{VonKarman, phase_to_opd};
 use crate::config::Check;
 use crate::{Error, Result};
 use faer::linalg::matmul::matmul;
@@ -648,62 +648,10 @@ pub fn zernike_modes(
     )
 }
 
-/// Atmospheric turbulence statistics for covariances: von Kármán phase with Fried parameter
-/// `r0` (metres, at `wavelength` metres) and outer scale `outer_scale` (metres).
-///
-/// Kolmogorov turbulence is the limit of infinite outer scale; its piston variance is
-/// infinite, so use a large but finite outer scale (piston-like modes then get a variance that
-/// grows as `L0^(5/3)`, the others converge).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Turbulence {
-    /// Fried parameter in metres at `wavelength`.
-    pub r0: f64,
-    /// Wavelength at which `r0` is given, in metres (e.g. 0.5e-6).
-    pub wavelength: f64,
-    /// Outer scale `L0` in metres.
-    pub outer_scale: f64,
-}
-
-impl Turbulence {
-    fn check(&self) -> Result<()> {
-        for (name, v) in [
-            ("r0", self.r0),
-            ("wavelength", self.wavelength),
-            ("outer_scale", self.outer_scale),
-        ] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(Error::invalid(name, v, "must be finite and > 0 (metres)"));
-            }
-        }
-        Ok(())
-    }
-
-    /// Optical-path covariance `B(r)` in m² between two points `r` metres apart:
-    /// `B(r) = c (L0/r0)^(5/3) u^(5/6) K_(5/6)(u) (lambda / 2 pi)²`, `u = 2 pi r / L0`,
-    /// `c = 2 pi 0.02290 / (2^(5/6) Gamma(11/6))`, from the von Kármán spectrum
-    /// `0.02290 r0^(-5/3) (f² + L0⁻²)^(-11/6)`.
-    pub fn covariance(&self, r: f64) -> f64 {
-        use crate::modes::zernike::gamma;
-        use std::f64::consts::PI;
-        let nu = 5.0 / 6.0;
-        let c_spec = (24.0 / 5.0 * gamma(6.0 / 5.0)).powf(5.0 / 6.0) * gamma(11.0 / 6.0).powi(2)
-            / (2.0 * PI.powf(11.0 / 3.0));
-        let c = 2.0 * PI * c_spec / (2f64.powf(nu) * gamma(11.0 / 6.0));
-        let u = 2.0 * PI * r.abs() / self.outer_scale;
-        let unuk = if u == 0.0 {
-            2f64.powf(nu - 1.0) * gamma(nu)
-        } else {
-            u.powf(nu) * bessel_k(nu, u)
-        };
-        let to_opd = (self.wavelength / (2.0 * PI)).powi(2);
-        c * (self.outer_scale / self.r0).powf(5.0 / 3.0) * unuk * to_opd
-    }
-
-    /// The optical-path structure function `D(r) = 2 (B(0) - B(r))` in m²; for
-    /// `r << L0` it tends to `6.88 (r/r0)^(5/3) (lambda / 2 pi)²`.
-    pub fn structure_function(&self, r: f64) -> f64 {
-        2.0 * (self.covariance(0.0) - self.covariance(r))
-    }
+/// Optical-path covariance `B(r)` in m² between two points `r` metres apart: the phase covariance
+/// of [`VonKarman::covariance`] (rad² at 500 nm) times (λ_ref / 2π)².
+fn opd_covariance(turbulence: &VonKarman, r: f64) -> f64 {
+    turbulence.covariance(r) * phase_to_opd(1.0).powi(2)
 }
 
 /// Covariance (modes × modes, m²) of the least-squares coefficients of von Kármán turbulence on
@@ -716,9 +664,15 @@ impl Turbulence {
 pub fn modal_covariance(
     basis: &ModeBasis,
     points: &[(f64, f64)],
-    turbulence: &Turbulence,
+    turbulence: &VonKarman,
 ) -> Result<Mat<f64>> {
-    turbulence.check()?;
+    if !turbulence.outer_scale().is_finite() {
+        return Err(Error::invalid(
+            "outer scale L0",
+            turbulence.outer_scale(),
+            "must be finite for a covariance (piston's variance grows as L0^(5/3))",
+        ));
+    }
     if points.len() != basis.n_points() {
         return Err(Error::shape(
             "points against the basis' pupil points",
@@ -751,7 +705,7 @@ pub fn modal_covariance(
 pub fn kl_modes(
     space: &ModeBasis,
     points: &[(f64, f64)],
-    turbulence: &Turbulence,
+    turbulence: &VonKarman,
     truncation: Truncation,
 ) -> Result<ModeBasis> {
     if !space.orthonormal {
@@ -1441,7 +1395,7 @@ impl Grid {
     }
 
     /// `K X` at the grid's points for each column of `x` (points × k), `K_pq = B(x_p - x_q)`.
-    fn convolve(&self, x: MatRef<'_, f64>, turb: &Turbulence) -> Mat<f64> {
+    fn convolve(&self, x: MatRef<'_, f64>, turb: &VonKarman) -> Mat<f64> {
         let p = (2 * self.nx.max(self.ny) - 1).next_power_of_two();
         let mut planner = FftPlanner::<f64>::new();
         let fwd = planner.plan_fft_forward(p);
@@ -1454,7 +1408,8 @@ impl Grid {
         // Kernel, wrapped: offsets -(n-1)..=(n-1) on each axis; values from a quadrant table.
         let table: Vec<f64> = (0..self.ny * self.nx)
             .map(|k| {
-                turb.covariance(
+                opd_covariance(
+                    turb,
                     ((k % self.nx) as f64 * self.dx).hypot((k / self.nx) as f64 * self.dy),
                 )
             })
@@ -1858,6 +1813,7 @@ pub(crate) mod tests {
 
     #[test]
     fn bessel_k_matches_closed_forms() {
+        use crate::atmosphere::bessel_k;
         for &x in &[1e-4, 0.01, 0.3, 1.0, 4.0, 20.0] {
             let half = (std::f64::consts::PI / (2.0 * x)).sqrt() * (-x).exp();
             assert!((bessel_k(0.5, x) - half).abs() < 1e-12 * half, "K_1/2({x})");
@@ -1873,16 +1829,11 @@ pub(crate) mod tests {
     fn von_karman_structure_function_tends_to_kolmogorov() {
         // D(r) = 6.8839 (r/r0)^(5/3) [1 - 1.4853 (r/L0)^(1/3) + O((r/L0)^2)] for r << L0, from
         // the small-argument series of u^(5/6) K_(5/6)(u).
-        let t = Turbulence {
-            r0: 0.1,
-            wavelength: 0.5e-6,
-            outer_scale: 1e3,
-        };
-        let to_rad = (2.0 * std::f64::consts::PI / t.wavelength).powi(2);
+        let t = VonKarman::new(0.1, 1e3).unwrap();
         for &r in &[1e-3, 1e-2, 1e-1] {
-            let d = t.structure_function(r) * to_rad;
-            let k = 6.8839 * (r / t.r0).powf(5.0 / 3.0);
-            let series = 1.0 - 1.4853 * (r / t.outer_scale).powf(1.0 / 3.0);
+            let d = t.structure_function(r);
+            let k = 6.8839 * (r / t.r0()).powf(5.0 / 3.0);
+            let series = 1.0 - 1.4853 * (r / t.outer_scale()).powf(1.0 / 3.0);
             assert!(
                 (d / k - series).abs() < 5e-4,
                 "r = {r}: D/D_K = {} vs {series}",
@@ -1890,11 +1841,9 @@ pub(crate) mod tests {
             );
         }
         // Saturates at 2 B(0) far beyond the outer scale.
-        let far = Turbulence {
-            outer_scale: 1.0,
-            ..t
-        };
+        let far = VonKarman::new(0.1, 1.0).unwrap();
         assert!((far.structure_function(50.0) / (2.0 * far.covariance(0.0)) - 1.0).abs() < 1e-9);
+        // The modal covariance needs a finite outer scale.
         assert!(
             modal_covariance(
                 &natural_modes(
@@ -1904,7 +1853,7 @@ pub(crate) mod tests {
                 )
                 .unwrap(),
                 &[(0.0, 0.0)],
-                &Turbulence { r0: -1.0, ..t }
+                &VonKarman::new(0.1, f64::INFINITY).unwrap()
             )
             .is_err()
         );
@@ -1918,18 +1867,14 @@ pub(crate) mod tests {
         let w: Vec<f64> = (0..pts.len())
             .map(|i| 1.0 + 0.5 * ((i % 4) as f64))
             .collect();
-        let t = Turbulence {
-            r0: 0.15,
-            wavelength: 0.5e-6,
-            outer_scale: 20.0,
-        };
+        let t = VonKarman::new(0.15, 20.0).unwrap();
         let b = natural_modes(&r.as_ref(), &w, Truncation::Count(12)).unwrap();
         let fft = modal_covariance(&b, &pts, &t).unwrap();
         // Direct: sum_pq w_p w_q b_ip b_jq B(|x_p - x_q|).
         let wn = b.weights();
         let np = pts.len();
         let kmat = Mat::from_fn(np, np, |p, q| {
-            t.covariance((pts[p].0 - pts[q].0).hypot(pts[p].1 - pts[q].1))
+            opd_covariance(&t, (pts[p].0 - pts[q].0).hypot(pts[p].1 - pts[q].1))
         });
         let wb = scale_rows(b.modes(), wn);
         let direct = wb.transpose() * &kmat * &wb;
@@ -1948,11 +1893,7 @@ pub(crate) mod tests {
         let r = gaussian(&pts, 8, d, 0.2);
         let w = vec![1.0; pts.len()];
         let space = natural_modes(&r.as_ref(), &w, Truncation::All).unwrap();
-        let t = Turbulence {
-            r0: 0.1,
-            wavelength: 0.5e-6,
-            outer_scale: 30.0,
-        };
+        let t = VonKarman::new(0.1, 30.0).unwrap();
         let kl = kl_modes(&space, &pts, &t, Truncation::Count(20)).unwrap();
         assert_eq!(kl.n_modes(), 20);
         assert!(identity_error(kl.gram().as_ref()) < 1e-10);

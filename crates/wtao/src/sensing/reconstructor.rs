@@ -915,18 +915,15 @@ mod tests {
 
     #[test]
     fn minimum_variance_is_eq_h_with_the_kolmogorov_prior() {
-        use crate::modes::{Turbulence, modal_covariance};
+        use crate::atmosphere::VonKarman;
+        use crate::modes::modal_covariance;
         let (n, d) = (24, 2.0);
         let pts = pupil(n, d, 0.0);
         let r = gaussian(&pts, 9, d, 0.15);
         let w = vec![1.0; pts.len()];
         let b = natural_modes(&r.as_ref(), &w, Truncation::Count(40)).unwrap();
         let h = shack_hartmann(&pts, n, d, 3) * b.modes();
-        let turb = Turbulence {
-            r0: 0.1,
-            wavelength: 0.5e-6,
-            outer_scale: 30.0,
-        };
+        let turb = VonKarman::new(0.1, 30.0).unwrap();
         let c = modal_covariance(&b, &pts, &turb).unwrap();
         let sigma = 1e-7; // slope noise (rad of tilt)
         let mv = build(
@@ -1128,7 +1125,8 @@ mod tests {
     #[test]
     #[ignore]
     fn shaneao_size_timings() {
-        use crate::modes::{Turbulence, kl_modes, modal_covariance, shared_modes};
+        use crate::atmosphere::VonKarman;
+        use crate::modes::{kl_modes, modal_covariance, shared_modes};
         use std::time::Instant;
         let (n, d) = (128, 3.0);
         let pts = pupil(n, d, 0.25);
@@ -1156,11 +1154,7 @@ mod tests {
             wsp.n_modes(),
             t.elapsed()
         );
-        let turb = Turbulence {
-            r0: 0.12,
-            wavelength: 0.5e-6,
-            outer_scale: 30.0,
-        };
+        let turb = VonKarman::new(0.12, 30.0).unwrap();
         let t = Instant::now();
         let kl = kl_modes(&tsp, &pts, &turb, Truncation::Count(300)).unwrap();
         println!(
