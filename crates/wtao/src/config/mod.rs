@@ -995,6 +995,55 @@ direction_deg = 90.0
     }
 
     #[test]
+    fn kind_only_keys_are_enum_variants() {
+        use crate::sensing::diffractive::Centroid;
+        let lens = |keys: &str| {
+            with(
+                "[control]",
+                &format!("[sensor.lenslets]\n{keys}\n[control]"),
+            )
+        };
+        let cfg = parse(&lens("centroid = \"weighted\"")).unwrap();
+        let l = cfg.sensor.lenslets.as_ref().unwrap();
+        assert_eq!(l.centroid, Centroid::Weighted { fwhm_pixels: 4.0 });
+        assert_eq!(parse(&cfg.to_toml().unwrap()).unwrap(), cfg);
+        let cfg = parse(&lens(
+            "centroid = \"thresholded\"\ncentroid_parameter = 0.2",
+        ))
+        .unwrap();
+        let l = cfg.sensor.lenslets.as_ref().unwrap();
+        assert_eq!(l.centroid, Centroid::Thresholded { fraction: 0.2 });
+        let (_, key, value, allowed) = config_err(&lens("centroid = \"median\""));
+        assert_eq!(
+            (key.as_str(), value.as_str()),
+            ("sensor.lenslets.centroid", "\"median\"")
+        );
+        assert!(allowed.contains("cog, thresholded, weighted"), "{allowed}");
+        let (_, key, _, allowed) = config_err(&lens("centroid_parameter = 2.0"));
+        assert_eq!(key, "sensor.lenslets.centroid_parameter");
+        assert!(allowed.contains("only applies"), "{allowed}");
+        let (_, key, value, _) = config_err(&with("coupling = 0.15\n", ""));
+        assert_eq!(
+            (key.as_str(), value.as_str()),
+            ("tweeter.influence.coupling", "(missing)")
+        );
+        let (_, key, _, allowed) = config_err(&with("kind = \"tsvd\"", "kind = \"svd\""));
+        assert_eq!(key, "reconstructor.kind");
+        assert!(
+            allowed.contains("least-squares, tsvd, tikhonov, map"),
+            "{allowed}"
+        );
+        let cal = "[sensor.calibration]\nkind = \"measured\"\n[sensor]";
+        let (_, key, value, _) = config_err(&with("[sensor]", cal));
+        assert_eq!(
+            (key.as_str(), value.as_str()),
+            ("sensor.calibration.file", "(missing)")
+        );
+        let v = Check { file: "default" };
+        AtmosphereConfig::default().validate(&v).unwrap();
+    }
+
+    #[test]
     fn measured_files_are_checked_against_the_system() {
         use crate::io::fits::{self, Hdu};
         let dir = tempfile::tempdir().unwrap();
