@@ -700,7 +700,7 @@ impl From<MirrorConfig> for MirrorToml {
 
 impl MirrorConfig {
     /// Actuator centres on the pupil ([`Layout::positions`] at this pitch); empty for a layout
-    /// that [`MirrorConfig::validate`] refuses.
+    /// that [`crate::config::SystemConfig::validate`] refuses.
     pub fn actuator_positions(&self) -> Vec<[f64; 2]> {
         self.layout.positions(self.pitch_m).unwrap_or_default()
     }

@@ -55,8 +55,7 @@ use rand_chacha::ChaCha8Rng;
 use rustfft::FftPlanner;
 use rustfft::num_complex::Complex64;
 
-use crate::atmosphere::AtmosphereConfig;
-use crate::atmosphere::{Atmosphere, Layer, VonKarman};
+use crate::atmosphere::{Atmosphere, AtmosphereConfig, Layer, VonKarman};
 use crate::control::law::{Controller, Strategy};
 use crate::control::plant::Plant;
 use crate::design::Design;
