@@ -586,7 +586,7 @@ pub const RT_DESIGN_HDUS: [&str; 8] = ["A_T", "A_W", "H_T", "H_W", "RECON", "M_T
 /// let design = RtDesign::read("design.fits".as_ref())?;
 /// let mut options = design.options(); // β and delay of the file; 1 thread, f32
 /// options.threads = 2;
-/// let strokes = design.strokes.expect("the file carries STROKE_T and STROKE_W");
+/// let strokes = design.strokes.clone().expect("the file carries STROKE_T and STROKE_W");
 /// let mut rt = RtController::from_design(&design, strokes, options)?;
 /// let (tweeter, woofer) = rt.step(&vec![0.0; rt.shape().slopes])?;
 /// # Ok::<(), wtao::Error>(())

@@ -50,7 +50,7 @@ use fitsio_pure::header::Card;
 use fitsio_pure::image_writer::ImageWriter;
 use fitsio_pure::value::Value;
 
-use crate::config::ControlParams;
+use crate::control::stability::LoopParams;
 use crate::{Error, Result};
 
 /// The value of a header key.
@@ -157,21 +157,22 @@ const RESERVED: [&str; 12] = [
 
 /// The controller parameters as primary-header keys: `ALPHA`, `BETA`, `GAMMA`, `GAIN`, `GAMMA_W`,
 /// `GAIN_W`, `DELAY`, `RATE`.
-pub fn control_keys(p: &ControlParams) -> Vec<Key> {
+pub fn control_keys(p: &LoopParams) -> Vec<Key> {
+    let g = &p.gains;
     vec![
         Key::float(
             "ALPHA",
-            p.alpha,
+            g.alpha,
             "crossover low-pass pole alpha (filterState2)",
         ),
         Key::float("BETA", p.beta, "woofer lag beta = exp(-T/tau) (wooferLag)"),
-        Key::float("GAMMA", p.gamma, "tweeter integrator leak gamma"),
-        Key::float("GAIN", p.gain, "tweeter loop gain g"),
-        Key::float("GAMMA_W", p.gamma_woofer, "woofer integrator leak"),
-        Key::float("GAIN_W", p.gain_woofer, "woofer loop gain"),
+        Key::float("GAMMA", g.gamma_tweeter, "tweeter integrator leak gamma"),
+        Key::float("GAIN", g.gain_tweeter, "tweeter loop gain g"),
+        Key::float("GAMMA_W", g.gamma_woofer, "woofer integrator leak"),
+        Key::float("GAIN_W", g.gain_woofer, "woofer loop gain"),
         Key::int(
             "DELAY",
-            i64::from(p.delay_frames),
+            p.delay as i64,
             "frames of delay beyond the paper's one",
         ),
         Key::float("RATE", p.rate_hz, "frame rate [Hz]"),
@@ -410,7 +411,7 @@ pub fn write(path: &Path, primary_keys: &[Key], hdus: &[Hdu<'_>]) -> Result<()> 
 /// header, then `hdus` (named as in the module table).
 pub fn write_design(
     path: &Path,
-    params: &ControlParams,
+    params: &LoopParams,
     extra_keys: &[Key],
     hdus: &[Hdu<'_>],
 ) -> Result<()> {
@@ -997,17 +998,18 @@ pub fn read_interaction_matrix(
 mod tests {
     use super::*;
 
-    fn params() -> ControlParams {
-        ControlParams {
-            alpha: 0.82,
+    fn params() -> LoopParams {
+        LoopParams {
+            gains: crate::control::law::Gains {
+                alpha: 0.82,
+                gamma_tweeter: 0.99,
+                gamma_woofer: 0.995,
+                gain_tweeter: 0.4,
+                gain_woofer: 0.3,
+            },
             beta: (-0.2f64).exp(),
-            gamma: 0.99,
-            gain: 0.4,
-            gamma_woofer: 0.995,
-            gain_woofer: 0.3,
-            delay_frames: 1,
+            delay: 1,
             rate_hz: 1000.0,
-            period_s: 1e-3,
         }
     }
 
@@ -1076,7 +1078,7 @@ mod tests {
             "names are case-insensitive"
         );
         let p = params();
-        assert_eq!(c.key_f64("ALPHA").unwrap(), p.alpha);
+        assert_eq!(c.key_f64("ALPHA").unwrap(), p.gains.alpha);
         assert_eq!(
             c.key_f64("BETA").unwrap(),
             p.beta,

@@ -364,20 +364,15 @@ fn rtc_synthetic_controller_steps_on_several_threads() {
 
 mod design_file {
     use super::*;
-    use crate::config::ControlParams;
+    use crate::control::stability::LoopParams;
     use crate::io::fits::{self, Hdu, Key};
 
-    fn params(gains: Gains) -> ControlParams {
-        ControlParams {
-            alpha: gains.alpha,
+    fn params(gains: Gains) -> LoopParams {
+        LoopParams {
+            gains,
             beta: 0.82,
-            gamma: gains.gamma_tweeter,
-            gain: gains.gain_tweeter,
-            gamma_woofer: gains.gamma_woofer,
-            gain_woofer: gains.gain_woofer,
-            delay_frames: 0,
+            delay: 0,
             rate_hz: 1000.0,
-            period_s: 1e-3,
         }
     }
 
@@ -504,7 +499,7 @@ mod design_file {
         assert!(RtController::from_design_file(&path, Some(big(&m))).is_ok());
         // A gain out of range in the header.
         let mut p = params(gains);
-        p.gain = 7.0;
+        p.gains.gain_tweeter = 7.0;
         fits::write_design(
             &path,
             &p,

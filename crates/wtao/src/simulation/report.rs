@@ -6,7 +6,7 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use crate::config::AtmosphereConfig;
+use crate::atmosphere::AtmosphereConfig;
 use crate::control::law::Strategy;
 use crate::io::fits::{self, Hdu, Key};
 use crate::io::output::write_atomic;

@@ -10,7 +10,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use rayon::prelude::*;
 
 use crate::Result;
-use crate::config::{AtmosphereConfig, SystemConfig};
+use crate::atmosphere::AtmosphereConfig;
+use crate::config::SystemConfig;
 use crate::control::law::Strategy;
 use crate::design::Design;
 use crate::io::telemetry::{FitsSink, RecordLayout, Telemetry, TelemetrySummary};
@@ -242,22 +243,4 @@ pub fn run(
         telemetry: None,
         interrupted: stop.load(Ordering::Relaxed),
     })
-}
-
-impl Default for AtmosphereConfig {
-    /// One ground layer at 10 m/s, r0 = 0.12 m at 500 nm, Kolmogorov (L0 infinite), seed 1: the
-    /// atmosphere of a system whose TOML has none.
-    fn default() -> AtmosphereConfig {
-        AtmosphereConfig {
-            r0_m: 0.12,
-            l0_m: f64::INFINITY,
-            seed: 1,
-            layers: vec![crate::config::LayerConfig {
-                weight: 1.0,
-                altitude_m: 0.0,
-                wind_speed_mps: 10.0,
-                direction_deg: 0.0,
-            }],
-        }
-    }
 }
