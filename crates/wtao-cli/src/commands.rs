@@ -11,7 +11,7 @@ use wtao::io::output::{check_writable, write_atomic};
 
 use wtao::config::SystemConfig;
 use wtao::config::presets;
-use wtao::design::{Design, FIT_WARNING, SENSED_WARNING, Which, mirror_basis, write_modes};
+use wtao::design::{Design, Which, median_and_max, mirror_basis, worst, write_modes};
 use wtao::modes::Basis;
 
 use crate::{BasisArg, Command, Failure, MirrorArg, SystemArgs, plot};
@@ -337,34 +337,6 @@ pub(crate) fn load_system(system: &SystemArgs) -> Result<(SystemConfig, String),
     }
 }
 
-fn stats(v: &[f64]) -> (f64, f64) {
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    let median = if s.is_empty() { 0.0 } else { s[s.len() / 2] };
-    (median, s.last().copied().unwrap_or(0.0))
-}
-
-/// Tweeter modes above which the closed loop's spectrum is slow unless the isolated tweeter modes
-/// split off (no extra delay, Gram–Schmidt and least squares: [`Design::spectrum`]).
-const SLOW_SPECTRUM_MODES: usize = 2000;
-
-/// Why `wtao design` skips the closed loop's spectrum (an eigenproblem of every mode state: more
-/// than 12 minutes at ELT size), or `None` when it is affordable.
-fn slow_spectrum(d: &Design) -> Option<String> {
-    let c = &d.config;
-    let splits = d.params.delay == 0
-        && c.modes.gram_schmidt
-        && c.reconstructor.kind == wtao::sensing::reconstructor::ReconstructorKind::LeastSquares;
-    let n = d.tweeter_modes.n_modes();
-    (!splits && n > SLOW_SPECTRUM_MODES).then(|| {
-        format!(
-            "{n} tweeter modes with a delay, no Gram–Schmidt or a regularised reconstructor make \
-             the full T an eigenproblem of {} states",
-            n + 3 * d.woofer_modes.n_modes() + d.matrices.h_t.nrows() * d.params.delay
-        )
-    })
-}
-
 fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<(), Failure> {
     check_writable(out, "--out")?;
     if let Some(dir) = plot_modes
@@ -377,7 +349,8 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
     }
     let (cfg, label) = load_system(system)?;
     let d = Design::build(&cfg)?;
-    let spectrum = match slow_spectrum(&d) {
+    let too_large = d.spectrum_too_large();
+    let spectrum = match too_large {
         None => Some(d.spectrum()?),
         Some(_) => None,
     };
@@ -410,50 +383,19 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
             r.petals_excluded
         );
     }
-    let (med, max) = stats(&r.woofer_fit_errors);
+    let (med, max) = median_and_max(&r.woofer_fit_errors);
     println!(
         "  woofer modes fitted by the tweeter: relative RMS fit error median {med:.4}, max {max:.4} ({:.1} / {:.1} nm RMS on a 1 µm RMS mode)",
         med * 1e3,
         max * 1e3
     );
-    let poor: Vec<String> = r
-        .woofer_fit_errors
-        .iter()
-        .enumerate()
-        .filter(|(_, e)| **e > FIT_WARNING)
-        .map(|(i, e)| format!("{i} ({e:.3})"))
-        .collect();
-    if !poor.is_empty() {
-        eprintln!(
-            "warning: {} woofer mode(s) are fitted by the tweeter with a relative error above {FIT_WARNING}: {}; the paper's key assumption (the tweeter can produce the woofer's modes) does not hold for them",
-            poor.len(),
-            poor.join(", ")
-        );
-    }
-    let (med, max) = stats(&r.woofer_sensed_errors);
-    let worst = r
-        .woofer_sensed_errors
-        .iter()
-        .enumerate()
-        .max_by(|a, b| a.1.total_cmp(b.1))
-        .map_or(0, |(i, _)| i);
+    let (med, max) = median_and_max(&r.woofer_sensed_errors);
+    let (worst_mode, _) = worst(&r.woofer_sensed_errors);
     println!(
-        "  woofer modes as the sensor sees them through H_t† (against their tweeter fit): relative error median {med:.3}, max {max:.3} (mode {worst})"
+        "  woofer modes as the sensor sees them through H_t† (against their tweeter fit): relative error median {med:.3}, max {max:.3} (mode {worst_mode})"
     );
-    let unlike = r
-        .woofer_sensed_errors
-        .iter()
-        .filter(|e| **e > SENSED_WARNING)
-        .count();
-    if unlike > 0 {
-        let hint = if d.pupil.petal_count() == r.petals_excluded {
-            ""
-        } else {
-            "; the spider vanes' petal pistons are among the tweeter's modes, which modes.exclude_petals = true (with modes.gram_schmidt) leaves out"
-        };
-        eprintln!(
-            "warning: the sensor sees {unlike} woofer mode(s) unlike their tweeter fit (relative error above {SENSED_WARNING}, worst {max:.2} for mode {worst}): the slopes of their tweeter-fit residual reconstruct to other tweeter modes, so the loop hands them between the mirrors imperfectly{hint}"
-        );
+    for w in d.warnings() {
+        eprintln!("warning: {w}");
     }
     if let Some(e) = r.c_wt_identity_error {
         println!("  Gram–Schmidt: C_wt = [I 0] to {e:.1e}");
@@ -464,15 +406,15 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
     );
     let rd = &r.reconstructor;
     println!(
-        "  H_t: condition number {:.1}; H_w: {:.1}; reconstructor {:?}: system condition {:.1}, noise propagation trace(H†H†ᵀ) = {:.4e} (m RMS per rad)²",
+        "  H_t: condition number {:.1}; H_w: {:.1}; reconstructor {}: system condition {:.1}, noise propagation trace(H†H†ᵀ) = {:.4e} (m RMS per rad)²",
         rd.condition_h,
         r.condition_h_w,
-        cfg.reconstructor.kind,
+        cfg.reconstructor.kind.name(),
         rd.condition_system,
         rd.noise_propagation
     );
     let p = &d.params;
-    match (&spectrum, slow_spectrum(&d)) {
+    match (&spectrum, too_large) {
         (Some(spectrum), _) => println!(
             "  closed loop ({}): full T of {} states: spectral radius {:.6}, controllable {:.6} → {}",
             p,
@@ -493,8 +435,13 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
     }
     let skipped = d.write_fits(out)?;
     println!(
-        "  built in {:.2} s; wrote {}",
+        "  built in {:.2} s ({}); wrote {}",
         r.build_seconds,
+        r.stage_seconds
+            .iter()
+            .map(|(name, s)| format!("{name} {s:.2}"))
+            .collect::<Vec<_>>()
+            .join(", "),
         out.display()
     );
     for s in skipped {

@@ -319,7 +319,9 @@ fn main() -> ExitCode {
         }
     };
     plot::register_font();
-    wtao::use_sequential_linear_algebra();
+    // The design's large products and decompositions may use every core; per-frame work takes
+    // its threads from its own flags.
+    wtao::set_threads(std::thread::available_parallelism().map_or(1, |n| n.get()));
     let result = match cli.command {
         TopCommand::Core(command) => commands::run(command),
         TopCommand::Bench(bench) => bench_cmd::run(bench),

@@ -134,15 +134,16 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
     if !args.json {
         eprintln!("wtao simulate: {label}: building the design …");
     }
+    let threads = args.threads.map_or_else(
+        || std::thread::available_parallelism().map_or(1, |n| n.get()),
+        usize::from,
+    );
+    wtao::set_threads(threads);
     let design = Design::build(&plan.config)?;
     let lenslets = plan.lenslets(&design)?;
     if let Some(w) = lenslets.as_ref().and_then(faint_star_warning) {
         eprintln!("warning: {w}");
     }
-    let threads = args.threads.map_or_else(
-        || std::thread::available_parallelism().map_or(1, |n| n.get()),
-        usize::from,
-    );
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()

@@ -73,6 +73,27 @@ pub const FIT_WARNING: f64 = 0.1;
 /// tweeter fit (shaneao's worst is 0.06).
 pub const SENSED_WARNING: f64 = 0.2;
 
+/// Tweeter modes above which the closed loop's spectrum is slow unless the isolated tweeter modes
+/// split off (no extra delay, Gram–Schmidt and least squares: [`Design::spectrum`]).
+pub const SLOW_SPECTRUM_MODES: usize = 2000;
+
+/// The median and the largest value of `v` (0, 0 when empty).
+pub fn median_and_max(v: &[f64]) -> (f64, f64) {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let median = if s.is_empty() { 0.0 } else { s[s.len() / 2] };
+    (median, s.last().copied().unwrap_or(0.0))
+}
+
+/// The index and value of the largest entry of `v` ((0, 0) when empty).
+pub fn worst(v: &[f64]) -> (usize, f64) {
+    v.iter()
+        .copied()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .unwrap_or((0, 0.0))
+}
+
 /// A built system: optics, modes, matrices and the loop parameters, with the diagnostics.
 #[derive(Debug)]
 pub struct Design {
@@ -133,15 +154,10 @@ pub struct Report {
     pub stage_seconds: Vec<(&'static str, f64)>,
 }
 
-/// Set this environment variable (to anything) to have [`Design::build`] print each stage's time
-/// to stderr as it finishes: progress for a user waiting on a large design.
-pub const STAGE_TIMES_ENV: &str = "WTAO_STAGE_TIMES";
-
 /// Wall-clock times of the stages of a build.
 struct Stages {
     last: Instant,
     done: Vec<(&'static str, f64)>,
-    print: bool,
 }
 
 impl Stages {
@@ -149,16 +165,12 @@ impl Stages {
         Stages {
             last: Instant::now(),
             done: vec![],
-            print: std::env::var_os(STAGE_TIMES_ENV).is_some(),
         }
     }
     fn mark(&mut self, name: &'static str) {
         let now = Instant::now();
         let dt = (now - self.last).as_secs_f64();
         self.last = now;
-        if self.print {
-            eprintln!("wtao design: {name}: {dt:.2} s");
-        }
         self.done.push((name, dt));
     }
 }
@@ -376,6 +388,70 @@ impl Design {
         })
     }
 
+    /// Why the full closed loop's spectrum is not analysed by default (an eigenproblem of every
+    /// mode state: more than 12 minutes at ELT size), or `None` when it is affordable.
+    pub fn spectrum_too_large(&self) -> Option<String> {
+        let c = &self.config;
+        let splits = self.params.delay == 0
+            && c.modes.gram_schmidt
+            && c.reconstructor.kind
+                == crate::sensing::reconstructor::ReconstructorKind::LeastSquares;
+        let n = self.tweeter_modes.n_modes();
+        (!splits && n > SLOW_SPECTRUM_MODES).then(|| {
+            format!(
+                "{n} tweeter modes with a delay, no Gram–Schmidt or a regularised reconstructor make \
+                 the full T an eigenproblem of {} states",
+                n + 3 * self.woofer_modes.n_modes() + self.matrices.h_t.nrows() * self.params.delay
+            )
+        })
+    }
+
+    /// What a user must be warned of before trusting this design: woofer modes the tweeter fits
+    /// poorly (the paper's key assumption fails for them, [`FIT_WARNING`]) and woofer modes the
+    /// sensor sees unlike their tweeter fit ([`SENSED_WARNING`]), with the spider petals' part in
+    /// it when they are among the tweeter's modes.
+    pub fn warnings(&self) -> Vec<String> {
+        let r = &self.report;
+        let mut out = vec![];
+        let poor: Vec<String> = r
+            .woofer_fit_errors
+            .iter()
+            .enumerate()
+            .filter(|(_, e)| **e > FIT_WARNING)
+            .map(|(i, e)| format!("{i} ({e:.3})"))
+            .collect();
+        if !poor.is_empty() {
+            out.push(format!(
+                "{} woofer mode(s) are fitted by the tweeter with a relative error above \
+                 {FIT_WARNING}: {}; the paper's key assumption (the tweeter can produce the \
+                 woofer's modes) does not hold for them",
+                poor.len(),
+                poor.join(", ")
+            ));
+        }
+        let unlike = r
+            .woofer_sensed_errors
+            .iter()
+            .filter(|e| **e > SENSED_WARNING)
+            .count();
+        if unlike > 0 {
+            let (mode, max) = worst(&r.woofer_sensed_errors);
+            let hint = if self.pupil.petal_count() == r.petals_excluded {
+                ""
+            } else {
+                "; the spider vanes' petal pistons are among the tweeter's modes, which \
+                 modes.exclude_petals = true (with modes.gram_schmidt) leaves out"
+            };
+            out.push(format!(
+                "the sensor sees {unlike} woofer mode(s) unlike their tweeter fit (relative error \
+                 above {SENSED_WARNING}, worst {max:.2} for mode {mode}): the slopes of their \
+                 tweeter-fit residual reconstruct to other tweeter modes, so the loop hands them \
+                 between the mirrors imperfectly{hint}"
+            ));
+        }
+        out
+    }
+
     /// The eigenvalues of the full closed-loop matrix T over [a_t, a_w, v, ā_w (, delay)], each
     /// marked controllable or not, computed exactly from a smaller matrix.
     ///
@@ -560,11 +636,7 @@ fn isolated_modes_decouple(m: &Matrices, nw: usize) -> Result<bool> {
         m.recon.as_ref(),
         m.h_t.subcols(nw, nt - nw),
         1.0,
-        if work > 2e9 {
-            faer::Par::rayon(0)
-        } else {
-            faer::Par::Seq
-        },
+        crate::math::par_above(work, 2e9),
     );
     for j in 0..nt - nw {
         x[(nw + j, j)] -= 1.0;
@@ -1049,7 +1121,7 @@ mod tests {
     use crate::control::stability::StateSpace;
 
     fn shaneao() -> Design {
-        crate::use_sequential_linear_algebra();
+        crate::set_threads(1);
         Design::build(&crate::config::presets::get("shaneao").unwrap()).unwrap()
     }
 
@@ -1130,7 +1202,7 @@ mod tests {
     /// delay line is covered too).
     #[test]
     fn spectrum_from_the_modal_subspace_is_the_full_ts() {
-        crate::use_sequential_linear_algebra();
+        crate::set_threads(1);
         let mut cfg: SystemConfig = crate::config::presets::get("shaneao-8x").unwrap();
         cfg.control.delay_frames = 1;
         cfg.validate("test").unwrap();
@@ -1221,7 +1293,7 @@ mod tests {
     fn leaving_the_petals_out_of_the_tweeter_modes_conditions_a_spidered_pupil() {
         // shaneao behind four 0.2 m vanes (a subaperture is 0.19 m): with the petal pistons in
         // its own modes the tweeter makes patterns the sensor barely sees.
-        crate::use_sequential_linear_algebra();
+        crate::set_threads(1);
         let build = |exclude: bool| {
             let mut cfg: SystemConfig = crate::config::presets::get("shaneao").unwrap();
             cfg.telescope.spiders = Some(crate::optics::pupil::SpiderConfig {

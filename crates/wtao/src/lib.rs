@@ -33,8 +33,15 @@ pub mod simulation;
 
 pub use error::{Error, Result};
 
-/// Makes faer's decompositions run single-threaded (its default uses every core). Parallelism in
-/// wtao is explicit and coarse: rayon over independent runs or grid points, never nested inside.
-pub fn use_sequential_linear_algebra() {
-    faer::set_global_parallelism(faer::Par::Seq);
+/// Sets the threads that wtao's large dense products and decompositions (the design, the
+/// closed-loop spectrum) may use: the caller decides, once (1: sequential; faer's default is every
+/// core). Each large product still runs on one thread below a size where splitting pays
+/// ([`math::par_above`]); per-frame work (simulation, real time) never uses this: it takes its
+/// threads from its own options.
+pub fn set_threads(threads: usize) {
+    faer::set_global_parallelism(if threads > 1 {
+        faer::Par::rayon(threads)
+    } else {
+        faer::Par::Seq
+    });
 }

@@ -243,11 +243,7 @@ impl Samples {
 const PARALLEL_WORK: f64 = 2e9;
 
 fn par_for(work: f64) -> Par {
-    if work > PARALLEL_WORK {
-        Par::rayon(0)
-    } else {
-        Par::Seq
-    }
+    crate::math::par_above(work, PARALLEL_WORK)
 }
 
 /// `A B` (dense), parallel when large.

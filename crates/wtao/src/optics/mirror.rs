@@ -374,35 +374,6 @@ impl Mirror {
             }
         }
     }
-
-    /// Clips commands in place to ±stroke and returns how many were clipped. A non-finite command is
-    /// set to 0 and counted as clipped. Errors if the length is wrong.
-    pub fn clip(&self, commands: &mut [f64]) -> Result<usize> {
-        if commands.len() != self.n_actuators() {
-            return Err(Error::shape(
-                "mirror commands",
-                self.n_actuators(),
-                commands.len(),
-            ));
-        }
-        Ok(clip_to(commands, &self.stroke))
-    }
-}
-
-/// Clips each command to ±its stroke in place (a non-finite command becomes 0) and counts the
-/// clipped ones; shared by [`Mirror::clip`] and the controller's anti-windup.
-pub(crate) fn clip_to(commands: &mut [f64], stroke: &[f64]) -> usize {
-    let mut clipped = 0;
-    for (a, &s) in commands.iter_mut().zip(stroke) {
-        if !a.is_finite() {
-            *a = 0.0;
-            clipped += 1;
-        } else if a.abs() > s {
-            *a = s.copysign(*a);
-            clipped += 1;
-        }
-    }
-    clipped
 }
 
 /// CSC parts of R_opd, assembled column by column with sorted rows.
@@ -1256,7 +1227,7 @@ mod tests {
     }
 
     #[test]
-    fn clip_limits_to_stroke_and_counts() {
+    fn per_actuator_strokes_and_illumination() {
         let pupil = Pupil::new(16, 1.0, 0.0, None).unwrap();
         let stroke = Stroke::PerActuator(vec![1.0, 2.0, 3.0, 4.0]);
         let m = Mirror::new(
@@ -1267,11 +1238,7 @@ mod tests {
             &stroke,
         )
         .unwrap();
-        let mut c = vec![-1.5, 1.0, f64::NAN, 4.5];
-        assert_eq!(m.clip(&mut c).unwrap(), 3);
-        assert_eq!(c, vec![-1.0, 1.0, 0.0, 4.0]);
-        assert_eq!(m.clip(&mut c).unwrap(), 0);
-        assert!(m.clip(&mut [0.0; 3]).is_err());
+        assert_eq!(m.stroke(), &[1.0, 2.0, 3.0, 4.0]);
         assert_eq!(m.illuminated_actuators(), vec![0, 1, 2, 3]);
     }
 

@@ -163,11 +163,7 @@ pub fn build_with_penalties(
         let vs = Mat::from_fn(nm, k, |i, j| v[(i, j)] * f(sv[j]));
         let mut out = Mat::zeros(nm, ns);
         // Large products (ELT size: 4632 × 4632 × 9264) on faer's parallel path.
-        let par = if (nm * k) as f64 * ns as f64 > 2e9 {
-            faer::Par::rayon(0)
-        } else {
-            faer::Par::Seq
-        };
+        let par = crate::math::par_above((nm * k) as f64 * ns as f64, 2e9);
         faer::linalg::matmul::matmul(
             out.as_mut(),
             faer::Accum::Replace,
@@ -294,11 +290,7 @@ fn thin_svd(h: MatRef<'_, f64>) -> Result<(Vec<f64>, Mat<f64>, Mat<f64>)> {
     let (m, n) = h.shape();
     let k = m.min(n);
     let work = m as f64 * n as f64 * k as f64;
-    let par = if work > 1e10 {
-        faer::Par::rayon(0)
-    } else {
-        faer::Par::Seq
-    };
+    let par = crate::math::par_above(work, 1e10);
     let mut u = Mat::<f64>::zeros(m, k);
     let mut v = Mat::<f64>::zeros(n, k);
     let mut s = faer::diag::Diag::<f64>::zeros(k);

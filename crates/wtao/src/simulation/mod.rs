@@ -830,7 +830,7 @@ wind_speed_mps = 10.0
     /// modes, nothing clips, and the fighting mode stays at rounding level.
     #[test]
     fn woofer_tweeter_loop_corrects_and_the_woofer_takes_the_shared_modes() {
-        crate::use_sequential_linear_algebra();
+        crate::set_threads(1);
         let (d, atm) = small(1e-5, 0.99);
         let open = run(&d, &atm, Strategy::OpenLoop).summary;
         let wt = run(&d, &atm, Strategy::WooferTweeter);
@@ -858,7 +858,7 @@ wind_speed_mps = 10.0
     /// Each strategy splits the shared modes as its name says.
     #[test]
     fn strategies_split_the_shared_modes_as_named() {
-        crate::use_sequential_linear_algebra();
+        crate::set_threads(1);
         let (d, atm) = small(1e-5, 0.99);
         let only = run(&d, &atm, Strategy::TweeterOnly).summary;
         assert_eq!(only.woofer_stroke_peak_fraction, 0.0);
@@ -883,7 +883,7 @@ wind_speed_mps = 10.0
     /// decays; clipping is counted.
     #[test]
     fn a_clipping_naive_split_fights() {
-        crate::use_sequential_linear_algebra();
+        crate::set_threads(1);
         let (d, atm) = small(1.5e-7, 1.0);
         let naive = run(&d, &atm, Strategy::NaiveSplit);
         let s = &naive.summary;
