@@ -48,8 +48,8 @@ pub fn plots(
                 format!(
                     "residual, mean {:.1} nm (Strehl {:.3} at {:.2} µm)",
                     s.residual_rms_nm,
-                    s.strehl_psf,
-                    s.science_wavelength_m * 1e6
+                    s.strehl.psf,
+                    s.strehl.wavelength_m * 1e6
                 ),
             ),
         ],
@@ -308,7 +308,7 @@ fn shared_psd(path: &Path, out: &Outcome, crossover: Option<f64>) -> Result<(), 
 /// Radial profiles of the long-exposure and diffraction-limited PSFs, in λ/D.
 fn psf(path: &Path, design: &Design, out: &Outcome) -> Result<(), Failure> {
     let s = &out.summary;
-    let lambda_d = s.science_wavelength_m / design.pupil.diameter();
+    let lambda_d = s.strehl.wavelength_m / design.pupil.diameter();
     let to_ld = out.psf_pixel_rad / lambda_d;
     let le = radial_profile(&out.psf);
     let dl = radial_profile(&out.psf_diffraction);
@@ -319,9 +319,9 @@ fn psf(path: &Path, design: &Design, out: &Outcome) -> Result<(), Failure> {
             .caption(
                 format!(
                     "Long-exposure PSF at {:.2} µm: Strehl {:.3}, FWHM {:.3}\" ({})",
-                    s.science_wavelength_m * 1e6,
-                    s.strehl_psf,
-                    s.psf_fwhm_rad.to_degrees() * 3600.0,
+                    s.strehl.wavelength_m * 1e6,
+                    s.strehl.psf,
+                    s.psf_fwhm_arcsec,
                     s.strategy
                 ),
                 ("sans-serif", 22),

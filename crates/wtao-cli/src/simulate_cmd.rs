@@ -13,7 +13,7 @@ use wtao::io::fits::{self, Hdu, Key};
 use wtao::io::output::check_writable;
 use wtao::sensing::diffractive::MAX_PHOTONS_PER_SUBAPERTURE;
 use wtao::simulation::Summary;
-use wtao::simulation::report::{self, SummaryFile, prepare_folder};
+use wtao::simulation::report::{self, prepare_folder};
 use wtao::simulation::run::{Overrides, Plan, faint_star_warning, run};
 
 use crate::commands::load_system;
@@ -199,19 +199,15 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             prepare_folder(&d, "--out")?;
             d
         };
-        report::write_files(&dir, out, &plan.atmosphere, period, runs.interrupted)?;
+        report::write_files(&dir, out, period)?;
         crate::report::plots(&dir, &design, out, crossover)?;
     }
     let summaries: Vec<&Summary> = runs.outcomes.iter().map(|o| &o.summary).collect();
     if args.json {
-        let files: Vec<SummaryFile> = summaries
-            .iter()
-            .map(|s| SummaryFile::new(s, &plan.atmosphere, runs.interrupted))
-            .collect();
-        let text = if let [one] = &files[..] {
+        let text = if let [one] = &summaries[..] {
             one.to_json()
         } else {
-            serde_json::to_string_pretty(&files).unwrap_or_default()
+            serde_json::to_string_pretty(&summaries).unwrap_or_default()
         };
         println!("{text}");
         return Ok(());
@@ -264,7 +260,7 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
     );
     print_table(&summaries);
     for s in &summaries {
-        let t = &s.stage_us;
+        let t = &s.stage_us_per_frame;
         println!(
             "  {:<15} µs per frame: atmosphere and mirrors {:.0}, sensor {:.0}, control {:.0}, metrics and PSF {:.0}",
             s.strategy.name(),
@@ -292,7 +288,7 @@ fn progress(frames: usize, quiet: bool) -> ProgressBar {
 }
 
 fn print_table(rows: &[&Summary]) {
-    let lambda = rows.first().map_or(0.0, |s| s.science_wavelength_m * 1e6);
+    let lambda = rows.first().map_or(0.0, |s| s.strehl.wavelength_m * 1e6);
     println!(
         "  {:<15} {:>9} {:>9} {:>9} {:>8} {:>8} {:>8} {:>10} {:>8} {:>9} {:>7}",
         "strategy",
@@ -326,8 +322,8 @@ fn print_table(rows: &[&Summary]) {
             "  {:<15} {:>9.1} {:>9.3} {:>9.3} {:>7.1}% {:>7.1}% {:>8.1e} {:>9.1}% {:>8.2} {:>9.1} {:>7.0}",
             s.strategy.name(),
             s.residual_rms_nm,
-            s.strehl_psf,
-            s.strehl_marechal,
+            s.strehl.psf,
+            s.strehl.marechal,
             100.0 * s.tweeter_stroke_peak_fraction,
             100.0 * s.woofer_stroke_peak_fraction,
             s.tweeter_clipped_fraction,

@@ -48,7 +48,7 @@ fn check(name: &str, frames: Option<usize>, want: Headline) {
         s.residual_rms_nm,
         want.residual_rms_nm,
     );
-    close(name, "Strehl (PSF)", s.strehl_psf, want.strehl_psf);
+    close(name, "Strehl (PSF)", s.strehl.psf, want.strehl_psf);
     close(
         name,
         "woofer share of the shared modes",

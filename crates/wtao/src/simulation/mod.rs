@@ -185,27 +185,26 @@ pub struct FrameView<'a> {
     pub stats: FrameStats,
 }
 
-/// The whole run's figures, over the settled frames.
-#[derive(Clone, Debug, PartialEq)]
+/// The whole run's figures, over the settled frames: the schema of `summary.json` (what
+/// `wtao simulate --json` prints; units in the names).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct Summary {
     /// Strategy run.
     pub strategy: Strategy,
     /// Frames run.
     pub frames: usize,
-    /// Frames left out of the statistics.
+    /// Frames left out of the statistics while the loop closed.
     pub settle_frames: usize,
-    /// Quadratic mean of the residual RMS, nm.
+    /// Fried parameter of the run at 500 nm, m.
+    pub r0_m: f64,
+    /// Quadratic mean of the residual RMS (piston removed), nm.
     pub residual_rms_nm: f64,
     /// Quadratic mean of the uncorrected RMS, nm.
     pub open_loop_rms_nm: f64,
-    /// Science wavelength, metres.
-    pub science_wavelength_m: f64,
-    /// Strehl by Maréchal, exp(−(2π σ/λ)²).
-    pub strehl_marechal: f64,
-    /// Strehl as the long-exposure PSF's peak over the diffraction-limited peak.
-    pub strehl_psf: f64,
-    /// FWHM of the long-exposure PSF, radians.
-    pub psf_fwhm_rad: f64,
+    /// Strehl ratio at the science wavelength, two ways.
+    pub strehl: Strehl,
+    /// FWHM of the long-exposure PSF, arcsec.
+    pub psf_fwhm_arcsec: f64,
     /// Peak tweeter stroke used, fraction of its limit.
     pub tweeter_stroke_peak_fraction: f64,
     /// RMS tweeter stroke used, fraction of its limit.
@@ -220,7 +219,7 @@ pub struct Summary {
     pub woofer_clipped_fraction: f64,
     /// Woofer's fraction of the shared modes' variance.
     pub woofer_shared_variance_fraction: f64,
-    /// RMS fighting amplitude, nm; and its largest value.
+    /// RMS fighting amplitude on the shared modes, nm.
     pub fighting_rms_nm: f64,
     /// Largest fighting amplitude, nm.
     pub fighting_peak_nm: f64,
@@ -229,11 +228,32 @@ pub struct Summary {
     /// Frames per second of the loop (all work included), wall clock.
     pub frames_per_second: f64,
     /// Mean time per frame of each stage, µs.
-    pub stage_us: StageTimes,
+    pub stage_us_per_frame: StageTimes,
+    /// Whether the run was stopped (Ctrl-C) before its last frame.
+    pub interrupted: bool,
+}
+
+impl Summary {
+    /// Pretty JSON, as written to `summary.json`.
+    pub fn to_json(&self) -> String {
+        // A struct of numbers, strings and booleans always serialises.
+        serde_json::to_string_pretty(self).unwrap_or_default()
+    }
+}
+
+/// The Strehl ratio at the science wavelength.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Strehl {
+    /// Science wavelength, m.
+    pub wavelength_m: f64,
+    /// The long-exposure PSF's peak over the diffraction-limited peak.
+    pub psf: f64,
+    /// Maréchal, exp(−(2π σ/λ)²) of the mean residual variance.
+    pub marechal: f64,
 }
 
 /// Time spent per stage of a frame (seconds while running; µs per frame in a [`Summary`]).
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct StageTimes {
     /// Sampling the turbulence on the pupil and subtracting the two mirrors' surfaces (sparse
     /// influence products), side by side when there are two threads.
@@ -243,6 +263,7 @@ pub struct StageTimes {
     /// The control law, the clip and the plant.
     pub control: f64,
     /// Stroke use, shared modes, fighting and the PSF.
+    #[serde(rename = "metrics_and_psf")]
     pub metrics: f64,
 }
 
@@ -300,6 +321,8 @@ pub struct Simulation<'d> {
     diffractive: Option<DiffractiveShackHartmann>,
     rng: ChaCha8Rng,
     period: f64,
+    /// r0 of the run's atmosphere at 500 nm (for the summary).
+    r0_m: f64,
     /// M_w C_wt A_t† (woofer modes × tweeter actuators): the tweeter's share of the shared modes.
     tweeter_shared: Mat<f64>,
     /// A_w† (woofer modes × woofer actuators).
@@ -349,6 +372,7 @@ impl<'d> Simulation<'d> {
         options: Options,
     ) -> Result<Simulation<'d>> {
         options.validate()?;
+        let r0 = atmosphere.r0_m;
         let l0 = if atmosphere.l0_m.is_finite() {
             atmosphere.l0_m
         } else {
@@ -405,6 +429,7 @@ impl<'d> Simulation<'d> {
             diffractive,
             rng: ChaCha8Rng::seed_from_u64(options.seed),
             period: 1.0 / p.rate_hz,
+            r0_m: r0,
             tweeter_shared,
             woofer_pinv,
             k: 0,
@@ -610,7 +635,7 @@ impl<'d> Simulation<'d> {
         let mut o = self.options;
         o.frames = frames.len();
         let per_frame = |t: f64| 1e6 * t / frames.len() as f64;
-        let stage_us = StageTimes {
+        let stage_us_per_frame = StageTimes {
             atmosphere_and_mirrors: per_frame(self.times.atmosphere_and_mirrors),
             sensor: per_frame(self.times.sensor),
             control: per_frame(self.times.control),
@@ -634,10 +659,13 @@ impl<'d> Simulation<'d> {
             settle_frames: o.settle_frames,
             residual_rms_nm: residual * 1e9,
             open_loop_rms_nm: quad(|s| s.open_loop_rms_m) * 1e9,
-            science_wavelength_m: lambda,
-            strehl_marechal: (-sigma * sigma).exp(),
-            strehl_psf: self.imager.strehl()?,
-            psf_fwhm_rad: self.imager.fwhm()?,
+            r0_m: self.r0_m,
+            strehl: Strehl {
+                wavelength_m: lambda,
+                psf: self.imager.strehl()?,
+                marechal: (-sigma * sigma).exp(),
+            },
+            psf_fwhm_arcsec: self.imager.fwhm()?.to_degrees() * 3600.0,
             tweeter_stroke_peak_fraction: peak(|s| s.tweeter_peak_fraction),
             tweeter_stroke_rms_fraction: quad(|s| s.tweeter_rms_fraction),
             woofer_stroke_peak_fraction: peak(|s| s.woofer_peak_fraction),
@@ -658,7 +686,8 @@ impl<'d> Simulation<'d> {
             fighting_peak_nm: peak(|s| s.fighting_m) * 1e9,
             rejected_frames: frames.iter().filter(|f| f.rejected).count(),
             frames_per_second: o.frames as f64 / seconds,
-            stage_us,
+            stage_us_per_frame,
+            interrupted: o.frames < self.options.frames,
         };
         let rate = 1.0 / self.period;
         let spectra = SharedSpectra {
@@ -846,9 +875,9 @@ wind_speed_mps = 10.0
             "fighting {} nm",
             s.fighting_peak_nm
         );
-        assert!(s.strehl_psf > open.strehl_psf && s.strehl_psf <= 1.0);
+        assert!(s.strehl.psf > open.strehl.psf && s.strehl.psf <= 1.0);
         // Maréchal and the PSF agree for a good correction.
-        assert!((s.strehl_psf - s.strehl_marechal).abs() < 0.1, "{s:?}");
+        assert!((s.strehl.psf - s.strehl.marechal).abs() < 0.1, "{s:?}");
         assert_eq!(wt.frames.len(), 600);
         // Same seeds, same run.
         let again = run(&d, &atm, Strategy::WooferTweeter);
