@@ -1334,44 +1334,8 @@ impl Grid {
                 "need at least one pupil point",
             ));
         }
-        let axis = |coord: &dyn Fn(&(f64, f64)) -> f64| -> Result<(f64, f64, Vec<usize>)> {
-            let mut v: Vec<f64> = points.iter().map(coord).collect();
-            if v.iter().any(|x| !x.is_finite()) {
-                return Err(Error::invalid(
-                    "points",
-                    "non-finite coordinate",
-                    "must be finite",
-                ));
-            }
-            v.sort_by(f64::total_cmp);
-            let (lo, hi) = (v[0], v[v.len() - 1]);
-            let tol = 1e-9 * (hi - lo).max(1e-300);
-            let step = v
-                .windows(2)
-                .map(|p| p[1] - p[0])
-                .filter(|d| *d > tol)
-                .fold(f64::INFINITY, f64::min);
-            let step = if step.is_finite() { step } else { 1.0 };
-            let idx = points
-                .iter()
-                .map(|p| {
-                    let f = (coord(p) - lo) / step;
-                    let i = f.round();
-                    if (f - i).abs() > 1e-6 {
-                        Err(Error::invalid(
-                            "points",
-                            format!("({}, {})", p.0, p.1),
-                            format!("must lie on a regular grid (spacing {step} m) for the FFT covariance"),
-                        ))
-                    } else {
-                        Ok(i as usize)
-                    }
-                })
-                .collect::<Result<Vec<_>>>()?;
-            Ok((step, lo, idx))
-        };
-        let (dx, _, ix) = axis(&|p| p.0)?;
-        let (dy, _, iy) = axis(&|p| p.1)?;
+        let (dx, _, ix) = crate::math::grid_indices(points, |p| p.0, "points")?;
+        let (dy, _, iy) = crate::math::grid_indices(points, |p| p.1, "points")?;
         let nx = ix.iter().max().unwrap() + 1;
         let ny = iy.iter().max().unwrap() + 1;
         if nx.max(ny) > 8192 {

@@ -489,38 +489,8 @@ pub fn waffle_pattern(positions: &[(f64, f64)]) -> Result<Vec<f64>> {
             "need at least one actuator",
         ));
     }
-    let index = |c: &dyn Fn(&(f64, f64)) -> f64| -> Result<Vec<i64>> {
-        let mut v: Vec<f64> = positions.iter().map(c).collect();
-        if v.iter().any(|x| !x.is_finite()) {
-            return Err(Error::invalid("positions", "non-finite", "must be finite"));
-        }
-        v.sort_by(f64::total_cmp);
-        let (lo, hi) = (v[0], v[v.len() - 1]);
-        let tol = 1e-9 * (hi - lo).max(f64::MIN_POSITIVE);
-        let step = v
-            .windows(2)
-            .map(|p| p[1] - p[0])
-            .filter(|d| *d > tol)
-            .fold(f64::INFINITY, f64::min);
-        let step = if step.is_finite() { step } else { 1.0 };
-        positions
-            .iter()
-            .map(|p| {
-                let f = (c(p) - lo) / step;
-                if (f - f.round()).abs() > 1e-6 {
-                    Err(Error::invalid(
-                        "positions",
-                        format!("({}, {})", p.0, p.1),
-                        format!("must lie on a square grid of pitch {step} m"),
-                    ))
-                } else {
-                    Ok(f.round() as i64)
-                }
-            })
-            .collect()
-    };
-    let ix = index(&|p| p.0)?;
-    let iy = index(&|p| p.1)?;
+    let (_, _, ix) = crate::math::grid_indices(positions, |p| p.0, "positions")?;
+    let (_, _, iy) = crate::math::grid_indices(positions, |p| p.1, "positions")?;
     Ok(ix
         .iter()
         .zip(&iy)
