@@ -1267,14 +1267,13 @@ mod tests {
         assert!(m.opd(&[0.0; 16], &mut [0.0; 3]).is_err());
     }
 
-    /// Build cost of the ELT-like tweeter (80×80 actuators, 240-point pupil). Run with
-    /// `cargo test --release -p wtao elt_like_mirror_build -- --ignored --nocapture`.
+    /// The ELT-like tweeter (80×80 actuators on a 240-point pupil): the dense R_opd, past
+    /// [`DENSE_LIMIT`] entries, is refused with a pointer to the sparse one, which stays local
+    /// (about 10⁶ non-zeros, as the module documentation says). Its build and `opd()` costs are in
+    /// `cargo bench -p wtao --bench design_stages elt`.
     #[test]
-    #[ignore]
-    fn elt_like_mirror_build() {
-        let t0 = std::time::Instant::now();
+    fn elt_like_mirror_is_sparse_and_refuses_the_dense_matrix() {
         let pupil = Pupil::new(240, 39.0, 0.28, None).unwrap();
-        let t1 = std::time::Instant::now();
         let m = Mirror::new(
             &pupil,
             &Layout::Square { n: 80 },
@@ -1283,27 +1282,10 @@ mod tests {
             &Stroke::Uniform(1.5e-6),
         )
         .unwrap();
-        let t2 = std::time::Instant::now();
-        let r = m.opd_influence();
-        let nnz = r.val().len();
-        let bytes = nnz * (8 + 8) + (m.n_actuators() + 1) * 8;
-        let mut out = vec![0.0; pupil.n_valid()];
-        let cmd = vec![1e-7; m.n_actuators()];
-        let t3 = std::time::Instant::now();
-        m.opd(&cmd, &mut out).unwrap();
-        let t4 = std::time::Instant::now();
-        println!(
-            "ELT-like mirror: {} points, {} actuators, nnz {nnz} ({:.1} per actuator), {:.1} MB sparse vs {:.1} GB dense; \
-             pupil {:?}, mirror {:?}, one opd() {:?}",
-            pupil.n_valid(),
-            m.n_actuators(),
-            nnz as f64 / m.n_actuators() as f64,
-            bytes as f64 / 1e6,
-            (pupil.n_valid() * m.n_actuators() * 8) as f64 / 1e9,
-            t1 - t0,
-            t2 - t1,
-            t4 - t3,
-        );
-        assert!(m.opd_influence_dense().is_err());
+        assert!(pupil.n_valid() * m.n_actuators() > DENSE_LIMIT);
+        let e = m.opd_influence_dense().unwrap_err().to_string();
+        assert!(e.contains("use the sparse opd_influence()"), "{e}");
+        let nnz = m.opd_influence().val().len();
+        assert!((5e5..2e6).contains(&(nnz as f64)), "nnz {nnz}");
     }
 }

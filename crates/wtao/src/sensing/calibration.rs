@@ -675,13 +675,11 @@ mod tests {
         assert!(pupil.n_valid() > 0);
     }
 
-    /// Cost of a zonal push-pull calibration of a ShaneAO-like tweeter (32×32, 128-point pupil,
-    /// 16×16 sensor). Run with
-    /// `cargo test --release -p wtao shaneao_like_zonal_calibration -- --ignored --nocapture`.
+    /// A zonal push-pull calibration of a ShaneAO-like tweeter (32×32, 128-point pupil, 16×16
+    /// sensor: 2048 pokes) equals the model G·R·A to 1e-12 of its largest entry, as the small
+    /// systems above do. Its cost is in `cargo bench -p wtao --bench design_stages zonal`.
     #[test]
-    #[ignore]
-    fn shaneao_like_zonal_calibration() {
-        let t0 = std::time::Instant::now();
+    fn shaneao_like_zonal_push_pull_equals_the_model() {
         let pupil = Pupil::new(128, 3.0, 0.8 / 3.0, None).unwrap();
         let m = Mirror::new(
             &pupil,
@@ -695,7 +693,6 @@ mod tests {
         )
         .unwrap();
         let wfs = ShackHartmann::new(&pupil, 16, 0.5).unwrap();
-        let t1 = std::time::Instant::now();
         let eye = Mat::<f64>::identity(1024, 1024);
         let mut bench = SimulatedBench::new(&m, &wfs).unwrap();
         let how = PushPull {
@@ -704,20 +701,9 @@ mod tests {
             seed: 0,
         };
         let h = push_pull(&mut bench, eye.as_ref(), &how).unwrap();
-        let t2 = std::time::Instant::now();
         let model = model_interaction_matrix(&m, &wfs, eye.as_ref()).unwrap();
-        let t3 = std::time::Instant::now();
-        println!(
-            "ShaneAO-like: {} points, {} of 1024 actuators illuminated, {} slopes, R nnz {}; \
-             build {:?}, push-pull (2048 pokes) {:?}, model G·R·A {:?}",
-            pupil.n_valid(),
-            m.illuminated_actuators().len(),
-            wfs.n_slopes(),
-            m.opd_influence().val().len(),
-            t1 - t0,
-            t2 - t1,
-            t3 - t2
-        );
+        assert_eq!((h.nrows(), h.ncols()), (wfs.n_slopes(), 1024));
+        assert!(model.norm_max() > 0.0);
         assert!((&h - &model).norm_max() < 1e-12 * model.norm_max());
     }
 }

@@ -751,29 +751,4 @@ mod tests {
                 .is_err()
         );
     }
-
-    /// Build cost of an ELT-like 80×80 sensor on a 240-point pupil. Run with
-    /// `cargo test --release -p wtao elt_like_sensor_build -- --ignored --nocapture`.
-    #[test]
-    #[ignore]
-    fn elt_like_sensor_build() {
-        let pupil = Pupil::new(240, 39.0, 0.28, None).unwrap();
-        let t0 = std::time::Instant::now();
-        let wfs = ShackHartmann::new(&pupil, 80, 0.5).unwrap();
-        let t1 = std::time::Instant::now();
-        let nnz = wfs.gradient_operator().val().len();
-        let phase = vec![1e-7; pupil.n_valid()];
-        let mut s = vec![0.0; wfs.n_slopes()];
-        let t2 = std::time::Instant::now();
-        wfs.measure(&phase, &mut s).unwrap();
-        let t3 = std::time::Instant::now();
-        println!(
-            "ELT-like sensor: {} valid of 80x80, {} slopes, G nnz {nnz} ({:.1} MB); build {:?}, one measure() {:?}",
-            wfs.n_valid(),
-            wfs.n_slopes(),
-            (nnz * 16 + (pupil.n_valid() + 1) * 8) as f64 / 1e6,
-            t1 - t0,
-            t3 - t2
-        );
-    }
 }
