@@ -388,8 +388,8 @@ impl Design {
         })
     }
 
-    /// Why the full closed loop's spectrum is not analysed by default (an eigenproblem of every
-    /// mode state: more than 12 minutes at ELT size), or `None` when it is affordable.
+    /// Why the full closed loop's spectrum is not analysed by default (a dense eigenproblem of
+    /// every mode state, too slow at ELT size), or `None` when it is affordable.
     pub fn spectrum_too_large(&self) -> Option<String> {
         let c = &self.config;
         let splits = self.params.delay == 0

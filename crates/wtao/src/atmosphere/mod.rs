@@ -64,9 +64,8 @@
 //!   near stencil runs until the far points exist, then a burn-in of two buffer lengths. The
 //!   screen never wraps around; over 10⁵ columns its statistics do not drift (tested). Cost per
 //!   new column: one W × (n + W) matrix-vector product for the n ≈ 3W stencil points and W random
-//!   normals: 17–22 µs at W = 131, 75–95 µs at W = 243–256 on the project machine; building a
-//!   screen (covariances, two eigendecompositions, burn-in) takes 0.1 s at W = 131 and 0.5 s at
-//!   W = 243.
+//!   normals; building a screen adds the covariances, two eigendecompositions and the burn-in
+//!   (`cargo bench -p wtao --bench atmosphere`).
 //! - [`Atmosphere`]: layers of frozen flow. Each layer has a fraction w_i of the total
 //!   ∫Cn² (Σ w_i = 1, so r0_i = r0 w_i^(−3/5) and Σ r0_i^(−5/3) = r0^(−5/3)), a wind speed v_i and the
 //!   direction θ_i the wind blows towards. Its screen moves rigidly: φ_i(x, t) = S_i(x − v_i t ŵ_i).
@@ -80,10 +79,9 @@
 //!   with ŵ = (cos θ, sin θ), ŵ⊥ = (−sin θ, cos θ), read by bilinear interpolation, so the wind may
 //!   have any direction and move any fraction of a pixel per frame. (The map x ↦ (s, q) is a rotation
 //!   with a reflection; von Kármán statistics are invariant under both.) Bilinear interpolation
-//!   smooths the screen slightly at scales of a pixel except at whole-pixel shifts. Sampling
-//!   costs about 4–5 ns per pupil point and layer (ShaneAO-like 128-across pupil: 42–57 µs per
-//!   layer per frame without wind, 56–72 µs at 10 m/s and 1 kHz with the new columns; ELT-like 240
-//!   across: 210–250 µs), `cargo bench -p wtao --bench atmosphere`.
+//!   smooths the screen slightly at scales of a pixel except at whole-pixel shifts. Sampling costs
+//!   a bilinear read per pupil point and layer, plus the new columns the wind brings in; `cargo
+//!   bench -p wtao --bench atmosphere` measures it on ShaneAO-like and ELT-like pupils.
 //!
 //! ```
 //! use wtao::atmosphere::{Atmosphere, Layer, VonKarman};
@@ -1605,7 +1603,7 @@ mod tests {
     }
 
     /// Issue 4: D(r) = 6.88 (r/r0)^(5/3) within 5% from 0.1 to 1 m on a 20-m screen, L0 very
-    /// large, averaged over 64 screens. About 30 s in a debug build:
+    /// large, averaged over 64 screens (slow in a debug build):
     /// `cargo test --release -p wtao atmosphere -- --ignored`.
     #[test]
     #[ignore = "64 screens of 512²: run with --release --ignored"]
@@ -2052,32 +2050,68 @@ mod tests {
     }
 
     /// How the stencil size k shapes the large scales of an infinite screen (W = 64, 2·10⁴
-    /// columns, L0 = 20 m, pixel 5 cm): structure-function ratios to von Kármán up to 3.2 m, printed.
-    /// `cargo test --release -p wtao stencil_sizes -- --ignored --nocapture`.
+    /// columns, L0 = 20 m, pixel 5 cm), the figures of the module documentation: with the last k
+    /// columns alone, D along the strip falls short at lags beyond a quarter of the width (k = 2:
+    /// 0.89 of von Kármán at 32 pixels, 0.78 at 63), k = 4 is no better and k = 1 worse; the far
+    /// points of the default stencil bring those to 0.95 and 0.92, with D across within 2.5% at
+    /// all lags. `cargo test -p wtao --lib stencil_sizes -- --nocapture` prints the ratios.
     #[test]
-    #[ignore = "diagnostic printout; a few seconds in release"]
     fn stencil_sizes_and_large_scales() {
         let (w, p) = (64, 0.05);
         let turbulence = VonKarman::new(0.1, 20.0).unwrap();
         let lags = [1, 4, 16, 32, 63];
-        for (k, far_points) in [(1, false), (2, false), (4, false), (1, true), (2, true)] {
+        // D along and across the strip at each lag over von Kármán's.
+        let ratios = |near_columns: usize, far_points: bool| {
             let stencil = Stencil {
-                near_columns: k,
+                near_columns,
                 far_points,
             };
             let stats = run_infinite(w, stencil, turbulence, p, &[(100, 20_000)], &lags, 7);
-            let ratio = |d: f64, lag: usize| d / turbulence.structure_function(lag as f64 * p);
-            let along: Vec<String> = lags
-                .iter()
-                .zip(&stats[0].along)
-                .map(|(&l, &d)| format!("{:.3}", ratio(d, l)))
-                .collect();
-            let across: Vec<String> = lags
-                .iter()
-                .zip(&stats[0].across)
-                .map(|(&l, &d)| format!("{:.3}", ratio(d, l)))
-                .collect();
-            eprintln!("k = {k}, far {far_points}: lags {lags:?} along {along:?} across {across:?}");
+            let ratio = |d: &[f64]| -> Vec<f64> {
+                lags.iter()
+                    .zip(d)
+                    .map(|(&l, &d)| d / turbulence.structure_function(l as f64 * p))
+                    .collect()
+            };
+            let (along, across) = (ratio(&stats[0].along), ratio(&stats[0].across));
+            eprintln!(
+                "k = {near_columns}, far {far_points}: lags {lags:?} along {along:.3?} across {across:.3?}"
+            );
+            (along, across)
+        };
+        let (k1, _) = ratios(1, false);
+        let (k2, k2_across) = ratios(2, false);
+        let (k4, _) = ratios(4, false);
+        let (k1_far, _) = ratios(1, true);
+        let (default, default_across) = ratios(2, true);
+        let (l32, l63) = (3, 4);
+        // The last columns alone: low at the largest lags along, and more of them do not help.
+        assert!(k2[l32] < 0.93 && k2[l63] < 0.83, "k = 2 along {k2:?}");
+        assert!(k4[l63] < 0.85, "k = 4 along {k4:?}");
+        assert!(k1[l63] < k2[l63], "k = 1 along {k1:?} against k = 2 {k2:?}");
+        // Far points lift the large lags (for k = 1 too) and the default stencil is close to
+        // von Kármán along and across at every lag.
+        assert!(default[l63] > k2[l63] + 0.08, "{default:?} against {k2:?}");
+        assert!(k1_far[l63] > k1[l63], "k = 1 far {k1_far:?} against {k1:?}");
+        assert!(
+            default[l32] > 0.92 && default[l63] > 0.89,
+            "default along {default:?}"
+        );
+        for (i, (&a, &c)) in default.iter().zip(&default_across).enumerate() {
+            assert!(
+                (a - 1.0).abs() < 0.1,
+                "default along at lag {}: {a}",
+                lags[i]
+            );
+            assert!(
+                (c - 1.0).abs() < 0.04,
+                "default across at lag {}: {c}",
+                lags[i]
+            );
         }
+        assert!(
+            k2_across.iter().all(|c| (c - 1.0).abs() < 0.1),
+            "{k2_across:?}"
+        );
     }
 }
