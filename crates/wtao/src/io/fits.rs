@@ -1318,18 +1318,21 @@ mod tests {
         );
     }
 
-    /// Writes a sample design file and mode cube for the astropy check
-    /// (`crates/wtao/tests/ref/check_fits.py`): `WTAO_FITS_SAMPLE=/tmp/x cargo test -p wtao --lib
-    /// write_sample_for_astropy -- --ignored` writes `/tmp/x/design.fits` and `/tmp/x/modes.fits`.
+    /// The sample design file and mode cube of the astropy check
+    /// (`crates/wtao/tests/ref/check_fits.py`) read back with this module's reader as that script
+    /// expects astropy to read them: every matrix `M[i, j] = s + 100 i + j` with its offset `s`,
+    /// the cube `data[mode, y, x] = 100 mode + 10 y + x`. The files go to a temporary folder, or
+    /// to `$WTAO_FITS_SAMPLE` for the astropy run: `WTAO_FITS_SAMPLE=/tmp/x cargo test -p wtao
+    /// --lib sample_for_astropy` leaves `/tmp/x/design.fits` and `/tmp/x/modes.fits`.
     #[test]
-    #[ignore = "writes files for a manual astropy check"]
-    fn write_sample_for_astropy() {
-        let dir = PathBuf::from(
-            std::env::var("WTAO_FITS_SAMPLE").expect("set WTAO_FITS_SAMPLE to a folder"),
-        );
+    fn sample_for_astropy_reads_back_as_the_script_expects() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = std::env::var_os("WTAO_FITS_SAMPLE")
+            .map_or_else(|| tmp.path().to_path_buf(), PathBuf::from);
         let d = design();
+        let design_path = dir.join("design.fits");
         write_design(
-            &dir.join("design.fits"),
+            &design_path,
             &params(),
             &[Key::str("PRESET", "test", "system")],
             &hdus(&d),
@@ -1339,6 +1342,47 @@ mod tests {
         let modes = Mat::from_fn(grid * grid, 2, |p, m| {
             (100 * m + 10 * (p / grid) + p % grid) as f64
         });
-        write_mode_cube(&dir.join("modes.fits"), modes.as_ref(), grid, "m", &[]).unwrap();
+        let modes_path = dir.join("modes.fits");
+        write_mode_cube(&modes_path, modes.as_ref(), grid, "m", &[]).unwrap();
+
+        // The offsets of check_fits.py's SAMPLE_OFFSETS.
+        let offsets = [
+            ("H_T", 0.5),
+            ("H_W", 0.25),
+            ("A_T", 0.0),
+            ("A_W", 0.0),
+            ("M_T", 1.0),
+            ("M_W", 1.0),
+            ("C_WT", -1.0),
+            ("RECON", 0.125),
+        ];
+        let c = read_design(&design_path, &DESIGN_HDUS).unwrap();
+        assert_eq!(c.key_str("PRESET").unwrap(), "test");
+        for (name, s) in offsets {
+            let img = c.image(name).unwrap();
+            let [r, cols] = img.shape[..] else {
+                panic!("{name}: shape {:?}", img.shape);
+            };
+            for i in 0..r {
+                for j in 0..cols {
+                    let want = s + (100 * i + j) as f64;
+                    assert_eq!(img.data[i * cols + j], want, "{name}[{i}, {j}]");
+                }
+            }
+        }
+        let cube = read_image(&modes_path, "MODES").unwrap();
+        assert_eq!(cube.shape, [2, grid, grid]);
+        for m in 0..2 {
+            for y in 0..grid {
+                for x in 0..grid {
+                    let want = (100 * m + 10 * y + x) as f64;
+                    assert_eq!(
+                        cube.data[(m * grid + y) * grid + x],
+                        want,
+                        "MODES[{m}, {y}, {x}]"
+                    );
+                }
+            }
+        }
     }
 }

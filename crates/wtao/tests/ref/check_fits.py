@@ -3,7 +3,7 @@
 
 Write the sample files, then run this with a Python that has astropy:
 
-    WTAO_FITS_SAMPLE=/tmp/wtao-fits cargo test -p wtao --lib write_sample_for_astropy -- --ignored
+    WTAO_FITS_SAMPLE=/tmp/wtao-fits cargo test -p wtao --lib sample_for_astropy
     python3 crates/wtao/tests/ref/check_fits.py /tmp/wtao-fits/design.fits /tmp/wtao-fits/modes.fits
 
 For the sample design, the test matrices hold M[i, j] = s + 100 i + j (s per matrix), so the
