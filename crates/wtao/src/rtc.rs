@@ -53,8 +53,6 @@ use std::time::Duration;
 
 use faer::Mat;
 
-use faer::Par;
-
 use crate::control::law::{FoldedLaw, Gains, Matrices, Strategy};
 use crate::control::stability::{LoopParams, StateSpace, is_stable_radius};
 use crate::{Error, Result};
@@ -310,7 +308,13 @@ impl RtController {
                 }
             }
         };
-        let law = FoldedLaw::new(m, gains, Strategy::WooferTweeter, Par::Seq)?;
+        // The fold (A_t H_t†: tens of seconds at ELT size) on the caller's threads (crate::set_threads).
+        let law = FoldedLaw::new(
+            m,
+            gains,
+            Strategy::WooferTweeter,
+            faer::get_global_parallelism(),
+        )?;
         Self::from_folded(&law, strokes, options, stability)
     }
 
