@@ -712,11 +712,9 @@ impl RtController {
 }
 
 fn check_options(strokes: &Strokes, options: &RtOptions) -> Result<()> {
-    let each = |name, v: &[f64]| v.iter().map(move |&s| (name, s)).collect::<Vec<_>>();
-    for (name, s) in each("tweeter stroke", &strokes.tweeter)
-        .into_iter()
-        .chain(each("woofer stroke", &strokes.woofer))
-    {
+    let tweeter = strokes.tweeter.iter().map(|&s| ("tweeter stroke", s));
+    let woofer = strokes.woofer.iter().map(|&s| ("woofer stroke", s));
+    for (name, s) in tweeter.chain(woofer) {
         if !(s > 0.0 && (s as f32).is_finite()) {
             return Err(Error::invalid(
                 name,

@@ -45,9 +45,10 @@
 //! ```
 //!
 //! with c_t = M_w C_wt A_t† a_t,k and c_w = A_w† a_w,k the commands' shared-mode coefficients and
-//! v the crossover state. The amplitude is √(Σ_j f_j²). It is 0 (to the f32 rounding of the state, about
-//! 1e-7 of the commands) while nothing clips and the leaks are equal; for the woofer-tweeter law with γ = 1 it is the paper's
-//! invariant v_k = (1−α) c_t,k. With unequal leaks it is a diagnostic, not an invariant.
+//! v the crossover state. The amplitude is √(Σ_j f_j²). It is 0 (to the f32 rounding of the
+//! state, about 1e-7 of the commands) while nothing clips and the leaks are equal; for the
+//! woofer-tweeter law with γ = 1 it is the paper's invariant v_k = (1−α) c_t,k. With unequal leaks
+//! it is a diagnostic, not an invariant.
 
 pub mod report;
 pub mod run;
@@ -336,9 +337,7 @@ pub struct Simulation<'d> {
     slopes: Vec<f64>,
     /// The slopes as the controller takes them.
     slopes32: Vec<f32>,
-    /// The commands as the controller gave them, and in f64 for the plant and the metrics.
-    tweeter32: Vec<f32>,
-    woofer32: Vec<f32>,
+    /// The controller's commands in f64, for the plant and the metrics.
     tweeter: Vec<f64>,
     woofer: Vec<f64>,
     /// The crossover state v_k, in f64 (for the fighting amplitude).
@@ -439,8 +438,6 @@ impl<'d> Simulation<'d> {
             sensed: vec![0.0; n],
             slopes: vec![0.0; d.slopes],
             slopes32: vec![0.0; d.slopes],
-            tweeter32: vec![0.0; d.tweeter_actuators],
-            woofer32: vec![0.0; d.woofer_actuators],
             tweeter: vec![0.0; d.tweeter_actuators],
             woofer: vec![0.0; d.woofer_actuators],
             filter: vec![0.0; d.woofer_modes],
@@ -510,15 +507,13 @@ impl<'d> Simulation<'d> {
         for (x, &s) in self.slopes32.iter_mut().zip(&self.slopes) {
             *x = s as f32;
         }
-        let (t, w) = self.controller.step(&self.slopes32)?;
-        self.tweeter32.copy_from_slice(t);
-        self.woofer32.copy_from_slice(w);
+        self.controller.step(&self.slopes32)?;
         let counters = self.controller.counters();
         stats.tweeter_clipped = counters.last_tweeter_clipped as usize;
         stats.woofer_clipped = counters.last_woofer_clipped as usize;
         stats.rejected = counters.last_rejected;
-        widen(&mut self.tweeter, &self.tweeter32);
-        widen(&mut self.woofer, &self.woofer32);
+        widen(&mut self.tweeter, self.controller.tweeter());
+        widen(&mut self.woofer, self.controller.woofer());
         widen(&mut self.filter, self.controller.filter());
         self.times.control += lap(&mut clock);
         (stats.tweeter_peak_fraction, stats.tweeter_rms_fraction) =
@@ -558,14 +553,20 @@ impl<'d> Simulation<'d> {
         Ok(FrameView {
             frame,
             slopes: &self.slopes32,
-            tweeter: &self.tweeter32,
-            woofer: &self.woofer32,
+            tweeter: self.controller.tweeter(),
+            woofer: self.controller.woofer(),
             stats,
         })
     }
 
     /// The fighting amplitude of the controller's state (see the [module documentation](self)).
     fn fighting(&mut self) -> f64 {
+        if matches!(
+            self.options.strategy,
+            Strategy::TweeterOnly | Strategy::OpenLoop
+        ) {
+            return 0.0; // one mirror or none: nothing to fight
+        }
         mat_vec(
             &mut self.cmd_w,
             self.woofer_pinv.as_ref(),

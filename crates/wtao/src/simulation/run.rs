@@ -189,37 +189,28 @@ pub fn run(
         let mut o = plan.options(strategy, lenslets);
         o.threads = threads;
         let sim = Simulation::new(design, &plan.atmosphere, o)?;
-        let Some(path) = telemetry else {
-            let out = sim.run(|v| {
-                progress(v.frame);
-                flow()
-            })?;
-            return Ok(Runs {
-                outcomes: vec![out],
-                telemetry: None,
-                interrupted: stop.load(Ordering::Relaxed),
-            });
-        };
         let dims = design.matrices.dims()?;
         let layout = RecordLayout {
             slopes: dims.slopes,
             tweeter: dims.tweeter_actuators,
             woofer: dims.woofer_actuators,
         };
-        let mut telemetry = Telemetry::start(layout, 4096, Box::new(FitsSink::new(path)?))?;
+        let mut telemetry = telemetry
+            .map(|path| Telemetry::start(layout, 4096, Box::new(FitsSink::new(path)?)))
+            .transpose()?;
         let mut failed = None;
         let out = sim.run(|v| {
             progress(v.frame);
-            let flags = u32::from(v.stats.rejected) * crate::io::telemetry::FLAG_REJECTED;
-            if let Err(e) =
-                telemetry.record(v.frame as u64, 0, flags, v.slopes, v.tweeter, v.woofer)
-            {
-                failed.get_or_insert(e);
+            if let Some(t) = telemetry.as_mut() {
+                let flags = u32::from(v.stats.rejected) * crate::io::telemetry::FLAG_REJECTED;
+                if let Err(e) = t.record(v.frame as u64, 0, flags, v.slopes, v.tweeter, v.woofer) {
+                    failed.get_or_insert(e);
+                }
             }
             flow()
         });
         // Whatever happened, close the telemetry so what was written is a valid file.
-        let summary = telemetry.finish();
+        let summary = telemetry.map(Telemetry::finish).transpose();
         let out = out?;
         let summary = summary?;
         if let Some(e) = failed {
@@ -227,7 +218,7 @@ pub fn run(
         }
         return Ok(Runs {
             outcomes: vec![out],
-            telemetry: Some(summary),
+            telemetry: summary,
             interrupted: stop.load(Ordering::Relaxed),
         });
     }
