@@ -24,7 +24,7 @@ use crate::control::stability::{Eigenvalue, LoopParams, Spectrum, StateSpace};
 use crate::io::fits;
 use crate::modes::{self, CrossFit, ModeBasis, Truncation};
 use crate::modes::{Basis, BasisConfig};
-use crate::optics::mirror::{self, Mirror, Stroke};
+use crate::optics::mirror::{self, ActuatorGrid, Mirror, Stroke};
 use crate::optics::mirror::{InfluenceConfig, MirrorConfig};
 use crate::optics::pupil::{Pupil, Spiders};
 use crate::sensing::calibration::{self, PushPull, SimulatedBench};
@@ -524,6 +524,18 @@ impl Design {
         let mut skipped = vec![];
         let infl_t = influence_cube(&self.tweeter, &self.pupil, "INFL_T", &mut skipped)?;
         let infl_w = influence_cube(&self.woofer, &self.pupil, "INFL_W", &mut skipped)?;
+        let maps: Vec<(&str, usize, Vec<f64>)> =
+            [("ACTMAP_T", &self.tweeter), ("ACTMAP_W", &self.woofer)]
+                .into_iter()
+                .map(|(name, mirror)| {
+                    let g = ActuatorGrid::of(mirror);
+                    (
+                        name,
+                        g.side,
+                        g.sites.iter().map(|&k| f64::from(k)).collect(),
+                    )
+                })
+                .collect();
         let mut hdus = vec![
             fits::Hdu::matrix("H_T", m.h_t.as_ref(), "rad/m").comment(
                 "slopes x tweeter modes: slope (rad) per unit mode coefficient (m RMS OPD)",
@@ -541,6 +553,11 @@ impl Design {
                 .comment("H_t dagger: tweeter modes x slopes (eq. H)"),
             fits::Hdu::array("PUPIL", &[n, n], &mask, "")?.comment("pupil mask, 1 = illuminated"),
         ];
+        for (name, side, sites) in &maps {
+            hdus.push(fits::Hdu::array(name, &[*side, *side], sites, "")?.comment(
+                "actuator at each lattice site (y, x), -1 where none: the 2-D command map",
+            ));
+        }
         for (name, cube, n_act) in [
             ("INFL_T", &infl_t, self.tweeter.n_actuators()),
             ("INFL_W", &infl_w, self.woofer.n_actuators()),

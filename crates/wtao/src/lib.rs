@@ -13,9 +13,10 @@
 //! - [`control`]: the law (eqs. filterState2, wooferState, tweeterState), the plant, closed-loop
 //!   stability (eq. overlapDynamics), responses and stability maps;
 //! - [`rtc`]: the law in f32 as the real-time controller (one stacked product per frame, guards);
+//! - [`live`]: the real-time controller on a bench, through ImageStreamIO streams (`wtao run`, `wtao ctl`);
 //! - [`simulation`]: the closed loop through turbulence, its metrics and its report;
 //! - [`config`]: the TOML system description, validated on load, and the built-in presets;
-//! - [`io`]: FITS files, telemetry, atomic output;
+//! - [`io`]: FITS files, telemetry, atomic output, shared-memory streams;
 //! - [`math`]: the small linear-algebra helpers the others share.
 
 pub mod atmosphere;
@@ -24,6 +25,7 @@ pub mod control;
 pub mod design;
 pub mod error;
 pub mod io;
+pub mod live;
 pub mod math;
 pub mod modes;
 pub mod optics;

@@ -55,6 +55,7 @@ use faer::Mat;
 
 use crate::control::law::{FoldedLaw, Gains, Matrices, Strategy};
 use crate::control::stability::{LoopParams, StateSpace, is_stable_radius};
+use crate::optics::mirror::ActuatorGrid;
 use crate::{Error, Result};
 use kernel::{PackedMatrix, Precision};
 use pool::{Job, Pool};
@@ -516,6 +517,21 @@ impl RtController {
         true
     }
 
+    /// Takes over `other`'s state and counters (same shape): a re-tuned controller (new gains
+    /// or leaks) continues the loop where the old one was, without a bump.
+    pub fn continue_from(&mut self, other: &RtController) -> Result<()> {
+        if other.shape != self.shape {
+            return Err(Error::shape(
+                "controller continued from another",
+                format!("{:?}", self.shape),
+                format!("{:?}", other.shape),
+            ));
+        }
+        self.state.copy_from_slice(&other.state);
+        self.counters = other.counters;
+        Ok(())
+    }
+
     /// Returns to rest (integrators and crossover at zero); the counters are kept.
     pub fn reset(&mut self) {
         self.state.fill(0.0);
@@ -611,6 +627,8 @@ pub struct RtDesign {
     pub rate_hz: Option<f64>,
     /// Strokes, if the header has both `STROKE_T` and `STROKE_W`.
     pub strokes: Option<Strokes>,
+    /// The mirrors' actuator lattices (`ACTMAP_T`, `ACTMAP_W`), if the file has them.
+    pub grids: Option<[ActuatorGrid; 2]>,
 }
 
 impl RtDesign {
@@ -666,6 +684,27 @@ impl RtDesign {
             (Ok(tweeter), Ok(woofer)) => Some(Strokes::uniform(shape, tweeter, woofer)),
             _ => None,
         };
+        let grids = match crate::io::fits::read_design_hdus(path, &["ACTMAP_T", "ACTMAP_W"]) {
+            Ok(maps) => {
+                let grid = |name: &str, actuators: usize| -> Result<ActuatorGrid> {
+                    let image = maps.image(name)?;
+                    let side = image.shape.first().copied().unwrap_or(0);
+                    let sites = image.data.iter().map(|&v| v as i32).collect();
+                    ActuatorGrid::from_sites(side, sites, actuators, name).map_err(|e| {
+                        Error::Fits {
+                            path: path.to_path_buf(),
+                            hdu: name.into(),
+                            problem: e.to_string(),
+                        }
+                    })
+                };
+                Some([
+                    grid("ACTMAP_T", shape.tweeter_actuators)?,
+                    grid("ACTMAP_W", shape.woofer_actuators)?,
+                ])
+            }
+            Err(_) => None,
+        };
         Ok(RtDesign {
             path: path.to_path_buf(),
             matrices,
@@ -674,6 +713,7 @@ impl RtDesign {
             delay: delay as usize,
             rate_hz,
             strokes,
+            grids,
         })
     }
 

@@ -2,8 +2,10 @@
 //!
 //! - [`fits`]: design files, measured influence cubes and interaction matrices in FITS;
 //! - [`telemetry`]: a bounded ring of every frame, drained to a file by its own thread;
-//! - [`output`]: files written atomically.
+//! - [`output`]: files written atomically;
+//! - [`stream`]: ImageStreamIO 2.00 shared-memory streams, the camera and mirror links of a bench.
 
 pub mod fits;
 pub mod output;
+pub mod stream;
 pub mod telemetry;

@@ -539,6 +539,74 @@ impl std::fmt::Display for Layout {
     }
 }
 
+/// A mirror's actuators on the n × n sites of its lattice: the 2-D command maps of shared-memory
+/// streams and displays (row-major, y outer, x first as in [`Layout`]; unused sites hold 0).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ActuatorGrid {
+    /// Sites per side n.
+    pub side: usize,
+    /// Per site, row-major: the actuator there, or −1.
+    pub sites: Vec<i32>,
+}
+
+impl ActuatorGrid {
+    /// The grid of a mirror: each actuator at the lattice site of its position.
+    pub fn of(mirror: &Mirror) -> ActuatorGrid {
+        let n = mirror.layout().side();
+        let half = (n as f64 - 1.0) / 2.0;
+        let mut sites = vec![-1; n * n];
+        for (k, p) in mirror.positions().iter().enumerate() {
+            let site = |c: f64| ((c / mirror.pitch() + half).round() as usize).min(n - 1);
+            sites[site(p[1]) * n + site(p[0])] = k as i32;
+        }
+        ActuatorGrid { side: n, sites }
+    }
+
+    /// A grid read back from a file (`ACTMAP_T`/`ACTMAP_W` of a design file): `sites` must be
+    /// side² entries holding each of `actuators` indices once and −1 elsewhere.
+    pub fn from_sites(side: usize, sites: Vec<i32>, actuators: usize, what: &str) -> Result<Self> {
+        let mut seen = vec![false; actuators];
+        let ok = sites.len() == side * side
+            && sites.iter().all(|&k| {
+                k == -1
+                    || (k >= 0
+                        && (k as usize) < actuators
+                        && !std::mem::replace(&mut seen[k as usize], true))
+            })
+            && seen.iter().all(|&b| b);
+        if ok {
+            Ok(ActuatorGrid { side, sites })
+        } else {
+            Err(Error::invalid(
+                what,
+                format!("a {side}×{side} map"),
+                format!("must place each of the {actuators} actuators on one site, -1 elsewhere"),
+            ))
+        }
+    }
+
+    /// Writes `commands` (actuator order) × `scale` into the site map `out` (side², 0 where no
+    /// actuator).
+    pub fn scatter(&self, commands: &[f32], scale: f32, out: &mut [f32]) {
+        for (o, &k) in out.iter_mut().zip(&self.sites) {
+            *o = if k >= 0 {
+                commands[k as usize] * scale
+            } else {
+                0.0
+            };
+        }
+    }
+
+    /// Reads the site map `map` × `scale` into `commands` (actuator order).
+    pub fn gather(&self, map: &[f32], scale: f64, commands: &mut [f64]) {
+        for (&v, &k) in map.iter().zip(&self.sites) {
+            if k >= 0 {
+                commands[k as usize] = f64::from(v) * scale;
+            }
+        }
+    }
+}
+
 impl Layout {
     /// Sites per side n of the underlying lattice.
     pub fn side(&self) -> usize {

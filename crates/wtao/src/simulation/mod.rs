@@ -351,6 +351,34 @@ pub struct Simulation<'d> {
     history_w: Vec<Vec<f64>>,
     history_t: Vec<Vec<f64>>,
     times: StageTimes,
+    /// The last frame's measurements.
+    stats: FrameStats,
+    /// Commands given by a [`Corrector`] (f32, surface metres), when one closes the loop.
+    external: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+/// What frame k's sensor gave, for a [`Corrector`].
+#[derive(Clone, Copy, Debug)]
+pub struct Sensed<'a> {
+    /// Frame index k.
+    pub frame: usize,
+    /// The slopes s_k (radians, f32, x then y over the valid subapertures).
+    pub slopes: &'a [f32],
+    /// The diffractive sensor's spot images ([`DiffractiveShackHartmann::spots`]), if it is used.
+    pub spots: Option<&'a [f32]>,
+}
+
+/// A controller outside the simulation that closes its loop (a real-time controller across
+/// shared-memory streams, [`live`]): it takes frame k's measurement and gives the commands the
+/// mirrors apply from frame k+1, as the in-process controller does.
+pub trait Corrector {
+    /// Writes the commands after frame `sensed` into `tweeter` and `woofer` (surface metres).
+    fn correct(
+        &mut self,
+        sensed: Sensed<'_>,
+        tweeter: &mut [f32],
+        woofer: &mut [f32],
+    ) -> Result<()>;
 }
 
 impl std::fmt::Debug for Simulation<'_> {
@@ -448,11 +476,19 @@ impl<'d> Simulation<'d> {
             history_w: vec![Vec::with_capacity(settled); d.woofer_modes],
             history_t: vec![Vec::with_capacity(settled); d.woofer_modes],
             times: StageTimes::default(),
+            stats: FrameStats::default(),
+            external: None,
         })
     }
 
-    /// Runs one frame and returns what it measured.
+    /// Runs one frame, closed by the in-process controller, and returns what it measured.
     pub fn step(&mut self) -> Result<FrameView<'_>> {
+        self.advance(None)?;
+        Ok(self.view())
+    }
+
+    /// One frame, closed by `corrector` if given, else by the in-process controller.
+    fn advance<'c>(&mut self, corrector: Option<&mut (dyn Corrector + 'c)>) -> Result<()> {
         let design = self.design;
         let pupil = &design.pupil;
         let t = self.k as f64 * self.period;
@@ -507,14 +543,34 @@ impl<'d> Simulation<'d> {
         for (x, &s) in self.slopes32.iter_mut().zip(&self.slopes) {
             *x = s as f32;
         }
-        self.controller.step(&self.slopes32)?;
-        let counters = self.controller.counters();
-        stats.tweeter_clipped = counters.last_tweeter_clipped as usize;
-        stats.woofer_clipped = counters.last_woofer_clipped as usize;
-        stats.rejected = counters.last_rejected;
-        widen(&mut self.tweeter, self.controller.tweeter());
-        widen(&mut self.woofer, self.controller.woofer());
-        widen(&mut self.filter, self.controller.filter());
+        let measured_fighting = match corrector {
+            None => {
+                self.controller.step(&self.slopes32)?;
+                let counters = self.controller.counters();
+                stats.tweeter_clipped = counters.last_tweeter_clipped as usize;
+                stats.woofer_clipped = counters.last_woofer_clipped as usize;
+                stats.rejected = counters.last_rejected;
+                widen(&mut self.tweeter, self.controller.tweeter());
+                widen(&mut self.woofer, self.controller.woofer());
+                widen(&mut self.filter, self.controller.filter());
+                true
+            }
+            Some(c) => {
+                let (t, w) = self.external.get_or_insert_with(|| {
+                    (vec![0.0; self.tweeter.len()], vec![0.0; self.woofer.len()])
+                });
+                let sensed = Sensed {
+                    frame: self.k,
+                    slopes: &self.slopes32,
+                    spots: self.diffractive.as_ref().map(|d| d.spots()),
+                };
+                c.correct(sensed, t, w)?;
+                widen(&mut self.tweeter, t);
+                widen(&mut self.woofer, w);
+                // The clip counts and the crossover state stay in the other controller.
+                false
+            }
+        };
         self.times.control += lap(&mut clock);
         (stats.tweeter_peak_fraction, stats.tweeter_rms_fraction) =
             stroke_use(&self.tweeter, design.tweeter.stroke());
@@ -537,7 +593,11 @@ impl<'d> Simulation<'d> {
             1.0,
             false,
         );
-        stats.fighting_m = self.fighting();
+        stats.fighting_m = if measured_fighting {
+            self.fighting()
+        } else {
+            f64::NAN
+        };
         if self.k >= self.options.settle_frames {
             for (j, (&w, &t)) in self.c_w.iter().zip(&self.c_t).enumerate() {
                 self.history_w[j].push(w);
@@ -548,15 +608,24 @@ impl<'d> Simulation<'d> {
             }
         }
         self.times.metrics += lap(&mut clock);
-        let frame = self.k;
+        self.stats = stats;
         self.k += 1;
-        Ok(FrameView {
-            frame,
+        Ok(())
+    }
+
+    /// The frame just run.
+    fn view(&self) -> FrameView<'_> {
+        let (tweeter, woofer) = match &self.external {
+            Some((t, w)) => (&t[..], &w[..]),
+            None => (self.controller.tweeter(), self.controller.woofer()),
+        };
+        FrameView {
+            frame: self.k - 1,
             slopes: &self.slopes32,
-            tweeter: self.controller.tweeter(),
-            woofer: self.controller.woofer(),
-            stats,
-        })
+            tweeter,
+            woofer,
+            stats: self.stats,
+        }
     }
 
     /// The fighting amplitude of the controller's state (see the [module documentation](self)).
@@ -604,14 +673,32 @@ impl<'d> Simulation<'d> {
     /// Runs every frame, calling `each` after each one (for telemetry and progress; it may stop
     /// the run early, e.g. on Ctrl-C, by returning `ControlFlow::Break`), and summarises the frames
     /// run. A run stopped before the loop settled is an error.
-    pub fn run(
+    pub fn run(self, each: impl FnMut(&FrameView<'_>) -> ControlFlow<()>) -> Result<Outcome> {
+        self.run_frames(None, each)
+    }
+
+    /// As [`Simulation::run`], with the loop closed by `corrector` instead of the in-process
+    /// controller. The fighting amplitude needs the crossover state, which stays with the
+    /// corrector: it is NaN in each frame and in the summary (not measured); the clip counts
+    /// are the corrector's to report.
+    pub fn run_with(
+        self,
+        corrector: &mut dyn Corrector,
+        each: impl FnMut(&FrameView<'_>) -> ControlFlow<()>,
+    ) -> Result<Outcome> {
+        self.run_frames(Some(corrector), each)
+    }
+
+    fn run_frames<'c>(
         mut self,
+        mut corrector: Option<&mut (dyn Corrector + 'c)>,
         mut each: impl FnMut(&FrameView<'_>) -> ControlFlow<()>,
     ) -> Result<Outcome> {
         let start = Instant::now();
         let mut frames = Vec::with_capacity(self.options.frames);
         while self.k < self.options.frames {
-            let view = self.step()?;
+            self.advance(corrector.as_deref_mut())?;
+            let view = self.view();
             let flow = each(&view);
             frames.push(view.stats);
             if flow.is_break() {

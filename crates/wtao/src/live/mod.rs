@@ -1,0 +1,651 @@
+//! The controller on a live bench: slopes in from a shared-memory stream, both mirrors' commands
+//! out to two more, at the camera's rate, with the guards a bench needs. `wtao run` is this
+//! module's [`run`]; `wtao ctl` talks to it through [`ctl`].
+//!
+//! **One frame.** Wait for the WFS stream's next frame ([`Wait::Semaphore`]: `sem_timedwait` on
+//! a claimed semaphore; [`Wait::Spin`]: poll cnt0), copy it (a torn copy is read again), count
+//! cnt0 gaps as missed frames, subtract the reference slopes, step the
+//! [`RtController`] (the one `wtao simulate` runs) if the loop is closed, and write each mirror's
+//! commands as a float32 map over its actuator lattice, in micrometres of surface (0 at sites
+//! without an actuator). Latency is from the WFS frame's write time to the end of the second
+//! mirror write, on the streams' clock ([`crate::io::stream::stream_clock_ns`]).
+//!
+//! **Guards.** A frame with a non-finite slope, or one that would give a non-finite state, is
+//! rejected by the controller: the mirrors hold (the held commands are written again, so a
+//! lockstep bench moves on). No frame for [`LoopOptions::timeout`]: the mirrors hold, the
+//! time-out is counted and reported once, the WFS stream's file is watched for a re-creation
+//! (a new inode) and re-attached, and the loop resumes with the next frame. A loop that
+//! diverges (more than [`Guard::clipped_fraction`] of either mirror's actuators clipped, or the
+//! slope RMS above [`Guard::slope_rms_rad`], for [`Guard::frames`] frames in a row) opens
+//! itself, holds the mirrors and says why. On `stop` (SIGINT/SIGTERM, or `wtao ctl stop`) the
+//! loop opens, the mirrors hold, the telemetry is flushed and the summary returned.
+//!
+//! The loop thread allocates nothing per frame and takes no lock: requests from [`ctl`] come
+//! through a channel read between frames.
+
+pub mod ctl;
+pub mod latency;
+pub mod realtime;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, TryRecvError, channel};
+use std::time::{Duration, Instant};
+
+use crate::control::law::Gains;
+use crate::io::stream::{Datatype, Stream, stream_clock_ns};
+use crate::io::telemetry::{FLAG_REJECTED, RecordLayout, Telemetry, TelemetrySummary};
+use crate::optics::mirror::ActuatorGrid;
+use crate::rtc::{RtController, RtDesign, RtOptions, Strokes};
+use crate::{Error, Result};
+use ctl::{Action, Message, Reply, Request};
+use latency::{Histogram, Percentiles};
+
+/// Micrometres per metre: mirror streams carry surface in µm.
+pub const UM_PER_M: f32 = 1e6;
+
+/// Semaphore index the loop prefers on the WFS stream.
+pub const PREFERRED_SEMAPHORE: usize = 2;
+
+/// Telemetry records the ring holds before the writer must catch up (about 4 s at 1 kHz).
+pub const TELEMETRY_RING: usize = 4096;
+
+/// How the loop waits for the next WFS frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Wait {
+    /// Block in `sem_timedwait` on a claimed semaphore (the CPU is free between frames).
+    Semaphore,
+    /// Spin on the frame counter (the lowest latency; the loop's CPU stays busy).
+    Spin,
+}
+
+impl Wait {
+    /// `semaphore` or `spin`; `flag` names the option in the error.
+    pub fn parse(text: &str, flag: &str) -> Result<Wait> {
+        match text {
+            "semaphore" => Ok(Wait::Semaphore),
+            "spin" => Ok(Wait::Spin),
+            _ => Err(Error::invalid(flag, text, "must be semaphore or spin")),
+        }
+    }
+}
+
+/// When the loop opens itself; see the [module documentation](self).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Guard {
+    /// Fraction of either mirror's actuators clipped in a frame, above which the frame counts
+    /// as diverging.
+    pub clipped_fraction: f64,
+    /// Slope RMS (radians) above which a frame counts as diverging (infinite: never).
+    pub slope_rms_rad: f64,
+    /// Diverging frames in a row that open the loop.
+    pub frames: u64,
+}
+
+impl Default for Guard {
+    /// A quarter of either mirror clipped, for 100 frames in a row; no slope limit.
+    fn default() -> Self {
+        Guard {
+            clipped_fraction: 0.25,
+            slope_rms_rad: f64::INFINITY,
+            frames: 100,
+        }
+    }
+}
+
+/// How `wtao run` runs.
+#[derive(Clone, Debug)]
+pub struct LoopOptions {
+    /// The stream directory ([`crate::io::stream::shm_dir`]).
+    pub dir: PathBuf,
+    /// The WFS stream: float32 slopes in the design's order.
+    pub wfs: String,
+    /// The tweeter's command stream (created if absent).
+    pub tweeter: String,
+    /// The woofer's command stream (created if absent).
+    pub woofer: String,
+    /// Frames to run; `None`: until stopped.
+    pub frames: Option<u64>,
+    /// No frame for this long: hold, count, say so.
+    pub timeout: Duration,
+    /// How to wait for frames.
+    pub wait: Wait,
+    /// CPU to pin the loop thread to.
+    pub cpu: Option<usize>,
+    /// Divergence guard.
+    pub guard: Guard,
+    /// The ctl socket; `None`: no `wtao ctl`.
+    pub socket: Option<PathBuf>,
+    /// Telemetry file (.fits or .tlm).
+    pub telemetry: Option<PathBuf>,
+    /// Threads of the controller's product.
+    pub threads: usize,
+}
+
+/// What the loop says as it runs, for its caller to print (at most once per episode).
+#[derive(Clone, Debug, PartialEq)]
+pub enum Event {
+    /// The WFS stream does not exist yet; waiting for it.
+    WaitingForStream(String),
+    /// A real-time request the machine refused (pinning is an error, not this).
+    Degraded(String),
+    /// No frame for the time-out: holding.
+    Timeout(Duration),
+    /// Frames came back after a time-out.
+    Resumed,
+    /// The WFS stream was re-created and re-attached.
+    Reattached(String),
+    /// The divergence guard opened the loop.
+    GuardOpened(String),
+    /// A request from `wtao ctl`, and what came of it.
+    Control(String),
+}
+
+/// The loop's counts and state (`wtao ctl status --json`, and the summary at the end).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Status {
+    /// Frames processed.
+    pub frames: u64,
+    /// Frames the WFS stream published that the loop never saw (cnt0 gaps).
+    pub missed: u64,
+    /// Frames the controller rejected (non-finite): mirrors held.
+    pub rejected: u64,
+    /// Time-outs (no frame for the time-out).
+    pub timeouts: u64,
+    /// Copies read again because the writer was writing.
+    pub torn: u64,
+    /// Tweeter actuator-frames clipped.
+    pub tweeter_clipped: u64,
+    /// Woofer actuator-frames clipped.
+    pub woofer_clipped: u64,
+    /// Whether the loop is closed.
+    pub closed: bool,
+    /// Why the loop opened itself, if it did.
+    pub guard: Option<String>,
+    /// Whether reference slopes are subtracted.
+    pub reference: bool,
+    /// Gains and leaks in use.
+    pub gains: GainsView,
+    /// The WFS frame counter last processed.
+    pub cnt0: u64,
+    /// Latency, write of the WFS frame to the end of both mirror writes.
+    pub latency: Percentiles,
+    /// Telemetry records dropped (the writer fell behind).
+    pub telemetry_dropped: u64,
+}
+
+/// Gains and leaks, as `wtao ctl status` shows them.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct GainsView {
+    /// Crossover pole α.
+    pub alpha: f64,
+    /// Tweeter gain g_t.
+    pub gain: f64,
+    /// Woofer gain g_w.
+    pub gain_woofer: f64,
+    /// Tweeter leak γ_t.
+    pub leak: f64,
+    /// Woofer leak γ_w.
+    pub leak_woofer: f64,
+}
+
+impl From<Gains> for GainsView {
+    fn from(g: Gains) -> Self {
+        GainsView {
+            alpha: g.alpha,
+            gain: g.gain_tweeter,
+            gain_woofer: g.gain_woofer,
+            leak: g.gamma_tweeter,
+            leak_woofer: g.gamma_woofer,
+        }
+    }
+}
+
+/// What a run returns.
+#[derive(Clone, Debug)]
+pub struct Summary {
+    /// The final status.
+    pub status: Status,
+    /// What the telemetry writer did, if there was one.
+    pub telemetry: Option<TelemetrySummary>,
+}
+
+/// One mirror's output stream and its lattice.
+struct Output {
+    stream: Stream,
+    grid: ActuatorGrid,
+    map: Vec<f32>,
+}
+
+impl Output {
+    fn open(dir: &Path, name: &str, grid: ActuatorGrid) -> Result<Output> {
+        let n = grid.side;
+        Ok(Output {
+            stream: Stream::open_or_create(dir, name, &[n, n], Datatype::F32)?,
+            map: vec![0.0; n * n],
+            grid,
+        })
+    }
+
+    fn write(&mut self, commands: &[f32]) -> Result<()> {
+        self.grid.scatter(commands, UM_PER_M, &mut self.map);
+        self.stream.write(&self.map)?;
+        Ok(())
+    }
+}
+
+/// Waits until stream `name` exists (saying so once), then opens it; None if stopped first.
+fn open_when_there(
+    dir: &Path,
+    name: &str,
+    stop: &AtomicBool,
+    events: &mut dyn FnMut(Event),
+) -> Result<Option<Stream>> {
+    let path = crate::io::stream::stream_path(dir, name);
+    let mut said = false;
+    while !stop.load(Ordering::Relaxed) {
+        if path.exists() {
+            match Stream::open(dir, name) {
+                Ok(s) => return Ok(Some(s)),
+                // A stream being created has no version yet: look again.
+                Err(Error::Fits { .. }) if !said => {}
+                Err(e) => return Err(e),
+            }
+        }
+        if !said {
+            events(Event::WaitingForStream(format!(
+                "waiting for stream {name} ({})",
+                path.display()
+            )));
+            said = true;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Ok(None)
+}
+
+/// Runs the loop of `design` on the streams of `options` until `stop`, the frame count, or
+/// `wtao ctl stop`; see the [module documentation](self). `events` is called on the loop thread
+/// for what the caller should print.
+pub fn run(
+    design: &RtDesign,
+    options: &LoopOptions,
+    stop: &AtomicBool,
+    events: &mut dyn FnMut(Event),
+) -> Result<Summary> {
+    let [grid_t, grid_w] = design.grids.clone().ok_or_else(|| Error::Fits {
+        path: design.path.clone(),
+        hdu: "ACTMAP_T".into(),
+        problem: "no actuator maps ACTMAP_T/ACTMAP_W: write the design again with `wtao design \
+                  --out` (this version adds them)"
+            .into(),
+    })?;
+    let strokes: Strokes = design.strokes.clone().ok_or_else(|| Error::Fits {
+        path: design.path.clone(),
+        hdu: "PRIMARY".into(),
+        problem: "no header keys STROKE_T and STROKE_W (surface m)".into(),
+    })?;
+    let mut rt_options: RtOptions = design.options();
+    rt_options.threads = options.threads;
+    let mut controller = RtController::from_design(design, strokes.clone(), rt_options)?;
+    let shape = controller.shape();
+    let mut tweeter = Output::open(&options.dir, &options.tweeter, grid_t)?;
+    let mut woofer = Output::open(&options.dir, &options.woofer, grid_w)?;
+    let Some(mut wfs) = open_when_there(&options.dir, &options.wfs, stop, events)? else {
+        return Ok(Summary {
+            status: Status::default(),
+            telemetry: None,
+        });
+    };
+    let check_wfs = |s: &Stream| {
+        if s.len() != shape.slopes {
+            Err(Error::invalid(
+                format!("stream {} (--wfs)", s.name()),
+                format!("{} {:?} ({} elements)", s.datatype(), s.size(), s.len()),
+                format!(
+                    "must hold the design's {} slopes (x then y over the valid subapertures)",
+                    shape.slopes
+                ),
+            ))
+        } else {
+            Ok(())
+        }
+    };
+    check_wfs(&wfs)?;
+    if options.wait == Wait::Semaphore {
+        wfs.claim_semaphore(PREFERRED_SEMAPHORE)?;
+    }
+    let mut telemetry = match &options.telemetry {
+        Some(path) => Some(Telemetry::start(
+            RecordLayout {
+                slopes: shape.slopes,
+                tweeter: shape.tweeter_actuators,
+                woofer: shape.woofer_actuators,
+            },
+            TELEMETRY_RING,
+            crate::io::telemetry::sink_for_path(path, "--telemetry")?,
+        )?),
+        None => None,
+    };
+    let (to_loop, requests) = channel::<Message>();
+    let socket_stop = Arc::new(AtomicBool::new(false));
+    let server = match &options.socket {
+        Some(path) => Some(
+            ctl::Server {
+                design: design.clone(),
+                strokes,
+                options: rt_options,
+                gains: controller.gains(),
+                patience: options.timeout.max(Duration::from_millis(100)),
+            }
+            .start(path, to_loop, socket_stop.clone())?,
+        ),
+        None => None,
+    };
+    // Threads spawned above keep every CPU; only the loop thread is pinned and raised.
+    if let Some(cpu) = options.cpu {
+        realtime::pin(cpu)?;
+    }
+    for step in [realtime::lock_memory(), realtime::fifo()] {
+        if let Err(why) = step {
+            events(Event::Degraded(why));
+        }
+    }
+    let mut state = LoopState {
+        status: Status {
+            closed: true,
+            gains: controller.gains().into(),
+            ..Status::default()
+        },
+        latency: Histogram::new(),
+        slopes: vec![0.0; shape.slopes],
+        reference: vec![0.0; shape.slopes],
+        recording: None,
+        diverging: 0,
+        stop_requested: false,
+    };
+    // Frames published before the loop started are not this loop's: start from the current one.
+    let mut last = wfs.cnt0();
+    let slice = options.timeout.min(Duration::from_millis(50));
+    let mut since_frame = Instant::now();
+    let mut in_timeout = false;
+    let result = (|| -> Result<()> {
+        while !stop.load(Ordering::Relaxed) && !state.stop_requested {
+            if options.frames.is_some_and(|n| state.status.frames >= n) {
+                break;
+            }
+            state.serve(
+                &requests,
+                &mut controller,
+                &mut tweeter,
+                &mut woofer,
+                &telemetry,
+                events,
+            )?;
+            let posted = match options.wait {
+                Wait::Semaphore => wfs.wait(slice)?,
+                Wait::Spin => wfs.wait_spin(last, slice),
+            };
+            let cnt0 = wfs.cnt0();
+            if !posted || cnt0 == last {
+                if since_frame.elapsed() >= options.timeout && !in_timeout {
+                    in_timeout = true;
+                    state.status.timeouts += 1;
+                    events(Event::Timeout(options.timeout));
+                }
+                if in_timeout
+                    && wfs.recreated()
+                    && crate::io::stream::stream_path(&options.dir, wfs.name()).exists()
+                {
+                    if let Ok(()) = wfs.reopen() {
+                        check_wfs(&wfs)?;
+                        last = wfs.cnt0();
+                        events(Event::Reattached(format!(
+                            "stream {} re-created: attached again",
+                            wfs.name()
+                        )));
+                    }
+                }
+                continue;
+            }
+            let mut got = wfs.read_f32(&mut state.slopes)?;
+            for _ in 0..3 {
+                if got.is_some() {
+                    break;
+                }
+                state.status.torn += 1;
+                got = wfs.read_f32(&mut state.slopes)?;
+            }
+            let Some(cnt0) = got else { continue };
+            if cnt0 > last + 1 {
+                state.status.missed += cnt0 - last - 1;
+            }
+            last = cnt0;
+            since_frame = Instant::now();
+            if in_timeout {
+                in_timeout = false;
+                events(Event::Resumed);
+            }
+            let t0 = wfs.write_time_ns();
+            let flags = state.frame(&mut controller, &options.guard, events)?;
+            tweeter.write(controller.tweeter())?;
+            woofer.write(controller.woofer())?;
+            let latency = stream_clock_ns().saturating_sub(t0);
+            state.latency.add(latency);
+            state.status.frames += 1;
+            state.status.cnt0 = cnt0;
+            if let Some(t) = telemetry.as_mut() {
+                t.record(
+                    cnt0,
+                    latency.min(u64::from(u32::MAX)) as u32,
+                    flags,
+                    &state.slopes,
+                    controller.tweeter(),
+                    controller.woofer(),
+                )?;
+            }
+        }
+        Ok(())
+    })();
+    // Stopped: open, hold (the mirrors keep the last commands written), flush.
+    state.status.closed = false;
+    socket_stop.store(true, Ordering::Relaxed);
+    if let Some(h) = server {
+        let _ = h.join();
+    }
+    let telemetry = telemetry.map(Telemetry::finish).transpose();
+    result?;
+    let telemetry = telemetry?;
+    state.refresh(&controller, None);
+    if let Some(t) = &telemetry {
+        state.status.telemetry_dropped = t.dropped;
+    }
+    Ok(Summary {
+        status: state.status,
+        telemetry,
+    })
+}
+
+/// Reference slopes being recorded.
+struct Recording {
+    frames: usize,
+    seen: usize,
+    reply: std::sync::mpsc::Sender<Reply>,
+}
+
+/// The loop thread's own state.
+struct LoopState {
+    status: Status,
+    latency: Histogram,
+    slopes: Vec<f32>,
+    reference: Vec<f32>,
+    recording: Option<Recording>,
+    diverging: u64,
+    stop_requested: bool,
+}
+
+impl LoopState {
+    /// One frame's control: reference, controller, guard. Returns the telemetry flags.
+    fn frame(
+        &mut self,
+        controller: &mut RtController,
+        guard: &Guard,
+        events: &mut dyn FnMut(Event),
+    ) -> Result<u32> {
+        if let Some(r) = self.recording.as_mut() {
+            for (acc, &s) in self.reference.iter_mut().zip(&self.slopes) {
+                *acc += s;
+            }
+            r.seen += 1;
+            if r.seen == r.frames {
+                let n = r.frames as f32;
+                self.reference.iter_mut().for_each(|v| *v /= n);
+                self.status.reference = true;
+                let r = self.recording.take().expect("recording");
+                let _ = r.reply.send(Reply::done(
+                    format!("reference slopes recorded over {} frames", r.frames),
+                    self.status.clone(),
+                ));
+            }
+            return Ok(0);
+        }
+        if self.status.reference {
+            for (s, &r) in self.slopes.iter_mut().zip(&self.reference) {
+                *s -= r;
+            }
+        }
+        if !self.status.closed {
+            return Ok(0);
+        }
+        controller.step(&self.slopes)?;
+        let c = controller.counters();
+        self.status.rejected = c.rejected;
+        self.status.tweeter_clipped = c.tweeter_clipped;
+        self.status.woofer_clipped = c.woofer_clipped;
+        if c.last_rejected {
+            return Ok(FLAG_REJECTED);
+        }
+        let shape = controller.shape();
+        let frac_t = c.last_tweeter_clipped as f64 / shape.tweeter_actuators.max(1) as f64;
+        let frac_w = c.last_woofer_clipped as f64 / shape.woofer_actuators.max(1) as f64;
+        let rms = (self
+            .slopes
+            .iter()
+            .map(|&s| f64::from(s).powi(2))
+            .sum::<f64>()
+            / self.slopes.len().max(1) as f64)
+            .sqrt();
+        let bad = frac_t > guard.clipped_fraction
+            || frac_w > guard.clipped_fraction
+            || rms > guard.slope_rms_rad;
+        self.diverging = if bad { self.diverging + 1 } else { 0 };
+        if self.diverging >= guard.frames {
+            let why = format!(
+                "loop opened by its guard after {} diverging frames: tweeter {:.0}% and woofer \
+                 {:.0}% of actuators clipped (limit {:.0}%), slope RMS {:.3e} rad (limit {:.3e}); \
+                 mirrors held",
+                guard.frames,
+                100.0 * frac_t,
+                100.0 * frac_w,
+                100.0 * guard.clipped_fraction,
+                rms,
+                guard.slope_rms_rad
+            );
+            self.status.closed = false;
+            self.status.guard = Some(why.clone());
+            self.diverging = 0;
+            events(Event::GuardOpened(why));
+        }
+        Ok(0)
+    }
+
+    fn refresh(&mut self, controller: &RtController, telemetry: Option<&Telemetry>) {
+        let c = controller.counters();
+        self.status.rejected = c.rejected;
+        self.status.tweeter_clipped = c.tweeter_clipped;
+        self.status.woofer_clipped = c.woofer_clipped;
+        self.status.gains = controller.gains().into();
+        self.status.latency = self.latency.percentiles();
+        if let Some(t) = telemetry {
+            self.status.telemetry_dropped = t.dropped();
+        }
+    }
+
+    /// Carries out the requests waiting in the channel (between frames).
+    fn serve(
+        &mut self,
+        requests: &Receiver<Message>,
+        controller: &mut RtController,
+        tweeter: &mut Output,
+        woofer: &mut Output,
+        telemetry: &Option<Telemetry>,
+        events: &mut dyn FnMut(Event),
+    ) -> Result<()> {
+        loop {
+            let msg = match requests.try_recv() {
+                Ok(m) => m,
+                Err(TryRecvError::Empty | TryRecvError::Disconnected) => return Ok(()),
+            };
+            let reply = match msg.action {
+                Action::Swap(mut new) => {
+                    new.continue_from(controller)?;
+                    std::mem::swap(controller, &mut new);
+                    "re-tuned".to_string()
+                }
+                Action::Request(Request::Status) => "status".into(),
+                Action::Request(Request::Open) => {
+                    self.status.closed = false;
+                    "loop open: mirrors held".into()
+                }
+                Action::Request(Request::Close) => {
+                    self.status.closed = true;
+                    self.status.guard = None;
+                    self.diverging = 0;
+                    "loop closed".into()
+                }
+                Action::Request(Request::Zero) => {
+                    controller.reset();
+                    tweeter.write(controller.tweeter())?;
+                    woofer.write(controller.woofer())?;
+                    "mirrors flattened (controller state zeroed)".into()
+                }
+                Action::Request(Request::Stop) => {
+                    self.stop_requested = true;
+                    "stopping".into()
+                }
+                Action::Request(Request::Reference { frames }) => {
+                    if self.status.closed {
+                        let _ = msg
+                            .reply
+                            .send(Reply::refused("open the loop first (`wtao ctl open`)"));
+                        continue;
+                    }
+                    if frames == 0 {
+                        let _ = msg
+                            .reply
+                            .send(Reply::refused("reference frames must be >= 1"));
+                        continue;
+                    }
+                    self.reference.fill(0.0);
+                    self.status.reference = false;
+                    self.recording = Some(Recording {
+                        frames,
+                        seen: 0,
+                        reply: msg.reply,
+                    });
+                    continue;
+                }
+                Action::Request(Request::Gain { .. } | Request::Leak { .. }) => {
+                    "handled by the socket's thread".into()
+                }
+            };
+            self.refresh(controller, telemetry.as_ref());
+            if reply != "status" {
+                events(Event::Control(reply.clone()));
+            }
+            let _ = msg.reply.send(Reply::done(reply, self.status.clone()));
+        }
+    }
+}
