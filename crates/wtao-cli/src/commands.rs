@@ -47,6 +47,8 @@ pub fn run(command: Command) -> Result<(), Failure> {
             out,
         } => modes(basis, mirror, count, grid, &system, &out),
         Command::Simulate(args) => crate::simulate_cmd::simulate(&args),
+        Command::Run(args) => crate::live_cmd::run(&args),
+        Command::Ctl(args) => crate::live_cmd::ctl(&args),
         Command::PhaseScreen(args) => crate::simulate_cmd::phase_screen(&args),
         Command::StepResponse {
             params,

@@ -2,6 +2,7 @@
 
 mod bench_cmd;
 mod commands;
+mod live_cmd;
 mod plot;
 mod presets_cmd;
 mod report;
@@ -87,6 +88,11 @@ enum Command {
     /// Close the loop through frozen-flow turbulence: residual, Strehl, stroke use, the woofer's
     /// share of the shared modes, fighting; a summary table (or --json) and a report folder.
     Simulate(simulate_cmd::SimulateArgs),
+    /// Run the controller on a live bench: slopes from an ImageStreamIO stream, both mirrors'
+    /// commands to two more, with guards, telemetry and `wtao ctl`.
+    Run(live_cmd::RunArgs),
+    /// Talk to a running `wtao run`: status, open, close, gain, leak, zero, reference, stop.
+    Ctl(live_cmd::CtlArgs),
     /// Write one von Kármán phase screen (FFT with subharmonics) as a FITS image, radians at 500 nm.
     PhaseScreen(simulate_cmd::PhaseScreenArgs),
     /// Time response of a shared mode to a step plus a sinusoid (the paper's Figure 3).
@@ -272,7 +278,7 @@ pub(crate) fn non_negative(s: &str) -> Result<f64, String> {
     ranged(s, Range::new(0.0, true, f64::INFINITY, false))
 }
 
-fn rate(s: &str) -> Result<f64, String> {
+pub(crate) fn rate(s: &str) -> Result<f64, String> {
     ranged(s, ranges::RATE_HZ)
 }
 

@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
 
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -11,10 +12,12 @@ use wtao::control::response::design_crossover_hz;
 use wtao::design::Design;
 use wtao::io::fits::{self, Hdu, Key};
 use wtao::io::output::check_writable;
+use wtao::io::stream::shm_dir;
 use wtao::sensing::diffractive::MAX_PHOTONS_PER_SUBAPERTURE;
 use wtao::simulation::Summary;
+use wtao::simulation::live::{Clock, LiveBench};
 use wtao::simulation::report::{self, prepare_folder};
-use wtao::simulation::run::{Overrides, Plan, faint_star_warning, run};
+use wtao::simulation::run::{Overrides, Plan, faint_star_warning, run, run_live};
 
 use crate::commands::load_system;
 use crate::{Failure, SystemArgs};
@@ -60,6 +63,25 @@ pub struct SimulateArgs {
     /// by side with --strategy all (default: all cores).
     #[arg(long, value_parser = clap::value_parser!(u16).range(1..=256))]
     threads: Option<u16>,
+    /// The bench in software: close the loop through a controller in another process (`wtao
+    /// run`), writing slopes to --wfs and reading the mirrors from --tweeter and --woofer.
+    #[arg(long, requires_all = ["wfs", "tweeter", "woofer"])]
+    live: bool,
+    /// With --live: the WFS stream to write (float32 slopes; created if absent).
+    #[arg(long, value_name = "NAME", requires = "live")]
+    wfs: Option<String>,
+    /// With --live: the tweeter command stream to read.
+    #[arg(long, value_name = "NAME", requires = "live")]
+    tweeter: Option<String>,
+    /// With --live: the woofer command stream to read.
+    #[arg(long, value_name = "NAME", requires = "live")]
+    woofer: Option<String>,
+    /// With --live: free-running at this frame rate (Hz) instead of in lockstep.
+    #[arg(long, value_name = "HZ", requires = "live", value_parser = crate::rate)]
+    rate: Option<f64>,
+    /// With --live: how long to wait for the controller (at start, and per frame in lockstep), ms.
+    #[arg(long, value_name = "T", default_value_t = 10_000, requires = "live", value_parser = clap::value_parser!(u64).range(1..=600_000))]
+    timeout_ms: u64,
 }
 
 /// Flags of `wtao phase-screen`.
@@ -158,20 +180,52 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         );
     }
     let telemetry = args.out.join("telemetry.fits");
-    let runs = pool.install(|| {
-        run(
-            &plan,
+    let progress = |k: usize| {
+        if k.is_multiple_of(50) {
+            bar.set_position(k as u64);
+        }
+    };
+    let runs = if args.live {
+        let names = [&args.wfs, &args.tweeter, &args.woofer].map(|n| n.as_deref().unwrap_or(""));
+        let clock = args.rate.map_or(Clock::Lockstep, Clock::Rate);
+        let mut bench = LiveBench::open(
+            shm_dir(),
+            names,
             &design,
-            threads,
+            clock,
+            Duration::from_millis(args.timeout_ms),
             &stop,
-            single.then_some(telemetry.as_path()),
-            &|k| {
-                if k % 50 == 0 {
-                    bar.set_position(k as u64);
-                }
-            },
-        )
-    })?;
+        )?;
+        let runs = pool.install(|| {
+            run_live(
+                &plan,
+                &design,
+                threads,
+                &stop,
+                Some(&telemetry),
+                &progress,
+                &mut bench,
+            )
+        })?;
+        if bench.late() > 0 && !args.json {
+            eprintln!(
+                "warning: {} frames were published late: the simulation is slower than --rate",
+                bench.late()
+            );
+        }
+        runs
+    } else {
+        pool.install(|| {
+            run(
+                &plan,
+                &design,
+                threads,
+                &stop,
+                single.then_some(telemetry.as_path()),
+                &progress,
+            )
+        })?
+    };
     bar.finish_and_clear();
     if let (Some(t), false) = (&runs.telemetry, args.json) {
         eprintln!(

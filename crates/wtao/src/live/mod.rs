@@ -160,6 +160,8 @@ pub struct Status {
     pub tweeter_clipped: u64,
     /// Woofer actuator-frames clipped.
     pub woofer_clipped: u64,
+    /// Whether the WFS stream is attached (frames are taken from then on).
+    pub attached: bool,
     /// Whether the loop is closed.
     pub closed: bool,
     /// Why the loop opened itself, if it did.
@@ -236,36 +238,6 @@ impl Output {
     }
 }
 
-/// Waits until stream `name` exists (saying so once), then opens it; None if stopped first.
-fn open_when_there(
-    dir: &Path,
-    name: &str,
-    stop: &AtomicBool,
-    events: &mut dyn FnMut(Event),
-) -> Result<Option<Stream>> {
-    let path = crate::io::stream::stream_path(dir, name);
-    let mut said = false;
-    while !stop.load(Ordering::Relaxed) {
-        if path.exists() {
-            match Stream::open(dir, name) {
-                Ok(s) => return Ok(Some(s)),
-                // A stream being created has no version yet: look again.
-                Err(Error::Fits { .. }) if !said => {}
-                Err(e) => return Err(e),
-            }
-        }
-        if !said {
-            events(Event::WaitingForStream(format!(
-                "waiting for stream {name} ({})",
-                path.display()
-            )));
-            said = true;
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    Ok(None)
-}
-
 /// Runs the loop of `design` on the streams of `options` until `stop`, the frame count, or
 /// `wtao ctl stop`; see the [module documentation](self). `events` is called on the loop thread
 /// for what the caller should print.
@@ -293,12 +265,6 @@ pub fn run(
     let shape = controller.shape();
     let mut tweeter = Output::open(&options.dir, &options.tweeter, grid_t)?;
     let mut woofer = Output::open(&options.dir, &options.woofer, grid_w)?;
-    let Some(mut wfs) = open_when_there(&options.dir, &options.wfs, stop, events)? else {
-        return Ok(Summary {
-            status: Status::default(),
-            telemetry: None,
-        });
-    };
     let check_wfs = |s: &Stream| {
         if s.len() != shape.slopes {
             Err(Error::invalid(
@@ -313,10 +279,6 @@ pub fn run(
             Ok(())
         }
     };
-    check_wfs(&wfs)?;
-    if options.wait == Wait::Semaphore {
-        wfs.claim_semaphore(PREFERRED_SEMAPHORE)?;
-    }
     let mut telemetry = match &options.telemetry {
         Some(path) => Some(Telemetry::start(
             RecordLayout {
@@ -344,15 +306,7 @@ pub fn run(
         ),
         None => None,
     };
-    // Threads spawned above keep every CPU; only the loop thread is pinned and raised.
-    if let Some(cpu) = options.cpu {
-        realtime::pin(cpu)?;
-    }
-    for step in [realtime::lock_memory(), realtime::fifo()] {
-        if let Err(why) = step {
-            events(Event::Degraded(why));
-        }
-    }
+    // The socket answers from here on; the frames start once the WFS stream exists.
     let mut state = LoopState {
         status: Status {
             closed: true,
@@ -366,11 +320,77 @@ pub fn run(
         diverging: 0,
         stop_requested: false,
     };
+    let wfs_path = crate::io::stream::stream_path(&options.dir, &options.wfs);
+    let (mut said, mut appeared): (bool, Option<Instant>) = (false, None);
+    let opened = loop {
+        if stop.load(Ordering::Relaxed) || state.stop_requested {
+            break Ok(None);
+        }
+        if let Err(e) = state.serve(
+            &requests,
+            &mut controller,
+            &mut tweeter,
+            &mut woofer,
+            &telemetry,
+            events,
+        ) {
+            break Err(e);
+        }
+        if wfs_path.exists() {
+            match Stream::open(&options.dir, &options.wfs) {
+                Ok(s) => break Ok(Some(s)),
+                // A stream being created has no version yet: give its writer a second.
+                Err(Error::Fits { .. })
+                    if appeared.get_or_insert_with(Instant::now).elapsed()
+                        < Duration::from_secs(1) => {}
+                Err(e) => break Err(e),
+            }
+        } else if !said {
+            events(Event::WaitingForStream(format!(
+                "waiting for stream {} ({})",
+                options.wfs,
+                wfs_path.display()
+            )));
+            said = true;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let mut wfs = match opened {
+        Ok(Some(w)) => w,
+        stopped_or_failed => {
+            socket_stop.store(true, Ordering::Relaxed);
+            if let Some(h) = server {
+                let _ = h.join();
+            }
+            let telemetry = telemetry.map(Telemetry::finish).transpose()?;
+            stopped_or_failed?;
+            state.status.closed = false;
+            return Ok(Summary {
+                status: state.status,
+                telemetry,
+            });
+        }
+    };
+    check_wfs(&wfs)?;
+    state.status.attached = true;
+    if options.wait == Wait::Semaphore {
+        wfs.claim_semaphore(PREFERRED_SEMAPHORE)?;
+    }
+    // Threads spawned above keep every CPU; only the loop thread is pinned and raised.
+    if let Some(cpu) = options.cpu {
+        realtime::pin(cpu)?;
+    }
+    for step in [realtime::lock_memory(), realtime::fifo()] {
+        if let Err(why) = step {
+            events(Event::Degraded(why));
+        }
+    }
     // Frames published before the loop started are not this loop's: start from the current one.
     let mut last = wfs.cnt0();
     let slice = options.timeout.min(Duration::from_millis(50));
     let mut since_frame = Instant::now();
     let mut in_timeout = false;
+    let mut refused_reopen = false;
     let result = (|| -> Result<()> {
         while !stop.load(Ordering::Relaxed) && !state.stop_requested {
             if options.frames.is_some_and(|n| state.status.frames >= n) {
@@ -395,17 +415,21 @@ pub fn run(
                     state.status.timeouts += 1;
                     events(Event::Timeout(options.timeout));
                 }
-                if in_timeout
-                    && wfs.recreated()
-                    && crate::io::stream::stream_path(&options.dir, wfs.name()).exists()
-                {
-                    if let Ok(()) = wfs.reopen() {
-                        check_wfs(&wfs)?;
-                        last = wfs.cnt0();
-                        events(Event::Reattached(format!(
-                            "stream {} re-created: attached again",
-                            wfs.name()
-                        )));
+                if in_timeout && wfs.recreated() && wfs_path.exists() {
+                    match wfs.reopen().and_then(|()| check_wfs(&wfs)) {
+                        Ok(()) => {
+                            last = wfs.cnt0();
+                            refused_reopen = false;
+                            events(Event::Reattached(format!(
+                                "stream {} re-created: attached again",
+                                wfs.name()
+                            )));
+                        }
+                        Err(e) if !refused_reopen => {
+                            refused_reopen = true;
+                            events(Event::Degraded(format!("{e}; mirrors held")));
+                        }
+                        Err(_) => {}
                     }
                 }
                 continue;

@@ -50,6 +50,7 @@
 //! woofer-tweeter law with γ = 1 it is the paper's invariant v_k = (1−α) c_t,k. With unequal leaks
 //! it is a diagnostic, not an invariant.
 
+pub mod live;
 pub mod report;
 pub mod run;
 

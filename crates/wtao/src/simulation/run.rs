@@ -9,14 +9,15 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use rayon::prelude::*;
 
-use crate::Result;
 use crate::atmosphere::AtmosphereConfig;
 use crate::config::SystemConfig;
 use crate::control::law::Strategy;
 use crate::design::Design;
 use crate::io::telemetry::{FitsSink, RecordLayout, Telemetry, TelemetrySummary};
 use crate::sensing::diffractive::{Centroid, Lenslets};
-use crate::simulation::{Options, Outcome, Simulation};
+use crate::simulation::live::LiveBench;
+use crate::simulation::{Corrector, FrameView, Options, Outcome, Simulation};
+use crate::{Error, Result};
 
 /// Below this spot SNR (every pixel read), a run warns unless the centroid is thresholded.
 pub const SNR_WARNING: f64 = 5.0;
@@ -188,39 +189,7 @@ pub fn run(
     if let [strategy] = plan.strategies[..] {
         let mut o = plan.options(strategy, lenslets);
         o.threads = threads;
-        let sim = Simulation::new(design, &plan.atmosphere, o)?;
-        let dims = design.matrices.dims()?;
-        let layout = RecordLayout {
-            slopes: dims.slopes,
-            tweeter: dims.tweeter_actuators,
-            woofer: dims.woofer_actuators,
-        };
-        let mut telemetry = telemetry
-            .map(|path| Telemetry::start(layout, 4096, Box::new(FitsSink::new(path)?)))
-            .transpose()?;
-        let mut failed = None;
-        let out = sim.run(|v| {
-            progress(v.frame);
-            if let Some(t) = telemetry.as_mut() {
-                let flags = u32::from(v.stats.rejected) * crate::io::telemetry::FLAG_REJECTED;
-                if let Err(e) = t.record(v.frame as u64, 0, flags, v.slopes, v.tweeter, v.woofer) {
-                    failed.get_or_insert(e);
-                }
-            }
-            flow()
-        });
-        // Whatever happened, close the telemetry so what was written is a valid file.
-        let summary = telemetry.map(Telemetry::finish).transpose();
-        let out = out?;
-        let summary = summary?;
-        if let Some(e) = failed {
-            return Err(e);
-        }
-        return Ok(Runs {
-            outcomes: vec![out],
-            telemetry: summary,
-            interrupted: stop.load(Ordering::Relaxed),
-        });
+        return single(plan, design, o, stop, telemetry, progress, None);
     }
     let outcomes = plan
         .strategies
@@ -234,4 +203,85 @@ pub fn run(
         telemetry: None,
         interrupted: stop.load(Ordering::Relaxed),
     })
+}
+
+/// One run of `options`, closed by `corrector` or by the in-process controller, with telemetry
+/// and progress as [`run`] describes.
+fn single(
+    plan: &Plan,
+    design: &Design,
+    o: Options,
+    stop: &AtomicBool,
+    telemetry: Option<&Path>,
+    progress: &(dyn Fn(usize) + Sync),
+    corrector: Option<&mut dyn Corrector>,
+) -> Result<Runs> {
+    let flow = || {
+        if stop.load(Ordering::Relaxed) {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    };
+    let sim = Simulation::new(design, &plan.atmosphere, o)?;
+    let dims = design.matrices.dims()?;
+    let layout = RecordLayout {
+        slopes: dims.slopes,
+        tweeter: dims.tweeter_actuators,
+        woofer: dims.woofer_actuators,
+    };
+    let mut telemetry = telemetry
+        .map(|path| Telemetry::start(layout, 4096, Box::new(FitsSink::new(path)?)))
+        .transpose()?;
+    let mut failed = None;
+    let each = |v: &FrameView<'_>| {
+        progress(v.frame);
+        if let Some(t) = telemetry.as_mut() {
+            let flags = u32::from(v.stats.rejected) * crate::io::telemetry::FLAG_REJECTED;
+            if let Err(e) = t.record(v.frame as u64, 0, flags, v.slopes, v.tweeter, v.woofer) {
+                failed.get_or_insert(e);
+            }
+        }
+        flow()
+    };
+    let out = match corrector {
+        None => sim.run(each),
+        Some(c) => sim.run_with(c, each),
+    };
+    // Whatever happened, close the telemetry so what was written is a valid file.
+    let summary = telemetry.map(Telemetry::finish).transpose();
+    let out = out?;
+    let summary = summary?;
+    if let Some(e) = failed {
+        return Err(e);
+    }
+    Ok(Runs {
+        outcomes: vec![out],
+        telemetry: summary,
+        interrupted: stop.load(Ordering::Relaxed),
+    })
+}
+
+/// The plan's one run closed through a software bench's streams ([`super::live`]): the
+/// controller is another process (`wtao run`). Refuses a plan of several strategies (the
+/// strategy is the other controller's).
+pub fn run_live(
+    plan: &Plan,
+    design: &Design,
+    threads: usize,
+    stop: &AtomicBool,
+    telemetry: Option<&Path>,
+    progress: &(dyn Fn(usize) + Sync),
+    bench: &mut LiveBench<'_>,
+) -> Result<Runs> {
+    if plan.strategies.len() != 1 {
+        return Err(Error::invalid(
+            "--strategy",
+            "all",
+            "cannot be used with --live: the controller across the streams runs one law",
+        ));
+    }
+    let mut o = plan.options(plan.strategies[0], plan.lenslets(design)?);
+    o.threads = threads;
+    single(plan, design, o, stop, telemetry, progress, Some(bench))
 }

@@ -1,0 +1,316 @@
+//! `wtao run` and `wtao ctl` in their own processes, through real stream files in a temporary
+//! directory; the bench side is this test process (the library's streams and simulation).
+
+use std::ops::ControlFlow;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
+
+use wtao::config::SystemConfig;
+use wtao::design::Design;
+use wtao::io::stream::{Datatype, Stream};
+use wtao::simulation::live::{Clock, LiveBench};
+use wtao::simulation::{Options, Simulation};
+
+const SMALL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/small.toml");
+
+fn wtao(dir: &Path) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_wtao"));
+    c.env("MILK_SHM_DIR", dir);
+    c
+}
+
+/// The small system's design file in `dir`.
+fn design_file(dir: &Path) -> PathBuf {
+    let path = dir.join("design.fits");
+    let o = wtao(dir)
+        .args(["design", "--config", SMALL, "--out"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    path
+}
+
+/// A `wtao run` on the streams wfs, dmt, dmw of `dir`, its stderr to `dir/run.err`.
+struct Loop {
+    child: Option<Child>,
+    err: PathBuf,
+    dir: PathBuf,
+}
+
+impl Loop {
+    fn start(dir: &Path, extra: &[&str]) -> Loop {
+        let design = design_file(dir);
+        let err = dir.join("run.err");
+        let child = wtao(dir)
+            .args(["run", "--design"])
+            .arg(&design)
+            .args([
+                "--wfs",
+                "wfs",
+                "--tweeter",
+                "dmt",
+                "--woofer",
+                "dmw",
+                "--json",
+            ])
+            .args(extra)
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(&err).unwrap())
+            .spawn()
+            .unwrap();
+        let l = Loop {
+            child: Some(child),
+            err,
+            dir: dir.to_path_buf(),
+        };
+        // Ready once its mirror streams and its socket exist.
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while !(dir.join("dmw.im.shm").exists() && dir.join("wtao.ctl.sock").exists()) {
+            assert!(
+                Instant::now() < deadline,
+                "wtao run did not start: {}",
+                l.stderr()
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        l
+    }
+
+    fn stderr(&self) -> String {
+        std::fs::read_to_string(&self.err).unwrap_or_default()
+    }
+
+    fn ctl(&self, args: &[&str]) -> Output {
+        wtao(&self.dir).arg("ctl").args(args).output().unwrap()
+    }
+
+    fn status(&self) -> serde_json::Value {
+        let o = self.ctl(&["status", "--json"]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["status"].clone()
+    }
+
+    /// Waits until the loop has attached the WFS stream.
+    fn wait_attached(&self) {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while self.status()["attached"] != true {
+            assert!(
+                Instant::now() < deadline,
+                "never attached: {}",
+                self.stderr()
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// Waits until the loop has processed `frames` frames.
+    fn wait_frames(&self, frames: u64) -> serde_json::Value {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            let s = self.status();
+            if s["frames"].as_u64().unwrap() >= frames {
+                return s;
+            }
+            assert!(Instant::now() < deadline, "stuck at {s}");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// Stops the loop and returns its summary.
+    fn stop(mut self) -> serde_json::Value {
+        let o = self.ctl(&["stop"]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let out = self.child.take().unwrap().wait_with_output().unwrap();
+        assert!(out.status.success(), "{}", self.stderr());
+        serde_json::from_slice(&out.stdout).unwrap()
+    }
+}
+
+impl Drop for Loop {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// The WFS stream of the small system, and one frame of slopes.
+fn wfs(dir: &Path) -> (Stream, usize) {
+    let cfg = SystemConfig::load(Path::new(SMALL)).unwrap();
+    let slopes = Design::build(&cfg).unwrap().matrices.recon.ncols();
+    (
+        Stream::open_or_create(dir, "wfs", &[slopes, 1], Datatype::F32).unwrap(),
+        slopes,
+    )
+}
+
+fn mirror(dir: &Path, name: &str) -> Vec<f32> {
+    let s = Stream::open(dir, name).unwrap();
+    let mut v = vec![0f32; s.len()];
+    while s.read(&mut v).unwrap().is_none() {}
+    v
+}
+
+#[test]
+fn lockstep_through_streams_reproduces_the_in_process_loop_frame_for_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let l = Loop::start(dir.path(), &[]);
+    let cfg = SystemConfig::load(Path::new(SMALL)).unwrap();
+    let design = Design::build(&cfg).unwrap();
+    let options = Options::new(300);
+    let atmosphere = cfg.atmosphere.clone().unwrap_or_default();
+    let inproc = Simulation::new(&design, &atmosphere, options)
+        .unwrap()
+        .run(|_| ControlFlow::Continue(()))
+        .unwrap();
+    let stop = AtomicBool::new(false);
+    let names = ["wfs", "dmt", "dmw"];
+    let mut bench = LiveBench::open(
+        dir.path(),
+        names,
+        &design,
+        Clock::Lockstep,
+        Duration::from_secs(30),
+        &stop,
+    )
+    .unwrap();
+    let live = Simulation::new(&design, &atmosphere, options)
+        .unwrap()
+        .run_with(&mut bench, |_| ControlFlow::Continue(()))
+        .unwrap();
+    let summary = l.stop();
+    assert_eq!(summary["frames"], 300, "{summary}");
+    assert_eq!(summary["missed"], 0, "{summary}");
+    let mut worst = 0f64;
+    for (a, b) in inproc.frames.iter().zip(&live.frames) {
+        worst = worst.max((a.residual_rms_m - b.residual_rms_m).abs() / a.residual_rms_m);
+    }
+    assert_eq!(inproc.frames.len(), live.frames.len());
+    assert!(
+        worst < 1e-6,
+        "largest relative residual difference {worst:e}"
+    );
+    // The loop really closed: the residual fell well below the open loop.
+    assert!(live.summary.residual_rms_nm < 0.5 * live.summary.open_loop_rms_nm);
+}
+
+#[test]
+fn nan_frames_are_rejected_and_the_mirrors_hold() {
+    let dir = tempfile::tempdir().unwrap();
+    let l = Loop::start(dir.path(), &[]);
+    let (mut w, n) = wfs(dir.path());
+    l.wait_attached();
+    w.write(&vec![1e-7f32; n]).unwrap();
+    l.wait_frames(1);
+    let before = (mirror(dir.path(), "dmt"), mirror(dir.path(), "dmw"));
+    assert!(before.0.iter().any(|&v| v != 0.0));
+    let mut bad = vec![1e-7f32; n];
+    bad[3] = f32::NAN;
+    for k in 0..5 {
+        bad[4] = if k % 2 == 0 { f32::INFINITY } else { 0.0 };
+        w.write(&bad).unwrap();
+        l.wait_frames(2 + k);
+    }
+    let s = l.status();
+    assert_eq!(s["rejected"], 5, "{s}");
+    assert_eq!(
+        (mirror(dir.path(), "dmt"), mirror(dir.path(), "dmw")),
+        before
+    );
+    // The mirror streams were still written (held), so a lockstep bench moves on.
+    assert!(Stream::open(dir.path(), "dmt").unwrap().cnt0() >= 6);
+    l.stop();
+}
+
+#[test]
+fn a_diverging_loop_is_opened_by_its_guard() {
+    let dir = tempfile::tempdir().unwrap();
+    let l = Loop::start(dir.path(), &["--guard-frames", "5"]);
+    let (mut w, n) = wfs(dir.path());
+    l.wait_attached();
+    // A constant large slope drives the integrators into their stroke.
+    for k in 0..200u64 {
+        w.write(&vec![1e-3f32; n]).unwrap();
+        let s = l.wait_frames(k + 1);
+        if s["closed"] == false {
+            break;
+        }
+    }
+    let s = l.status();
+    assert_eq!(s["closed"], false, "{s}");
+    assert!(s["guard"].as_str().unwrap().contains("clipped"), "{s}");
+    assert!(l.stderr().contains("opened by its guard"), "{}", l.stderr());
+    // Held: more frames do not move the mirrors.
+    let held = mirror(dir.path(), "dmt");
+    w.write(&vec![-1e-3f32; n]).unwrap();
+    l.wait_frames(s["frames"].as_u64().unwrap() + 1);
+    assert_eq!(mirror(dir.path(), "dmt"), held);
+    l.stop();
+}
+
+#[test]
+fn a_camera_that_stops_and_is_recreated_is_held_then_followed() {
+    let dir = tempfile::tempdir().unwrap();
+    let l = Loop::start(dir.path(), &["--timeout-ms", "100"]);
+    let (mut w, n) = wfs(dir.path());
+    l.wait_attached();
+    w.write(&vec![1e-7f32; n]).unwrap();
+    l.wait_frames(1);
+    std::thread::sleep(Duration::from_millis(400));
+    assert_eq!(l.status()["timeouts"], 1);
+    drop(w);
+    let mut w = Stream::create(dir.path(), "wfs", &[n, 1], Datatype::F32).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !l.stderr().contains("re-created") {
+        assert!(Instant::now() < deadline, "{}", l.stderr());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    for k in 0..3 {
+        w.write(&vec![1e-7f32; n]).unwrap();
+        l.wait_frames(2 + k);
+    }
+    let err = l.stderr();
+    assert!(
+        err.contains("no frame for 100 ms") && err.contains("resumed"),
+        "{err}"
+    );
+    let s = l.stop();
+    assert_eq!(s["frames"], 4, "{s}");
+}
+
+#[test]
+fn ctl_changes_gains_and_refuses_an_unstable_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let l = Loop::start(dir.path(), &[]);
+    let o = l.ctl(&["gain", "0.3", "--woofer", "0.2"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = l.status();
+    assert_eq!(
+        (
+            s["gains"]["gain"].as_f64(),
+            s["gains"]["gain_woofer"].as_f64()
+        ),
+        (Some(0.3), Some(0.2))
+    );
+    let o = l.ctl(&["gain", "3.9"]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("spectral radius"), "{err}");
+    assert_eq!(l.status()["gains"]["gain"].as_f64(), Some(0.3));
+    let o = l.ctl(&["leak", "0.95"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(l.status()["gains"]["leak"].as_f64(), Some(0.95));
+    // Open, reference (refused while closed), zero.
+    assert_eq!(l.ctl(&["reference"]).status.code(), Some(2));
+    assert!(l.ctl(&["open"]).status.success());
+    assert_eq!(l.status()["closed"], false);
+    assert!(l.ctl(&["zero"]).status.success());
+    assert!(mirror(dir.path(), "dmt").iter().all(|&v| v == 0.0));
+    let o = l.ctl(&["gain", "-1"]);
+    assert_eq!(o.status.code(), Some(2));
+    l.stop();
+}
