@@ -24,6 +24,29 @@ pub enum BenchCommand {
     /// Time the real-time controller's step on synthetic slopes: latency median, p99, p99.9 and
     /// max, achieved GB/s against a STREAM-like read of the same bytes measured in the same run.
     Rtc(RtcArgs),
+    /// A synthetic camera for timing `wtao run`: random slopes (±1e-9 rad) written to a WFS
+    /// stream at a fixed rate.
+    Camera(CameraArgs),
+}
+
+/// Flags of `wtao bench camera`.
+#[derive(Args, Debug)]
+pub struct CameraArgs {
+    /// The WFS stream to write (float32, slopes × 1; created if absent).
+    #[arg(long, value_name = "NAME")]
+    wfs: String,
+    /// A design file: its slope count.
+    #[arg(long, value_name = "FILE.fits")]
+    design: PathBuf,
+    /// Frame rate, Hz.
+    #[arg(long, value_parser = crate::rate)]
+    rate: f64,
+    /// Frames to write.
+    #[arg(long, value_parser = bench_frames)]
+    frames: usize,
+    /// CPU to pin the camera to.
+    #[arg(long, value_name = "N")]
+    cpu: Option<usize>,
 }
 
 /// Flags of `wtao bench rtc`.
@@ -77,7 +100,34 @@ fn precision(s: &str) -> Result<Precision, String> {
 pub fn run(command: BenchCommand) -> Result<(), Failure> {
     match command {
         BenchCommand::Rtc(args) => rtc(&args),
+        BenchCommand::Camera(args) => camera(&args),
     }
+}
+
+fn camera(args: &CameraArgs) -> Result<(), Failure> {
+    let design = wtao::rtc::RtDesign::read(&args.design)?;
+    let slopes = design.matrices.recon.ncols();
+    if let Some(cpu) = args.cpu {
+        wtao::live::realtime::pin(cpu)?;
+    }
+    let stop = crate::live_cmd::stop_flag();
+    let r = wtao::live::camera::run(
+        wtao::io::stream::shm_dir(),
+        &args.wfs,
+        slopes,
+        args.rate,
+        args.frames as u64,
+        1e-9,
+        &stop,
+    )?;
+    println!(
+        "camera: {} frames of {slopes} slopes in {:.2} s ({:.1} Hz), {} late",
+        r.written,
+        r.seconds,
+        r.written as f64 / r.seconds,
+        r.late
+    );
+    Ok(())
 }
 
 /// Which sink a telemetry file name asks for (checked before any work).

@@ -179,7 +179,7 @@ fn status_text(s: &Status) -> String {
          tweeter {}, woofer {}\n\
          gains: g_t {}, g_w {}, leaks γ_t {}, γ_w {}, α {}; reference slopes {}\n\
          latency (WFS write to both mirror writes): p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs, \
-         max {:.1} µs\n",
+         max {:.1} µs; of which the step: p50 {:.1} µs, p99.9 {:.1} µs\n",
         if s.closed { "closed" } else { "open" },
         s.guard
             .as_ref()
@@ -200,7 +200,9 @@ fn status_text(s: &Status) -> String {
         l.p50_us,
         l.p99_us,
         l.p999_us,
-        l.max_us
+        l.max_us,
+        s.step.p50_us,
+        s.step.p999_us
     )
 }
 

@@ -98,24 +98,27 @@ pub fn plots(
         ],
         &out.frames,
     )?;
-    time_series(
-        &dir.join("fighting.png"),
-        &title("Fighting on the shared modes (woofer and tweeter parts that cancel)"),
-        "amplitude (nm RMS)",
-        out.frames.len(),
-        period_ms,
-        settle_ms,
-        false,
-        &[(
-            &|f: &FrameStats| f.fighting_m * 1e9,
-            RESIDUAL,
-            format!(
-                "fighting, RMS {:.2} nm, peak {:.2} nm",
-                s.fighting_rms_nm, s.fighting_peak_nm
-            ),
-        )],
-        &out.frames,
-    )?;
+    // A loop closed by another process has no fighting figure to plot.
+    if s.fighting_rms_nm.is_finite() {
+        time_series(
+            &dir.join("fighting.png"),
+            &title("Fighting on the shared modes (woofer and tweeter parts that cancel)"),
+            "amplitude (nm RMS)",
+            out.frames.len(),
+            period_ms,
+            settle_ms,
+            false,
+            &[(
+                &|f: &FrameStats| f.fighting_m * 1e9,
+                RESIDUAL,
+                format!(
+                    "fighting, RMS {:.2} nm, peak {:.2} nm",
+                    s.fighting_rms_nm, s.fighting_peak_nm
+                ),
+            )],
+            &out.frames,
+        )?;
+    }
     shared_psd(&dir.join("shared_psd.png"), out, crossover)?;
     commands(&dir.join("commands.png"), design, out)
 }

@@ -373,20 +373,25 @@ fn print_table(rows: &[&Summary]) {
     );
     for s in rows {
         println!(
-            "  {:<15} {:>9.1} {:>9.3} {:>9.3} {:>7.1}% {:>7.1}% {:>8.1e} {:>9.1}% {:>8.2} {:>9.1} {:>7.0}",
+            "  {:<15} {:>9.1} {:>9.3} {:>9.3} {:>7.1}% {:>7.1}% {:>8} {:>9.1}% {:>8} {:>9.1} {:>7.0}",
             s.strategy.name(),
             s.residual_rms_nm,
             s.strehl.psf,
             s.strehl.marechal,
             100.0 * s.tweeter_stroke_peak_fraction,
             100.0 * s.woofer_stroke_peak_fraction,
-            s.tweeter_clipped_fraction,
+            measured(s.tweeter_clipped_fraction, |v| format!("{v:.1e}")),
             100.0 * s.woofer_shared_variance_fraction,
-            s.fighting_rms_nm,
+            measured(s.fighting_rms_nm, |v| format!("{v:.2}")),
             s.open_loop_rms_nm,
             s.frames_per_second
         );
     }
+}
+
+/// A figure as text, or "n/a" where it was not measured (NaN: a loop closed by another process).
+fn measured(v: f64, f: impl Fn(f64) -> String) -> String {
+    if v.is_finite() { f(v) } else { "n/a".into() }
 }
 
 pub fn phase_screen(args: &PhaseScreenArgs) -> Result<(), Failure> {

@@ -23,6 +23,7 @@
 //! The loop thread allocates nothing per frame and takes no lock: requests from [`ctl`] come
 //! through a channel read between frames.
 
+pub mod camera;
 pub mod ctl;
 pub mod latency;
 pub mod realtime;
@@ -174,6 +175,8 @@ pub struct Status {
     pub cnt0: u64,
     /// Latency, write of the WFS frame to the end of both mirror writes.
     pub latency: Percentiles,
+    /// Of which the controller's step (reference, law, guard), alone.
+    pub step: Percentiles,
     /// Telemetry records dropped (the writer fell behind).
     pub telemetry_dropped: u64,
 }
@@ -314,6 +317,7 @@ pub fn run(
             ..Status::default()
         },
         latency: Histogram::new(),
+        step: Histogram::new(),
         slopes: vec![0.0; shape.slopes],
         reference: vec![0.0; shape.slopes],
         recording: None,
@@ -453,7 +457,9 @@ pub fn run(
                 events(Event::Resumed);
             }
             let t0 = wfs.write_time_ns();
+            let t_step = Instant::now();
             let flags = state.frame(&mut controller, &options.guard, events)?;
+            state.step.add(t_step.elapsed().as_nanos() as u64);
             tweeter.write(controller.tweeter())?;
             woofer.write(controller.woofer())?;
             let latency = stream_clock_ns().saturating_sub(t0);
@@ -503,6 +509,7 @@ struct Recording {
 struct LoopState {
     status: Status,
     latency: Histogram,
+    step: Histogram,
     slopes: Vec<f32>,
     reference: Vec<f32>,
     recording: Option<Recording>,
@@ -592,6 +599,7 @@ impl LoopState {
         self.status.woofer_clipped = c.woofer_clipped;
         self.status.gains = controller.gains().into();
         self.status.latency = self.latency.percentiles();
+        self.status.step = self.step.percentiles();
         if let Some(t) = telemetry {
             self.status.telemetry_dropped = t.dropped();
         }

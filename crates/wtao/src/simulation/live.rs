@@ -26,6 +26,7 @@ use super::{Corrector, Sensed};
 use crate::design::Design;
 use crate::io::stream::{Datatype, Stream, stream_path};
 use crate::live::UM_PER_M;
+use crate::live::camera::spin_until;
 use crate::optics::mirror::ActuatorGrid;
 use crate::{Error, Result};
 
@@ -222,16 +223,5 @@ impl Corrector for LiveBench<'_> {
         let [t, w] = &mut self.mirrors;
         t.read(tweeter)?;
         w.read(woofer)
-    }
-}
-
-/// Sleeps until shortly before `t`, then spins to it.
-fn spin_until(t: Instant) {
-    let now = Instant::now();
-    if t > now + Duration::from_micros(200) {
-        std::thread::sleep(t - now - Duration::from_micros(150));
-    }
-    while Instant::now() < t {
-        std::hint::spin_loop();
     }
 }

@@ -680,8 +680,8 @@ impl<'d> Simulation<'d> {
 
     /// As [`Simulation::run`], with the loop closed by `corrector` instead of the in-process
     /// controller. The fighting amplitude needs the crossover state, which stays with the
-    /// corrector: it is NaN in each frame and in the summary (not measured); the clip counts
-    /// are the corrector's to report.
+    /// corrector: it is NaN in each frame and in the summary (not measured, `null` in JSON), as
+    /// are the clipped fractions (the corrector counts its clips; each frame's are 0 here).
     pub fn run_with(
         self,
         corrector: &mut dyn Corrector,
@@ -717,7 +717,15 @@ impl<'d> Simulation<'d> {
                 ),
             ));
         }
-        self.finish(frames, seconds)
+        let external = corrector.is_some();
+        let mut out = self.finish(frames, seconds)?;
+        if external {
+            // Counted by the other controller, not seen here.
+            let s = &mut out.summary;
+            s.tweeter_clipped_fraction = f64::NAN;
+            s.woofer_clipped_fraction = f64::NAN;
+        }
+        Ok(out)
     }
 
     fn finish(self, frames: Vec<FrameStats>, seconds: f64) -> Result<Outcome> {

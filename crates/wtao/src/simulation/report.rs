@@ -24,7 +24,7 @@ pub fn write_frames_csv(path: &Path, out: &Outcome, period_s: f64) -> Result<()>
         for (k, f) in out.frames.iter().enumerate() {
             writeln!(
                 w,
-                "{k},{:.6},{:.4},{:.4},{:.6},{:.6},{:.6},{:.6},{},{},{:.5},{}",
+                "{k},{:.6},{:.4},{:.4},{:.6},{:.6},{:.6},{:.6},{},{},{},{}",
                 k as f64 * period_s,
                 f.residual_rms_m * 1e9,
                 f.open_loop_rms_m * 1e9,
@@ -34,7 +34,12 @@ pub fn write_frames_csv(path: &Path, out: &Outcome, period_s: f64) -> Result<()>
                 f.woofer_rms_fraction,
                 f.tweeter_clipped,
                 f.woofer_clipped,
-                f.fighting_m * 1e9,
+                // Empty where not measured (a loop closed by another process).
+                if f.fighting_m.is_finite() {
+                    format!("{:.5}", f.fighting_m * 1e9)
+                } else {
+                    String::new()
+                },
                 u8::from(f.rejected)
             )?;
         }
