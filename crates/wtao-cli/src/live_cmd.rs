@@ -8,7 +8,8 @@ use std::time::Duration;
 use clap::{Args, Subcommand, ValueEnum};
 use wtao::io::stream::shm_dir;
 use wtao::live::ctl::{Request, send, socket_path};
-use wtao::live::{Event, Guard, LoopOptions, Status, Wait};
+use wtao::live::pixels::Camera;
+use wtao::live::{Event, Guard, Input, LoopOptions, Status, Wait};
 use wtao::rtc::RtDesign;
 
 use crate::Failure;
@@ -18,6 +19,9 @@ use crate::Failure;
 pub enum InputArg {
     /// float32 slopes in the design's order (x then y over the valid subapertures).
     Slopes,
+    /// Camera frames of the design's lenslet array (uint16, float32 or any numeric type):
+    /// dark, flat, the design's centroid and calibration make the slopes.
+    Pixels,
 }
 
 /// How the loop waits for frames.
@@ -48,6 +52,16 @@ pub struct RunArgs {
     /// What the WFS stream carries.
     #[arg(long, value_enum, default_value = "slopes")]
     input: InputArg,
+    /// With --input pixels: a dark frame (FITS image, the camera's shape) subtracted from each.
+    #[arg(long, value_name = "FILE.fits")]
+    dark: Option<PathBuf>,
+    /// With --input pixels: a flat field (FITS image, > 0) each dark-subtracted frame is divided by.
+    #[arg(long, value_name = "FILE.fits")]
+    flat: Option<PathBuf>,
+    /// Reference slopes (FITS image of the design's slope count) subtracted from every frame's;
+    /// or record them with the loop open: `wtao ctl reference`.
+    #[arg(long, value_name = "FILE.fits")]
+    reference: Option<PathBuf>,
     /// Frames to run (default: until stopped).
     #[arg(long, value_parser = crate::frames)]
     frames: Option<usize>,
@@ -104,8 +118,38 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     if let Some(p) = &args.telemetry {
         wtao::io::output::check_writable(p, "--telemetry")?;
     }
+    let input = match args.input {
+        InputArg::Slopes => {
+            if let Some(flag) = [("--dark", &args.dark), ("--flat", &args.flat)]
+                .into_iter()
+                .find_map(|(f, v)| v.is_some().then_some(f))
+            {
+                return Err(Failure::Usage(format!(
+                    "{flag} applies to camera frames: give --input pixels"
+                )));
+            }
+            Input::Slopes
+        }
+        InputArg::Pixels => {
+            let mut camera = Camera::from_design_file(&args.design)?;
+            if let Some(p) = &args.dark {
+                camera.load_calibration_frame(p, false, "--dark")?;
+            }
+            if let Some(p) = &args.flat {
+                camera.load_calibration_frame(p, true, "--flat")?;
+            }
+            Input::Pixels(Box::new(camera))
+        }
+    };
+    let reference = args
+        .reference
+        .as_deref()
+        .map(|p| read_reference(p))
+        .transpose()?;
     let dir = shm_dir().to_path_buf();
     let options = LoopOptions {
+        input,
+        reference,
         socket: Some(socket_path(&dir, &args.name)),
         dir,
         wfs: args.wfs.clone(),
@@ -169,6 +213,22 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
         }
     }
     Ok(())
+}
+
+/// The first image of a FITS file as reference slopes (finite).
+fn read_reference(path: &std::path::Path) -> Result<Vec<f32>, Failure> {
+    let image = wtao::io::fits::read(path)?
+        .images
+        .into_iter()
+        .find(|i| !i.data.is_empty())
+        .ok_or_else(|| Failure::Usage(format!("--reference {}: no image", path.display())))?;
+    if let Some(v) = image.data.iter().find(|v| !v.is_finite()) {
+        return Err(Failure::Usage(format!(
+            "--reference {}: a slope is {v}: must be finite",
+            path.display()
+        )));
+    }
+    Ok(image.data.iter().map(|&v| v as f32).collect())
 }
 
 fn status_text(s: &Status) -> String {

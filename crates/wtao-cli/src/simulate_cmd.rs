@@ -192,6 +192,7 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             shm_dir(),
             names,
             &design,
+            args.magnitude.is_some(),
             clock,
             Duration::from_millis(args.timeout_ms),
             &stop,

@@ -173,6 +173,7 @@ fn lockstep_through_streams_reproduces_the_in_process_loop_frame_for_frame() {
         dir.path(),
         names,
         &design,
+        false,
         Clock::Lockstep,
         Duration::from_secs(30),
         &stop,
@@ -313,4 +314,51 @@ fn ctl_changes_gains_and_refuses_an_unstable_one() {
     let o = l.ctl(&["gain", "-1"]);
     assert_eq!(o.status.code(), Some(2));
     l.stop();
+}
+
+#[test]
+fn camera_frames_in_lockstep_close_the_loop_as_the_in_process_diffractive_sensor_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let l = Loop::start(dir.path(), &["--input", "pixels"]);
+    let cfg = SystemConfig::load(Path::new(SMALL)).unwrap();
+    let design = Design::build(&cfg).unwrap();
+    let mut options = Options::new(200);
+    options.lenslets = Some(wtao::simulation::lenslets(&Default::default(), &design).unwrap());
+    let atmosphere = cfg.atmosphere.clone().unwrap_or_default();
+    let inproc = Simulation::new(&design, &atmosphere, options)
+        .unwrap()
+        .run(|_| ControlFlow::Continue(()))
+        .unwrap();
+    let stop = AtomicBool::new(false);
+    let mut bench = LiveBench::open(
+        dir.path(),
+        ["wfs", "dmt", "dmw"],
+        &design,
+        true,
+        Clock::Lockstep,
+        Duration::from_secs(30),
+        &stop,
+    )
+    .unwrap();
+    let live = Simulation::new(&design, &atmosphere, options)
+        .unwrap()
+        .run_with(&mut bench, |_| ControlFlow::Continue(()))
+        .unwrap();
+    let summary = l.stop();
+    assert_eq!(summary["frames"], 200, "{summary}");
+    let cam = Stream::open(dir.path(), "wfs").unwrap();
+    assert_eq!(cam.size()[0], cam.size()[1]);
+    // The camera frames carry the spots in f32: the loops agree to that rounding, not exactly.
+    let worst = inproc
+        .frames
+        .iter()
+        .zip(&live.frames)
+        .map(|(a, b)| (a.residual_rms_m - b.residual_rms_m).abs() / a.residual_rms_m)
+        .fold(0.0, f64::max);
+    eprintln!("camera lockstep: largest relative residual difference {worst:e}");
+    assert!(
+        worst < 1e-3,
+        "largest relative residual difference {worst:e}"
+    );
+    assert!(live.summary.residual_rms_nm < 0.5 * live.summary.open_loop_rms_nm);
 }

@@ -29,6 +29,7 @@ use crate::optics::mirror::{InfluenceConfig, MirrorConfig};
 use crate::optics::pupil::{Pupil, Spiders};
 use crate::sensing::calibration::{self, PushPull, SimulatedBench};
 use crate::sensing::calibration::{CalibrationConfig, Poke};
+use crate::sensing::diffractive::Centroid;
 use crate::sensing::reconstructor::ReconstructorKind;
 use crate::sensing::reconstructor::{self, ActuatorPenalty, Diagnostics, Method};
 use crate::sensing::shack_hartmann::ShackHartmann;
@@ -536,6 +537,9 @@ impl Design {
                     )
                 })
                 .collect();
+        // The sensor's camera: what a live loop needs to turn camera frames into slopes.
+        let camera = crate::live::pixels::Camera::of(self)?;
+        let (n_sub, subaps, calib) = camera.tables();
         let mut hdus = vec![
             fits::Hdu::matrix("H_T", m.h_t.as_ref(), "rad/m").comment(
                 "slopes x tweeter modes: slope (rad) per unit mode coefficient (m RMS OPD)",
@@ -552,6 +556,25 @@ impl Design {
             fits::Hdu::matrix("RECON", m.recon.as_ref(), "m/rad")
                 .comment("H_t dagger: tweeter modes x slopes (eq. H)"),
             fits::Hdu::array("PUPIL", &[n, n], &mask, "")?.comment("pupil mask, 1 = illuminated"),
+            fits::Hdu::array("WFS_SUBAPS", &[n_sub, n_sub], &subaps, "")?
+                .comment("valid subaperture index at each lenslet (y, x), -1 where none")
+                .key(fits::Key::int(
+                    "NPIXSUB",
+                    camera.pixels() as i64,
+                    "camera pixels per subaperture side",
+                ))
+                .key(fits::Key::str(
+                    "CENTROID",
+                    centroid_name(camera.method()),
+                    "cog, thresholded or weighted",
+                ))
+                .key(fits::Key::float(
+                    "CENTPAR",
+                    centroid_parameter(camera.method()),
+                    "threshold fraction or weight FWHM (pixels)",
+                )),
+            fits::Hdu::array("WFS_CALIB", &[calib.len() / 4, 2, 2], &calib, "rad/pixel")?
+                .comment("per valid subaperture: slopes (x, y) = M (centroid x, y in pixels)"),
         ];
         for (name, side, sites) in &maps {
             hdus.push(fits::Hdu::array(name, &[*side, *side], sites, "")?.comment(
@@ -595,6 +618,22 @@ impl Design {
         ];
         fits::write_design(path, &self.params, &extra, &hdus)?;
         Ok(skipped)
+    }
+}
+
+fn centroid_name(c: Centroid) -> &'static str {
+    match c {
+        Centroid::CenterOfGravity => "cog",
+        Centroid::Thresholded { .. } => "thresholded",
+        Centroid::Weighted { .. } => "weighted",
+    }
+}
+
+fn centroid_parameter(c: Centroid) -> f64 {
+    match c {
+        Centroid::CenterOfGravity => 0.0,
+        Centroid::Thresholded { fraction } => fraction,
+        Centroid::Weighted { fwhm_pixels } => fwhm_pixels,
     }
 }
 

@@ -44,7 +44,11 @@ pub fn run(
     stop: &AtomicBool,
 ) -> Result<CameraReport> {
     if !(rate_hz.is_finite() && rate_hz > 0.0 && rate_hz <= 1e5) {
-        return Err(Error::invalid("--rate", rate_hz, "must be in (0, 100000] Hz"));
+        return Err(Error::invalid(
+            "--rate",
+            rate_hz,
+            "must be in (0, 100000] Hz",
+        ));
     }
     let mut s = Stream::open_or_create(dir, name, &[slopes, 1], Datatype::F32)?;
     let mut frame = vec![0f32; slopes];

@@ -26,6 +26,7 @@
 pub mod camera;
 pub mod ctl;
 pub mod latency;
+pub mod pixels;
 pub mod realtime;
 
 use std::path::{Path, PathBuf};
@@ -96,9 +97,23 @@ impl Default for Guard {
     }
 }
 
+/// What the WFS stream carries.
+#[derive(Clone, Debug)]
+pub enum Input {
+    /// float32 slopes in the design's order (any shape with that many elements).
+    Slopes,
+    /// Camera frames of the design's lenslet array (any numeric type, width × width), turned
+    /// into slopes by [`pixels::Camera`].
+    Pixels(Box<pixels::Camera>),
+}
+
 /// How `wtao run` runs.
 #[derive(Clone, Debug)]
 pub struct LoopOptions {
+    /// What the WFS stream carries.
+    pub input: Input,
+    /// Reference slopes subtracted from every frame's (`None`: none until `wtao ctl reference`).
+    pub reference: Option<Vec<f32>>,
     /// The stream directory ([`crate::io::stream::shm_dir`]).
     pub dir: PathBuf,
     /// The WFS stream: float32 slopes in the design's order.
@@ -268,8 +283,31 @@ pub fn run(
     let shape = controller.shape();
     let mut tweeter = Output::open(&options.dir, &options.tweeter, grid_t)?;
     let mut woofer = Output::open(&options.dir, &options.woofer, grid_w)?;
+    let mut camera = match &options.input {
+        Input::Slopes => None,
+        Input::Pixels(c) => {
+            if c.slopes() != shape.slopes {
+                return Err(Error::shape(
+                    "the design's camera (WFS_SUBAPS) against its reconstructor (slopes)",
+                    shape.slopes,
+                    c.slopes(),
+                ));
+            }
+            Some(c.clone())
+        }
+    };
+    let width = camera.as_ref().map(|c| c.width());
     let check_wfs = |s: &Stream| {
-        if s.len() != shape.slopes {
+        if let Some(w) = width {
+            if s.size() != [w, w] {
+                return Err(Error::invalid(
+                    format!("stream {} (--wfs, --input pixels)", s.name()),
+                    format!("{} {:?}", s.datatype(), s.size()),
+                    format!("must be a {w} x {w} camera frame of the design's lenslet array"),
+                ));
+            }
+            Ok(())
+        } else if s.len() != shape.slopes {
             Err(Error::invalid(
                 format!("stream {} (--wfs)", s.name()),
                 format!("{} {:?} ({} elements)", s.datatype(), s.size(), s.len()),
@@ -325,6 +363,17 @@ pub fn run(
         stop_requested: false,
     };
     let wfs_path = crate::io::stream::stream_path(&options.dir, &options.wfs);
+    if let Some(r) = &options.reference {
+        if r.len() != shape.slopes {
+            return Err(Error::shape(
+                "reference slopes (--reference)",
+                shape.slopes,
+                r.len(),
+            ));
+        }
+        state.reference.copy_from_slice(r);
+        state.status.reference = true;
+    }
     let (mut said, mut appeared): (bool, Option<Instant>) = (false, None);
     let opened = loop {
         if stop.load(Ordering::Relaxed) || state.stop_requested {
@@ -438,15 +487,24 @@ pub fn run(
                 }
                 continue;
             }
-            let mut got = wfs.read_f32(&mut state.slopes)?;
-            for _ in 0..3 {
+            let mut got = None;
+            for attempt in 0..4 {
+                let target = match camera.as_mut() {
+                    Some(c) => c.frame_mut(),
+                    None => &mut state.slopes[..],
+                };
+                got = wfs.read_f32(target)?;
                 if got.is_some() {
                     break;
                 }
-                state.status.torn += 1;
-                got = wfs.read_f32(&mut state.slopes)?;
+                if attempt < 3 {
+                    state.status.torn += 1;
+                }
             }
             let Some(cnt0) = got else { continue };
+            if let Some(c) = camera.as_mut() {
+                c.measure(&mut state.slopes)?;
+            }
             if cnt0 > last + 1 {
                 state.status.missed += cnt0 - last - 1;
             }

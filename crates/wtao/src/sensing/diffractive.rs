@@ -413,9 +413,7 @@ pub struct DiffractiveShackHartmann {
     kernel_im: Vec<f64>,
     /// 2π/λ.
     wavenumber: f64,
-    /// Centroid weight per pixel (ones unless [`Centroid::Weighted`]) and pixel coordinates.
-    weight: Vec<f64>,
-    pixel_x: Vec<f64>,
+    centroider: Centroider,
     scratch: Scratch,
     /// The last frame's images, n_valid × n × n, photo-electrons, slope order, row-major (y outer).
     spots: Vec<f32>,
@@ -515,23 +513,6 @@ impl DiffractiveShackHartmann {
             .map(|&[mx, my]| scale / (mx * my) as f64)
             .collect();
 
-        let pixel_x: Vec<f64> = (0..n_pix)
-            .map(|i| i as f64 + 0.5 - n_pix as f64 / 2.0)
-            .collect();
-        let weight = match lenslets.centroid {
-            Centroid::Weighted { fwhm_pixels } => {
-                let c = 4.0 * LN_2 / (fwhm_pixels * fwhm_pixels);
-                let mut w = Vec::with_capacity(n_pix * n_pix);
-                for &y in &pixel_x {
-                    for &x in &pixel_x {
-                        w.push((-c * (x * x + y * y)).exp());
-                    }
-                }
-                w
-            }
-            _ => vec![1.0; n_pix * n_pix],
-        };
-
         let n_valid = sides.len();
         let mut wfs = DiffractiveShackHartmann {
             lenslets,
@@ -547,8 +528,7 @@ impl DiffractiveShackHartmann {
             kernel_re,
             kernel_im,
             wavenumber: TAU / lambda,
-            weight,
-            pixel_x,
+            centroider: Centroider::new(n_pix, lenslets.centroid),
             scratch: Scratch {
                 field_re: vec![0.0; m_max * m_max],
                 field_im: vec![0.0; m_max * m_max],
@@ -734,8 +714,7 @@ impl DiffractiveShackHartmann {
             {
                 *o = v as f32;
             }
-            let [cx, cy] = centroid(image, &self.pixel_x, &self.weight, self.lenslets.centroid)
-                .unwrap_or([0.0, 0.0]);
+            let [cx, cy] = self.centroider.centroid(image).unwrap_or([0.0, 0.0]);
             let m = &self.calibration[j];
             slopes[j] = m[0][0] * cx + m[0][1] * cy;
             slopes[n_valid + j] = m[1][0] * cx + m[1][1] * cy;
@@ -810,31 +789,75 @@ impl DiffractiveShackHartmann {
     }
 }
 
-/// The centroid (x, y) in pixels from the axis of an n × n `image`, or `None` when its denominator is
-/// not positive.
-fn centroid(image: &[f64], pixel_x: &[f64], weight: &[f64], method: Centroid) -> Option<[f64; 2]> {
-    let n = pixel_x.len();
-    let threshold = match method {
-        Centroid::Thresholded { fraction } => {
-            let peak = image.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-            Some(fraction * peak.max(0.0))
-        }
-        _ => None,
-    };
-    let (mut sum, mut sx, mut sy) = (0.0, 0.0, 0.0);
-    for (iy, &y) in pixel_x.iter().enumerate() {
-        for (ix, &x) in pixel_x.iter().enumerate() {
-            let k = iy * n + ix;
-            let v = match threshold {
-                Some(t) => (image[k] - t).max(0.0),
-                None => image[k] * weight[k],
-            };
-            sum += v;
-            sx += x * v;
-            sy += y * v;
+/// A subaperture's centroid estimator of [`Centroid`] on an n × n pixel block: the one the
+/// diffractive sensor applies, and the one a live loop applies to camera frames
+/// ([`crate::live::pixels`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Centroider {
+    method: Centroid,
+    /// Pixel coordinates from the axis, x_i = i + 1/2 − n/2.
+    pixel_x: Vec<f64>,
+    /// Weight per pixel (ones unless [`Centroid::Weighted`]), row-major.
+    weight: Vec<f64>,
+}
+
+impl Centroider {
+    /// The estimator `method` on blocks of `n_pix` × `n_pix` pixels.
+    pub fn new(n_pix: usize, method: Centroid) -> Centroider {
+        let pixel_x: Vec<f64> = (0..n_pix)
+            .map(|i| i as f64 + 0.5 - n_pix as f64 / 2.0)
+            .collect();
+        let weight = match method {
+            Centroid::Weighted { fwhm_pixels } => {
+                let c = 4.0 * LN_2 / (fwhm_pixels * fwhm_pixels);
+                let mut w = Vec::with_capacity(n_pix * n_pix);
+                for &y in &pixel_x {
+                    for &x in &pixel_x {
+                        w.push((-c * (x * x + y * y)).exp());
+                    }
+                }
+                w
+            }
+            _ => vec![1.0; n_pix * n_pix],
+        };
+        Centroider {
+            method,
+            pixel_x,
+            weight,
         }
     }
-    (sum > 0.0 && sum.is_finite()).then(|| [sx / sum, sy / sum])
+
+    /// Pixels per side of a block.
+    pub fn pixels(&self) -> usize {
+        self.pixel_x.len()
+    }
+
+    /// The centroid (x, y) in pixels from the axis of an n × n `image` (row-major, y outer), or
+    /// `None` when its denominator is not positive.
+    pub fn centroid(&self, image: &[f64]) -> Option<[f64; 2]> {
+        let n = self.pixel_x.len();
+        let threshold = match self.method {
+            Centroid::Thresholded { fraction } => {
+                let peak = image.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                Some(fraction * peak.max(0.0))
+            }
+            _ => None,
+        };
+        let (mut sum, mut sx, mut sy) = (0.0, 0.0, 0.0);
+        for (iy, &y) in self.pixel_x.iter().enumerate() {
+            for (ix, &x) in self.pixel_x.iter().enumerate() {
+                let k = iy * n + ix;
+                let v = match threshold {
+                    Some(t) => (image[k] - t).max(0.0),
+                    None => image[k] * self.weight[k],
+                };
+                sum += v;
+                sx += x * v;
+                sy += y * v;
+            }
+        }
+        (sum > 0.0 && sum.is_finite()).then(|| [sx / sum, sy / sum])
+    }
 }
 
 /// acc += a·x for a complex scalar a and complex vectors acc, x held as (re, im) slices: the

@@ -27,6 +27,7 @@ use crate::design::Design;
 use crate::io::stream::{Datatype, Stream, stream_path};
 use crate::live::UM_PER_M;
 use crate::live::camera::spin_until;
+use crate::live::pixels::Camera;
 use crate::optics::mirror::ActuatorGrid;
 use crate::{Error, Result};
 
@@ -51,7 +52,8 @@ struct Input {
 
 impl Input {
     fn read(&mut self, commands: &mut [f32]) -> Result<()> {
-        for _ in 0..100 {
+        let start = Instant::now();
+        while start.elapsed() < Duration::from_millis(100) {
             if self.stream.read(&mut self.map)?.is_some() {
                 for (&k, &v) in self.grid.sites.iter().zip(&self.map) {
                     if k >= 0 {
@@ -63,7 +65,7 @@ impl Input {
             std::hint::spin_loop();
         }
         Err(Error::Thread(format!(
-            "stream {}: every copy was torn by its writer",
+            "stream {}: every copy for 100 ms was torn by its writer",
             self.stream.name()
         )))
     }
@@ -73,6 +75,8 @@ impl Input {
 /// another process; see the [module documentation](self).
 pub struct LiveBench<'s> {
     wfs: Stream,
+    /// The camera layout and frame, when the WFS stream carries pixels.
+    camera: Option<(Camera, Vec<f32>)>,
     mirrors: [Input; 2],
     clock: Clock,
     timeout: Duration,
@@ -83,7 +87,9 @@ pub struct LiveBench<'s> {
 }
 
 impl<'s> LiveBench<'s> {
-    /// Creates the WFS stream `wfs` (float32, slopes × 1) in `dir`, waits for the controller's
+    /// Creates the WFS stream `wfs` in `dir` (float32: slopes × 1, or with `pixels` the camera
+    /// frame of the design's lenslet array, [`Camera`], in photo-electrons; the simulation must
+    /// then run the diffractive sensor), waits for the controller's
     /// mirror streams `tweeter` and `woofer` (float32 maps over the design's actuator lattices)
     /// and checks their shapes. `timeout`: how long to wait for the controller, at start and
     /// for each frame in lockstep.
@@ -91,6 +97,7 @@ impl<'s> LiveBench<'s> {
         dir: &Path,
         [wfs, tweeter, woofer]: [&str; 3],
         design: &Design,
+        pixels: bool,
         clock: Clock,
         timeout: Duration,
         stop: &'s AtomicBool,
@@ -100,8 +107,16 @@ impl<'s> LiveBench<'s> {
         {
             return Err(Error::invalid("--rate", hz, "must be in (0, 100000] Hz"));
         }
-        let slopes = design.matrices.recon.ncols();
-        let wfs = Stream::open_or_create(dir, wfs, &[slopes, 1], Datatype::F32)?;
+        let camera = pixels.then(|| Camera::of(design)).transpose()?;
+        let size = match &camera {
+            Some(c) => [c.width(), c.width()],
+            None => [design.matrices.recon.ncols(), 1],
+        };
+        let camera = camera.map(|c| {
+            let frame = vec![0.0; c.width() * c.width()];
+            (c, frame)
+        });
+        let wfs = Stream::open_or_create(dir, wfs, &size, Datatype::F32)?;
         let open = |name: &str, grid: ActuatorGrid| -> Result<Input> {
             let deadline = Instant::now() + timeout;
             while !stream_path(dir, name).exists() {
@@ -141,6 +156,7 @@ impl<'s> LiveBench<'s> {
         ];
         Ok(LiveBench {
             wfs,
+            camera,
             mirrors,
             clock,
             timeout,
@@ -156,25 +172,48 @@ impl<'s> LiveBench<'s> {
         self.late
     }
 
-    /// Waits until both mirror streams are past `before`; re-publishes `slopes` while the
+    /// Writes frame `sensed` to the WFS stream: its slopes, or its spots placed on the camera.
+    fn publish(&mut self, sensed: &Sensed<'_>) -> Result<()> {
+        match (&mut self.camera, sensed.spots) {
+            (None, _) => self.wfs.write(sensed.slopes)?,
+            (Some((camera, frame)), Some(spots)) => {
+                camera.place(spots, frame);
+                self.wfs.write(frame)?
+            }
+            (Some(_), None) => {
+                return Err(Error::invalid(
+                    "--live with a camera stream",
+                    "the geometric sensor",
+                    "needs the diffractive sensor (--magnitude) to make camera frames",
+                ));
+            }
+        };
+        Ok(())
+    }
+
+    /// Waits until both mirror streams are past `before`; re-publishes the frame while the
     /// controller has never answered.
-    fn await_answer(&mut self, before: [u64; 2], slopes: &[f32], frame: usize) -> Result<()> {
+    fn await_answer(&mut self, before: [u64; 2], sensed: &Sensed<'_>) -> Result<()> {
         let start = Instant::now();
         let mut published = start;
-        for (m, b) in self.mirrors.iter_mut().zip(before) {
-            while m.stream.cnt0() <= b {
+        for (m, b) in [0, 1].into_iter().zip(before) {
+            while self.mirrors[m].stream.cnt0() <= b {
                 if self.stop.load(Ordering::Relaxed) {
                     return Ok(());
                 }
-                m.stream.wait(Duration::from_millis(20))?;
+                self.mirrors[m].stream.wait(Duration::from_millis(20))?;
                 if !self.answered && published.elapsed() >= FIRST_FRAME_RETRY {
-                    self.wfs.write(slopes)?;
+                    self.publish(sensed)?;
                     published = Instant::now();
                 }
                 if start.elapsed() > self.timeout {
                     return Err(Error::invalid(
                         "controller",
-                        format!("no answer to frame {frame} on stream {}", m.stream.name()),
+                        format!(
+                            "no answer to frame {} on stream {}",
+                            sensed.frame,
+                            self.mirrors[m].stream.name()
+                        ),
                         format!(
                             "must write both mirror streams within --timeout-ms ({} ms) of each \
                              frame in lockstep",
@@ -199,8 +238,8 @@ impl Corrector for LiveBench<'_> {
         match self.clock {
             Clock::Lockstep => {
                 let before = [self.mirrors[0].stream.cnt0(), self.mirrors[1].stream.cnt0()];
-                self.wfs.write(sensed.slopes)?;
-                self.await_answer(before, sensed.slopes, sensed.frame)?;
+                self.publish(&sensed)?;
+                self.await_answer(before, &sensed)?;
             }
             Clock::Rate(hz) => {
                 let start = *self.start.get_or_insert_with(Instant::now);
@@ -211,7 +250,7 @@ impl Corrector for LiveBench<'_> {
                 }
                 spin_until(tick);
                 let before = [self.mirrors[0].stream.cnt0(), self.mirrors[1].stream.cnt0()];
-                self.wfs.write(sensed.slopes)?;
+                self.publish(&sensed)?;
                 // The commands as they stand when both mirrors answered, or half a period on.
                 let deadline = (tick + period / 2).max(Instant::now());
                 for (m, b) in self.mirrors.iter().zip(before) {
