@@ -91,7 +91,7 @@ fn bench_frames(s: &str) -> Result<usize, String> {
     }
 }
 
-fn precision(s: &str) -> Result<Precision, String> {
+pub(crate) fn precision(s: &str) -> Result<Precision, String> {
     s.parse::<Precision>()
         .map_err(|_| "must be f32 or bf16".to_string())
 }

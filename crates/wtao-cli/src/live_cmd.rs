@@ -11,6 +11,7 @@ use wtao::live::ctl::{Request, send, socket_path};
 use wtao::live::pixels::Camera;
 use wtao::live::{Event, Guard, Input, LoopOptions, Status, Wait};
 use wtao::rtc::RtDesign;
+use wtao::rtc::kernel::Precision;
 
 use crate::Failure;
 
@@ -90,6 +91,13 @@ pub struct RunArgs {
     /// Guard: diverging frames in a row that open the loop.
     #[arg(long, value_name = "N", default_value_t = Guard::default().frames as usize, value_parser = crate::frames)]
     guard_frames: usize,
+    /// Threads of the controller's product (rows split; the others spin between frames), 1 to 64.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=64))]
+    threads: u8,
+    /// Storage of the controller's stacked matrix: f32, or bf16 (half the bytes a step reads;
+    /// accumulation stays f32).
+    #[arg(long, default_value = "f32", value_parser = crate::bench_cmd::precision)]
+    precision: Precision,
     /// Print the summary as one JSON object.
     #[arg(long)]
     json: bool,
@@ -168,7 +176,8 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
             frames: args.guard_frames as u64,
         },
         telemetry: args.telemetry.clone(),
-        threads: 1,
+        threads: usize::from(args.threads),
+        precision: args.precision,
     };
     let stop = stop_flag();
     if !args.json {

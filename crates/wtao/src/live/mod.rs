@@ -138,6 +138,8 @@ pub struct LoopOptions {
     pub telemetry: Option<PathBuf>,
     /// Threads of the controller's product.
     pub threads: usize,
+    /// Storage of the controller's stacked matrix.
+    pub precision: crate::rtc::kernel::Precision,
 }
 
 /// What the loop says as it runs, for its caller to print (at most once per episode).
@@ -279,6 +281,7 @@ pub fn run(
     })?;
     let mut rt_options: RtOptions = design.options();
     rt_options.threads = options.threads;
+    rt_options.precision = options.precision;
     let mut controller = RtController::from_design(design, strokes.clone(), rt_options)?;
     let shape = controller.shape();
     let mut tweeter = Output::open(&options.dir, &options.tweeter, grid_t)?;
