@@ -152,7 +152,7 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     let reference = args
         .reference
         .as_deref()
-        .map(|p| read_reference(p))
+        .map(read_reference)
         .transpose()?;
     let dir = shm_dir().to_path_buf();
     let options = LoopOptions {
