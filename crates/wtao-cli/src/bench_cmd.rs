@@ -110,6 +110,9 @@ fn camera(args: &CameraArgs) -> Result<(), Failure> {
     if let Some(cpu) = args.cpu {
         wtao::live::realtime::pin(cpu)?;
     }
+    if let Err(why) = wtao::live::realtime::fifo() {
+        eprintln!("warning: {why}");
+    }
     let stop = crate::live_cmd::stop_flag();
     let r = wtao::live::camera::run(
         wtao::io::stream::shm_dir(),
@@ -121,7 +124,7 @@ fn camera(args: &CameraArgs) -> Result<(), Failure> {
         &stop,
     )?;
     println!(
-        "camera: {} frames of {slopes} slopes in {:.2} s ({:.1} Hz), {} late",
+        "camera: {} frames of {slopes} slopes in {:.2} s ({:.1} Hz), {} ticks missed",
         r.written,
         r.seconds,
         r.written as f64 / r.seconds,

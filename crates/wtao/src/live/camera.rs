@@ -15,7 +15,7 @@ use crate::{Error, Result};
 pub struct CameraReport {
     /// Frames written.
     pub written: u64,
-    /// Frames written more than half a period after their tick.
+    /// Ticks missed by more than half a period (the camera skipped to the next tick).
     pub late: u64,
     /// Wall time, seconds.
     pub seconds: f64,
@@ -55,13 +55,18 @@ pub fn run(
     let mut rng = crate::rtc::bench::SplitMix(7);
     let period = Duration::from_secs_f64(1.0 / rate_hz);
     let start = Instant::now();
-    let mut late = 0;
-    let mut written = 0;
+    let (mut late, mut written, mut k) = (0, 0, 0u64);
     while written < frames && !stop.load(Ordering::Relaxed) {
-        let tick = start + period.mul_f64(written as f64);
-        if Instant::now() > tick + period / 2 {
+        let mut tick = start + period.mul_f64(k as f64);
+        // A camera keeps its cadence: a frame more than half a period late is not made up for,
+        // the next one comes at the next tick.
+        let now = Instant::now();
+        if now > tick + period / 2 {
             late += 1;
+            k = (now - start).div_duration_f64(period).ceil() as u64;
+            tick = start + period.mul_f64(k as f64);
         }
+        k += 1;
         for v in frame.iter_mut() {
             *v = amplitude * rng.uniform() as f32;
         }

@@ -46,6 +46,14 @@ pub fn lock_memory() -> Result<(), String> {
     }
 }
 
+/// Whether the kernel throttles real-time threads (`/proc/sys/kernel/sched_rt_runtime_us` is
+/// not −1): a SCHED_FIFO thread that never sleeps is then stopped for the rest of each period
+/// (50 ms of every second by default), so a spinning loop must not run under it.
+pub fn rt_throttled() -> bool {
+    std::fs::read_to_string("/proc/sys/kernel/sched_rt_runtime_us")
+        .map_or(true, |s| s.trim() != "-1")
+}
+
 /// Puts the calling thread under SCHED_FIFO at [`FIFO_PRIORITY`]; the refusal, if any, in words.
 pub fn fifo() -> Result<(), String> {
     let param = libc::sched_param {
