@@ -149,11 +149,7 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
             Input::Pixels(Box::new(camera))
         }
     };
-    let reference = args
-        .reference
-        .as_deref()
-        .map(read_reference)
-        .transpose()?;
+    let reference = args.reference.as_deref().map(read_reference).transpose()?;
     let dir = shm_dir().to_path_buf();
     let options = LoopOptions {
         input,

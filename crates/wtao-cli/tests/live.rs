@@ -42,11 +42,14 @@ struct Loop {
 
 impl Loop {
     fn start(dir: &Path, extra: &[&str]) -> Loop {
-        let design = design_file(dir);
+        Self::start_with(dir, &design_file(dir), extra)
+    }
+
+    fn start_with(dir: &Path, design: &Path, extra: &[&str]) -> Loop {
         let err = dir.join("run.err");
         let child = wtao(dir)
             .args(["run", "--design"])
-            .arg(&design)
+            .arg(design)
             .args([
                 "--wfs",
                 "wfs",
@@ -155,13 +158,13 @@ fn mirror(dir: &Path, name: &str) -> Vec<f32> {
     v
 }
 
-#[test]
-fn lockstep_through_streams_reproduces_the_in_process_loop_frame_for_frame() {
-    let dir = tempfile::tempdir().unwrap();
-    let l = Loop::start(dir.path(), &[]);
-    let cfg = SystemConfig::load(Path::new(SMALL)).unwrap();
-    let design = Design::build(&cfg).unwrap();
-    let options = Options::new(300);
+/// Runs `cfg` for `frames` frames in process and in lockstep through a `wtao run` of the same
+/// design; returns the largest relative difference of the residual series.
+fn lockstep_against_in_process(dir: &Path, cfg: &SystemConfig, frames: usize) -> f64 {
+    let design = Design::build(cfg).unwrap();
+    design.write_fits(&dir.join("design.fits")).unwrap();
+    let l = Loop::start_with(dir, &dir.join("design.fits"), &[]);
+    let options = Options::new(frames);
     let atmosphere = cfg.atmosphere.clone().unwrap_or_default();
     let inproc = Simulation::new(&design, &atmosphere, options)
         .unwrap()
@@ -170,7 +173,7 @@ fn lockstep_through_streams_reproduces_the_in_process_loop_frame_for_frame() {
     let stop = AtomicBool::new(false);
     let names = ["wfs", "dmt", "dmw"];
     let mut bench = LiveBench::open(
-        dir.path(),
+        dir,
         names,
         &design,
         false,
@@ -184,19 +187,46 @@ fn lockstep_through_streams_reproduces_the_in_process_loop_frame_for_frame() {
         .run_with(&mut bench, |_| ControlFlow::Continue(()))
         .unwrap();
     let summary = l.stop();
-    assert_eq!(summary["frames"], 300, "{summary}");
+    assert_eq!(summary["frames"], frames, "{summary}");
     assert_eq!(summary["missed"], 0, "{summary}");
-    let mut worst = 0f64;
-    for (a, b) in inproc.frames.iter().zip(&live.frames) {
-        worst = worst.max((a.residual_rms_m - b.residual_rms_m).abs() / a.residual_rms_m);
-    }
     assert_eq!(inproc.frames.len(), live.frames.len());
+    // The loop really closed: the residual fell well below the open loop.
+    assert!(live.summary.residual_rms_nm < 0.5 * live.summary.open_loop_rms_nm);
+    let worst = inproc
+        .frames
+        .iter()
+        .zip(&live.frames)
+        .map(|(a, b)| (a.residual_rms_m - b.residual_rms_m).abs() / a.residual_rms_m)
+        .fold(0.0, f64::max);
+    eprintln!(
+        "lockstep: {frames} frames, residual {:.4} nm in process, {:.4} nm through streams, \
+         largest relative difference per frame {worst:e}",
+        inproc.summary.residual_rms_nm, live.summary.residual_rms_nm
+    );
+    worst
+}
+
+#[test]
+fn lockstep_through_streams_reproduces_the_in_process_loop_frame_for_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = SystemConfig::load(Path::new(SMALL)).unwrap();
+    let worst = lockstep_against_in_process(dir.path(), &cfg, 300);
     assert!(
         worst < 1e-6,
         "largest relative residual difference {worst:e}"
     );
-    // The loop really closed: the residual fell well below the open loop.
-    assert!(live.summary.residual_rms_nm < 0.5 * live.summary.open_loop_rms_nm);
+}
+
+#[test]
+#[ignore = "shaneao, 2000 frames (about a minute in release): cargo test --release -p wtao-cli --test live -- --ignored"]
+fn lockstep_on_shaneao_reproduces_the_in_process_loop() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = wtao::config::presets::get("shaneao").unwrap();
+    let worst = lockstep_against_in_process(dir.path(), &cfg, 2000);
+    assert!(
+        worst < 1e-6,
+        "largest relative residual difference {worst:e}"
+    );
 }
 
 #[test]

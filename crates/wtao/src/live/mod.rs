@@ -436,14 +436,15 @@ pub fn run(
     if let Some(cpu) = options.cpu {
         realtime::pin(cpu)?;
     }
-    let fifo = if options.wait == Wait::Spin && realtime::rt_throttled() {
-        Err("SCHED_FIFO not asked for: the kernel throttles real-time threads that never sleep \
+    let fifo =
+        if options.wait == Wait::Spin && realtime::rt_throttled() {
+            Err("SCHED_FIFO not asked for: the kernel throttles real-time threads that never sleep \
              (sched_rt_runtime_us is not -1), so the spinning loop runs at normal priority on \
              its CPU"
             .to_string())
-    } else {
-        realtime::fifo()
-    };
+        } else {
+            realtime::fifo()
+        };
     for step in [realtime::lock_memory(), fifo] {
         if let Err(why) = step {
             events(Event::Degraded(why));
