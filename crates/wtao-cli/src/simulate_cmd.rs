@@ -14,7 +14,7 @@ use wtao::io::output::check_writable;
 use wtao::sensing::diffractive::MAX_PHOTONS_PER_SUBAPERTURE;
 use wtao::simulation::Summary;
 use wtao::simulation::report::{self, prepare_folder};
-use wtao::simulation::run::{Overrides, Plan, faint_star_warning, run};
+use wtao::simulation::run::{Overrides, Plan, Recording, faint_star_warning, run};
 
 use crate::commands::load_system;
 use crate::{Failure, SystemArgs};
@@ -53,6 +53,9 @@ pub struct SimulateArgs {
     /// Report folder (PNG plots, telemetry FITS, frames CSV, summary JSON).
     #[arg(long, value_name = "DIR", default_value = "wtao-report")]
     out: PathBuf,
+    /// Also write the run's telemetry as an ESO AOT 2.0.0 file (aotpy reads it; one strategy).
+    #[arg(long, value_name = "FILE.fits")]
+    aot: Option<PathBuf>,
     /// Print the summary as one JSON object (an array with --strategy all).
     #[arg(long)]
     json: bool,
@@ -123,7 +126,16 @@ impl SimulateArgs {
 pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
     let (cfg, label) = load_system(&args.system)?;
     let plan = Plan::new(cfg, &args.overrides(), "the command line")?;
+    if let (Some(path), true) = (&args.aot, plan.strategies.len() > 1) {
+        return Err(Failure::Usage(format!(
+            "--aot = {} is not allowed: it records one run; choose one --strategy, not all",
+            path.display()
+        )));
+    }
     prepare_folder(&args.out, "--out")?;
+    if let Some(path) = &args.aot {
+        check_writable(path, "--aot")?;
+    }
     // Ctrl-C ends the run at the current frame: the report and telemetry cover the frames run.
     let stop = Arc::new(AtomicBool::new(false));
     {
@@ -164,7 +176,11 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             &design,
             threads,
             &stop,
-            single.then_some(telemetry.as_path()),
+            &Recording {
+                fits: single.then_some(telemetry.as_path()),
+                aot: args.aot.as_deref(),
+                label: &label,
+            },
             &|k| {
                 if k % 50 == 0 {
                     bar.set_position(k as u64);
@@ -185,6 +201,9 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
                 String::new()
             }
         );
+    }
+    if let (Some(path), false) = (&args.aot, args.json) {
+        eprintln!("AOT telemetry: {}", path.display());
     }
     if runs.interrupted && !args.json {
         eprintln!("interrupted: the report covers the frames run before Ctrl-C");

@@ -613,6 +613,8 @@ fn simulate_json_has_the_contract_fields_and_writes_the_report() {
         "--json",
         "--out",
         out.to_str().unwrap(),
+        "--aot",
+        out.join("run.aot.fits").to_str().unwrap(),
     ]));
     for key in [
         "frames",
@@ -641,6 +643,7 @@ fn simulate_json_has_the_contract_fields_and_writes_the_report() {
         "fighting.png",
         "commands.png",
         "telemetry.fits",
+        "run.aot.fits",
     ] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
@@ -690,12 +693,21 @@ fn simulate_and_phase_screen_refuse_bad_input_by_name() {
     let cfg = small_system();
     let file = dir.path().join("a-file");
     std::fs::write(&file, "x").unwrap();
+    let report = dir.path().join("report").to_str().unwrap().to_string();
     for (args, needle) in [
         (vec!["--strategy", "fast"], "--strategy = \"fast\""),
         (vec!["--r0", "-1"], "--r0"),
         (vec!["--frames", "0"], "--frames"),
         (vec!["--gain", "5"], "--gain"),
         (vec!["--out", file.to_str().unwrap()], "--out"),
+        (
+            vec!["--strategy", "all", "--aot", "a.fits"],
+            "--aot = a.fits",
+        ),
+        (
+            vec!["--aot", "/no/such/folder/a.fits", "--out", report.as_str()],
+            "--aot",
+        ),
     ] {
         let mut a = vec!["simulate", "--config", cfg.as_str()];
         a.extend(args.iter().copied());

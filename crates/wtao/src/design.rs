@@ -788,7 +788,7 @@ fn turbulence(cfg: &SystemConfig) -> Result<Option<VonKarman>> {
         .transpose()
 }
 
-fn influence_cube(
+pub(crate) fn influence_cube(
     mirror: &Mirror,
     pupil: &Pupil,
     name: &str,

@@ -40,7 +40,15 @@ fn check(name: &str, frames: Option<usize>, want: Headline) {
     let plan = Plan::new(cfg, &overrides, "the test").unwrap();
     let design = Design::build(&plan.config).unwrap();
     let radius = design.spectrum().unwrap().controllable_spectral_radius();
-    let runs = run(&plan, &design, 1, &AtomicBool::new(false), None, &|_| {}).unwrap();
+    let runs = run(
+        &plan,
+        &design,
+        1,
+        &AtomicBool::new(false),
+        &Default::default(),
+        &|_| {},
+    )
+    .unwrap();
     let s = &runs.outcomes[0].summary;
     close(
         name,

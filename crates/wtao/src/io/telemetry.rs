@@ -73,6 +73,25 @@ pub trait TelemetrySink: Send {
     fn finish(&mut self, dropped: u64) -> Result<()>;
 }
 
+/// Several sinks fed the same records in order (`telemetry.fits` and an AOT file, say); every
+/// sink is finished even if one fails, and the first error is returned.
+pub struct Tee(pub Vec<Box<dyn TelemetrySink>>);
+
+impl TelemetrySink for Tee {
+    fn begin(&mut self, layout: &RecordLayout) -> Result<()> {
+        self.0.iter_mut().try_for_each(|s| s.begin(layout))
+    }
+
+    fn write(&mut self, record: &Record<'_>) -> Result<()> {
+        self.0.iter_mut().try_for_each(|s| s.write(record))
+    }
+
+    fn finish(&mut self, dropped: u64) -> Result<()> {
+        let results: Vec<Result<()>> = self.0.iter_mut().map(|s| s.finish(dropped)).collect();
+        results.into_iter().collect()
+    }
+}
+
 /// What the writer did, returned by [`Telemetry::finish`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct TelemetrySummary {

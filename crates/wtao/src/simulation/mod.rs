@@ -791,14 +791,14 @@ fn welch_sum(series: &[Vec<f64>], rate: f64) -> Vec<f64> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     use crate::config::SystemConfig;
 
     /// A small woofer-tweeter system (1.5 m, 48-point pupil, 12×12 tweeter, 5×5 woofer, 8×8
     /// sensor) that builds in well under a second.
-    fn small(tweeter_stroke: f64, gamma: f64) -> (Design, AtmosphereConfig) {
+    pub(crate) fn small(tweeter_stroke: f64, gamma: f64) -> (Design, AtmosphereConfig) {
         let text = format!(
             r#"
 [telescope]

@@ -9,14 +9,17 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use rayon::prelude::*;
 
-use crate::Result;
 use crate::atmosphere::AtmosphereConfig;
 use crate::config::SystemConfig;
 use crate::control::law::Strategy;
 use crate::design::Design;
-use crate::io::telemetry::{FitsSink, RecordLayout, Telemetry, TelemetrySummary};
+use crate::io::aot::{AotSink, AotSystem};
+use crate::io::telemetry::{
+    FitsSink, RecordLayout, Tee, Telemetry, TelemetrySink, TelemetrySummary,
+};
 use crate::sensing::diffractive::{Centroid, Lenslets};
 use crate::simulation::{Options, Outcome, Simulation};
+use crate::{Error, Result};
 
 /// Below this spot SNR (every pixel read), a run warns unless the centroid is thresholded.
 pub const SNR_WARNING: f64 = 5.0;
@@ -153,6 +156,17 @@ pub fn faint_star_warning(l: &Lenslets) -> Option<String> {
     })
 }
 
+/// The files a single run records every frame's slopes and commands to.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Recording<'a> {
+    /// A FITS binary table (`telemetry.fits`, [`FitsSink`]).
+    pub fits: Option<&'a Path>,
+    /// An ESO AOT file ([`AotSink`]); its `SYS-NAME` is `label`.
+    pub aot: Option<&'a Path>,
+    /// What the system is called (a preset's name, a file's path).
+    pub label: &'a str,
+}
+
 /// What [`run`] produced.
 #[derive(Debug)]
 pub struct Runs {
@@ -166,7 +180,8 @@ pub struct Runs {
 
 /// Runs every strategy of `plan` on `design` in the caller's rayon pool (strategies side by side;
 /// a single run uses the pool inside its frames when `threads` > 1). A single run records every
-/// frame's slopes and commands to `telemetry` (FITS) when given. `stop` ends the runs at the
+/// frame's slopes and commands to the files of `recording`; several strategies record nothing, and
+/// asking them for an AOT file is an error. `stop` ends the runs at the
 /// current frame (the outcomes cover the frames run); `progress` is told each frame of a single
 /// run.
 pub fn run(
@@ -174,10 +189,17 @@ pub fn run(
     design: &Design,
     threads: usize,
     stop: &AtomicBool,
-    telemetry: Option<&Path>,
+    recording: &Recording<'_>,
     progress: &(dyn Fn(usize) + Sync),
 ) -> Result<Runs> {
     let lenslets = plan.lenslets(design)?;
+    if let (Some(path), true) = (recording.aot, plan.strategies.len() > 1) {
+        return Err(Error::invalid(
+            "aot",
+            path.display(),
+            "records one run: choose one strategy, not several",
+        ));
+    }
     let flow = || {
         if stop.load(Ordering::Relaxed) {
             ControlFlow::Break(())
@@ -195,9 +217,25 @@ pub fn run(
             tweeter: dims.tweeter_actuators,
             woofer: dims.woofer_actuators,
         };
-        let mut telemetry = telemetry
-            .map(|path| Telemetry::start(layout, 4096, Box::new(FitsSink::new(path)?)))
-            .transpose()?;
+        let mut sinks: Vec<Box<dyn TelemetrySink>> = vec![];
+        if let Some(path) = recording.fits {
+            sinks.push(Box::new(FitsSink::new(path)?));
+        }
+        if let Some(path) = recording.aot {
+            let system = AotSystem::new(
+                recording.label,
+                design,
+                &plan.atmosphere,
+                strategy,
+                lenslets.as_ref(),
+            )?;
+            sinks.push(Box::new(AotSink::new(path, system)?));
+        }
+        let mut telemetry = match sinks.len() {
+            0 => None,
+            1 => Some(Telemetry::start(layout, 4096, sinks.remove(0))?),
+            _ => Some(Telemetry::start(layout, 4096, Box::new(Tee(sinks)))?),
+        };
         let mut failed = None;
         let out = sim.run(|v| {
             progress(v.frame);
