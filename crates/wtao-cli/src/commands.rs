@@ -11,7 +11,7 @@ use wtao::io::output::{check_writable, write_atomic};
 
 use wtao::config::SystemConfig;
 use wtao::config::presets;
-use wtao::design::{Design, Which, median_and_max, mirror_basis, worst, write_modes};
+use wtao::design::{Design, Which, mirror_basis, write_modes};
 use wtao::modes::Basis;
 
 use crate::{BasisArg, Command, Failure, MirrorArg, SystemArgs, plot};
@@ -349,95 +349,79 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
     }
     let (cfg, label) = load_system(system)?;
     let d = Design::build(&cfg)?;
-    let too_large = d.spectrum_too_large();
-    let spectrum = match too_large {
-        None => Some(d.spectrum()?),
-        Some(_) => None,
-    };
-    let r = &d.report;
-    let m = &d.matrices;
-    println!("wtao design: {label} ({})", cfg.description);
+    let spectrum = d.affordable_spectrum()?;
+    let s = d.summary(spectrum.as_ref());
+    println!("wtao design: {label} ({})", s.description);
     println!(
         "  pupil: {0}×{0} points over {1} m, obstruction {2} m, {3} illuminated",
-        cfg.pupil.grid,
-        cfg.telescope.diameter_m,
-        cfg.telescope.obstruction_m,
-        d.pupil.n_valid()
+        s.pupil_grid, s.diameter_m, s.obstruction_m, s.pupil_points
     );
     println!(
         "  sensor: {0}×{0} subapertures, {1} valid (illuminated fraction ≥ {2}), {3} slopes",
-        cfg.sensor.subapertures_across, r.valid_subapertures, cfg.sensor.valid_fraction, r.slopes
+        s.subapertures_across, s.valid_subapertures, s.valid_fraction, s.slopes
     );
+    let (t, w) = (&s.tweeter, &s.woofer);
     println!(
         "  tweeter: {} actuators ({} reach the pupil), {} modes; woofer: {} actuators ({} reach the pupil), {} modes",
-        d.tweeter.n_actuators(),
-        r.tweeter_actuators_illuminated,
-        m.a_t.ncols(),
-        d.woofer.n_actuators(),
-        r.woofer_actuators_illuminated,
-        m.a_w.ncols()
+        t.actuators,
+        t.illuminated_actuators,
+        t.modes,
+        w.actuators,
+        w.illuminated_actuators,
+        w.modes
     );
-    if r.petals_excluded > 0 {
+    if s.petals_excluded > 0 {
         println!(
             "  petals: the tweeter's own modes leave out the pistons of the {} segments between the spider vanes (modes.exclude_petals)",
-            r.petals_excluded
+            s.petals_excluded
         );
     }
-    let (med, max) = median_and_max(&r.woofer_fit_errors);
+    let [med, max] = s.woofer_fit_error;
     println!(
         "  woofer modes fitted by the tweeter: relative RMS fit error median {med:.4}, max {max:.4} ({:.1} / {:.1} nm RMS on a 1 µm RMS mode)",
         med * 1e3,
         max * 1e3
     );
-    let (med, max) = median_and_max(&r.woofer_sensed_errors);
-    let (worst_mode, _) = worst(&r.woofer_sensed_errors);
+    let [med, max] = s.woofer_sensed_error;
     println!(
-        "  woofer modes as the sensor sees them through H_t† (against their tweeter fit): relative error median {med:.3}, max {max:.3} (mode {worst_mode})"
+        "  woofer modes as the sensor sees them through H_t† (against their tweeter fit): relative error median {med:.3}, max {max:.3} (mode {})",
+        s.woofer_sensed_worst_mode
     );
-    for w in d.warnings() {
+    for w in &s.warnings {
         eprintln!("warning: {w}");
     }
-    if let Some(e) = r.c_wt_identity_error {
+    if let Some(e) = s.c_wt_identity_error {
         println!("  Gram–Schmidt: C_wt = [I 0] to {e:.1e}");
     }
     println!(
         "  overlap identity M_t C_wtᵀ M_w C_wt c_t = c_t on the woofer space, as built: error {:.2e}",
-        r.overlap_error
+        s.overlap_error
     );
-    let rd = &r.reconstructor;
     println!(
         "  H_t: condition number {:.1}; H_w: {:.1}; reconstructor {}: system condition {:.1}, noise propagation trace(H†H†ᵀ) = {:.4e} (m RMS per rad)²",
-        rd.condition_h,
-        r.condition_h_w,
-        cfg.reconstructor.kind.name(),
-        rd.condition_system,
-        rd.noise_propagation
+        s.condition_h_t, s.condition_h_w, s.reconstructor, s.condition_system, s.noise_propagation
     );
     let p = &d.params;
-    match (&spectrum, too_large) {
-        (Some(spectrum), _) => println!(
+    match (&s.closed_loop, &s.closed_loop_not_analysed) {
+        (Some(c), _) => println!(
             "  closed loop ({}): full T of {} states: spectral radius {:.6}, controllable {:.6} → {}",
             p,
-            spectrum.eigenvalues.len(),
-            spectrum.spectral_radius(),
-            spectrum.controllable_spectral_radius(),
-            if spectrum.stable() {
-                "stable"
-            } else {
-                "NOT STABLE"
-            }
+            c.states,
+            c.spectral_radius,
+            c.controllable_spectral_radius,
+            if c.stable { "stable" } else { "NOT STABLE" }
         ),
         (None, reason) => println!(
             "  closed loop ({}): not analysed here: {}; `wtao stability --config FILE` analyses it anyway",
             p,
-            reason.unwrap_or_default()
+            reason.clone().unwrap_or_default()
         ),
     }
     let skipped = d.write_fits(out)?;
     println!(
         "  built in {:.2} s ({}); wrote {}",
-        r.build_seconds,
-        r.stage_seconds
+        s.build_seconds,
+        s.stage_seconds
             .iter()
             .map(|(name, s)| format!("{name} {s:.2}"))
             .collect::<Vec<_>>()
@@ -466,18 +450,14 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
 fn design_stability(system: &SystemArgs, as_json: bool) -> Result<(), Failure> {
     let (cfg, label) = load_system(system)?;
     let d = Design::build(&cfg)?;
+    if as_json {
+        println!("{}", d.stability_report(&label)?.to_json());
+        return Ok(());
+    }
     let full = d.spectrum()?;
     let p = &d.params;
     let period = p.period_s();
     let modal = ModalStability::new(p)?;
-    if as_json {
-        let mut report = modal.report();
-        report.system = Some(label);
-        report.full = Some(full.report(period));
-        report.stable = full.stable();
-        println!("{}", report.to_json());
-        return Ok(());
-    }
     println!("wtao stability: {label}: {}", p);
     let modal = modal.controllable_spectral_radius();
     println!(

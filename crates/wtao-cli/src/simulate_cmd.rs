@@ -211,13 +211,7 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
     let crossover = design_crossover_hz(&design.params);
     let period = 1.0 / design.params.rate_hz;
     for out in &runs.outcomes {
-        let dir = if single {
-            args.out.clone()
-        } else {
-            let d = args.out.join(out.summary.strategy.name());
-            prepare_folder(&d, "--out")?;
-            d
-        };
+        let dir = report::strategy_folder(&args.out, single, out.summary.strategy, "--out")?;
         report::write_files(&dir, out, period)?;
         crate::report::plots(&dir, &design, out, crossover)?;
     }

@@ -19,14 +19,17 @@ use faer::sparse::SparseColMatRef;
 
 use crate::atmosphere::VonKarman;
 use crate::config::SystemConfig;
-use crate::control::law::Matrices;
-use crate::control::stability::{Eigenvalue, LoopParams, Spectrum, StateSpace};
+use crate::control::law::{FoldedLaw, Matrices, Strategy};
+use crate::control::stability::{
+    Eigenvalue, LoopParams, ModalStability, ParametersReport, Spectrum, StabilityReport, StateSpace,
+};
 use crate::io::fits;
 use crate::modes::{self, CrossFit, ModeBasis, Truncation};
 use crate::modes::{Basis, BasisConfig};
 use crate::optics::mirror::{self, Mirror, Stroke};
 use crate::optics::mirror::{InfluenceConfig, MirrorConfig};
 use crate::optics::pupil::{Pupil, Spiders};
+use crate::rtc::{RtController, RtOptions, Strokes};
 use crate::sensing::calibration::{self, PushPull, SimulatedBench};
 use crate::sensing::calibration::{CalibrationConfig, Poke};
 use crate::sensing::reconstructor::ReconstructorKind;
@@ -152,6 +155,91 @@ pub struct Report {
     pub build_seconds: f64,
     /// Seconds spent in each stage of the build, in order (names as in [`Design::build`]).
     pub stage_seconds: Vec<(&'static str, f64)>,
+}
+
+/// What `wtao design` prints, as data ([`Design::summary`]; Python's `Design.report`).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct Summary {
+    /// The system's one-line description.
+    pub description: String,
+    /// Pupil points across, diameter and central obstruction (m), illuminated points.
+    pub pupil_grid: usize,
+    /// Telescope diameter, m.
+    pub diameter_m: f64,
+    /// Central obstruction, m.
+    pub obstruction_m: f64,
+    /// Illuminated pupil points.
+    pub pupil_points: usize,
+    /// Subapertures across the sensor.
+    pub subapertures_across: usize,
+    /// Valid subapertures (illuminated fraction at least `valid_fraction`).
+    pub valid_subapertures: usize,
+    /// The illuminated-fraction threshold of a valid subaperture.
+    pub valid_fraction: f64,
+    /// Slopes (2 × valid subapertures).
+    pub slopes: usize,
+    /// The tweeter's actuators and modes.
+    pub tweeter: MirrorSummary,
+    /// The woofer's actuators and modes.
+    pub woofer: MirrorSummary,
+    /// Petal pistons the tweeter's own modes leave out.
+    pub petals_excluded: usize,
+    /// Median and largest relative RMS error of the woofer modes' tweeter fits.
+    pub woofer_fit_error: [f64; 2],
+    /// Median and largest sensed error of the woofer modes against their fits, and the worst mode.
+    pub woofer_sensed_error: [f64; 2],
+    /// The woofer mode the sensor sees least like its fit.
+    pub woofer_sensed_worst_mode: usize,
+    /// Largest |C_wt − [I 0]| with Gram–Schmidt.
+    pub c_wt_identity_error: Option<f64>,
+    /// The overlap identity's error as built.
+    pub overlap_error: f64,
+    /// Condition number of H_t.
+    pub condition_h_t: f64,
+    /// Condition number of H_w.
+    pub condition_h_w: f64,
+    /// The reconstructor's kind (TOML spelling).
+    pub reconstructor: String,
+    /// Condition number of the system the reconstructor solves.
+    pub condition_system: f64,
+    /// trace(H†H†ᵀ), (m RMS per rad)².
+    pub noise_propagation: f64,
+    /// The loop parameters.
+    pub parameters: ParametersReport,
+    /// The full closed loop's verdict, when analysed.
+    pub closed_loop: Option<ClosedLoopSummary>,
+    /// Why the closed loop was not analysed, when it was not.
+    pub closed_loop_not_analysed: Option<String>,
+    /// The design's warnings ([`Design::warnings`]).
+    pub warnings: Vec<String>,
+    /// Seconds the build took, in all and per stage.
+    pub build_seconds: f64,
+    /// (stage, seconds), in build order.
+    pub stage_seconds: Vec<(String, f64)>,
+}
+
+/// One mirror's sizes in a [`Summary`].
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct MirrorSummary {
+    /// Actuators.
+    pub actuators: usize,
+    /// Actuators reaching the pupil.
+    pub illuminated_actuators: usize,
+    /// Modes controlled.
+    pub modes: usize,
+}
+
+/// The full closed loop's spectrum in a [`Summary`].
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct ClosedLoopSummary {
+    /// States of T.
+    pub states: usize,
+    /// Largest |λ|.
+    pub spectral_radius: f64,
+    /// Largest controllable |λ|.
+    pub controllable_spectral_radius: f64,
+    /// Every controllable eigenvalue inside the unit circle.
+    pub stable: bool,
 }
 
 /// Wall-clock times of the stages of a build.
@@ -507,6 +595,97 @@ impl Design {
     /// T (dense, (n_at + 2 n_aw + n_w + d n_s)² entries: affordable only for small systems).
     pub fn actuator_space_spectrum(&self) -> Result<Spectrum> {
         StateSpace::new(&self.matrices, &self.params)?.spectrum()
+    }
+
+    /// [`Design::spectrum`] unless [`Design::spectrum_too_large`] says it is not affordable.
+    pub fn affordable_spectrum(&self) -> Result<Option<Spectrum>> {
+        match self.spectrum_too_large() {
+            None => self.spectrum().map(Some),
+            Some(_) => Ok(None),
+        }
+    }
+
+    /// What `wtao design` prints, with the full closed loop's `spectrum` when it was analysed
+    /// (otherwise the reason from [`Design::spectrum_too_large`]).
+    pub fn summary(&self, spectrum: Option<&Spectrum>) -> Summary {
+        let (c, r, m) = (&self.config, &self.report, &self.matrices);
+        let (fit_med, fit_max) = median_and_max(&r.woofer_fit_errors);
+        let (sensed_med, sensed_max) = median_and_max(&r.woofer_sensed_errors);
+        let mirror = |mirror: &Mirror, illuminated, modes| MirrorSummary {
+            actuators: mirror.n_actuators(),
+            illuminated_actuators: illuminated,
+            modes,
+        };
+        Summary {
+            description: c.description.clone(),
+            pupil_grid: c.pupil.grid,
+            diameter_m: c.telescope.diameter_m,
+            obstruction_m: c.telescope.obstruction_m,
+            pupil_points: self.pupil.n_valid(),
+            subapertures_across: c.sensor.subapertures_across,
+            valid_subapertures: r.valid_subapertures,
+            valid_fraction: c.sensor.valid_fraction,
+            slopes: r.slopes,
+            tweeter: mirror(
+                &self.tweeter,
+                r.tweeter_actuators_illuminated,
+                m.a_t.ncols(),
+            ),
+            woofer: mirror(&self.woofer, r.woofer_actuators_illuminated, m.a_w.ncols()),
+            petals_excluded: r.petals_excluded,
+            woofer_fit_error: [fit_med, fit_max],
+            woofer_sensed_error: [sensed_med, sensed_max],
+            woofer_sensed_worst_mode: worst(&r.woofer_sensed_errors).0,
+            c_wt_identity_error: r.c_wt_identity_error,
+            overlap_error: r.overlap_error,
+            condition_h_t: r.reconstructor.condition_h,
+            condition_h_w: r.condition_h_w,
+            reconstructor: c.reconstructor.kind.name().to_string(),
+            condition_system: r.reconstructor.condition_system,
+            noise_propagation: r.reconstructor.noise_propagation,
+            parameters: ParametersReport::new(&self.params),
+            closed_loop: spectrum.map(|s| ClosedLoopSummary {
+                states: s.eigenvalues.len(),
+                spectral_radius: s.spectral_radius(),
+                controllable_spectral_radius: s.controllable_spectral_radius(),
+                stable: s.stable(),
+            }),
+            closed_loop_not_analysed: match spectrum {
+                Some(_) => None,
+                None => self.spectrum_too_large(),
+            },
+            warnings: self.warnings(),
+            build_seconds: r.build_seconds,
+            stage_seconds: r
+                .stage_seconds
+                .iter()
+                .map(|&(name, s)| (name.to_string(), s))
+                .collect(),
+        }
+    }
+
+    /// What `wtao stability --config/--preset … --json` prints: the modal verdict of the loop
+    /// parameters, and the full closed loop of this design (which decides `stable`); `system`
+    /// names it.
+    pub fn stability_report(&self, system: &str) -> Result<StabilityReport> {
+        let full = self.spectrum()?;
+        let mut report = ModalStability::new(&self.params)?.report();
+        report.system = Some(system.to_string());
+        report.full = Some(full.report(self.params.period_s()));
+        report.stable = full.stable();
+        Ok(report)
+    }
+
+    /// The real-time controller of this design for `strategy`: its gains, the mirrors' strokes,
+    /// its β and delay (the law folded on `par`); what simulation and Python's `Controller` run.
+    pub fn rt_controller(&self, strategy: Strategy, par: faer::Par) -> Result<RtController> {
+        let p = &self.params;
+        let law = FoldedLaw::new(&self.matrices, p.gains, strategy, par)?;
+        let strokes = Strokes {
+            tweeter: self.tweeter.stroke().to_vec(),
+            woofer: self.woofer.stroke().to_vec(),
+        };
+        RtController::from_law(&law, strokes, RtOptions::new(p.beta, p.delay))
     }
 
     /// Writes the design file: one named image HDU per matrix, the pupil mask, the influence

@@ -63,12 +63,12 @@ use rustfft::FftPlanner;
 use rustfft::num_complex::Complex64;
 
 use crate::atmosphere::{Atmosphere, AtmosphereConfig, Layer, VonKarman};
-use crate::control::law::{FoldedLaw, Strategy};
+use crate::control::law::Strategy;
 use crate::control::plant::Plant;
 use crate::design::Design;
 use crate::math::mat_vec;
 use crate::optics::psf::Imager;
-use crate::rtc::{RtController, RtOptions, Strokes};
+use crate::rtc::RtController;
 use crate::sensing::diffractive::{DiffractiveShackHartmann, Lenslets, LensletsConfig};
 use crate::{Error, Result};
 
@@ -397,13 +397,7 @@ impl<'d> Simulation<'d> {
         } else {
             Par::Seq
         };
-        let law = FoldedLaw::new(m, p.gains, options.strategy, par)?;
-        let strokes = Strokes {
-            tweeter: design.tweeter.stroke().to_vec(),
-            woofer: design.woofer.stroke().to_vec(),
-        };
-        let controller = RtController::from_law(&law, strokes, RtOptions::new(p.beta, p.delay))?;
-        drop(law);
+        let controller = design.rt_controller(options.strategy, par)?;
         let plant = Plant::new(d.tweeter_actuators, d.woofer_actuators, p.beta, p.delay)?;
         let imager = Imager::new(
             pupil,

@@ -2,13 +2,14 @@
 //! [`Summary`], also what `wtao simulate --json` prints), `frames.csv` (one row per frame) and
 //! `psf.fits` (the long-exposure and diffraction-limited PSFs).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
+use crate::control::law::Strategy;
 use crate::io::fits::{self, Hdu, Key};
 use crate::io::output::write_atomic;
-use crate::simulation::Outcome;
 #[cfg(doc)]
 use crate::simulation::Summary;
+use crate::simulation::{FrameStats, Outcome};
 use crate::{Error, Result};
 
 /// The header of `frames.csv`; [`write_frames_csv`] writes one row per frame under it.
@@ -16,27 +17,54 @@ pub const FRAMES_CSV_HEADER: &str = "frame,time_s,residual_rms_nm,open_loop_rms_
 tweeter_peak_fraction,woofer_peak_fraction,tweeter_rms_fraction,woofer_rms_fraction,\
 tweeter_clipped,woofer_clipped,fighting_nm,rejected";
 
+/// Decimals of each `frames.csv` column (in the order of [`FRAMES_CSV_HEADER`]).
+const FRAME_DECIMALS: [usize; 12] = [0, 6, 4, 4, 6, 6, 6, 6, 0, 0, 5, 0];
+
+/// One frame's row of `frames.csv`, as numbers (nm for lengths, 0/1 for `rejected`).
+fn frame_row(k: usize, f: &FrameStats, period_s: f64) -> [f64; 12] {
+    [
+        k as f64,
+        k as f64 * period_s,
+        f.residual_rms_m * 1e9,
+        f.open_loop_rms_m * 1e9,
+        f.tweeter_peak_fraction,
+        f.woofer_peak_fraction,
+        f.tweeter_rms_fraction,
+        f.woofer_rms_fraction,
+        f.tweeter_clipped as f64,
+        f.woofer_clipped as f64,
+        f.fighting_m * 1e9,
+        f64::from(u8::from(f.rejected)),
+    ]
+}
+
+/// The columns of `frames.csv` (names of [`FRAMES_CSV_HEADER`]) with every frame's value, full
+/// precision: what Python's `simulate(...).frames` holds.
+pub fn frame_columns(out: &Outcome, period_s: f64) -> Vec<(&'static str, Vec<f64>)> {
+    let rows: Vec<[f64; 12]> = out
+        .frames
+        .iter()
+        .enumerate()
+        .map(|(k, f)| frame_row(k, f, period_s))
+        .collect();
+    FRAMES_CSV_HEADER
+        .split(',')
+        .enumerate()
+        .map(|(j, name)| (name, rows.iter().map(|r| r[j]).collect()))
+        .collect()
+}
+
 /// `frames.csv`: per frame, the residual and open-loop RMS, stroke use, clipped actuators,
 /// fighting amplitude and whether the controller rejected it; frames `period_s` apart.
 pub fn write_frames_csv(path: &Path, out: &Outcome, period_s: f64) -> Result<()> {
     write_atomic(path, |w| {
         writeln!(w, "{FRAMES_CSV_HEADER}")?;
         for (k, f) in out.frames.iter().enumerate() {
-            writeln!(
-                w,
-                "{k},{:.6},{:.4},{:.4},{:.6},{:.6},{:.6},{:.6},{},{},{:.5},{}",
-                k as f64 * period_s,
-                f.residual_rms_m * 1e9,
-                f.open_loop_rms_m * 1e9,
-                f.tweeter_peak_fraction,
-                f.woofer_peak_fraction,
-                f.tweeter_rms_fraction,
-                f.woofer_rms_fraction,
-                f.tweeter_clipped,
-                f.woofer_clipped,
-                f.fighting_m * 1e9,
-                u8::from(f.rejected)
-            )?;
+            let row = frame_row(k, f, period_s);
+            for (j, (x, d)) in row.iter().zip(FRAME_DECIMALS).enumerate() {
+                let sep = if j + 1 < row.len() { "," } else { "\n" };
+                write!(w, "{x:.d$}{sep}")?;
+            }
         }
         Ok(())
     })
@@ -95,4 +123,20 @@ pub fn prepare_folder(dir: &Path, flag: &str) -> Result<()> {
             format!("cannot create the folder: {e}"),
         )
     })
+}
+
+/// The folder of one strategy's report under `out`: `out` itself for a single run, `out/<name>`
+/// (created) when several strategies ran side by side. `flag` names the option that gave `out`.
+pub fn strategy_folder(
+    out: &Path,
+    single: bool,
+    strategy: Strategy,
+    flag: &str,
+) -> Result<PathBuf> {
+    if single {
+        return Ok(out.to_path_buf());
+    }
+    let dir = out.join(strategy.name());
+    prepare_folder(&dir, flag)?;
+    Ok(dir)
 }
