@@ -45,6 +45,34 @@ pub struct Overrides {
     pub gamma: Option<f64>,
 }
 
+impl Overrides {
+    /// Checks the values that are not TOML keys (the others are checked with the TOML).
+    fn validate(&self) -> Result<()> {
+        let positive = |x: f64| x.is_finite() && x > 0.0;
+        if let Some(r0) = self.r0_m.filter(|&r| !positive(r)) {
+            return Err(Error::invalid(
+                "r0",
+                r0,
+                "must be a finite number > 0 (m at 500 nm)",
+            ));
+        }
+        if let Some(v) = self.wind_mps.filter(|&v| !(v.is_finite() && v >= 0.0)) {
+            return Err(Error::invalid(
+                "wind",
+                v,
+                "must be a finite number >= 0 (m/s)",
+            ));
+        }
+        if self.frames == Some(0) {
+            return Err(Error::invalid("frames", 0, "must be a whole number >= 1"));
+        }
+        if let Some(m) = self.magnitude.filter(|m| !m.is_finite()) {
+            return Err(Error::invalid("magnitude", m, "must be finite"));
+        }
+        Ok(())
+    }
+}
+
 /// A validated request: the system with the overrides applied, its atmosphere, the strategies
 /// and the frame count. `source` names where the overrides came from in errors.
 #[derive(Clone, Debug)]
@@ -62,6 +90,7 @@ pub struct Plan {
 impl Plan {
     /// Applies `o` to `config` and validates the result (errors name the key or `source`).
     pub fn new(mut config: SystemConfig, o: &Overrides, source: &str) -> Result<Plan> {
+        o.validate()?;
         if let Some(g) = o.gain {
             config.control.gain = g;
             config.control.gain_woofer = None;
