@@ -295,6 +295,9 @@ struct Controller {
     rt: RtController,
 }
 
+/// The (tweeter, woofer) commands of one step.
+type Commands<'py> = (Bound<'py, PyArray1<f32>>, Bound<'py, PyArray1<f32>>);
+
 #[pymethods]
 impl Controller {
     #[new]
@@ -311,7 +314,7 @@ impl Controller {
         &mut self,
         py: Python<'py>,
         slopes: &Bound<'py, PyAny>,
-    ) -> PyResult<(Bound<'py, PyArray1<f32>>, Bound<'py, PyArray1<f32>>)> {
+    ) -> PyResult<Commands<'py>> {
         let (t, w) = if let Ok(a) = slopes.cast::<numpy::PyArray1<f32>>() {
             let a = a.readonly();
             match a.as_slice() {
@@ -338,7 +341,7 @@ impl Controller {
         Ok((PyArray1::from_slice(py, t), PyArray1::from_slice(py, w)))
     }
 
-    /// Zeroes the state (integrators, filter, plant) and the counters.
+    /// Returns to rest (integrators and crossover at zero); the counters are kept.
     fn reset(&mut self) {
         self.rt.reset();
     }
