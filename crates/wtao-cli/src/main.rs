@@ -2,17 +2,17 @@
 
 mod bench_cmd;
 mod commands;
-mod plot;
 mod presets_cmd;
-mod report;
 mod simulate_cmd;
 
 use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
+// The plots live in this package's library, which Python's report folder draws with too.
 use wtao::control::law::Gains;
 use wtao::control::ranges::{self, Range};
 use wtao::control::stability::LoopParams;
+use wtao_cli::{Failure, plot, report};
 
 /// Woofer-tweeter adaptive-optics control (Gavel & Norton 2014): stability, responses and maps.
 #[derive(Parser, Debug)]
@@ -289,21 +289,6 @@ pub(crate) fn frames(s: &str) -> Result<usize, String> {
 
 fn points(s: &str) -> Result<usize, String> {
     count(s, 2)
-}
-
-/// A command's failure: bad usage or configuration (exit 2) or a failure while running (exit 1).
-pub enum Failure {
-    Usage(String),
-    Runtime(String),
-}
-
-impl From<wtao::Error> for Failure {
-    fn from(e: wtao::Error) -> Self {
-        match e {
-            wtao::Error::Io { .. } | wtao::Error::Numerical(_) => Failure::Runtime(e.to_string()),
-            _ => Failure::Usage(e.to_string()),
-        }
-    }
 }
 
 fn main() -> ExitCode {

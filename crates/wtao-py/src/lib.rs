@@ -17,12 +17,14 @@ use pyo3::types::{PyDict, PyList};
 
 use wtao::config::{SystemConfig, presets};
 use wtao::control::law::{Gains, Strategy};
+use wtao::control::response::design_crossover_hz;
 use wtao::control::stability::{LoopParams, ModalStability};
 use wtao::design::Design as LibDesign;
 use wtao::io::output::check_writable;
 use wtao::rtc::RtController;
 use wtao::simulation::report::{self, frame_columns, prepare_folder, strategy_folder};
 use wtao::simulation::run::{Overrides, Plan, Recording, run};
+use wtao_cli::Failure;
 
 create_exception!(
     wtao,
@@ -43,9 +45,9 @@ fn json<'py>(py: Python<'py>, text: &str) -> PyResult<Bound<'py, PyAny>> {
 /// Runs `work` on its own thread with the GIL released, checking for Ctrl-C every 50 ms: on
 /// KeyboardInterrupt it sets the stop flag `work` was given, waits for it to return (a run stops
 /// at its current frame; a design build finishes first) and raises the interrupt.
-fn interruptible<T: Send + 'static>(
+fn interruptible<T: Send + 'static, E: Into<Failure> + Send + 'static>(
     py: Python<'_>,
-    work: impl FnOnce(&AtomicBool) -> wtao::Result<T> + Send + 'static,
+    work: impl FnOnce(&AtomicBool) -> Result<T, E> + Send + 'static,
 ) -> PyResult<T> {
     let stop = Arc::new(AtomicBool::new(false));
     let (tx, rx) = mpsc::channel();
@@ -65,7 +67,7 @@ fn interruptible<T: Send + 'static>(
             Ok(result) => {
                 return match interrupt {
                     Some(e) => Err(e),
-                    None => result.map_err(err),
+                    None => result.map_err(|e| WtaoError::new_err(e.into().message().to_string())),
                 };
             }
             Err(mpsc::RecvTimeoutError::Timeout) => {
@@ -216,7 +218,7 @@ impl Design {
     #[getter]
     fn report<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
         let d = self.inner.clone();
-        let text = interruptible(py, move |_| {
+        let text = interruptible(py, move |_| -> wtao::Result<String> {
             let spectrum = d.affordable_spectrum()?;
             Ok(serde_json::to_string(&d.summary(spectrum.as_ref())).unwrap_or_default())
         })?;
@@ -226,7 +228,9 @@ impl Design {
     /// The dict of `wtao stability --preset/--config … --json`.
     fn stability<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
         let (d, label) = (self.inner.clone(), self.label.clone());
-        let text = interruptible(py, move |_| Ok(d.stability_report(&label)?.to_json()))?;
+        let text = interruptible(py, move |_| -> wtao::Result<String> {
+            Ok(d.stability_report(&label)?.to_json())
+        })?;
         json(py, &text)
     }
 
@@ -284,7 +288,9 @@ fn stability<'py>(
         rate_hz: rate,
     };
     p.validate().map_err(err)?;
-    let text = interruptible(py, move |_| Ok(ModalStability::new(&p)?.report().to_json()))?;
+    let text = interruptible(py, move |_| -> wtao::Result<String> {
+        Ok(ModalStability::new(&p)?.report().to_json())
+    })?;
     json(py, &text)
 }
 
@@ -394,8 +400,8 @@ impl Run {
 }
 
 /// Closes the loop as `wtao simulate` does (same settings, same numbers); returns a `Run`, or a
-/// list of them for `strategy="all"`. `out` writes the CLI's report files (summary.json,
-/// frames.csv, psf.fits, telemetry.fits) there; `aot` an ESO AOT file of a single run.
+/// list of them for `strategy="all"`. `out` writes the CLI's report folder there (summary.json,
+/// frames.csv, psf.fits, telemetry.fits and the PNG plots); `aot` an ESO AOT file of one run.
 #[pyfunction]
 #[pyo3(signature = (preset = None, config = None, *, frames = None, strategy = None, r0 = None,
     wind = None, seed = None, gain = None, gamma = None, magnitude = None, out = None, aot = None,
@@ -444,7 +450,7 @@ fn simulate<'py>(
         Some(n) => n,
         None => std::thread::available_parallelism().map_or(1, |n| n.get()),
     };
-    let results = interruptible(py, move |stop| {
+    let results = interruptible(py, move |stop| -> Result<_, Failure> {
         wtao::set_threads(threads);
         let design = LibDesign::build(&plan.config)?;
         let pool = rayon::ThreadPoolBuilder::new()
@@ -461,9 +467,12 @@ fn simulate<'py>(
         let runs = pool.install(|| run(&plan, &design, threads, stop, &recording, &|_| {}))?;
         let period = 1.0 / design.params.rate_hz;
         if let (Some(dir), false) = (&out, stop.load(Ordering::Relaxed)) {
+            wtao_cli::plot::register_font();
+            let crossover = design_crossover_hz(&design.params);
             for o in &runs.outcomes {
                 let dir = strategy_folder(dir, single, o.summary.strategy, "out")?;
                 report::write_files(&dir, o, period)?;
+                wtao_cli::report::plots(&dir, &design, o, crossover)?;
             }
         }
         Ok(runs

@@ -147,6 +147,10 @@ def test_simulate_gives_the_cli_s_numbers_and_report(small, cli, tmp_path):
         if key not in SUMMARY_TIMINGS:
             assert got[key] == want[key], key
     assert run.frames["frame"].shape == (300,)
+    assert sorted(p.name for p in a.iterdir()) == sorted(p.name for p in b.iterdir())
+    assert {"residual.png", "stroke.png", "shared_psd.png", "psf.png", "fighting.png", "commands.png"} <= {
+        p.name for p in b.iterdir()
+    }
     assert (a / "frames.csv").read_text() == (b / "frames.csv").read_text()
     assert json.loads((b / "summary.json").read_text())["residual_rms_nm"] == want["residual_rms_nm"]
     csv = np.genfromtxt(a / "frames.csv", delimiter=",", names=True)
