@@ -49,9 +49,8 @@ def rust_step(cli, path, frames):
         capture_output=True, text=True, check=True,
     ).stdout
     v = json.loads(out)
-    lat = v["latency"]
-    return {"case": "wtao bench rtc --design (Rust RtController::step)", "isa": v["isa"], **{
-        k: lat[k] for k in lat if k.endswith("_us")}}
+    return {"case": "wtao bench rtc --design (Rust RtController::step)", "isa": v["isa"],
+            **{k: v[k] for k in ("median_us", "p99_us", "mean_us")}}
 
 
 def main():
