@@ -224,6 +224,7 @@ pub struct AotSink {
     layout: RecordLayout,
     rows: usize,
     start: f64,
+    scratch: Vec<u8>,
 }
 
 impl AotSink {
@@ -244,6 +245,7 @@ impl AotSink {
             },
             rows: 0,
             start: 0.0,
+            scratch: Vec::new(),
         })
     }
 
@@ -287,12 +289,13 @@ impl TelemetrySink for AotSink {
         let Some(w) = self.spool.as_mut() else {
             return Err(Error::Thread("AOT sink written before begin".into()));
         };
-        let mut buf = Vec::with_capacity(8 + 4 * self.layout.values());
+        let buf = &mut self.scratch;
+        buf.clear();
         buf.extend_from_slice(&r.frame.to_ne_bytes());
         for v in [r.slopes, r.tweeter, r.woofer] {
             buf.extend(v.iter().flat_map(|x| x.to_ne_bytes()));
         }
-        let res = w.write_all(&buf);
+        let res = w.write_all(buf);
         res.map_err(|e| self.io(e))?;
         self.rows += 1;
         Ok(())
