@@ -8,10 +8,10 @@ mod simulate_cmd;
 use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
-// The plots live in this package's library, which Python's report folder draws with too.
 use wtao::control::law::Gains;
 use wtao::control::ranges::{self, Range};
 use wtao::control::stability::LoopParams;
+// The plots live in this package's library, which Python's report folder draws with too.
 use wtao_cli::{Failure, plot, report};
 
 /// Woofer-tweeter adaptive-optics control (Gavel & Norton 2014): stability, responses and maps.
