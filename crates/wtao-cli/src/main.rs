@@ -3,9 +3,7 @@
 mod bench_cmd;
 mod commands;
 mod live_cmd;
-mod plot;
 mod presets_cmd;
-mod report;
 mod simulate_cmd;
 
 use std::process::ExitCode;
@@ -14,6 +12,8 @@ use clap::{Args, Parser, Subcommand};
 use wtao::control::law::Gains;
 use wtao::control::ranges::{self, Range};
 use wtao::control::stability::LoopParams;
+// The plots live in this package's library, which Python's report folder draws with too.
+use wtao_cli::{Failure, plot, report};
 
 /// Woofer-tweeter adaptive-optics control (Gavel & Norton 2014): stability, responses and maps.
 #[derive(Parser, Debug)]
@@ -87,7 +87,7 @@ enum Command {
     },
     /// Close the loop through frozen-flow turbulence: residual, Strehl, stroke use, the woofer's
     /// share of the shared modes, fighting; a summary table (or --json) and a report folder.
-    Simulate(simulate_cmd::SimulateArgs),
+    Simulate(Box<simulate_cmd::SimulateArgs>),
     /// Run the controller on a live bench: slopes from an ImageStreamIO stream, both mirrors'
     /// commands to two more, with guards, telemetry and `wtao ctl`.
     Run(live_cmd::RunArgs),
@@ -295,21 +295,6 @@ pub(crate) fn frames(s: &str) -> Result<usize, String> {
 
 fn points(s: &str) -> Result<usize, String> {
     count(s, 2)
-}
-
-/// A command's failure: bad usage or configuration (exit 2) or a failure while running (exit 1).
-pub enum Failure {
-    Usage(String),
-    Runtime(String),
-}
-
-impl From<wtao::Error> for Failure {
-    fn from(e: wtao::Error) -> Self {
-        match e {
-            wtao::Error::Io { .. } | wtao::Error::Numerical(_) => Failure::Runtime(e.to_string()),
-            _ => Failure::Usage(e.to_string()),
-        }
-    }
 }
 
 fn main() -> ExitCode {

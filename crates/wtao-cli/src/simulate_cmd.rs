@@ -17,7 +17,7 @@ use wtao::sensing::diffractive::MAX_PHOTONS_PER_SUBAPERTURE;
 use wtao::simulation::Summary;
 use wtao::simulation::live::{Clock, LiveBench};
 use wtao::simulation::report::{self, prepare_folder};
-use wtao::simulation::run::{Overrides, Plan, faint_star_warning, run, run_live};
+use wtao::simulation::run::{Overrides, Plan, Recording, faint_star_warning, run, run_live};
 
 use crate::commands::load_system;
 use crate::{Failure, SystemArgs};
@@ -56,6 +56,9 @@ pub struct SimulateArgs {
     /// Report folder (PNG plots, telemetry FITS, frames CSV, summary JSON).
     #[arg(long, value_name = "DIR", default_value = "wtao-report")]
     out: PathBuf,
+    /// Also write the run's telemetry as an ESO AOT 2.0.0 file (aotpy reads it; one strategy).
+    #[arg(long, value_name = "FILE.fits")]
+    aot: Option<PathBuf>,
     /// Print the summary as one JSON object (an array with --strategy all).
     #[arg(long)]
     json: bool,
@@ -145,7 +148,16 @@ impl SimulateArgs {
 pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
     let (cfg, label) = load_system(&args.system)?;
     let plan = Plan::new(cfg, &args.overrides(), "the command line")?;
+    if let (Some(path), true) = (&args.aot, plan.strategies.len() > 1) {
+        return Err(Failure::Usage(format!(
+            "--aot = {} is not allowed: it records one run; choose one --strategy, not all",
+            path.display()
+        )));
+    }
     prepare_folder(&args.out, "--out")?;
+    if let Some(path) = &args.aot {
+        check_writable(path, "--aot")?;
+    }
     // Ctrl-C ends the run at the current frame: the report and telemetry cover the frames run.
     let stop = Arc::new(AtomicBool::new(false));
     {
@@ -180,6 +192,11 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         );
     }
     let telemetry = args.out.join("telemetry.fits");
+    let recording = Recording {
+        fits: single.then_some(telemetry.as_path()),
+        aot: args.aot.as_deref(),
+        label: &label,
+    };
     let progress = |k: usize| {
         if k.is_multiple_of(50) {
             bar.set_position(k as u64);
@@ -203,7 +220,7 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
                 &design,
                 threads,
                 &stop,
-                Some(&telemetry),
+                &recording,
                 &progress,
                 &mut bench,
             )
@@ -216,16 +233,7 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         }
         runs
     } else {
-        pool.install(|| {
-            run(
-                &plan,
-                &design,
-                threads,
-                &stop,
-                single.then_some(telemetry.as_path()),
-                &progress,
-            )
-        })?
+        pool.install(|| run(&plan, &design, threads, &stop, &recording, &progress))?
     };
     bar.finish_and_clear();
     if let (Some(t), false) = (&runs.telemetry, args.json) {
@@ -241,19 +249,16 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             }
         );
     }
+    if let (Some(path), false) = (&args.aot, args.json) {
+        eprintln!("AOT telemetry: {}", path.display());
+    }
     if runs.interrupted && !args.json {
         eprintln!("interrupted: the report covers the frames run before Ctrl-C");
     }
     let crossover = design_crossover_hz(&design.params);
     let period = 1.0 / design.params.rate_hz;
     for out in &runs.outcomes {
-        let dir = if single {
-            args.out.clone()
-        } else {
-            let d = args.out.join(out.summary.strategy.name());
-            prepare_folder(&d, "--out")?;
-            d
-        };
+        let dir = report::strategy_folder(&args.out, single, out.summary.strategy, "--out")?;
         report::write_files(&dir, out, period)?;
         crate::report::plots(&dir, &design, out, crossover)?;
     }

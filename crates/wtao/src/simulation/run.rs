@@ -13,7 +13,10 @@ use crate::atmosphere::AtmosphereConfig;
 use crate::config::SystemConfig;
 use crate::control::law::Strategy;
 use crate::design::Design;
-use crate::io::telemetry::{FitsSink, RecordLayout, Telemetry, TelemetrySummary};
+use crate::io::aot::{AotSink, AotSystem};
+use crate::io::telemetry::{
+    FitsSink, RecordLayout, Tee, Telemetry, TelemetrySink, TelemetrySummary,
+};
 use crate::sensing::diffractive::{Centroid, Lenslets};
 use crate::simulation::live::LiveBench;
 use crate::simulation::{Corrector, FrameView, Options, Outcome, Simulation};
@@ -43,6 +46,34 @@ pub struct Overrides {
     pub gamma: Option<f64>,
 }
 
+impl Overrides {
+    /// Checks the values that are not TOML keys (the others are checked with the TOML).
+    fn validate(&self) -> Result<()> {
+        let positive = |x: f64| x.is_finite() && x > 0.0;
+        if let Some(r0) = self.r0_m.filter(|&r| !positive(r)) {
+            return Err(Error::invalid(
+                "r0",
+                r0,
+                "must be a finite number > 0 (m at 500 nm)",
+            ));
+        }
+        if let Some(v) = self.wind_mps.filter(|&v| !(v.is_finite() && v >= 0.0)) {
+            return Err(Error::invalid(
+                "wind",
+                v,
+                "must be a finite number >= 0 (m/s)",
+            ));
+        }
+        if self.frames == Some(0) {
+            return Err(Error::invalid("frames", 0, "must be a whole number >= 1"));
+        }
+        if let Some(m) = self.magnitude.filter(|m| !m.is_finite()) {
+            return Err(Error::invalid("magnitude", m, "must be finite"));
+        }
+        Ok(())
+    }
+}
+
 /// A validated request: the system with the overrides applied, its atmosphere, the strategies
 /// and the frame count. `source` names where the overrides came from in errors.
 #[derive(Clone, Debug)]
@@ -60,6 +91,7 @@ pub struct Plan {
 impl Plan {
     /// Applies `o` to `config` and validates the result (errors name the key or `source`).
     pub fn new(mut config: SystemConfig, o: &Overrides, source: &str) -> Result<Plan> {
+        o.validate()?;
         if let Some(g) = o.gain {
             config.control.gain = g;
             config.control.gain_woofer = None;
@@ -154,6 +186,17 @@ pub fn faint_star_warning(l: &Lenslets) -> Option<String> {
     })
 }
 
+/// The files a single run records every frame's slopes and commands to.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Recording<'a> {
+    /// A FITS binary table (`telemetry.fits`, [`FitsSink`]).
+    pub fits: Option<&'a Path>,
+    /// An ESO AOT file ([`AotSink`]); its `SYS-NAME` is `label`.
+    pub aot: Option<&'a Path>,
+    /// What the system is called (a preset's name, a file's path).
+    pub label: &'a str,
+}
+
 /// What [`run`] produced.
 #[derive(Debug)]
 pub struct Runs {
@@ -167,7 +210,8 @@ pub struct Runs {
 
 /// Runs every strategy of `plan` on `design` in the caller's rayon pool (strategies side by side;
 /// a single run uses the pool inside its frames when `threads` > 1). A single run records every
-/// frame's slopes and commands to `telemetry` (FITS) when given. `stop` ends the runs at the
+/// frame's slopes and commands to the files of `recording`; several strategies record nothing, and
+/// asking them for an AOT file is an error. `stop` ends the runs at the
 /// current frame (the outcomes cover the frames run); `progress` is told each frame of a single
 /// run.
 pub fn run(
@@ -175,10 +219,17 @@ pub fn run(
     design: &Design,
     threads: usize,
     stop: &AtomicBool,
-    telemetry: Option<&Path>,
+    recording: &Recording<'_>,
     progress: &(dyn Fn(usize) + Sync),
 ) -> Result<Runs> {
     let lenslets = plan.lenslets(design)?;
+    if let (Some(path), true) = (recording.aot, plan.strategies.len() > 1) {
+        return Err(Error::invalid(
+            "aot",
+            path.display(),
+            "records one run: choose one strategy, not several",
+        ));
+    }
     let flow = || {
         if stop.load(Ordering::Relaxed) {
             ControlFlow::Break(())
@@ -189,7 +240,7 @@ pub fn run(
     if let [strategy] = plan.strategies[..] {
         let mut o = plan.options(strategy, lenslets);
         o.threads = threads;
-        return single(plan, design, o, stop, telemetry, progress, None);
+        return single(plan, design, o, stop, recording, progress, None);
     }
     let outcomes = plan
         .strategies
@@ -212,7 +263,7 @@ fn single(
     design: &Design,
     o: Options,
     stop: &AtomicBool,
-    telemetry: Option<&Path>,
+    recording: &Recording<'_>,
     progress: &(dyn Fn(usize) + Sync),
     corrector: Option<&mut dyn Corrector>,
 ) -> Result<Runs> {
@@ -230,9 +281,25 @@ fn single(
         tweeter: dims.tweeter_actuators,
         woofer: dims.woofer_actuators,
     };
-    let mut telemetry = telemetry
-        .map(|path| Telemetry::start(layout, 4096, Box::new(FitsSink::new(path)?)))
-        .transpose()?;
+    let mut sinks: Vec<Box<dyn TelemetrySink>> = vec![];
+    if let Some(path) = recording.fits {
+        sinks.push(Box::new(FitsSink::new(path)?));
+    }
+    if let Some(path) = recording.aot {
+        let system = AotSystem::new(
+            recording.label,
+            design,
+            &plan.atmosphere,
+            o.strategy,
+            o.lenslets.as_ref(),
+        )?;
+        sinks.push(Box::new(AotSink::new(path, system)?));
+    }
+    let mut telemetry = match sinks.len() {
+        0 => None,
+        1 => Some(Telemetry::start(layout, 4096, sinks.remove(0))?),
+        _ => Some(Telemetry::start(layout, 4096, Box::new(Tee(sinks)))?),
+    };
     let mut failed = None;
     let each = |v: &FrameView<'_>| {
         progress(v.frame);
@@ -270,7 +337,7 @@ pub fn run_live(
     design: &Design,
     threads: usize,
     stop: &AtomicBool,
-    telemetry: Option<&Path>,
+    recording: &Recording<'_>,
     progress: &(dyn Fn(usize) + Sync),
     bench: &mut LiveBench<'_>,
 ) -> Result<Runs> {
@@ -283,5 +350,5 @@ pub fn run_live(
     }
     let mut o = plan.options(plan.strategies[0], plan.lenslets(design)?);
     o.threads = threads;
-    single(plan, design, o, stop, telemetry, progress, Some(bench))
+    single(plan, design, o, stop, recording, progress, Some(bench))
 }
