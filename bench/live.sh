@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Times `wtao run` on shaneao against a synthetic camera (`wtao bench camera`) on another core:
 # missed frames and latency from the camera frame's write to both mirror writes, for each wait
-# mode, precision and rate. Usage: bench/live.sh [FRAMES] [RATES...]; prints one JSON line per run.
+# mode, precision and rate. Usage: [PRECISIONS="f32 bf16"] bench/live.sh [FRAMES] [RATES...];
+# prints one JSON line per run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 frames=${1:-100000}
@@ -13,7 +14,7 @@ export MILK_SHM_DIR=$(mktemp -d)
 trap 'pkill -f "wtao run --design $MILK_SHM_DIR" || true; rm -rf "$MILK_SHM_DIR"' EXIT
 $W design --preset shaneao --out "$MILK_SHM_DIR/shaneao.fits" >/dev/null 2>&1
 for rate in $rates; do
-  for precision in f32 bf16; do
+  for precision in ${PRECISIONS:-f32 bf16}; do
     for wait in semaphore spin; do
       rm -f "$MILK_SHM_DIR"/*.im.shm
       $W run --design "$MILK_SHM_DIR/shaneao.fits" --wfs wfs --tweeter dmt --woofer dmw \

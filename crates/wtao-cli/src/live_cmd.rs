@@ -75,8 +75,9 @@ pub struct RunArgs {
     /// No frame for this long: hold the mirrors and say so, in ms (1 to 600000).
     #[arg(long, value_name = "T", default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=600_000))]
     timeout_ms: u64,
-    /// How to wait for frames.
-    #[arg(long, value_enum, default_value = "semaphore")]
+    /// How to wait for frames: spin (default: the fewest missed frames and the lowest latency
+    /// measured, BENCHMARKS.md; its CPU stays busy) or semaphore (the CPU is free between frames).
+    #[arg(long, value_enum, default_value = "spin")]
     wait: WaitArg,
     /// The loop's name for `wtao ctl --name` (its socket is <stream dir>/NAME.ctl.sock).
     #[arg(long, value_name = "NAME", default_value = "wtao")]

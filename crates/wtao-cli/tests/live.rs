@@ -59,6 +59,8 @@ impl Loop {
                 "dmw",
                 "--json",
             ])
+            // Tests run side by side on few cores: no spinning loops.
+            .args(["--wait", "semaphore"])
             .args(extra)
             .stdout(Stdio::piped())
             .stderr(std::fs::File::create(&err).unwrap())
