@@ -216,13 +216,7 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         )?;
         let runs = pool.install(|| {
             run_live(
-                &plan,
-                &design,
-                threads,
-                &stop,
-                &recording,
-                &progress,
-                &mut bench,
+                &plan, &design, threads, &stop, &recording, &progress, &mut bench,
             )
         })?;
         if bench.late() > 0 && !args.json {
