@@ -150,7 +150,11 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
             Input::Pixels(Box::new(camera))
         }
     };
-    let reference = args.reference.as_deref().map(read_reference).transpose()?;
+    let reference = args
+        .reference
+        .as_deref()
+        .map(wtao::live::read_reference)
+        .transpose()?;
     let dir = shm_dir().to_path_buf();
     let options = LoopOptions {
         input,
@@ -219,22 +223,6 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
         }
     }
     Ok(())
-}
-
-/// The first image of a FITS file as reference slopes (finite).
-fn read_reference(path: &std::path::Path) -> Result<Vec<f32>, Failure> {
-    let image = wtao::io::fits::read(path)?
-        .images
-        .into_iter()
-        .find(|i| !i.data.is_empty())
-        .ok_or_else(|| Failure::Usage(format!("--reference {}: no image", path.display())))?;
-    if let Some(v) = image.data.iter().find(|v| !v.is_finite()) {
-        return Err(Failure::Usage(format!(
-            "--reference {}: a slope is {v}: must be finite",
-            path.display()
-        )));
-    }
-    Ok(image.data.iter().map(|&v| v as f32).collect())
 }
 
 fn status_text(s: &Status) -> String {

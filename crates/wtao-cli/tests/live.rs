@@ -161,12 +161,17 @@ fn mirror(dir: &Path, name: &str) -> Vec<f32> {
 }
 
 /// Runs `cfg` for `frames` frames in process and in lockstep through a `wtao run` of the same
-/// design; returns the largest relative difference of the residual series.
-fn lockstep_against_in_process(dir: &Path, cfg: &SystemConfig, frames: usize) -> f64 {
+/// design (on camera frames of the diffractive sensor if `pixels`); returns the largest relative
+/// difference of the residual series.
+fn lockstep_against_in_process(dir: &Path, cfg: &SystemConfig, frames: usize, pixels: bool) -> f64 {
     let design = Design::build(cfg).unwrap();
     design.write_fits(&dir.join("design.fits")).unwrap();
-    let l = Loop::start_with(dir, &dir.join("design.fits"), &[]);
-    let options = Options::new(frames);
+    let input: &[&str] = if pixels { &["--input", "pixels"] } else { &[] };
+    let l = Loop::start_with(dir, &dir.join("design.fits"), input);
+    let mut options = Options::new(frames);
+    if pixels {
+        options.lenslets = Some(wtao::simulation::lenslets(&Default::default(), &design).unwrap());
+    }
     let atmosphere = cfg.atmosphere.clone().unwrap_or_default();
     let inproc = Simulation::new(&design, &atmosphere, options)
         .unwrap()
@@ -178,7 +183,7 @@ fn lockstep_against_in_process(dir: &Path, cfg: &SystemConfig, frames: usize) ->
         dir,
         names,
         &design,
-        false,
+        pixels,
         Clock::Lockstep,
         Duration::from_secs(30),
         &stop,
@@ -188,6 +193,10 @@ fn lockstep_against_in_process(dir: &Path, cfg: &SystemConfig, frames: usize) ->
         .unwrap()
         .run_with(&mut bench, |_| ControlFlow::Continue(()))
         .unwrap();
+    if pixels {
+        let cam = Stream::open(dir, "wfs").unwrap();
+        assert_eq!(cam.size()[0], cam.size()[1]);
+    }
     let summary = l.stop();
     assert_eq!(summary["frames"], frames, "{summary}");
     assert_eq!(summary["missed"], 0, "{summary}");
@@ -212,7 +221,7 @@ fn lockstep_against_in_process(dir: &Path, cfg: &SystemConfig, frames: usize) ->
 fn lockstep_through_streams_reproduces_the_in_process_loop_frame_for_frame() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = SystemConfig::load(Path::new(SMALL)).unwrap();
-    let worst = lockstep_against_in_process(dir.path(), &cfg, 300);
+    let worst = lockstep_against_in_process(dir.path(), &cfg, 300, false);
     assert!(
         worst < 1e-6,
         "largest relative residual difference {worst:e}"
@@ -224,7 +233,7 @@ fn lockstep_through_streams_reproduces_the_in_process_loop_frame_for_frame() {
 fn lockstep_on_shaneao_reproduces_the_in_process_loop() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = wtao::config::presets::get("shaneao").unwrap();
-    let worst = lockstep_against_in_process(dir.path(), &cfg, 2000);
+    let worst = lockstep_against_in_process(dir.path(), &cfg, 2000, false);
     assert!(
         worst < 1e-6,
         "largest relative residual difference {worst:e}"
@@ -351,46 +360,11 @@ fn ctl_changes_gains_and_refuses_an_unstable_one() {
 #[test]
 fn camera_frames_in_lockstep_close_the_loop_as_the_in_process_diffractive_sensor_does() {
     let dir = tempfile::tempdir().unwrap();
-    let l = Loop::start(dir.path(), &["--input", "pixels"]);
     let cfg = SystemConfig::load(Path::new(SMALL)).unwrap();
-    let design = Design::build(&cfg).unwrap();
-    let mut options = Options::new(200);
-    options.lenslets = Some(wtao::simulation::lenslets(&Default::default(), &design).unwrap());
-    let atmosphere = cfg.atmosphere.clone().unwrap_or_default();
-    let inproc = Simulation::new(&design, &atmosphere, options)
-        .unwrap()
-        .run(|_| ControlFlow::Continue(()))
-        .unwrap();
-    let stop = AtomicBool::new(false);
-    let mut bench = LiveBench::open(
-        dir.path(),
-        ["wfs", "dmt", "dmw"],
-        &design,
-        true,
-        Clock::Lockstep,
-        Duration::from_secs(30),
-        &stop,
-    )
-    .unwrap();
-    let live = Simulation::new(&design, &atmosphere, options)
-        .unwrap()
-        .run_with(&mut bench, |_| ControlFlow::Continue(()))
-        .unwrap();
-    let summary = l.stop();
-    assert_eq!(summary["frames"], 200, "{summary}");
-    let cam = Stream::open(dir.path(), "wfs").unwrap();
-    assert_eq!(cam.size()[0], cam.size()[1]);
     // The camera frames carry the spots in f32: the loops agree to that rounding, not exactly.
-    let worst = inproc
-        .frames
-        .iter()
-        .zip(&live.frames)
-        .map(|(a, b)| (a.residual_rms_m - b.residual_rms_m).abs() / a.residual_rms_m)
-        .fold(0.0, f64::max);
-    eprintln!("camera lockstep: largest relative residual difference {worst:e}");
+    let worst = lockstep_against_in_process(dir.path(), &cfg, 200, true);
     assert!(
         worst < 1e-3,
         "largest relative residual difference {worst:e}"
     );
-    assert!(live.summary.residual_rms_nm < 0.5 * live.summary.open_loop_rms_nm);
 }

@@ -843,7 +843,7 @@ impl Stream {
         }
     }
 
-    /// Waits on the claimed semaphore (claiming index 0's neighbour first if none is) for at most
+    /// Waits on the claimed semaphore (claiming one first, preferring index 1, if none is) for at most
     /// `timeout`; true if it was posted, false on time-out.
     pub fn wait(&mut self, timeout: Duration) -> Result<bool> {
         let i = match self.claimed {

@@ -234,6 +234,24 @@ pub struct Summary {
     pub telemetry: Option<TelemetrySummary>,
 }
 
+/// Reference slopes from the first image of a FITS file (`--reference`): every value finite.
+/// Their count is checked against the design by [`run`].
+pub fn read_reference(path: &Path) -> Result<Vec<f32>> {
+    let image = crate::io::fits::read(path)?
+        .images
+        .into_iter()
+        .find(|i| !i.data.is_empty())
+        .ok_or_else(|| Error::invalid("--reference", path.display(), "must hold an image"))?;
+    if let Some(v) = image.data.iter().find(|v| !v.is_finite()) {
+        return Err(Error::invalid(
+            "--reference",
+            format!("{} (a slope {v})", path.display()),
+            "must be finite everywhere",
+        ));
+    }
+    Ok(image.data.iter().map(|&v| v as f32).collect())
+}
+
 /// One mirror's output stream and its lattice.
 struct Output {
     stream: Stream,

@@ -272,16 +272,18 @@ impl Camera {
     }
 
     /// Places spot blocks (n_valid × n × n, slope order, as the diffractive sensor gives them)
-    /// into a frame (width², zero outside the valid lenslets): the bench's side of the layout.
-    pub fn place(&self, spots: &[f32], frame: &mut [f32]) {
+    /// into the frame buffer (zero outside the valid lenslets) and returns it: the bench's side
+    /// of the layout.
+    pub fn place(&mut self, spots: &[f32]) -> &[f32] {
         let (n, w) = (self.n_pix, self.width());
-        frame.fill(0.0);
+        self.frame.fill(0.0);
         for (j, &k) in self.valid.iter().enumerate() {
             let (bx, by) = ((k % self.n_sub) * n, (k / self.n_sub) * n);
             for y in 0..n {
                 let src = &spots[(j * n + y) * n..(j * n + y + 1) * n];
-                frame[(by + y) * w + bx..(by + y) * w + bx + n].copy_from_slice(src);
+                self.frame[(by + y) * w + bx..(by + y) * w + bx + n].copy_from_slice(src);
             }
         }
+        &self.frame
     }
 }

@@ -75,8 +75,8 @@ impl Input {
 /// another process; see the [module documentation](self).
 pub struct LiveBench<'s> {
     wfs: Stream,
-    /// The camera layout and frame, when the WFS stream carries pixels.
-    camera: Option<(Camera, Vec<f32>)>,
+    /// The camera layout, when the WFS stream carries pixels.
+    camera: Option<Camera>,
     mirrors: [Input; 2],
     clock: Clock,
     timeout: Duration,
@@ -112,10 +112,6 @@ impl<'s> LiveBench<'s> {
             Some(c) => [c.width(), c.width()],
             None => [design.matrices.recon.ncols(), 1],
         };
-        let camera = camera.map(|c| {
-            let frame = vec![0.0; c.width() * c.width()];
-            (c, frame)
-        });
         let wfs = Stream::open_or_create(dir, wfs, &size, Datatype::F32)?;
         let open = |name: &str, grid: ActuatorGrid| -> Result<Input> {
             let deadline = Instant::now() + timeout;
@@ -176,10 +172,7 @@ impl<'s> LiveBench<'s> {
     fn publish(&mut self, sensed: &Sensed<'_>) -> Result<()> {
         match (&mut self.camera, sensed.spots) {
             (None, _) => self.wfs.write(sensed.slopes)?,
-            (Some((camera, frame)), Some(spots)) => {
-                camera.place(spots, frame);
-                self.wfs.write(frame)?
-            }
+            (Some(camera), Some(spots)) => self.wfs.write(camera.place(spots))?,
             (Some(_), None) => {
                 return Err(Error::invalid(
                     "--live with a camera stream",

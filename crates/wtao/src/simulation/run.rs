@@ -230,13 +230,6 @@ pub fn run(
             "records one run: choose one strategy, not several",
         ));
     }
-    let flow = || {
-        if stop.load(Ordering::Relaxed) {
-            ControlFlow::Break(())
-        } else {
-            ControlFlow::Continue(())
-        }
-    };
     if let [strategy] = plan.strategies[..] {
         let mut o = plan.options(strategy, lenslets);
         o.threads = threads;
@@ -246,7 +239,8 @@ pub fn run(
         .strategies
         .par_iter()
         .map(|&s| {
-            Simulation::new(design, &plan.atmosphere, plan.options(s, lenslets))?.run(|_| flow())
+            Simulation::new(design, &plan.atmosphere, plan.options(s, lenslets))?
+                .run(|_| flow(stop))
         })
         .collect::<Result<Vec<_>>>()?;
     Ok(Runs {
@@ -254,6 +248,15 @@ pub fn run(
         telemetry: None,
         interrupted: stop.load(Ordering::Relaxed),
     })
+}
+
+/// Break once `stop` is set.
+fn flow(stop: &AtomicBool) -> ControlFlow<()> {
+    if stop.load(Ordering::Relaxed) {
+        ControlFlow::Break(())
+    } else {
+        ControlFlow::Continue(())
+    }
 }
 
 /// One run of `options`, closed by `corrector` or by the in-process controller, with telemetry
@@ -267,13 +270,6 @@ fn single(
     progress: &(dyn Fn(usize) + Sync),
     corrector: Option<&mut dyn Corrector>,
 ) -> Result<Runs> {
-    let flow = || {
-        if stop.load(Ordering::Relaxed) {
-            ControlFlow::Break(())
-        } else {
-            ControlFlow::Continue(())
-        }
-    };
     let sim = Simulation::new(design, &plan.atmosphere, o)?;
     let dims = design.matrices.dims()?;
     let layout = RecordLayout {
@@ -309,7 +305,7 @@ fn single(
                 failed.get_or_insert(e);
             }
         }
-        flow()
+        flow(stop)
     };
     let out = match corrector {
         None => sim.run(each),
