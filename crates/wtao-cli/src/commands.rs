@@ -11,6 +11,7 @@ use wtao::io::output::{check_writable, write_atomic};
 
 use wtao::config::SystemConfig;
 use wtao::config::presets;
+use wtao::control::config::LoopOverrides;
 use wtao::design::{Design, Which, mirror_basis, write_modes};
 use wtao::modes::Basis;
 
@@ -28,7 +29,7 @@ pub fn run(command: Command) -> Result<(), Failure> {
             json,
         } => {
             if system.config.is_some() || system.preset.is_some() {
-                design_stability(&system, json)
+                design_stability(&system, &params.overrides(), json)
             } else {
                 stability(&params.params(), json)
             }
@@ -239,6 +240,16 @@ fn transfer(
     plot_path: Option<&Path>,
 ) -> Result<(), Failure> {
     check_outputs(csv, plot_path)?;
+    // The responses of an unstable loop are a formula's, not the loop's: say so.
+    let modal = ModalStability::new(p)?;
+    let radius = modal.controllable_spectral_radius();
+    let stable = modal.stable();
+    if !stable {
+        eprintln!(
+            "warning: this loop is unstable (controllable spectral radius {radius:.4} ≥ 1, see \
+             `wtao stability`): it never reaches the steady state these responses describe"
+        );
+    }
     let freqs = response::log_frequencies(p.rate_hz, points)?;
     let fr = response::shared_mode_frequency_response(p, &freqs)?;
     write_atomic(csv, |w| {
@@ -263,7 +274,11 @@ fn transfer(
         "  woofer-tweeter crossover (|c̄_w/d| = |c_t/d|): {}",
         hz(crossover)
     );
-    println!("  rejection bandwidth (|e/d| = −3 dB): {}", hz(bandwidth));
+    if stable {
+        println!("  rejection bandwidth (|e/d| = −3 dB): {}", hz(bandwidth));
+    } else {
+        println!("  rejection bandwidth: none, the loop is unstable (radius {radius:.4})");
+    }
     let peak = fr
         .iter()
         .map(|pt| response::db(pt.rejection))
@@ -449,8 +464,15 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
     Ok(())
 }
 
-fn design_stability(system: &SystemArgs, as_json: bool) -> Result<(), Failure> {
-    let (cfg, label) = load_system(system)?;
+fn design_stability(
+    system: &SystemArgs,
+    flags: &LoopOverrides,
+    as_json: bool,
+) -> Result<(), Failure> {
+    let (mut cfg, label) = load_system(system)?;
+    // The loop flags given replace the system's [control] values.
+    cfg.control.apply(flags);
+    cfg.validate("the command line")?;
     let d = Design::build(&cfg)?;
     if as_json {
         println!("{}", d.stability_report(&label)?.to_json());

@@ -9,7 +9,7 @@ mod simulate_cmd;
 use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
-use wtao::control::law::Gains;
+use wtao::control::config::LoopOverrides;
 use wtao::control::ranges::{self, Range};
 use wtao::control::stability::LoopParams;
 // The plots live in this package's library, which Python's report folder draws with too.
@@ -99,8 +99,8 @@ enum Command {
     StepResponse {
         #[command(flatten)]
         params: LoopArgs,
-        /// Number of frames to simulate.
-        #[arg(long, default_value_t = 200, value_parser = frames)]
+        /// Number of frames to simulate (at most 10⁶).
+        #[arg(long, default_value_t = 200, value_parser = response_frames)]
         frames: usize,
         /// Height of the disturbance step (from frame 0 on).
         #[arg(long, default_value_t = 1.0, value_parser = finite, allow_negative_numbers = true)]
@@ -129,7 +129,7 @@ enum Command {
         #[command(flatten)]
         params: LoopArgs,
         /// Number of log-spaced frequencies from Nyquist/1000 to Nyquist.
-        #[arg(long, default_value_t = 400, value_parser = points)]
+        #[arg(long, default_value_t = 400, value_parser = response_points)]
         points: usize,
         /// CSV file to write.
         #[arg(long, value_name = "FILE")]
@@ -188,49 +188,55 @@ enum MirrorArg {
     Woofer,
 }
 
-/// The loop parameters shared by the analysis commands; defaults are the paper's Figure 3.
+/// The loop parameters shared by the analysis commands. Without a system they default to the
+/// paper's Figure 3 (shown in brackets); with `--config`/`--preset` the flags given replace the
+/// system's `[control]` values and the others keep them.
 #[derive(Args, Debug, Clone)]
 struct LoopArgs {
-    /// Crossover low-pass pole α, in [0, 1).
-    #[arg(long, default_value_t = 0.82, value_parser = alpha, allow_negative_numbers = true)]
-    alpha: f64,
-    /// Woofer lag β = exp(−T/τ), in [0, 1).
-    #[arg(long, default_value_t = 0.82, value_parser = beta, allow_negative_numbers = true)]
-    beta: f64,
-    /// Integrator leak γ, in [0, 1] (the tweeter's, and the woofer's unless --gamma-woofer).
-    #[arg(long, default_value_t = 1.0, value_parser = leak, allow_negative_numbers = true)]
-    gamma: f64,
-    /// Feedback gain g, in [0, 4] (the tweeter's, and the woofer's unless --gain-woofer).
-    #[arg(long, default_value_t = 1.0, value_parser = gain, allow_negative_numbers = true)]
-    gain: f64,
-    /// Woofer integrator leak γ_w, in [0, 1].
+    /// Crossover low-pass pole α, in [0, 1) [0.82].
+    #[arg(long, value_parser = alpha, allow_negative_numbers = true)]
+    alpha: Option<f64>,
+    /// Woofer lag β = exp(−T/τ), in [0, 1) [0.82].
+    #[arg(long, value_parser = beta, allow_negative_numbers = true)]
+    beta: Option<f64>,
+    /// Integrator leak γ, in [0, 1] (the tweeter's, and the woofer's unless --gamma-woofer) [1].
+    #[arg(long, value_parser = leak, allow_negative_numbers = true)]
+    gamma: Option<f64>,
+    /// Feedback gain g, in [0, 4] (the tweeter's, and the woofer's unless --gain-woofer) [1].
+    #[arg(long, value_parser = gain, allow_negative_numbers = true)]
+    gain: Option<f64>,
+    /// Woofer integrator leak γ_w, in [0, 1] [γ].
     #[arg(long, value_parser = leak, allow_negative_numbers = true)]
     gamma_woofer: Option<f64>,
-    /// Woofer feedback gain g_w, in [0, 4].
+    /// Woofer feedback gain g_w, in [0, 4] [g].
     #[arg(long, value_parser = gain, allow_negative_numbers = true)]
     gain_woofer: Option<f64>,
-    /// Extra frames of delay between correction and measurement, 0 to 64.
-    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u8).range(0..=ranges::MAX_DELAY as i64))]
-    delay: u8,
-    /// Frame rate in Hz.
-    #[arg(long, default_value_t = 1000.0, value_parser = rate, allow_negative_numbers = true)]
-    rate: f64,
+    /// Extra frames of delay between correction and measurement, 0 to 64 [0].
+    #[arg(long, value_parser = clap::value_parser!(u8).range(0..=ranges::MAX_DELAY as i64))]
+    delay: Option<u8>,
+    /// Frame rate in Hz [1000].
+    #[arg(long, value_parser = rate, allow_negative_numbers = true)]
+    rate: Option<f64>,
 }
 
 impl LoopArgs {
-    fn params(&self) -> LoopParams {
-        LoopParams {
-            gains: Gains {
-                alpha: self.alpha,
-                gamma_tweeter: self.gamma,
-                gamma_woofer: self.gamma_woofer.unwrap_or(self.gamma),
-                gain_tweeter: self.gain,
-                gain_woofer: self.gain_woofer.unwrap_or(self.gain),
-            },
+    /// The flags given.
+    fn overrides(&self) -> LoopOverrides {
+        LoopOverrides {
+            alpha: self.alpha,
             beta: self.beta,
-            delay: self.delay as usize,
+            gamma: self.gamma,
+            gain: self.gain,
+            gamma_woofer: self.gamma_woofer,
+            gain_woofer: self.gain_woofer,
+            delay: self.delay.map(usize::from),
             rate_hz: self.rate,
         }
+    }
+
+    /// The loop of the flags over the paper's Figure 3.
+    fn params(&self) -> LoopParams {
+        self.overrides().over(&LoopParams::figure3())
     }
 }
 
@@ -289,12 +295,23 @@ fn count(s: &str, min: usize) -> Result<usize, String> {
     }
 }
 
-pub(crate) fn frames(s: &str) -> Result<usize, String> {
-    count(s, 1)
+fn bounded(s: &str, min: usize, max: usize) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(n) if (min..=max).contains(&n) => Ok(n),
+        _ => Err(format!("must be a whole number from {min} to {max}")),
+    }
 }
 
-fn points(s: &str) -> Result<usize, String> {
-    count(s, 2)
+fn response_frames(s: &str) -> Result<usize, String> {
+    bounded(s, 1, wtao::control::response::MAX_FRAMES)
+}
+
+fn response_points(s: &str) -> Result<usize, String> {
+    bounded(s, 2, wtao::control::response::MAX_POINTS)
+}
+
+pub(crate) fn frames(s: &str) -> Result<usize, String> {
+    count(s, 1)
 }
 
 fn main() -> ExitCode {

@@ -1,4 +1,4 @@
-//! The PNG plots of a `wtao simulate` report folder.
+//! A `wtao simulate` report folder: every strategy's files and PNG plots, written whole.
 
 use std::path::Path;
 
@@ -6,9 +6,12 @@ use plotters::coord::ranged1d::ValueFormatter;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use wtao::control::law::Strategy;
+use wtao::control::response::design_crossover_hz;
 use wtao::design::Design;
+use wtao::io::output::StagedFolder;
 use wtao::optics::mirror::Mirror;
 use wtao::optics::psf::radial_profile;
+use wtao::simulation::report::{strategy_folder, write_files};
 use wtao::simulation::{FrameStats, Outcome};
 
 use crate::Failure;
@@ -16,6 +19,22 @@ use crate::plot::{
     Area, DISTURBANCE, DrawResult, RESIDUAL, TWEETER, WOOFER, crossover_marker, diverging, legend,
     render,
 };
+
+/// Writes the report of `outcomes` into the staged folder and swaps it into place: for one run
+/// its files directly, for several one folder per strategy. The telemetry, when recorded, is
+/// already in the staged folder. Used by `wtao simulate` and by Python's `wtao.simulate(out=…)`.
+pub fn folder(staged: StagedFolder, design: &Design, outcomes: &[Outcome]) -> Result<(), Failure> {
+    let single = outcomes.len() == 1;
+    let crossover = design_crossover_hz(&design.params);
+    let period = 1.0 / design.params.rate_hz;
+    for out in outcomes {
+        let dir = strategy_folder(staged.path(), single, out.summary.strategy, "--out")?;
+        write_files(&dir, out, period)?;
+        plots(&dir, design, out, crossover)?;
+    }
+    staged.commit()?;
+    Ok(())
+}
 
 /// Writes residual.png, stroke.png, shared_psd.png, psf.png, fighting.png and commands.png.
 pub fn plots(

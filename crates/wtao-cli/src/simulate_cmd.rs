@@ -11,12 +11,11 @@ use wtao::atmosphere::{REFERENCE_WAVELENGTH, phase_screen as fft_screen};
 use wtao::control::response::design_crossover_hz;
 use wtao::design::Design;
 use wtao::io::fits::{self, Hdu, Key};
-use wtao::io::output::check_writable;
+use wtao::io::output::{StagedFolder, check_writable};
 use wtao::io::stream::shm_dir;
 use wtao::sensing::diffractive::MAX_PHOTONS_PER_SUBAPERTURE;
 use wtao::simulation::Summary;
 use wtao::simulation::live::{Clock, LiveBench};
-use wtao::simulation::report::{self, prepare_folder};
 use wtao::simulation::run::{Overrides, Plan, Recording, faint_star_warning, run, run_live};
 
 use crate::commands::load_system;
@@ -154,8 +153,12 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             path.display()
         )));
     }
-    prepare_folder(&args.out, "--out")?;
-    if let Some(path) = &args.aot {
+    // The report is written in a hidden folder beside --out and swapped in whole at the end: a
+    // run that fails or is interrupted before it has statistics leaves the previous one intact.
+    let staged = StagedFolder::begin(&args.out, "--out")?;
+    // An AOT file named inside the report folder is written with the report.
+    let aot = args.aot.as_deref().map(|p| staged.place(p, &args.out));
+    if let Some(path) = &aot {
         check_writable(path, "--aot")?;
     }
     // Ctrl-C ends the run at the current frame: the report and telemetry cover the frames run.
@@ -164,6 +167,9 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         let stop = stop.clone();
         // A handler may already be installed (tests calling twice); then Ctrl-C just kills.
         let _ = ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed));
+    }
+    if let (Some(note), false) = (plan.settle_note(), args.json) {
+        eprintln!("note: {note}");
     }
     if !args.json {
         eprintln!("wtao simulate: {label}: building the design …");
@@ -191,10 +197,10 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             plan.frames
         );
     }
-    let telemetry = args.out.join("telemetry.fits");
+    let telemetry = staged.path().join("telemetry.fits");
     let recording = Recording {
         fits: single.then_some(telemetry.as_path()),
-        aot: args.aot.as_deref(),
+        aot: aot.as_deref(),
         label: &label,
     };
     let progress = |k: usize| {
@@ -214,11 +220,13 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             Duration::from_millis(args.timeout_ms),
             &stop,
         )?;
-        let runs = pool.install(|| {
-            run_live(
-                &plan, &design, threads, &stop, &recording, &progress, &mut bench,
-            )
-        })?;
+        let runs = pool
+            .install(|| {
+                run_live(
+                    &plan, &design, threads, &stop, &recording, &progress, &mut bench,
+                )
+            })
+            .map_err(|e| interrupted(e, &stop, &args.out))?;
         if bench.late() > 0 && !args.json {
             eprintln!(
                 "warning: {} frames were published late: the simulation is slower than --rate",
@@ -227,7 +235,8 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         }
         runs
     } else {
-        pool.install(|| run(&plan, &design, threads, &stop, &recording, &progress))?
+        pool.install(|| run(&plan, &design, threads, &stop, &recording, &progress))
+            .map_err(|e| interrupted(e, &stop, &args.out))?
     };
     bar.finish_and_clear();
     if let (Some(t), false) = (&runs.telemetry, args.json) {
@@ -235,7 +244,7 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             "telemetry: {} of {} frames written to {}{}",
             t.written,
             t.recorded,
-            telemetry.display(),
+            args.out.join("telemetry.fits").display(),
             if t.dropped > 0 {
                 format!(", {} dropped (the disk fell behind)", t.dropped)
             } else {
@@ -249,13 +258,22 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
     if runs.interrupted && !args.json {
         eprintln!("interrupted: the report covers the frames run before Ctrl-C");
     }
-    let crossover = design_crossover_hz(&design.params);
-    let period = 1.0 / design.params.rate_hz;
-    for out in &runs.outcomes {
-        let dir = report::strategy_folder(&args.out, single, out.summary.strategy, "--out")?;
-        report::write_files(&dir, out, period)?;
-        crate::report::plots(&dir, &design, out, crossover)?;
+    for s in runs.outcomes.iter().map(|o| &o.summary) {
+        if let Some(d) = s.diverged {
+            eprintln!(
+                "diverged: {}: from frame {} the residual ({:.0} nm RMS) stayed above {}× the \
+                 uncorrected wavefront ({:.0} nm): the loop is unstable or its mirrors saturate \
+                 (summary.json \"diverged\")",
+                s.strategy,
+                d.frame,
+                d.residual_rms_nm,
+                wtao::simulation::Divergence::RATIO,
+                d.open_loop_rms_nm
+            );
+        }
     }
+    crate::report::folder(staged, &design, &runs.outcomes)?;
+    let crossover = design_crossover_hz(&design.params);
     let summaries: Vec<&Summary> = runs.outcomes.iter().map(|o| &o.summary).collect();
     if args.json {
         let text = if let [one] = &summaries[..] {
@@ -326,6 +344,18 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
     }
     println!("  report: {}", args.out.display());
     Ok(())
+}
+
+/// A run's error, told as an interruption when Ctrl-C came before the run had statistics.
+fn interrupted(e: wtao::Error, stop: &AtomicBool, out: &std::path::Path) -> Failure {
+    if stop.load(Ordering::Relaxed) {
+        Failure::Runtime(format!(
+            "interrupted before the run had statistics ({e}); no report written, {} is as it was",
+            out.display()
+        ))
+    } else {
+        e.into()
+    }
 }
 
 fn progress(frames: usize, quiet: bool) -> ProgressBar {

@@ -17,12 +17,11 @@ use pyo3::types::{PyDict, PyList};
 
 use wtao::config::{SystemConfig, presets};
 use wtao::control::law::{Gains, Strategy};
-use wtao::control::response::design_crossover_hz;
 use wtao::control::stability::{LoopParams, ModalStability};
 use wtao::design::Design as LibDesign;
-use wtao::io::output::check_writable;
+use wtao::io::output::{StagedFolder, check_writable};
 use wtao::rtc::RtController;
-use wtao::simulation::report::{self, frame_columns, prepare_folder, strategy_folder};
+use wtao::simulation::report::frame_columns;
 use wtao::simulation::run::{Overrides, Plan, Recording, run};
 use wtao_cli::Failure;
 
@@ -435,9 +434,16 @@ fn simulate<'py>(
         gamma,
     };
     let plan = Plan::new(cfg, &overrides, "simulate()").map_err(err)?;
-    if let Some(dir) = &out {
-        prepare_folder(dir, "out").map_err(err)?;
-    }
+    let staged = out
+        .as_deref()
+        .map(|dir| StagedFolder::begin(dir, "out"))
+        .transpose()
+        .map_err(err)?;
+    // An AOT file named inside the report folder is written with the report.
+    let aot = match (&staged, &out, aot) {
+        (Some(s), Some(dir), Some(p)) => Some(s.place(&p, dir)),
+        (_, _, a) => a,
+    };
     if let Some(path) = &aot {
         check_writable(path, "aot").map_err(err)?;
     }
@@ -458,7 +464,7 @@ fn simulate<'py>(
             .build()
             .map_err(|e| wtao::Error::Thread(format!("could not start {threads} threads: {e}")))?;
         let single = plan.strategies.len() == 1;
-        let telemetry = out.as_ref().map(|d| d.join("telemetry.fits"));
+        let telemetry = staged.as_ref().map(|d| d.path().join("telemetry.fits"));
         let recording = Recording {
             fits: telemetry.as_deref().filter(|_| single),
             aot: aot.as_deref(),
@@ -466,14 +472,10 @@ fn simulate<'py>(
         };
         let runs = pool.install(|| run(&plan, &design, threads, stop, &recording, &|_| {}))?;
         let period = 1.0 / design.params.rate_hz;
-        if let (Some(dir), false) = (&out, stop.load(Ordering::Relaxed)) {
+        // An interrupted call writes no report: the folder is left as it was.
+        if let (Some(staged), false) = (staged, stop.load(Ordering::Relaxed)) {
             wtao_cli::plot::register_font();
-            let crossover = design_crossover_hz(&design.params);
-            for o in &runs.outcomes {
-                let dir = strategy_folder(dir, single, o.summary.strategy, "out")?;
-                report::write_files(&dir, o, period)?;
-                wtao_cli::report::plots(&dir, &design, o, crossover)?;
-            }
+            wtao_cli::report::folder(staged, &design, &runs.outcomes)?;
         }
         Ok(runs
             .outcomes

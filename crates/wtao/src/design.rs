@@ -967,6 +967,17 @@ pub fn mirror_basis(
         Which::Tweeter => (&cfg.tweeter, "tweeter"),
         Which::Woofer => (&cfg.woofer, "woofer"),
     };
+    // No basis of a mirror has more modes than it has actuators: refused before any work.
+    if let Some(n) = count.filter(|&n| n > mc.actuator_count()) {
+        return Err(Error::invalid(
+            "--count",
+            n,
+            format!(
+                "the {name} has {} actuators, so at most that many modes",
+                mc.actuator_count()
+            ),
+        ));
+    }
     let mirror = build_mirror(mc, &pupil, name)?;
     let space = modes::natural_modes(
         &mirror.opd_influence().as_ref(),
@@ -1218,6 +1229,18 @@ fn build_reconstructor(
     turbulence: Option<&VonKarman>,
 ) -> Result<reconstructor::Reconstructor> {
     let r = &cfg.reconstructor;
+    let (ns, nm) = (h_t.nrows(), h_t.ncols());
+    if nm > ns && matches!(r.kind, ReconstructorKind::LeastSquares) {
+        return Err(Error::invalid(
+            "modes.tweeter.count",
+            nm,
+            format!(
+                "must be at most the sensor's {ns} valid slopes: with more modes than slopes H_t \
+                 is rank deficient and a least-squares reconstructor does not exist (or choose \
+                 reconstructor.kind = \"tsvd\" or \"tikhonov\")"
+            ),
+        ));
+    }
     let relative = matches!(r.kind, ReconstructorKind::Tikhonov { .. })
         || r.waffle_penalty > 0.0
         || r.piston_penalty > 0.0;

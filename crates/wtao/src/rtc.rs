@@ -51,8 +51,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
-use faer::Mat;
-
 use crate::control::law::{FoldedLaw, Gains, Matrices, Strategy};
 use crate::control::stability::{LoopParams, StateSpace, is_stable_radius};
 use crate::optics::mirror::ActuatorGrid;
@@ -289,7 +287,7 @@ impl RtController {
                     // Stability of the sampled loop does not depend on the frame rate.
                     rate_hz: 1.0,
                 };
-                let radius = StateSpace::new(&unit_scaled(m), &params)?
+                let radius = StateSpace::new(m, &params)?
                     .spectrum()?
                     .controllable_spectral_radius();
                 if is_stable_radius(radius) {
@@ -772,33 +770,6 @@ fn check_options(strokes: &Strokes, options: &RtOptions) -> Result<()> {
         ));
     }
     Ok(())
-}
-
-/// The same design in units where A_t, A_w and H_t have entries of order one: commands divided
-/// by max|A|, slopes by max|H_t|. The closed loop's eigenvalues and their controllability do not
-/// depend on units, but the controllability test in [`crate::control::stability`] uses a tolerance relative
-/// to ‖T‖ and ‖G‖ together: in physical units (≈1e-7 m of command per mode, slopes of order one) a
-/// delayed loop's T holds H A† ≈ 1e7 while G ≈ 1e-7, and every eigenvalue would be called
-/// uncontrollable (a delay-2 loop with gain 0.9 reported "stable, radius 0").
-fn unit_scaled(m: &Matrices) -> Matrices {
-    let max_abs = |x: &Mat<f64>| {
-        let v = x
-            .col_iter()
-            .flat_map(|c| c.iter().copied())
-            .fold(0.0f64, |a, b| a.max(b.abs()));
-        if v > 0.0 && v.is_finite() { v } else { 1.0 }
-    };
-    let (st, sw, sh) = (max_abs(&m.a_t), max_abs(&m.a_w), max_abs(&m.h_t));
-    Matrices {
-        a_t: &m.a_t * (1.0 / st),
-        a_w: &m.a_w * (1.0 / sw),
-        h_t: &m.h_t * (1.0 / sh),
-        h_w: &m.h_w * (1.0 / sh),
-        recon: &m.recon * sh,
-        m_t: m.m_t.clone(),
-        m_w: m.m_w.clone(),
-        c_wt: m.c_wt.clone(),
-    }
 }
 
 /// Start row of block b of `parts` over `rows` (a multiple of 4), in multiples of 4.

@@ -1355,10 +1355,18 @@ impl Default for AtmosphereConfig {
     }
 }
 
+/// The Fried parameters a run may take (at 500 nm): 1 mm, far below any site's worst seeing,
+/// to 1 km, no turbulence at all; beyond them the screens' (D/r0)^(5/6) scale over- or
+/// underflows.
+pub const R0_RANGE_M: (f64, f64) = (1e-3, 1e3);
+
+/// The wind speeds a layer may take: still air to 300 m/s (three times the fastest jet stream).
+pub const WIND_RANGE_MPS: (f64, f64) = (0.0, 300.0);
+
 impl AtmosphereConfig {
     /// Checks r0, L0 and every layer; the weights must sum to 1.
     pub(crate) fn validate(&self, v: &Check) -> Result<()> {
-        v.positive("atmosphere.r0_m", self.r0_m)?;
+        v.within("atmosphere.r0_m", self.r0_m, R0_RANGE_M, "m at 500 nm")?;
         if self.l0_m.is_nan() || self.l0_m <= 0.0 {
             return Err(v.err(
                 "atmosphere.l0_m",
@@ -1381,7 +1389,12 @@ impl AtmosphereConfig {
             }
             sum += l.weight;
             v.at_least(&key("altitude_m"), l.altitude_m, 0.0)?;
-            v.at_least(&key("wind_speed_mps"), l.wind_speed_mps, 0.0)?;
+            v.within(
+                &key("wind_speed_mps"),
+                l.wind_speed_mps,
+                WIND_RANGE_MPS,
+                "m/s",
+            )?;
             v.finite(&key("direction_deg"), l.direction_deg)?;
         }
         if (sum - 1.0).abs() > 1e-3 {

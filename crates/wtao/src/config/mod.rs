@@ -182,10 +182,7 @@ impl SystemConfig {
 
     /// Reads, parses and validates a TOML file. Relative FITS paths in it are taken from its folder.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text = read_text(path, "config")?;
         let base = match path.parent() {
             Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
             _ => PathBuf::from("."),
@@ -296,6 +293,36 @@ impl SystemConfig {
     }
 }
 
+/// The most bytes a system description may have (the largest preset has 5 kB).
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// Reads a text input named by `flag`: missing, too large (beyond [`MAX_CONFIG_BYTES`]) or not
+/// UTF-8 (with the line, column and byte of the first bad byte) are input errors naming it.
+pub(crate) fn read_text(path: &Path, flag: &str) -> Result<String> {
+    let refuse = |why: String| Error::invalid(flag, path.display(), why);
+    let meta = std::fs::metadata(path).map_err(|e| refuse(format!("cannot be read: {e}")))?;
+    if !meta.is_file() {
+        return Err(refuse("is not a regular file".into()));
+    }
+    if meta.len() > MAX_CONFIG_BYTES {
+        return Err(refuse(format!(
+            "is {} bytes; a system description is at most {MAX_CONFIG_BYTES}",
+            meta.len()
+        )));
+    }
+    let bytes = std::fs::read(path).map_err(|e| refuse(format!("cannot be read: {e}")))?;
+    String::from_utf8(bytes).map_err(|e| {
+        let at = e.utf8_error().valid_up_to();
+        let good = &e.as_bytes()[..at];
+        let line = good.iter().filter(|&&b| b == b'\n').count() + 1;
+        let column = at - good.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1) + 1;
+        refuse(format!(
+            "is not UTF-8 text: byte {at} (line {line}, column {column}) is 0x{:02x}",
+            e.as_bytes()[at]
+        ))
+    })
+}
+
 /// Marks a serde error raised for one key of the table being read (see [`keyed_error`]).
 const KEYED: char = '\u{1e}';
 
@@ -359,6 +386,15 @@ impl Check<'_> {
             Ok(())
         } else {
             Err(self.err(key, x, format!("must be a finite number ≥ {min}")))
+        }
+    }
+
+    /// `x` in [lo, hi], with `unit` in the message.
+    pub(crate) fn within(&self, key: &str, x: f64, (lo, hi): (f64, f64), unit: &str) -> Result<()> {
+        if x >= lo && x <= hi {
+            Ok(())
+        } else {
+            Err(self.err(key, x, format!("must be from {lo} to {hi} {unit}")))
         }
     }
 

@@ -37,7 +37,82 @@ pub struct ControlConfig {
     pub rate_hz: f64,
 }
 
+/// Loop parameters given on top of a `[control]` table (command-line flags, keyword arguments);
+/// `None` keeps the table's value. A gain or leak set without its woofer counterpart sets both
+/// mirrors', as the table's own `gain` and `gamma` do.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LoopOverrides {
+    /// `control.alpha`.
+    pub alpha: Option<f64>,
+    /// `control.beta`.
+    pub beta: Option<f64>,
+    /// `control.gamma`.
+    pub gamma: Option<f64>,
+    /// `control.gain`.
+    pub gain: Option<f64>,
+    /// `control.gamma_woofer`.
+    pub gamma_woofer: Option<f64>,
+    /// `control.gain_woofer`.
+    pub gain_woofer: Option<f64>,
+    /// `control.delay_frames`.
+    pub delay: Option<usize>,
+    /// `control.rate_hz`.
+    pub rate_hz: Option<f64>,
+}
+
+impl LoopOverrides {
+    /// These values over `base` (the loop of no system: the paper's Figure 3, say).
+    pub fn over(&self, base: &LoopParams) -> LoopParams {
+        let g = &base.gains;
+        let gamma = self.gamma.unwrap_or(g.gamma_tweeter);
+        let gain = self.gain.unwrap_or(g.gain_tweeter);
+        LoopParams {
+            gains: Gains {
+                alpha: self.alpha.unwrap_or(g.alpha),
+                gamma_tweeter: gamma,
+                gamma_woofer: self.gamma_woofer.unwrap_or(if self.gamma.is_some() {
+                    gamma
+                } else {
+                    g.gamma_woofer
+                }),
+                gain_tweeter: gain,
+                gain_woofer: self.gain_woofer.unwrap_or(if self.gain.is_some() {
+                    gain
+                } else {
+                    g.gain_woofer
+                }),
+            },
+            beta: self.beta.unwrap_or(base.beta),
+            delay: self.delay.unwrap_or(base.delay),
+            rate_hz: self.rate_hz.unwrap_or(base.rate_hz),
+        }
+    }
+
+    /// Whether any value is given.
+    pub fn any(&self) -> bool {
+        *self != LoopOverrides::default()
+    }
+}
+
 impl ControlConfig {
+    /// Puts the given values of `o` into the table (validate the system afterwards).
+    pub fn apply(&mut self, o: &LoopOverrides) {
+        if let Some(g) = o.gain {
+            self.gain = g;
+            self.gain_woofer = None;
+        }
+        if let Some(g) = o.gamma {
+            self.gamma = g;
+            self.gamma_woofer = None;
+        }
+        self.gain_woofer = o.gain_woofer.or(self.gain_woofer);
+        self.gamma_woofer = o.gamma_woofer.or(self.gamma_woofer);
+        self.alpha = o.alpha.or(self.alpha);
+        self.beta = o.beta.or(self.beta);
+        self.delay_frames = o.delay.map_or(self.delay_frames, |d| d as u32);
+        self.rate_hz = o.rate_hz.unwrap_or(self.rate_hz);
+    }
+
     /// Checks every key against its [`crate::control::ranges`] constant.
     pub(crate) fn validate(&self, v: &Check) -> Result<()> {
         let within = |k: &str, x: f64, r: Range| {

@@ -83,8 +83,12 @@ pub fn shared_mode_time_response(
     seed: u64,
 ) -> Result<Vec<Frame>> {
     params.validate()?;
-    if frames == 0 {
-        return Err(Error::invalid("frames", frames, "must be at least 1"));
+    if !(1..=MAX_FRAMES).contains(&frames) {
+        return Err(Error::invalid(
+            "frames",
+            frames,
+            format!("must be from 1 to {MAX_FRAMES}"),
+        ));
     }
     if !(noise_rms.is_finite() && noise_rms >= 0.0) {
         return Err(Error::invalid(
@@ -156,9 +160,19 @@ pub struct FrequencyPoint {
 }
 
 /// `points` log-spaced frequencies from Nyquist/1000 to Nyquist (Hz) for a frame rate `rate_hz`.
+/// The most frames a time response runs (its CSV is about 100 bytes a frame: 100 MB).
+pub const MAX_FRAMES: usize = 1_000_000;
+
+/// The most frequencies a frequency response takes.
+pub const MAX_POINTS: usize = 100_000;
+
 pub fn log_frequencies(rate_hz: f64, points: usize) -> Result<Vec<f64>> {
-    if points < 2 {
-        return Err(Error::invalid("points", points, "must be at least 2"));
+    if !(2..=MAX_POINTS).contains(&points) {
+        return Err(Error::invalid(
+            "points",
+            points,
+            format!("must be from 2 to {MAX_POINTS}"),
+        ));
     }
     let nyquist = rate_hz / 2.0;
     let f_min = nyquist * 1e-3;

@@ -214,8 +214,42 @@ impl StateSpace {
     }
 
     /// The eigenvalues of T with their controllability from the sensor input G.
+    ///
+    /// The state mixes two units: mirror metres (actuators, modes, the filter) and slopes (the
+    /// delay line and the input), whose ratio |H A†| is 1e5–1e7 in physical units. The analysis
+    /// is done in slopes of u = max |H A†| (the similarity D⁻¹ T D with D = diag(1, …, u, …) and
+    /// the input G u), where every block of T and G is of order one; eigenvalues and
+    /// controllability do not depend on units, so only the rank decisions' tolerance sees it.
     pub fn spectrum(&self) -> Result<Spectrum> {
-        Spectrum::analyse(self.closed_loop().as_ref(), self.g.as_ref())
+        let mut t = self.closed_loop();
+        let d = self.layout.delay.clone();
+        let slopes_per_metre = if d.is_empty() {
+            self.c.norm_max()
+        } else {
+            self.f.submatrix(d.start, 0, d.len(), d.start).norm_max()
+        };
+        let u = if slopes_per_metre.is_finite() && slopes_per_metre > 0.0 {
+            slopes_per_metre
+        } else {
+            1.0
+        };
+        for j in 0..t.ncols() {
+            for i in d.clone() {
+                t[(i, j)] /= u;
+            }
+        }
+        for i in 0..t.nrows() {
+            for j in d.clone() {
+                t[(i, j)] *= u;
+            }
+        }
+        let mut g = &self.g * u;
+        for j in 0..g.ncols() {
+            for i in d.clone() {
+                g[(i, j)] /= u;
+            }
+        }
+        Spectrum::analyse(t.as_ref(), g.as_ref())
     }
 }
 
@@ -260,13 +294,9 @@ pub struct Spectrum {
 /// Distance from the unit circle below which an eigenvalue counts as on it (no decay).
 pub const UNIT_CIRCLE_TOL: f64 = 1e-10;
 
-/// Relative tolerance below which a direction counts as not reached from the input.
-///
-/// Known limitation: the rank decisions use one tolerance, 1e-9 max(|T|, |G|). A state that
-/// mixes very different units (actuator metres of 1e-6 against slopes of 1e3 in a delay line)
-/// can be misclassified; the real-time controller analyses a unit-scaled copy for that reason.
-/// Balancing T first fixes that case but then lets actuator null-space modes leak into the
-/// controllable set on a real design, so it is not done yet.
+/// Relative tolerance below which a direction counts as not reached from the input: the rank
+/// decisions use 1e-9 max(|T|, |G|), so the state must be in commensurate units
+/// ([`StateSpace::spectrum`] puts mirror metres and slopes on one scale first).
 const CONTROLLABILITY_TOL: f64 = 1e-9;
 
 impl Spectrum {
@@ -894,5 +924,50 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("A_t") && e.contains("full column rank"), "{e}");
+    }
+
+    #[test]
+    fn the_verdict_and_radius_do_not_depend_on_units() {
+        // One shared mode in unit matrices, and the same loop with actuator commands in other
+        // units (A × 1e-3 and × 1e2) and slopes of 1e7 per metre of mode (H × 1e7, H† × 1e-7).
+        let unit = Matrices::shared_mode();
+        let mut physical = Matrices::shared_mode();
+        physical.a_t = &unit.a_t * 1e-3;
+        physical.a_w = &unit.a_w * 1e2;
+        physical.h_t = &unit.h_t * 1e7;
+        physical.h_w = &unit.h_w * 1e7;
+        physical.recon = &unit.recon * 1e-7;
+        for delay in 0..=2 {
+            for gain in [0.4, 0.9, 1.6] {
+                let mut p = LoopParams::figure3();
+                p.delay = delay;
+                p.gains.gain_tweeter = gain;
+                p.gains.gain_woofer = gain;
+                p.gains.gamma_tweeter = 0.99;
+                p.gains.gamma_woofer = 0.99;
+                let a = StateSpace::new(&unit, &p).unwrap().spectrum().unwrap();
+                let b = StateSpace::new(&physical, &p).unwrap().spectrum().unwrap();
+                let (ra, rb) = (
+                    a.controllable_spectral_radius(),
+                    b.controllable_spectral_radius(),
+                );
+                assert!(
+                    (ra - rb).abs() < 1e-9 * ra.max(1.0),
+                    "delay {delay}, g {gain}: {ra} vs {rb}"
+                );
+                assert!(
+                    ra > 0.5,
+                    "delay {delay}, g {gain}: the input reaches the loop ({ra})"
+                );
+                assert_eq!(a.stable(), b.stable(), "delay {delay}, g {gain}");
+                let controllable =
+                    |s: &Spectrum| s.eigenvalues.iter().filter(|e| e.controllable).count();
+                assert_eq!(
+                    controllable(&a),
+                    controllable(&b),
+                    "delay {delay}, g {gain}"
+                );
+            }
+        }
     }
 }

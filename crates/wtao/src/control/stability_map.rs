@@ -117,6 +117,12 @@ impl Param {
     }
 }
 
+/// The most points along one axis of a map.
+pub const MAX_AXIS_POINTS: usize = 2000;
+
+/// The most points of a map (an eigenproblem each: about a minute on two cores).
+pub const MAX_GRID_POINTS: usize = 1_000_000;
+
 /// One axis of a map: `n` evenly spaced values of `param` from `min` to `max`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Axis {
@@ -155,11 +161,11 @@ impl Axis {
 
     /// Checks the range and the count; errors name `flag`.
     pub fn validate(&self, flag: &str) -> Result<()> {
-        if self.n < 2 {
+        if !(2..=MAX_AXIS_POINTS).contains(&self.n) {
             return Err(Error::invalid(
                 format!("{flag} N"),
                 self.n,
-                "must be at least 2",
+                format!("must be from 2 to {MAX_AXIS_POINTS}"),
             ));
         }
         self.param.check(flag, self.min)?;
@@ -211,6 +217,13 @@ pub struct StabilityMap {
 impl StabilityMap {
     /// Computes the map around `base`, in parallel over the grid points (rayon's global pool).
     pub fn compute(base: &LoopParams, x: Axis, y: Axis) -> Result<StabilityMap> {
+        if x.n.saturating_mul(y.n) > MAX_GRID_POINTS {
+            return Err(Error::invalid(
+                "--x N × --y N",
+                format!("{} × {}", x.n, y.n),
+                format!("must be at most {MAX_GRID_POINTS} grid points"),
+            ));
+        }
         base.validate()?;
         x.validate("--x")?;
         y.validate("--y")?;

@@ -599,10 +599,9 @@ fn key_of(card: &Card) -> Option<Key> {
 /// Opens `path` and checks it is whole: readable, every data unit present, and as many extensions as the
 /// primary `NEXTEND` promises (when it has one).
 fn open(path: &Path) -> Result<FitsFile> {
-    let meta = std::fs::metadata(path).map_err(|source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    // An input that cannot be read is the input's fault (exit 2), not the run's.
+    let meta = std::fs::metadata(path)
+        .map_err(|e| fits_err(path, "file", format!("cannot be read: {e}")))?;
     if !meta.is_file() {
         return Err(fits_err(path, "file", "is not a regular file"));
     }

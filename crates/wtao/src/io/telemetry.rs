@@ -389,7 +389,7 @@ impl TelemetrySink for BinarySink {
         if let Some(w) = self.out.take() {
             let file = w.into_inner().map_err(|e| self.io(e.into_error()))?;
             file.sync_all().map_err(|e| self.io(e))?;
-            std::fs::rename(&self.tmp, &self.path).map_err(|e| self.io(e))?;
+            crate::io::output::commit_temp(&self.path)?;
         }
         Ok(())
     }
@@ -683,7 +683,7 @@ impl TelemetrySink for FitsSink {
                 .and_then(|_| file.write_all(&header))
                 .and_then(|_| file.sync_all())
                 .map_err(|e| self.io(e))?;
-            std::fs::rename(&self.tmp, &self.path).map_err(|e| self.io(e))
+            crate::io::output::commit_temp(&self.path)
         })();
         if result.is_err() {
             let _ = std::fs::remove_file(&self.tmp);

@@ -878,6 +878,9 @@ fn complex_axpy(
 // Configuration: `[sensor.lenslets]`
 // ---------------------------------------------------------------------------------------------
 
+/// The guide-star magnitudes a run may take.
+pub const MAGNITUDE_RANGE: (f64, f64) = (-2.0, 25.0);
+
 /// `[sensor.lenslets]`: the diffractive Shack-Hartmann's camera and guide star.
 ///
 /// In TOML the centroid is `centroid = "cog" | "thresholded" | "weighted"` with, for the last two,
@@ -1043,10 +1046,17 @@ impl LensletsConfig {
             64,
         )?;
         if let Some(p) = self.pixel_scale_arcsec {
-            v.positive("sensor.lenslets.pixel_scale_arcsec", p)?;
+            v.within(
+                "sensor.lenslets.pixel_scale_arcsec",
+                p,
+                (1e-3, 100.0),
+                "arcsec per pixel",
+            )?;
         }
         if let Some(m) = self.magnitude {
-            v.finite("sensor.lenslets.magnitude", m)?;
+            // Brighter than Sirius or fainter than a 10-m telescope's faintest guide star is a
+            // typing error, and beyond it the photon counts under- or overflow.
+            v.within("sensor.lenslets.magnitude", m, MAGNITUDE_RANGE, "(R band)")?;
         }
         v.positive("sensor.lenslets.bandwidth_m", self.bandwidth_m)?;
         if !(self.throughput > 0.0 && self.throughput <= 1.0) {

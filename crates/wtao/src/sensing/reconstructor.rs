@@ -148,12 +148,15 @@ pub fn build_with_penalties(
     let (u, v) = (u.as_ref(), v.as_ref());
     let smax = sv[0];
     let smin = sv[sv.len() - 1];
+    let rank_floor = smax * f64::EPSILON * ns.max(nm) as f64;
+    // More modes than slopes: the thin SVD has only ns values, and the rank is below nm however
+    // large they are.
+    let smin = if nm > ns { 0.0 } else { smin };
     let condition_h = if smin > 0.0 {
         smax / smin
     } else {
         f64::INFINITY
     };
-    let rank_floor = smax * f64::EPSILON * ns.max(nm) as f64;
     // Penalty vectors u_k = sqrt(mu) Aᵀ p / |p| (modes), so Q_pen = Σ u_k u_kᵀ.
     let pen = penalty_vectors(nm, a, penalties)?;
 

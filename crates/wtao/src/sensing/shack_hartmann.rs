@@ -444,7 +444,13 @@ impl SensorConfig {
                 "must be in (0, 1]",
             ));
         }
-        v.at_least("sensor.slope_noise_rad", self.slope_noise_rad, 0.0)
+        // 1 rad of slope noise is already 200 000 arcsec: beyond it, nothing is measured.
+        v.within(
+            "sensor.slope_noise_rad",
+            self.slope_noise_rad,
+            (0.0, 1.0),
+            "rad",
+        )
     }
 }
 

@@ -233,6 +233,53 @@ pub struct Summary {
     pub stage_us_per_frame: StageTimes,
     /// Whether the run was stopped (Ctrl-C) before its last frame.
     pub interrupted: bool,
+    /// Where the loop diverged ([`Divergence::find`]), or `None` (`null`).
+    pub diverged: Option<Divergence>,
+}
+
+/// A diverged loop: from `frame` on, the residual stayed above [`Divergence::RATIO`] times the
+/// uncorrected wavefront for [`Divergence::FRAMES`] frames in a row (an unstable loop runs away
+/// until the mirrors clip, and the correction then adds to the turbulence).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Divergence {
+    /// The first frame of the run-away.
+    pub frame: usize,
+    /// The residual RMS there and after, nm (quadratic mean over the run-away frames).
+    pub residual_rms_nm: f64,
+    /// The uncorrected RMS over the same frames, nm.
+    pub open_loop_rms_nm: f64,
+}
+
+impl Divergence {
+    /// Residual over uncorrected RMS above which a frame counts as run away.
+    pub const RATIO: f64 = 1.5;
+    /// Run-away frames in a row that make a divergence.
+    pub const FRAMES: usize = 50;
+
+    /// The first divergence in `frames`, if any.
+    pub fn find(frames: &[FrameStats]) -> Option<Divergence> {
+        let away = |f: &FrameStats| {
+            !f.residual_rms_m.is_finite() || f.residual_rms_m > Self::RATIO * f.open_loop_rms_m
+        };
+        let mut start = 0;
+        for (k, f) in frames.iter().enumerate() {
+            if !away(f) {
+                start = k + 1;
+            } else if k + 1 - start >= Self::FRAMES {
+                let tail = &frames[start..];
+                let quad = |g: fn(&FrameStats) -> f64| {
+                    (tail.iter().map(|f| g(f).powi(2)).sum::<f64>() / tail.len() as f64).sqrt()
+                        * 1e9
+                };
+                return Some(Divergence {
+                    frame: start,
+                    residual_rms_nm: quad(|f| f.residual_rms_m),
+                    open_loop_rms_nm: quad(|f| f.open_loop_rms_m),
+                });
+            }
+        }
+        None
+    }
 }
 
 impl Summary {
@@ -779,6 +826,7 @@ impl<'d> Simulation<'d> {
             frames_per_second: o.frames as f64 / seconds,
             stage_us_per_frame,
             interrupted: o.frames < self.options.frames,
+            diverged: Divergence::find(&frames),
         };
         let rate = 1.0 / self.period;
         let spectra = SharedSpectra {

@@ -11,6 +11,7 @@ use rayon::prelude::*;
 
 use crate::atmosphere::AtmosphereConfig;
 use crate::config::SystemConfig;
+use crate::control::config::LoopOverrides;
 use crate::control::law::Strategy;
 use crate::design::Design;
 use crate::io::aot::{AotSink, AotSystem};
@@ -49,26 +50,41 @@ pub struct Overrides {
 impl Overrides {
     /// Checks the values that are not TOML keys (the others are checked with the TOML).
     fn validate(&self) -> Result<()> {
-        let positive = |x: f64| x.is_finite() && x > 0.0;
-        if let Some(r0) = self.r0_m.filter(|&r| !positive(r)) {
+        use crate::atmosphere::{R0_RANGE_M, WIND_RANGE_MPS};
+        let within = |x: f64, (lo, hi): (f64, f64)| x >= lo && x <= hi;
+        if let Some(r0) = self.r0_m.filter(|&r| !within(r, R0_RANGE_M)) {
             return Err(Error::invalid(
                 "r0",
                 r0,
-                "must be a finite number > 0 (m at 500 nm)",
+                format!(
+                    "must be from {} to {} m at 500 nm",
+                    R0_RANGE_M.0, R0_RANGE_M.1
+                ),
             ));
         }
-        if let Some(v) = self.wind_mps.filter(|&v| !(v.is_finite() && v >= 0.0)) {
+        if let Some(v) = self.wind_mps.filter(|&v| !within(v, WIND_RANGE_MPS)) {
             return Err(Error::invalid(
                 "wind",
                 v,
-                "must be a finite number >= 0 (m/s)",
+                format!(
+                    "must be from {} to {} m/s",
+                    WIND_RANGE_MPS.0, WIND_RANGE_MPS.1
+                ),
             ));
         }
         if self.frames == Some(0) {
             return Err(Error::invalid("frames", 0, "must be a whole number >= 1"));
         }
-        if let Some(m) = self.magnitude.filter(|m| !m.is_finite()) {
-            return Err(Error::invalid("magnitude", m, "must be finite"));
+        use crate::sensing::diffractive::MAGNITUDE_RANGE;
+        if let Some(m) = self.magnitude.filter(|&m| !within(m, MAGNITUDE_RANGE)) {
+            return Err(Error::invalid(
+                "magnitude",
+                m,
+                format!(
+                    "must be from {} to {} (R band)",
+                    MAGNITUDE_RANGE.0, MAGNITUDE_RANGE.1
+                ),
+            ));
         }
         Ok(())
     }
@@ -92,14 +108,11 @@ impl Plan {
     /// Applies `o` to `config` and validates the result (errors name the key or `source`).
     pub fn new(mut config: SystemConfig, o: &Overrides, source: &str) -> Result<Plan> {
         o.validate()?;
-        if let Some(g) = o.gain {
-            config.control.gain = g;
-            config.control.gain_woofer = None;
-        }
-        if let Some(g) = o.gamma {
-            config.control.gamma = g;
-            config.control.gamma_woofer = None;
-        }
+        config.control.apply(&LoopOverrides {
+            gain: o.gain,
+            gamma: o.gamma,
+            ..Default::default()
+        });
         if let Some(m) = o.magnitude {
             config
                 .sensor
@@ -149,16 +162,35 @@ impl Plan {
             .transpose()
     }
 
+    /// The frames left to settle before the statistics: the TOML's when the run has the TOML's
+    /// length, and at most a tenth of the run otherwise.
+    pub fn settle_frames(&self) -> usize {
+        let sim = &self.config.simulation;
+        if self.frames == sim.frames {
+            sim.settle_frames
+        } else {
+            sim.settle_frames.min(self.frames / 10)
+        }
+    }
+
+    /// What a front end says when the run's length shortened the TOML's settling window.
+    pub fn settle_note(&self) -> Option<String> {
+        let (asked, used) = (self.config.simulation.settle_frames, self.settle_frames());
+        (used < asked).then(|| {
+            format!(
+                "{} frames is short for simulation.settle_frames = {asked}: the statistics \
+                 start after {used} frames (a tenth of the run)",
+                self.frames
+            )
+        })
+    }
+
     /// The options of one strategy's run. The settling window is the TOML's when the run has
     /// the TOML's length, and at most a tenth of the run otherwise.
     pub fn options(&self, strategy: Strategy, lenslets: Option<Lenslets>) -> Options {
         let sim = &self.config.simulation;
         let mut o = Options::new(self.frames);
-        o.settle_frames = if self.frames == sim.frames {
-            sim.settle_frames
-        } else {
-            sim.settle_frames.min(self.frames / 10)
-        };
+        o.settle_frames = self.settle_frames();
         o.strategy = strategy;
         o.seed = sim.seed;
         o.science_wavelength_m = sim.science_wavelength_m;
