@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Hostile-but-realistic inputs to the `wtao` binary, by class (issue 12), each judged clean or not.
 
-    python3 bench/hostile.py [path/to/wtao]      # default: target/release/wtao
+    python3 bench/hostile.py [path/to/wtao] [--class=N]   # default: target/release/wtao
 
 A case is clean when wtao does what the class asks: a refusal exits 2 with one `error:` line that
 names the flag or key (and no panic); an output case leaves links, devices and the previous report
@@ -11,7 +11,9 @@ Runs as any user; the device cases need root (mknod) and are skipped otherwise.
 import json, os, shutil, signal, stat, subprocess, sys, tempfile, time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-WTAO = os.path.abspath(sys.argv[1]) if len(sys.argv) > 1 else os.path.join(ROOT, "target/release/wtao")
+ARGS = [a for a in sys.argv[1:] if not a.startswith("--class=")]
+ONLY = {int(a.split("=")[1]) for a in sys.argv[1:] if a.startswith("--class=")}
+WTAO = os.path.abspath(ARGS[0]) if ARGS else os.path.join(ROOT, "target/release/wtao")
 SMALL = os.path.join(ROOT, "crates/wtao-cli/tests/data/small.toml")
 TMP = tempfile.mkdtemp(prefix="wtao-hostile-")
 CASES = []
@@ -56,6 +58,8 @@ def toml_with(*pairs):
 
 
 STEP = ["step-response", "--frames", "20"]
+LIVE = ["--wfs", "hostile-wfs", "--tweeter", "hostile-t", "--woofer", "hostile-w", "--frames", "1",
+        "--timeout-ms", "10", "--name", "hostile"]
 
 # 1. Output paths: links, devices, FIFOs and unwritable folders.
 @case(1, "--csv through a symlink to a file keeps the link")
@@ -247,7 +251,8 @@ def _():
 
 @case(3, "a design with more modes than slopes is refused naming the key")
 def _():
-    cfg = toml_with(("[modes]\n", "[modes]\n[modes.tweeter]\ncount = 140\n"))
+    cfg = toml_with()
+    open(cfg, "a").write("\n[modes.tweeter]\ncount = 140\n")
     return refused(run("design", "--config", cfg, "--out", f"{TMP}/d.fits"), "modes.tweeter.count")
 
 # 4. Unbounded sizes.
@@ -340,7 +345,7 @@ def _():
 def _():
     p = os.path.join(TMP, "bad-utf8.toml")
     open(p, "wb").write(open(SMALL, "rb").read().replace(b"small test", b"sm\xffall"))
-    return refused(run("stability", "--config", p), "line 1")
+    return refused(run("stability", "--config", p), "line ", "column ")
 
 @case(6, "--gain -inf is refused as a value, not an unknown argument")
 def _():
@@ -369,7 +374,7 @@ def _():
     b[i + 10:i + 30] = b"  'garbage'  ()()() "
     p = os.path.join(TMP, "corrupt.fits")
     open(p, "wb").write(b)
-    rc, out, err = run("run", "--design", p, "--frames", "1", "--timeout-ms", "10", "--name", "hostile")
+    rc, out, err = run("run", "--design", p, *LIVE)
     return rc == 2 and "truncated" not in err and "corrupt.fits" in err
 
 @case(6, "a NaN in a design matrix names the file and the HDU")
@@ -383,12 +388,12 @@ def _():
     b[start:start + 8] = struct.pack(">d", float("nan"))
     p = os.path.join(TMP, "nan.fits")
     open(p, "wb").write(b)
-    rc, out, err = run("run", "--design", p, "--frames", "1", "--timeout-ms", "10", "--name", "hostile")
+    rc, out, err = run("run", "--design", p, *LIVE)
     return rc == 2 and "nan.fits" in err and "RECON" in err
 
 @case(6, "a missing design file exits 2")
 def _():
-    return refused(run("run", "--design", f"{TMP}/none.fits", "--frames", "1"), "none.fits")
+    return refused(run("run", "--design", f"{TMP}/none.fits", *LIVE), "none.fits")
 
 
 def main():
@@ -396,6 +401,8 @@ def main():
         sys.exit(f"no wtao binary at {WTAO}: build it with cargo build --release -p wtao-cli")
     tally = {}
     for cls, name, f in CASES:
+        if ONLY and cls not in ONLY:
+            continue
         try:
             ok = f()
         except Exception as e:  # a case that cannot even run is not clean

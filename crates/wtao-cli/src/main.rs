@@ -103,16 +103,16 @@ enum Command {
         #[arg(long, default_value_t = 200, value_parser = response_frames)]
         frames: usize,
         /// Height of the disturbance step (from frame 0 on).
-        #[arg(long, default_value_t = 1.0, value_parser = finite, allow_negative_numbers = true)]
+        #[arg(long, default_value_t = 1.0, value_parser = finite, allow_hyphen_values = true)]
         step: f64,
         /// Amplitude of the disturbance sinusoid.
-        #[arg(long, default_value_t = 0.3, value_parser = finite, allow_negative_numbers = true)]
+        #[arg(long, default_value_t = 0.3, value_parser = finite, allow_hyphen_values = true)]
         sine_amp: f64,
         /// Frequency of the disturbance sinusoid in Hz (at most Nyquist).
-        #[arg(long, default_value_t = 250.0, value_parser = non_negative, allow_negative_numbers = true)]
+        #[arg(long, default_value_t = 250.0, value_parser = non_negative, allow_hyphen_values = true)]
         sine_hz: f64,
         /// RMS of the measurement noise of the noisy run (the CSV holds the noisy run).
-        #[arg(long, default_value_t = 0.07, value_parser = non_negative, allow_negative_numbers = true)]
+        #[arg(long, default_value_t = 0.07, value_parser = non_negative, allow_hyphen_values = true)]
         noise_rms: f64,
         /// Seed of the noise stream.
         #[arg(long, default_value_t = 1)]
@@ -194,28 +194,28 @@ enum MirrorArg {
 #[derive(Args, Debug, Clone)]
 struct LoopArgs {
     /// Crossover low-pass pole α, in [0, 1) [0.82].
-    #[arg(long, value_parser = alpha, allow_negative_numbers = true)]
+    #[arg(long, value_parser = alpha, allow_hyphen_values = true)]
     alpha: Option<f64>,
     /// Woofer lag β = exp(−T/τ), in [0, 1) [0.82].
-    #[arg(long, value_parser = beta, allow_negative_numbers = true)]
+    #[arg(long, value_parser = beta, allow_hyphen_values = true)]
     beta: Option<f64>,
     /// Integrator leak γ, in [0, 1] (the tweeter's, and the woofer's unless --gamma-woofer) [1].
-    #[arg(long, value_parser = leak, allow_negative_numbers = true)]
+    #[arg(long, value_parser = leak, allow_hyphen_values = true)]
     gamma: Option<f64>,
     /// Feedback gain g, in [0, 4] (the tweeter's, and the woofer's unless --gain-woofer) [1].
-    #[arg(long, value_parser = gain, allow_negative_numbers = true)]
+    #[arg(long, value_parser = gain, allow_hyphen_values = true)]
     gain: Option<f64>,
     /// Woofer integrator leak γ_w, in [0, 1] [γ].
-    #[arg(long, value_parser = leak, allow_negative_numbers = true)]
+    #[arg(long, value_parser = leak, allow_hyphen_values = true)]
     gamma_woofer: Option<f64>,
     /// Woofer feedback gain g_w, in [0, 4] [g].
-    #[arg(long, value_parser = gain, allow_negative_numbers = true)]
+    #[arg(long, value_parser = gain, allow_hyphen_values = true)]
     gain_woofer: Option<f64>,
     /// Extra frames of delay between correction and measurement, 0 to 64 [0].
     #[arg(long, value_parser = clap::value_parser!(u8).range(0..=ranges::MAX_DELAY as i64))]
     delay: Option<u8>,
     /// Frame rate in Hz [1000].
-    #[arg(long, value_parser = rate, allow_negative_numbers = true)]
+    #[arg(long, value_parser = rate, allow_hyphen_values = true)]
     rate: Option<f64>,
 }
 

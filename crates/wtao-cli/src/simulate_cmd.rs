@@ -37,20 +37,20 @@ pub struct SimulateArgs {
     #[arg(long, value_name = "NAME")]
     strategy: Option<String>,
     /// Fried parameter r0 at 500 nm, metres (default: the TOML's [atmosphere].r0_m).
-    #[arg(long, value_name = "M", value_parser = positive, allow_negative_numbers = true)]
+    #[arg(long, value_name = "M", value_parser = positive, allow_hyphen_values = true)]
     r0: Option<f64>,
     /// Wind speed of every layer, m/s (default: the TOML's layers).
-    #[arg(long, value_name = "MPS", value_parser = crate::non_negative, allow_negative_numbers = true)]
+    #[arg(long, value_name = "MPS", value_parser = crate::non_negative, allow_hyphen_values = true)]
     wind: Option<f64>,
     /// Guide-star R magnitude: simulate the diffractive Shack-Hartmann (spots, photon and read
     /// noise, centroiding; the TOML's [sensor.lenslets] or its defaults) at this flux.
-    #[arg(long, value_name = "MAG", value_parser = crate::finite, allow_negative_numbers = true)]
+    #[arg(long, value_name = "MAG", value_parser = crate::finite, allow_hyphen_values = true)]
     magnitude: Option<f64>,
     /// Loop gain of both mirrors, overriding the TOML's [control].gain, in [0, 4].
-    #[arg(long, value_parser = crate::gain, allow_negative_numbers = true)]
+    #[arg(long, value_parser = crate::gain, allow_hyphen_values = true)]
     gain: Option<f64>,
     /// Integrator leak of both mirrors, overriding the TOML's [control].gamma, in [0, 1].
-    #[arg(long, value_parser = crate::leak, allow_negative_numbers = true)]
+    #[arg(long, value_parser = crate::leak, allow_hyphen_values = true)]
     gamma: Option<f64>,
     /// Report folder (PNG plots, telemetry FITS, frames CSV, summary JSON).
     #[arg(long, value_name = "DIR", default_value = "wtao-report")]
@@ -93,13 +93,13 @@ pub struct PhaseScreenArgs {
     #[arg(long, value_parser = clap::value_parser!(u32).range(16..=8192))]
     size: u32,
     /// Pixel size, metres.
-    #[arg(long, value_name = "M", value_parser = positive, allow_negative_numbers = true)]
+    #[arg(long, value_name = "M", value_parser = positive, allow_hyphen_values = true)]
     pixel_scale: f64,
     /// Fried parameter r0 at 500 nm, metres.
-    #[arg(long, value_name = "M", value_parser = positive, allow_negative_numbers = true)]
+    #[arg(long, value_name = "M", value_parser = positive, allow_hyphen_values = true)]
     r0: f64,
     /// Outer scale L0, metres (`inf` for Kolmogorov).
-    #[arg(long = "L0", value_name = "M", default_value_t = f64::INFINITY, value_parser = outer_scale, allow_negative_numbers = true)]
+    #[arg(long = "L0", value_name = "M", default_value_t = f64::INFINITY, value_parser = outer_scale, allow_hyphen_values = true)]
     l0: f64,
     /// Random seed.
     #[arg(long, default_value_t = 1)]

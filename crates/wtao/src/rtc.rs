@@ -678,9 +678,32 @@ impl RtDesign {
         crate::control::ranges::check_delay("DELAY", delay as usize).map_err(header)?;
         let rate_hz = c.key_f64("RATE").ok();
         let shape = Shape::of(matrices.dims()?);
-        let strokes = match (c.key_f64("STROKE_T"), c.key_f64("STROKE_W")) {
-            (Ok(tweeter), Ok(woofer)) => Some(Strokes::uniform(shape, tweeter, woofer)),
-            _ => None,
+        // Absent keys leave the strokes to the caller; present ones must be strokes.
+        let stroke = |k: &str| -> Result<Option<f64>> {
+            if c.primary.iter().all(|key| !key.name.eq_ignore_ascii_case(k)) {
+                return Ok(None);
+            }
+            let x = c.key_f64(k)?;
+            if x > 0.0 && (x as f32).is_finite() {
+                Ok(Some(x))
+            } else {
+                Err(header(Error::invalid(
+                    k,
+                    x,
+                    "must be a stroke > 0 (surface m, ±)",
+                )))
+            }
+        };
+        let strokes = match (stroke("STROKE_T")?, stroke("STROKE_W")?) {
+            (Some(tweeter), Some(woofer)) => Some(Strokes::uniform(shape, tweeter, woofer)),
+            (None, None) => None,
+            (t, _) => {
+                return Err(header(Error::invalid(
+                    if t.is_some() { "STROKE_W" } else { "STROKE_T" },
+                    "(absent)",
+                    "the file gives one mirror's stroke: give both STROKE_T and STROKE_W",
+                )));
+            }
         };
         let grids = match crate::io::fits::read_design_hdus(path, &["ACTMAP_T", "ACTMAP_W"]) {
             Ok(maps) => {

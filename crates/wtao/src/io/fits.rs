@@ -642,16 +642,64 @@ fn open(path: &Path) -> Result<FitsFile> {
         })
         && hdus.len() as i64 - 1 != promised
     {
-        return Err(fits_err(
-            path,
-            "file",
-            format!(
+        // A header that does not parse ends the walk as a short file would: tell them apart.
+        let problem = match locate_corruption(path) {
+            Some(bad) => format!("corrupt: {bad}"),
+            None => format!(
                 "truncated: the primary header promises {promised} extensions, the file holds {}",
                 hdus.len() - 1
             ),
-        ));
+        };
+        return Err(fits_err(path, "file", problem));
     }
     Ok(f)
+}
+
+/// The first header of the file that does not parse, as "the header of HDU 2 at byte 8640
+/// (after RECON): card `NAXIS1  = 'x'` …", or None when every header parses and the file ends
+/// after the last data unit.
+fn locate_corruption(path: &Path) -> Option<String> {
+    let bytes = std::fs::read(path).ok()?;
+    let mut r = fitsio_pure::stream::FitsReader::new(io::Cursor::new(&bytes));
+    let (mut last, mut end, mut i) = ("the start of the file".to_string(), 0usize, 0usize);
+    let error = loop {
+        match r.next_hdu() {
+            Ok(Some(h)) => {
+                last = hdu_name(&h.cards, i);
+                end = (h.data_start + h.data_len).div_ceil(2880) * 2880;
+                i += 1;
+            }
+            Ok(None) => break None,
+            Err(e) => break Some(e.to_string()),
+        }
+    };
+    if end >= bytes.len() && error.is_none() {
+        return None;
+    }
+    // The mandatory integer cards are where a corrupt header usually shows.
+    let header = &bytes[end.min(bytes.len())..];
+    let bad = header
+        .chunks(80)
+        .take_while(|c| !c.starts_with(b"END "))
+        .map(String::from_utf8_lossy)
+        .find(|card| {
+            let key = card.get(..8).unwrap_or("").trim();
+            let mandatory = matches!(key, "BITPIX" | "NAXIS" | "PCOUNT" | "GCOUNT")
+                || key.strip_prefix("NAXIS").is_some_and(|n| n.parse::<u32>().is_ok());
+            let value = card.get(10..).unwrap_or("").split('/').next().unwrap_or("").trim();
+            mandatory && value.parse::<i64>().is_err()
+        });
+    Some(match (bad, error) {
+        (Some(card), _) => format!(
+            "the header of HDU {i} at byte {end} (after {last}) has the card `{}`, whose value \
+             must be an integer",
+            card.trim_end()
+        ),
+        (None, Some(e)) => format!("the header of HDU {i} at byte {end} (after {last}): {e}"),
+        (None, None) => format!(
+            "the header of HDU {i} at byte {end} (after {last}) cannot be read"
+        ),
+    })
 }
 
 /// Which HDU of a truncated file is cut, read from the headers: "HDU RECON (144 × 288 f64) needs
@@ -743,6 +791,24 @@ fn load(path: &Path, f: &FitsFile, number: usize, name: &str, shape: &[usize]) -
             format!("cannot read the data: {}", describe(&e)),
         )
     })?;
+    if let Some(k) = data.iter().position(|v| !v.is_finite()) {
+        let mut at = Vec::with_capacity(shape.len());
+        let mut rest = k;
+        for &n in shape.iter().rev() {
+            at.push(rest % n.max(1));
+            rest /= n.max(1);
+        }
+        at.reverse();
+        return Err(fits_err(
+            path,
+            name,
+            format!(
+                "value {} at {at:?} (numpy order) is not a finite number; every value must be \
+                 (replace a measured map's blanks with 0)",
+                data[k]
+            ),
+        ));
+    }
     let expected: usize = shape.iter().product();
     if data.len() != expected {
         return Err(fits_err(
@@ -948,7 +1014,11 @@ pub fn read_influence_cube(
         Some(name) => idx
             .iter()
             .position(|(n, _, d)| *d && n.eq_ignore_ascii_case(name)),
-        None => idx.iter().position(|(_, s, d)| *d && s.len() == 3),
+        None => pick_cube(
+            idx.iter()
+                .map(|(n, s, d)| (n.as_str(), if *d { &s[..] } else { &[][..] })),
+            [actuators, grid, grid],
+        ),
     };
     let Some(i) = pick else {
         let what = hdu.map_or("a 3-D image HDU".to_string(), |n| {
@@ -969,6 +1039,21 @@ pub fn read_influence_cube(
         ));
     }
     load(path, &f, i, name, shape)
+}
+
+/// Which HDU of a file is a mirror's influence cube of shape `want` when none is named: the
+/// first 3-D image of that shape (so a design file's `INFL_T` or `INFL_W`, not its
+/// `WFS_CALIB`), else the first 3-D image (whose shape the caller then refuses).
+pub fn pick_cube<'a>(
+    hdus: impl Iterator<Item = (&'a str, &'a [usize])> + Clone,
+    want: [usize; 3],
+) -> Option<usize> {
+    let mut cubes = hdus.enumerate().filter(|(_, (_, s))| s.len() == 3);
+    cubes
+        .clone()
+        .find(|(_, (_, s))| **s == want)
+        .or_else(|| cubes.next())
+        .map(|(i, _)| i)
 }
 
 /// Reads a measured interaction matrix (slopes × modes) from the HDU named `hdu` (e.g. `H_T`), refusing

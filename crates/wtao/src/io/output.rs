@@ -100,6 +100,40 @@ pub fn check_writable(path: &Path, flag: &str) -> Result<()> {
     Ok(())
 }
 
+/// Checks that the file system of `path` has room for `bytes` more (a run's telemetry, say);
+/// the error names `flag` and its `value`. Where the free space cannot be read, nothing is
+/// refused.
+pub fn check_space(path: &Path, bytes: u64, flag: &str, value: impl std::fmt::Display) -> Result<()> {
+    use std::os::unix::ffi::OsStrExt;
+    let dir = match target(path) {
+        Ok(Target::Regular(file)) => parent_dir(&file).to_path_buf(),
+        _ => return Ok(()),
+    };
+    let Ok(c) = std::ffi::CString::new(dir.as_os_str().as_bytes()) else {
+        return Ok(());
+    };
+    // SAFETY: a NUL-terminated path and a zeroed statvfs for the call to fill.
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    if unsafe { libc::statvfs(c.as_ptr(), &mut st) } != 0 {
+        return Ok(());
+    }
+    let free = st.f_bavail as u64 * st.f_frsize as u64;
+    if bytes > free {
+        let gb = |b: u64| b as f64 / 1e9;
+        return Err(Error::invalid(
+            flag,
+            value,
+            format!(
+                "{} would take {:.1} GB and its disk has {:.1} GB free",
+                path.display(),
+                gb(bytes),
+                gb(free)
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// Writes `path` whole or not at all (see the [module documentation](self)): `fill` writes into a
 /// temporary file, which becomes `path` only when `fill` succeeds. On any error the temporary
 /// file is removed and `path` is untouched.

@@ -503,19 +503,14 @@ fn measured_columns(pupil: &Pupil, n_act: usize, maps: &[f64], cutoff: f64) -> R
         ));
     }
     let mut cols = Columns::new(n_act);
-    for (a, map) in maps.chunks_exact(per_map).enumerate() {
+    for map in maps.chunks_exact(per_map) {
         let peak = pupil
             .valid_indices()
             .iter()
             .map(|&g| map[g].abs())
             .fold(0.0, f64::max);
-        if peak == 0.0 {
-            return Err(Error::invalid(
-                format!("measured influence map {a}"),
-                "all zero on the pupil",
-                "each actuator's map must be non-zero on an illuminated point",
-            ));
-        }
+        // A map that is zero on the pupil is an actuator outside it (a corner of the grid, as the
+        // models' own are): an empty column.
         let floor = cutoff * peak;
         for (k, &g) in pupil.valid_indices().iter().enumerate() {
             let v = map[g];
@@ -886,7 +881,8 @@ fn check_cube(
 ) -> Result<()> {
     let shapes = crate::io::fits::image_shapes(f)
         .map_err(|e| v.err(key, f.display(), format!("cannot be read: {e}")))?;
-    match shapes.iter().find(|(_, s)| s.len() == 3) {
+    let pick = crate::io::fits::pick_cube(shapes.iter().map(|(n, s)| (n.as_str(), &s[..])), want);
+    match pick.map(|i| &shapes[i]) {
         Some((_, s)) if s[..] == want => Ok(()),
         Some((hdu, s)) => Err(v.err(
             key,

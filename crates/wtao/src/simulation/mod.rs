@@ -438,6 +438,9 @@ impl std::fmt::Debug for Simulation<'_> {
     }
 }
 
+/// The memory a run's per-frame statistics may take.
+pub const MEMORY_BUDGET_BYTES: usize = 4 << 30;
+
 impl<'d> Simulation<'d> {
     /// Sets up a run of `design` through `atmosphere` (r0, L0, layers, seed; an infinite L0 is
     /// taken as [`KOLMOGOROV_OUTER_SCALE_M`]).
@@ -447,6 +450,20 @@ impl<'d> Simulation<'d> {
         options: Options,
     ) -> Result<Simulation<'d>> {
         options.validate()?;
+        // Every frame keeps its figures and the shared modes on both mirrors for the report.
+        let per_frame = std::mem::size_of::<FrameStats>() + 16 * design.woofer_modes.n_modes();
+        let most = MEMORY_BUDGET_BYTES / per_frame;
+        if options.frames > most {
+            return Err(Error::invalid(
+                "frames",
+                options.frames,
+                format!(
+                    "must be at most {most} for this system: each frame keeps {per_frame} bytes of \
+                     statistics, and a run holds at most {} GiB",
+                    MEMORY_BUDGET_BYTES >> 30
+                ),
+            ));
+        }
         let r0 = atmosphere.r0_m;
         let l0 = if atmosphere.l0_m.is_finite() {
             atmosphere.l0_m

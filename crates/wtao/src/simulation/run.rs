@@ -23,6 +23,10 @@ use crate::simulation::live::LiveBench;
 use crate::simulation::{Corrector, FrameView, Options, Outcome, Simulation};
 use crate::{Error, Result};
 
+/// The most frames a run may ask for (about three hours at 1 kHz); a system may allow fewer
+/// ([`crate::simulation::MEMORY_BUDGET_BYTES`]).
+pub const MAX_FRAMES: usize = 10_000_000;
+
 /// Below this spot SNR (every pixel read), a run warns unless the centroid is thresholded.
 pub const SNR_WARNING: f64 = 5.0;
 
@@ -72,8 +76,12 @@ impl Overrides {
                 ),
             ));
         }
-        if self.frames == Some(0) {
-            return Err(Error::invalid("frames", 0, "must be a whole number >= 1"));
+        if let Some(n) = self.frames.filter(|n| !(1..=MAX_FRAMES).contains(n)) {
+            return Err(Error::invalid(
+                "frames",
+                n,
+                format!("must be a whole number from 1 to {MAX_FRAMES}"),
+            ));
         }
         use crate::sensing::diffractive::MAGNITUDE_RANGE;
         if let Some(m) = self.magnitude.filter(|&m| !within(m, MAGNITUDE_RANGE)) {
@@ -310,6 +318,11 @@ fn single(
         woofer: dims.woofer_actuators,
     };
     let mut sinks: Vec<Box<dyn TelemetrySink>> = vec![];
+    // Each recording holds every frame's slopes and commands: refuse a run the disk cannot hold.
+    let bytes = o.frames as u64 * (20 + 4 * layout.values() as u64);
+    for path in [recording.fits, recording.aot].into_iter().flatten() {
+        crate::io::output::check_space(path, bytes, "frames", o.frames)?;
+    }
     if let Some(path) = recording.fits {
         sinks.push(Box::new(FitsSink::new(path)?));
     }
