@@ -52,6 +52,10 @@ pub struct SimulateArgs {
     /// Integrator leak of both mirrors, overriding the TOML's [control].gamma, in [0, 1].
     #[arg(long, value_parser = crate::leak, allow_hyphen_values = true)]
     gamma: Option<f64>,
+    /// A seeing burst: r0 drops to R0 (m at 500 nm) from START for DURATION seconds; the summary
+    /// says how many frames the loop took to recover and what clipped ("burst").
+    #[arg(long, value_name = "R0:START:DURATION")]
+    burst: Option<String>,
     /// Report folder (PNG plots, telemetry FITS, frames CSV, summary JSON).
     #[arg(long, value_name = "DIR", default_value = "wtao-report")]
     out: PathBuf,
@@ -140,6 +144,7 @@ impl SimulateArgs {
             magnitude: self.magnitude,
             gain: self.gain,
             gamma: self.gamma,
+            burst: self.burst.clone(),
         }
     }
 }
@@ -259,6 +264,22 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         eprintln!("interrupted: the report covers the frames run before Ctrl-C");
     }
     for s in runs.outcomes.iter().map(|o| &o.summary) {
+        if let (Some(r), false) = (s.burst, args.json) {
+            eprintln!(
+                "burst: {}: r0 {} m for {} frames from frame {}: residual {:.1} nm before, {:.1} \
+                 nm during; back within 10% {}; clipped actuator-frames {} during, {} after",
+                s.strategy,
+                r.burst.r0_m,
+                r.burst.frames,
+                r.burst.start,
+                r.residual_before_nm,
+                r.residual_during_nm,
+                r.frames_to_recover
+                    .map_or("never".into(), |k| format!("{k} frames after it")),
+                r.clipped_during,
+                r.clipped_after
+            );
+        }
         if let Some(d) = s.diverged {
             eprintln!(
                 "diverged: {}: from frame {} the residual ({:.0} nm RMS) stayed above {}× the \

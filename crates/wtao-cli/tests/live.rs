@@ -368,3 +368,108 @@ fn camera_frames_in_lockstep_close_the_loop_as_the_in_process_diffractive_sensor
         "largest relative residual difference {worst:e}"
     );
 }
+
+/// Resident memory of a process, kB (VmRSS).
+fn rss_kb(pid: u32) -> u64 {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    s.lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap_or(0)
+}
+
+/// `frames` frames in lockstep with faults injected among ordinary slopes: NaN, +inf, −inf,
+/// 1e30 and repeated (stuck) frames, ten of each per 500. Every mirror command must be finite,
+/// every fault counted (rejected or repeated), and memory flat. Returns the loop's resident
+/// memory (kB) after a tenth of the frames and at the end.
+fn soak(frames: u64) -> (u64, u64) {
+    let dir = tempfile::tempdir().unwrap();
+    let l = Loop::start(dir.path(), &[]);
+    let pid = l.child.as_ref().unwrap().id();
+    let (mut w, n) = wfs(dir.path());
+    l.wait_attached();
+    let dmt = Stream::open(dir.path(), "dmt").unwrap();
+    let dmw = Stream::open(dir.path(), "dmw").unwrap();
+    let (mut t, mut wo) = (vec![0f32; dmt.len()], vec![0f32; dmw.len()]);
+    let mut rng = 0x2545_f491_4f6c_dd1du64;
+    let mut uniform = move || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        (rng >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let (mut rejected, mut repeated) = (0u64, 0u64);
+    let mut frame = vec![0f32; n];
+    let mut early = 0;
+    for k in 0..frames {
+        let fault = k % 50;
+        if fault == 47 && k > 0 {
+            repeated += 1; // the previous frame again, bit for bit
+        } else {
+            frame
+                .iter_mut()
+                .for_each(|s| *s = (1e-6 * (uniform() - 0.5)) as f32);
+            let at = (uniform() * n as f64) as usize % n;
+            match fault {
+                7 => frame[at] = f32::NAN,
+                17 => frame[at] = f32::INFINITY,
+                27 => frame[at] = f32::NEG_INFINITY,
+                37 => frame[at] = 1e30,
+                _ => {}
+            }
+            rejected += u64::from(matches!(fault, 7 | 17 | 27 | 37));
+        }
+        let before = dmw.cnt0();
+        w.write(&frame).unwrap();
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while dmw.cnt0() == before {
+            assert!(
+                Instant::now() < deadline,
+                "no answer to frame {k}: {}",
+                l.stderr()
+            );
+            std::thread::yield_now();
+        }
+        while dmt.read(&mut t).unwrap().is_none() {}
+        while dmw.read(&mut wo).unwrap().is_none() {}
+        assert!(
+            t.iter().chain(&wo).all(|v| v.is_finite()),
+            "frame {k}: a non-finite command reached a mirror"
+        );
+        if k == frames / 10 {
+            early = rss_kb(pid);
+        }
+    }
+    let late = rss_kb(pid);
+    let s = l.stop();
+    assert_eq!(s["frames"], frames, "{s}");
+    assert_eq!(
+        s["rejected"], rejected,
+        "every NaN, ±inf and 1e30 frame counted: {s}"
+    );
+    assert_eq!(s["repeated"], repeated, "every stuck frame counted: {s}");
+    assert_eq!(s["missed"], 0, "{s}");
+    (early, late)
+}
+
+#[test]
+fn injected_faults_never_reach_a_mirror_and_are_all_counted() {
+    let (early, late) = soak(5_000);
+    assert!(
+        late <= early + 2048,
+        "memory grew from {early} kB to {late} kB"
+    );
+}
+
+#[test]
+#[ignore = "10^6 frames (minutes in release): cargo test --release -p wtao-cli --test live -- --ignored soak --nocapture"]
+fn soak_a_million_frames_with_faults() {
+    let (early, late) = soak(1_000_000);
+    println!(
+        "soak: 10^6 frames, resident memory {early} kB after 10^5 frames, {late} kB at the end"
+    );
+    assert!(
+        late <= early + 2048,
+        "memory grew from {early} kB to {late} kB"
+    );
+}

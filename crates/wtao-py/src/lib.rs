@@ -403,8 +403,8 @@ impl Run {
 /// frames.csv, psf.fits, telemetry.fits and the PNG plots); `aot` an ESO AOT file of one run.
 #[pyfunction]
 #[pyo3(signature = (preset = None, config = None, *, frames = None, strategy = None, r0 = None,
-    wind = None, seed = None, gain = None, gamma = None, magnitude = None, out = None, aot = None,
-    threads = None))]
+    wind = None, seed = None, gain = None, gamma = None, magnitude = None, burst = None, out = None,
+    aot = None, threads = None))]
 #[allow(clippy::too_many_arguments)]
 fn simulate<'py>(
     py: Python<'py>,
@@ -418,6 +418,7 @@ fn simulate<'py>(
     gain: Option<f64>,
     gamma: Option<f64>,
     magnitude: Option<f64>,
+    burst: Option<String>,
     out: Option<PathBuf>,
     aot: Option<PathBuf>,
     threads: Option<usize>,
@@ -432,6 +433,7 @@ fn simulate<'py>(
         magnitude,
         gain,
         gamma,
+        burst,
     };
     let plan = Plan::new(cfg, &overrides, "simulate()").map_err(err)?;
     let staged = out

@@ -26,9 +26,9 @@
 //! large systems its rows are split over threads kept alive between frames.
 //!
 //! **Guards**, all in passes the step makes anyway:
-//! - slopes are copied into x_k while their exponent bits are OR-tested: a frame with a NaN or an
-//!   infinite slope is *rejected*: the state and commands are held, [`Counters::rejected`] is
-//!   raised, and the matrix is not read at all;
+//! - slopes are copied into x_k while |s| ≤ [`MAX_SLOPE`] is tested: a frame with a NaN, an
+//!   infinite or an absurd (1e30) slope is *rejected*: the state and commands are held,
+//!   [`Counters::rejected`] is raised, and the matrix is not read at all;
 //! - a frame whose finite slopes still give a non-finite state (overflow) is rejected the same way;
 //! - after the leak, actuator commands are clipped to ±stroke *in the integrator state itself*
 //!   (anti-windup: the state never runs past what the mirror can do), and the clipped actuators
@@ -206,7 +206,8 @@ impl Shape {
 pub struct Counters {
     /// Frames given to `step` with the right length (rejected ones included).
     pub frames: u64,
-    /// Frames rejected (a NaN or infinite slope, or a non-finite result): commands held.
+    /// Frames rejected (a NaN, infinite or beyond-[`MAX_SLOPE`] slope, or a non-finite result):
+    /// commands held.
     pub rejected: u64,
     /// Tweeter actuator-frames clipped to stroke, in total.
     pub tweeter_clipped: u64,
@@ -680,7 +681,10 @@ impl RtDesign {
         let shape = Shape::of(matrices.dims()?);
         // Absent keys leave the strokes to the caller; present ones must be strokes.
         let stroke = |k: &str| -> Result<Option<f64>> {
-            if c.primary.iter().all(|key| !key.name.eq_ignore_ascii_case(k)) {
+            if c.primary
+                .iter()
+                .all(|key| !key.name.eq_ignore_ascii_case(k))
+            {
                 return Ok(None);
             }
             let x = c.key_f64(k)?;
@@ -800,13 +804,19 @@ fn split(rows: usize, parts: usize, b: usize) -> usize {
     (rows / 4 * b / parts) * 4
 }
 
-/// x = [s; v; 0…] and whether every slope is finite (exponent bits not all ones), in one pass.
+/// The largest |slope| a frame may hold, in the design's slope units (radians for wtao's own,
+/// pixels for some benches): beyond it a frame is a fault (a corrupt or uninitialised buffer,
+/// 1e30) and is rejected like a NaN.
+pub const MAX_SLOPE: f32 = 1e3;
+
+/// x = [s; v; 0…] and whether every slope is usable (finite and within ±[`MAX_SLOPE`]; a NaN
+/// fails the comparison), in one pass.
 fn load(x: &mut [f32], s: &[f32], v: &[f32]) -> bool {
     let (xs, rest) = x.split_at_mut(s.len());
     let mut bad = 0u32;
     for (xi, &si) in xs.iter_mut().zip(s) {
         *xi = si;
-        bad |= u32::from((!si.to_bits() & 0x7f80_0000) == 0);
+        bad |= u32::from(!(si.abs() <= MAX_SLOPE));
     }
     rest[..v.len()].copy_from_slice(v);
     bad == 0

@@ -685,8 +685,16 @@ fn locate_corruption(path: &Path) -> Option<String> {
         .find(|card| {
             let key = card.get(..8).unwrap_or("").trim();
             let mandatory = matches!(key, "BITPIX" | "NAXIS" | "PCOUNT" | "GCOUNT")
-                || key.strip_prefix("NAXIS").is_some_and(|n| n.parse::<u32>().is_ok());
-            let value = card.get(10..).unwrap_or("").split('/').next().unwrap_or("").trim();
+                || key
+                    .strip_prefix("NAXIS")
+                    .is_some_and(|n| n.parse::<u32>().is_ok());
+            let value = card
+                .get(10..)
+                .unwrap_or("")
+                .split('/')
+                .next()
+                .unwrap_or("")
+                .trim();
             mandatory && value.parse::<i64>().is_err()
         });
     Some(match (bad, error) {
@@ -696,9 +704,9 @@ fn locate_corruption(path: &Path) -> Option<String> {
             card.trim_end()
         ),
         (None, Some(e)) => format!("the header of HDU {i} at byte {end} (after {last}): {e}"),
-        (None, None) => format!(
-            "the header of HDU {i} at byte {end} (after {last}) cannot be read"
-        ),
+        (None, None) => {
+            format!("the header of HDU {i} at byte {end} (after {last}) cannot be read")
+        }
     })
 }
 

@@ -103,7 +103,12 @@ pub fn check_writable(path: &Path, flag: &str) -> Result<()> {
 /// Checks that the file system of `path` has room for `bytes` more (a run's telemetry, say);
 /// the error names `flag` and its `value`. Where the free space cannot be read, nothing is
 /// refused.
-pub fn check_space(path: &Path, bytes: u64, flag: &str, value: impl std::fmt::Display) -> Result<()> {
+pub fn check_space(
+    path: &Path,
+    bytes: u64,
+    flag: &str,
+    value: impl std::fmt::Display,
+) -> Result<()> {
     use std::os::unix::ffi::OsStrExt;
     let dir = match target(path) {
         Ok(Target::Regular(file)) => parent_dir(&file).to_path_buf(),

@@ -46,6 +46,10 @@ impl RecordLayout {
 /// Record flag: the controller rejected this frame (commands held).
 pub const FLAG_REJECTED: u32 = 1;
 
+/// Record flag: the frame repeated the previous one bit for bit (a stuck camera or pipeline):
+/// not applied again, commands held.
+pub const FLAG_REPEATED: u32 = 2;
+
 /// One frame of telemetry, borrowed.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Record<'a> {
@@ -488,7 +492,7 @@ const FITS_ROW_HEAD: usize = 20;
 /// | --- | --- | --- | --- |
 /// | `FRAME` | 1K | | the frame counter |
 /// | `LATENCY` | 1K | ns | the step's latency |
-/// | `FLAGS` | 1J | | [`FLAG_REJECTED`]: the controller rejected the frame (commands held) |
+/// | `FLAGS` | 1J | | [`FLAG_REJECTED`]: the controller rejected the frame (commands held); [`FLAG_REPEATED`]: a repeated frame, held |
 /// | `SLOPES` | n_s E | | the frame's slopes |
 /// | `TWEETER` | n_at E | m | tweeter commands after the step |
 /// | `WOOFER` | n_aw E | m | woofer commands after the step |

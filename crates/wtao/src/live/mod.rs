@@ -37,7 +37,9 @@ use std::time::{Duration, Instant};
 
 use crate::control::law::Gains;
 use crate::io::stream::{Datatype, Stream, stream_clock_ns};
-use crate::io::telemetry::{FLAG_REJECTED, RecordLayout, Telemetry, TelemetrySummary};
+use crate::io::telemetry::{
+    FLAG_REJECTED, FLAG_REPEATED, RecordLayout, Telemetry, TelemetrySummary,
+};
 use crate::optics::mirror::ActuatorGrid;
 use crate::rtc::{RtController, RtDesign, RtOptions, Strokes};
 use crate::{Error, Result};
@@ -168,8 +170,13 @@ pub struct Status {
     pub frames: u64,
     /// Frames the WFS stream published that the loop never saw (cnt0 gaps).
     pub missed: u64,
-    /// Frames the controller rejected (non-finite): mirrors held.
+    /// Frames the controller rejected (a NaN, infinite or absurd slope, `rtc::MAX_SLOPE`):
+    /// mirrors held.
     pub rejected: u64,
+    /// Frames that repeated the previous one bit for bit (a stuck camera or pipeline): not
+    /// integrated twice, mirrors held.
+    #[serde(default)]
+    pub repeated: u64,
     /// Time-outs (no frame for the time-out).
     pub timeouts: u64,
     /// Copies read again because the writer was writing.
@@ -378,6 +385,7 @@ pub fn run(
         latency: Histogram::new(),
         step: Histogram::new(),
         slopes: vec![0.0; shape.slopes],
+        previous: vec![0.0; shape.slopes],
         reference: vec![0.0; shape.slopes],
         recording: None,
         diverging: 0,
@@ -599,6 +607,8 @@ struct LoopState {
     latency: Histogram,
     step: Histogram,
     slopes: Vec<f32>,
+    /// The previous frame's slopes as read, to tell a repeated frame.
+    previous: Vec<f32>,
     reference: Vec<f32>,
     recording: Option<Recording>,
     diverging: u64,
@@ -613,6 +623,17 @@ impl LoopState {
         guard: &Guard,
         events: &mut dyn FnMut(Event),
     ) -> Result<u32> {
+        // A frame equal to the last bit for bit is a stuck source, not a measurement.
+        let same = self
+            .slopes
+            .iter()
+            .zip(&self.previous)
+            .all(|(a, b)| a.to_bits() == b.to_bits());
+        if same && self.status.frames > 0 {
+            self.status.repeated += 1;
+            return Ok(FLAG_REPEATED);
+        }
+        self.previous.copy_from_slice(&self.slopes);
         if let Some(r) = self.recording.as_mut() {
             for (acc, &s) in self.reference.iter_mut().zip(&self.slopes) {
                 *acc += s;

@@ -102,6 +102,114 @@ pub struct Options {
     pub psf_oversampling: usize,
     /// The diffractive sensor's camera; `None`: the geometric sensor.
     pub lenslets: Option<Lenslets>,
+    /// A seeing burst during the run, if any.
+    pub burst: Option<Burst>,
+}
+
+/// A seeing burst: from frame `start`, for `frames` frames, the Fried parameter drops to
+/// `r0_m`: the turbulence's optical path is scaled by (r0 / r0_burst)^(5/6) (same screens, the
+/// Kolmogorov structure function D(r) = 6.88 (r/r0)^(5/3) at the burst's r0).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Burst {
+    /// r0 during the burst, m at 500 nm.
+    pub r0_m: f64,
+    /// First frame of the burst.
+    pub start: usize,
+    /// Frames it lasts.
+    pub frames: usize,
+}
+
+impl Burst {
+    /// Parses `R0:START_S:DURATION_S` (m, s, s) at `rate_hz`; errors name `flag`.
+    pub fn parse(flag: &str, text: &str, rate_hz: f64) -> Result<Burst> {
+        let form = "must be R0:START:DURATION (m at 500 nm, s, s), e.g. 0.03:1.0:0.5";
+        let v: Vec<f64> = text
+            .split(':')
+            .map(|t| t.trim().parse::<f64>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|_| Error::invalid(flag, text, form))?;
+        let [r0_m, start_s, duration_s] = v[..] else {
+            return Err(Error::invalid(flag, text, form));
+        };
+        let (lo, hi) = crate::atmosphere::R0_RANGE_M;
+        if !(r0_m >= lo && r0_m <= hi) {
+            return Err(Error::invalid(
+                flag,
+                text,
+                format!("its r0 must be from {lo} to {hi} m"),
+            ));
+        }
+        if !(start_s >= 0.0 && duration_s > 0.0 && (start_s + duration_s).is_finite()) {
+            return Err(Error::invalid(
+                flag,
+                text,
+                "its start must be >= 0 s and its duration > 0 s",
+            ));
+        }
+        Ok(Burst {
+            r0_m,
+            start: (start_s * rate_hz).round() as usize,
+            frames: ((duration_s * rate_hz).round() as usize).max(1),
+        })
+    }
+
+    /// The factor on the optical path at frame `k` of a run at `r0_m`.
+    fn scale(&self, k: usize, r0_m: f64) -> f64 {
+        if (self.start..self.start + self.frames).contains(&k) {
+            (r0_m / self.r0_m).powf(5.0 / 6.0)
+        } else {
+            1.0
+        }
+    }
+}
+
+/// How the loop came back from a [`Burst`] (`summary.json` `"burst"`).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Recovery {
+    /// The burst.
+    pub burst: Burst,
+    /// Residual RMS over the settled frames before the burst (at most 500), nm.
+    pub residual_before_nm: f64,
+    /// Residual RMS during the burst, nm.
+    pub residual_during_nm: f64,
+    /// Frames after the burst until the residual, averaged over the next
+    /// [`Recovery::WINDOW`] frames, is back within 10% of its level before; `None` if never.
+    pub frames_to_recover: Option<usize>,
+    /// Actuator-frames clipped during the burst (both mirrors).
+    pub clipped_during: usize,
+    /// Actuator-frames clipped from the recovery to the end of the run (both mirrors).
+    pub clipped_after: usize,
+}
+
+impl Recovery {
+    /// Frames of the moving RMS that decides the recovery.
+    pub const WINDOW: usize = 20;
+
+    /// The recovery from `burst` in `frames`, or `None` when the run has no settled frame before
+    /// it or ends during it.
+    pub fn measure(frames: &[FrameStats], burst: Burst, settle: usize) -> Option<Recovery> {
+        let end = burst.start + burst.frames;
+        if burst.start <= settle || end >= frames.len() {
+            return None;
+        }
+        let quad = |f: &[FrameStats]| {
+            (f.iter().map(|s| s.residual_rms_m.powi(2)).sum::<f64>() / f.len() as f64).sqrt()
+        };
+        let before = quad(&frames[settle.max(burst.start.saturating_sub(500))..burst.start]);
+        let clipped = |f: &[FrameStats]| -> usize {
+            f.iter().map(|s| s.tweeter_clipped + s.woofer_clipped).sum()
+        };
+        let back = (end..frames.len().saturating_sub(Self::WINDOW))
+            .find(|&k| quad(&frames[k..k + Self::WINDOW]) <= 1.1 * before);
+        Some(Recovery {
+            burst,
+            residual_before_nm: before * 1e9,
+            residual_during_nm: quad(&frames[burst.start..end]) * 1e9,
+            frames_to_recover: back.map(|k| k - end),
+            clipped_during: clipped(&frames[burst.start..end]),
+            clipped_after: back.map_or(0, |k| clipped(&frames[k..])),
+        })
+    }
 }
 
 impl Options {
@@ -119,6 +227,7 @@ impl Options {
             psf_every: 5,
             psf_oversampling: 2,
             lenslets: None,
+            burst: None,
         }
     }
 
@@ -235,6 +344,8 @@ pub struct Summary {
     pub interrupted: bool,
     /// Where the loop diverged ([`Divergence::find`]), or `None` (`null`).
     pub diverged: Option<Divergence>,
+    /// How the loop came back from the run's seeing burst, if it had one.
+    pub burst: Option<Recovery>,
 }
 
 /// A diverged loop: from `frame` on, the residual stayed above [`Divergence::RATIO`] times the
@@ -561,8 +672,15 @@ impl<'d> Simulation<'d> {
             &mut self.residual,
         );
         let (plant, surface) = (&self.plant, &mut self.tweeter_surface);
+        let burst = self
+            .options
+            .burst
+            .map_or(1.0, |b| b.scale(self.k, self.r0_m));
         let mut air_and_woofer = || -> Result<()> {
             atmosphere.opd_at(t, pupil, disturbance)?;
+            if burst != 1.0 {
+                disturbance.iter_mut().for_each(|d| *d *= burst);
+            }
             residual.copy_from_slice(disturbance);
             design
                 .woofer
@@ -844,6 +962,9 @@ impl<'d> Simulation<'d> {
             stage_us_per_frame,
             interrupted: o.frames < self.options.frames,
             diverged: Divergence::find(&frames),
+            burst: o
+                .burst
+                .and_then(|b| Recovery::measure(&frames, b, o.settle_frames)),
         };
         let rate = 1.0 / self.period;
         let spectra = SharedSpectra {
@@ -1080,6 +1201,52 @@ wind_speed_mps = 10.0
             last > 0.5 * s.fighting_peak_nm,
             "{last} vs peak {}",
             s.fighting_peak_nm
+        );
+    }
+
+    #[test]
+    fn the_loop_recovers_from_a_seeing_burst_and_nothing_stays_clipped() {
+        // r0 0.1 → 0.025 m for 0.3 s (the factor on the optical path is 4^(5/6) = 3.17).
+        let (d, atm) = small(1e-5, 0.99);
+        let mut o = Options::new(1200);
+        o.settle_frames = 100;
+        o.psf_every = 10;
+        o.burst = Some(Burst::parse("--burst", "0.025:0.5:0.3", 1000.0).unwrap());
+        let out = Simulation::new(&d, &atm, o)
+            .unwrap()
+            .run(|_| ControlFlow::Continue(()))
+            .unwrap();
+        let r = out.summary.burst.expect("a recovery");
+        assert_eq!((r.burst.start, r.burst.frames), (500, 300));
+        // The open loop is 3.17 times stronger during the burst; so, roughly, is the residual.
+        let open = |a: usize, b: usize| {
+            (out.frames[a..b]
+                .iter()
+                .map(|f| f.open_loop_rms_m.powi(2))
+                .sum::<f64>()
+                / (b - a) as f64)
+                .sqrt()
+        };
+        let ratio = open(500, 800) / open(400, 500);
+        assert!(
+            ratio > 2.0,
+            "the burst did not strengthen the turbulence: {ratio}"
+        );
+        assert!(r.residual_during_nm > 2.0 * r.residual_before_nm, "{r:?}");
+        let back = r.frames_to_recover.expect("recovered");
+        assert!(back < 50, "{back} frames to recover: {r:?}");
+        assert_eq!(r.clipped_after, 0, "{r:?}");
+        assert!(
+            Burst::parse("--burst", "0.03:1", 1000.0)
+                .unwrap_err()
+                .to_string()
+                .contains("--burst")
+        );
+        assert!(
+            Burst::parse("--burst", "1e-9:1:1", 1000.0)
+                .unwrap_err()
+                .to_string()
+                .contains("r0")
         );
     }
 

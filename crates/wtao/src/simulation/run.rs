@@ -49,6 +49,8 @@ pub struct Overrides {
     pub gain: Option<f64>,
     /// Integrator leak of both mirrors (`[control].gamma`).
     pub gamma: Option<f64>,
+    /// A seeing burst, `R0:START:DURATION` (m at 500 nm, s, s): [`crate::simulation::Burst`].
+    pub burst: Option<String>,
 }
 
 impl Overrides {
@@ -110,6 +112,8 @@ pub struct Plan {
     pub strategies: Vec<Strategy>,
     /// Frames per run.
     pub frames: usize,
+    /// The seeing burst of each run, if any.
+    pub burst: Option<crate::simulation::Burst>,
 }
 
 impl Plan {
@@ -152,7 +156,13 @@ impl Plan {
         if let Some(seed) = o.seed {
             atmosphere.seed = seed;
         }
+        let burst = o
+            .burst
+            .as_deref()
+            .map(|t| crate::simulation::Burst::parse("burst", t, config.control.rate_hz))
+            .transpose()?;
         Ok(Plan {
+            burst,
             frames: o.frames.unwrap_or(config.simulation.frames),
             config,
             atmosphere,
@@ -205,6 +215,7 @@ impl Plan {
         o.psf_every = sim.psf_every;
         o.slope_noise_rad = self.config.sensor.slope_noise_rad;
         o.lenslets = lenslets;
+        o.burst = self.burst;
         o
     }
 }
