@@ -158,6 +158,13 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             path.display()
         )));
     }
+    // Ctrl-C ends the run at the current frame: the report and telemetry cover the frames run.
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        // A handler may already be installed (tests calling twice); then Ctrl-C just kills.
+        let _ = ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed));
+    }
     // The report is written in a hidden folder beside --out and swapped in whole at the end: a
     // run that fails or is interrupted before it has statistics leaves the previous one intact.
     let staged = StagedFolder::begin(&args.out, "--out")?;
@@ -165,13 +172,6 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
     let aot = args.aot.as_deref().map(|p| staged.place(p, &args.out));
     if let Some(path) = &aot {
         check_writable(path, "--aot")?;
-    }
-    // Ctrl-C ends the run at the current frame: the report and telemetry cover the frames run.
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        // A handler may already be installed (tests calling twice); then Ctrl-C just kills.
-        let _ = ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed));
     }
     if let (Some(note), false) = (plan.settle_note(), args.json) {
         eprintln!("note: {note}");

@@ -215,40 +215,33 @@ impl StateSpace {
 
     /// The eigenvalues of T with their controllability from the sensor input G.
     ///
-    /// The state mixes two units: mirror metres (actuators, modes, the filter) and slopes (the
-    /// delay line and the input), whose ratio |H A†| is 1e5–1e7 in physical units. The analysis
-    /// is done in slopes of u = max |H A†| (the similarity D⁻¹ T D with D = diag(1, …, u, …) and
-    /// the input G u), where every block of T and G is of order one; eigenvalues and
-    /// controllability do not depend on units, so only the rank decisions' tolerance sees it.
+    /// The state mixes three units: actuator commands, mode coefficients (the filter v) and
+    /// slopes (the delay line and the input), whose ratios (|A|, |H A†|) are far from one in
+    /// physical units. The analysis is done on D⁻¹ T D with input D⁻¹ G u, where D holds each
+    /// state's unit: 1 for commands, 1/a for modes (a = max |A_t M_t C_wtᵀ|) and u = max |H A†|
+    /// for slopes, so that every block of T and G is of order one. Eigenvalues and controllability
+    /// do not depend on units (a similarity); only the rank decisions' tolerance sees them.
     pub fn spectrum(&self) -> Result<Spectrum> {
-        let mut t = self.closed_loop();
-        let d = self.layout.delay.clone();
-        let slopes_per_metre = if d.is_empty() {
+        let l = &self.layout;
+        let unit = |x: f64| if x.is_finite() && x > 0.0 { x } else { 1.0 };
+        let block = |m: &Mat<f64>, rows: &std::ops::Range<usize>, cols: &std::ops::Range<usize>| {
+            m.submatrix(rows.start, cols.start, rows.len(), cols.len())
+                .norm_max()
+        };
+        let u = unit(if l.delay.is_empty() {
             self.c.norm_max()
         } else {
-            self.f.submatrix(d.start, 0, d.len(), d.start).norm_max()
-        };
-        let u = if slopes_per_metre.is_finite() && slopes_per_metre > 0.0 {
-            slopes_per_metre
-        } else {
-            1.0
-        };
-        for j in 0..t.ncols() {
-            for i in d.clone() {
-                t[(i, j)] /= u;
-            }
-        }
-        for i in 0..t.nrows() {
-            for j in d.clone() {
-                t[(i, j)] *= u;
-            }
-        }
-        let mut g = &self.g * u;
-        for j in 0..g.ncols() {
-            for i in d.clone() {
-                g[(i, j)] /= u;
-            }
-        }
+            block(&self.f, &l.delay, &(0..l.delay.start))
+        });
+        let a = unit(block(&self.f, &l.tweeter, &l.filter));
+        let mut d = vec![1.0; self.f.nrows()];
+        d[l.filter.clone()].iter_mut().for_each(|x| *x = 1.0 / a);
+        d[l.delay.clone()].iter_mut().for_each(|x| *x = u);
+        let t = self.closed_loop();
+        let t = Mat::from_fn(t.nrows(), t.ncols(), |i, j| t[(i, j)] * d[j] / d[i]);
+        let g = Mat::from_fn(self.g.nrows(), self.g.ncols(), |i, j| {
+            self.g[(i, j)] * u / d[i]
+        });
         Spectrum::analyse(t.as_ref(), g.as_ref())
     }
 }
@@ -928,45 +921,55 @@ mod tests {
 
     #[test]
     fn the_verdict_and_radius_do_not_depend_on_units() {
-        // One shared mode in unit matrices, and the same loop with actuator commands in other
-        // units (A × 1e-3 and × 1e2) and slopes of 1e7 per metre of mode (H × 1e7, H† × 1e-7).
+        // One shared mode in unit matrices, and the same loop in other units: mode coefficients
+        // in nm (A × 1e-9 on both mirrors: metres of command per nm), slopes in arcsec (H × 206265
+        // per m of mode, so H × 2.06e-4 per nm), and commands in µm with slopes of 1e7 per unit.
         let unit = Matrices::shared_mode();
-        let mut physical = Matrices::shared_mode();
-        physical.a_t = &unit.a_t * 1e-3;
-        physical.a_w = &unit.a_w * 1e2;
-        physical.h_t = &unit.h_t * 1e7;
-        physical.h_w = &unit.h_w * 1e7;
-        physical.recon = &unit.recon * 1e-7;
-        for delay in 0..=2 {
-            for gain in [0.4, 0.9, 1.6] {
-                let mut p = LoopParams::figure3();
-                p.delay = delay;
-                p.gains.gain_tweeter = gain;
-                p.gains.gain_woofer = gain;
-                p.gains.gamma_tweeter = 0.99;
-                p.gains.gamma_woofer = 0.99;
-                let a = StateSpace::new(&unit, &p).unwrap().spectrum().unwrap();
-                let b = StateSpace::new(&physical, &p).unwrap().spectrum().unwrap();
-                let (ra, rb) = (
-                    a.controllable_spectral_radius(),
-                    b.controllable_spectral_radius(),
-                );
-                assert!(
-                    (ra - rb).abs() < 1e-9 * ra.max(1.0),
-                    "delay {delay}, g {gain}: {ra} vs {rb}"
-                );
-                assert!(
-                    ra > 0.5,
-                    "delay {delay}, g {gain}: the input reaches the loop ({ra})"
-                );
-                assert_eq!(a.stable(), b.stable(), "delay {delay}, g {gain}");
-                let controllable =
-                    |s: &Spectrum| s.eigenvalues.iter().filter(|e| e.controllable).count();
-                assert_eq!(
-                    controllable(&a),
-                    controllable(&b),
-                    "delay {delay}, g {gain}"
-                );
+        let units = |a: f64, h: f64| {
+            let mut m = Matrices::shared_mode();
+            m.a_t = &unit.a_t * a;
+            m.a_w = &unit.a_w * a;
+            m.h_t = &unit.h_t * h;
+            m.h_w = &unit.h_w * h;
+            m.recon = &unit.recon * (1.0 / h);
+            m
+        };
+        for physical in [
+            units(1e-9, 206265.0 * 1e-9),
+            units(1e6, 1e7),
+            units(1e-7, 1e5),
+        ] {
+            for delay in 0..=2 {
+                for gain in [0.4, 0.9, 1.6] {
+                    let mut p = LoopParams::figure3();
+                    p.delay = delay;
+                    p.gains.gain_tweeter = gain;
+                    p.gains.gain_woofer = gain;
+                    p.gains.gamma_tweeter = 0.99;
+                    p.gains.gamma_woofer = 0.99;
+                    let a = StateSpace::new(&unit, &p).unwrap().spectrum().unwrap();
+                    let b = StateSpace::new(&physical, &p).unwrap().spectrum().unwrap();
+                    let (ra, rb) = (
+                        a.controllable_spectral_radius(),
+                        b.controllable_spectral_radius(),
+                    );
+                    assert!(
+                        (ra - rb).abs() < 1e-9 * ra.max(1.0),
+                        "delay {delay}, g {gain}: {ra} vs {rb}"
+                    );
+                    assert!(
+                        ra > 0.5,
+                        "delay {delay}, g {gain}: the input reaches the loop ({ra})"
+                    );
+                    assert_eq!(a.stable(), b.stable(), "delay {delay}, g {gain}");
+                    let controllable =
+                        |s: &Spectrum| s.eigenvalues.iter().filter(|e| e.controllable).count();
+                    assert_eq!(
+                        controllable(&a),
+                        controllable(&b),
+                        "delay {delay}, g {gain}"
+                    );
+                }
             }
         }
     }

@@ -436,7 +436,8 @@ mod design_file {
         let dir = tempfile::tempdir().unwrap();
         let missing = dir.path().join("none.fits");
         let e = RtDesign::read(&missing).unwrap_err();
-        assert!(matches!(e, Error::Io { .. }), "{e}");
+        // A missing input is the input's fault (exit 2), named.
+        assert!(matches!(e, Error::Fits { .. }), "{e}");
         assert!(e.to_string().contains("none.fits"), "{e}");
 
         let path = dir.path().join("design.fits");

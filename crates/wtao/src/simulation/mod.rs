@@ -1212,26 +1212,31 @@ wind_speed_mps = 10.0
         o.settle_frames = 100;
         o.psf_every = 10;
         o.burst = Some(Burst::parse("--burst", "0.025:0.5:0.3", 1000.0).unwrap());
-        let out = Simulation::new(&d, &atm, o)
-            .unwrap()
-            .run(|_| ControlFlow::Continue(()))
-            .unwrap();
+        let run = |o: Options| {
+            Simulation::new(&d, &atm, o)
+                .unwrap()
+                .run(|_| ControlFlow::Continue(()))
+                .unwrap()
+        };
+        let out = run(o);
+        let calm = run(Options { burst: None, ..o });
         let r = out.summary.burst.expect("a recovery");
         assert_eq!((r.burst.start, r.burst.frames), (500, 300));
-        // The open loop is 3.17 times stronger during the burst; so, roughly, is the residual.
-        let open = |a: usize, b: usize| {
-            (out.frames[a..b]
-                .iter()
-                .map(|f| f.open_loop_rms_m.powi(2))
-                .sum::<f64>()
-                / (b - a) as f64)
-                .sqrt()
-        };
-        let ratio = open(500, 800) / open(400, 500);
-        assert!(
-            ratio > 2.0,
-            "the burst did not strengthen the turbulence: {ratio}"
-        );
+        assert!(calm.summary.burst.is_none());
+        // The same screens, their optical path 4^(5/6) = 3.17 times larger during the burst only.
+        let open = |x: &Outcome, k: usize| x.frames[k].open_loop_rms_m;
+        for k in [499, 500, 650, 799, 800] {
+            let want = if (500..800).contains(&k) {
+                4f64.powf(5.0 / 6.0)
+            } else {
+                1.0
+            };
+            let ratio = open(&out, k) / open(&calm, k);
+            assert!(
+                (ratio - want).abs() < 1e-9,
+                "frame {k}: {ratio} against {want}"
+            );
+        }
         assert!(r.residual_during_nm > 2.0 * r.residual_before_nm, "{r:?}");
         let back = r.frames_to_recover.expect("recovered");
         assert!(back < 50, "{back} frames to recover: {r:?}");
