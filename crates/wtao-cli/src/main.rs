@@ -2,6 +2,7 @@
 
 mod bench_cmd;
 mod commands;
+mod display_cmd;
 mod live_cmd;
 mod presets_cmd;
 mod simulate_cmd;
@@ -93,6 +94,9 @@ enum Command {
     Run(live_cmd::RunArgs),
     /// Talk to a running `wtao run`: status, open, close, gain, leak, zero, reference, stop.
     Ctl(live_cmd::CtlArgs),
+    /// The operator's page in the browser (127.0.0.1): a running loop live from its streams, or a
+    /// telemetry file replayed; slopes, mirror maps, time series, shared-mode PSDs, ctl buttons.
+    Display(display_cmd::DisplayArgs),
     /// Write one von Kármán phase screen (FFT with subharmonics) as a FITS image, radians at 500 nm.
     PhaseScreen(simulate_cmd::PhaseScreenArgs),
     /// Time response of a shared mode to a step plus a sinusoid (the paper's Figure 3).

@@ -25,6 +25,7 @@
 
 pub mod camera;
 pub mod ctl;
+pub mod display;
 pub mod latency;
 pub mod pixels;
 pub mod realtime;

@@ -807,7 +807,7 @@ pub fn lenslets(cfg: &LensletsConfig, design: &Design) -> Result<Lenslets> {
 }
 
 /// (peak, RMS) of |command| / stroke.
-fn stroke_use(commands: &[f64], stroke: &[f64]) -> (f64, f64) {
+pub(crate) fn stroke_use(commands: &[f64], stroke: &[f64]) -> (f64, f64) {
     let mut peak = 0.0f64;
     let mut ss = 0.0;
     for (a, s) in commands.iter().zip(stroke) {
@@ -836,14 +836,14 @@ fn welch_segment(n: usize) -> usize {
 }
 
 /// The frequencies of [`welch_sum`]: k·rate/L for k = 1 … L/2.
-fn welch_frequencies(n: usize, rate: f64) -> Vec<f64> {
+pub(crate) fn welch_frequencies(n: usize, rate: f64) -> Vec<f64> {
     let l = welch_segment(n);
     (1..=l / 2).map(|k| k as f64 * rate / l as f64).collect()
 }
 
 /// One-sided Welch PSD (Hann window, half-overlapping segments, mean removed per segment), summed
 /// over the series, without the zero frequency; units of the series² per Hz.
-fn welch_sum(series: &[Vec<f64>], rate: f64) -> Vec<f64> {
+pub(crate) fn welch_sum(series: &[Vec<f64>], rate: f64) -> Vec<f64> {
     let n = series.first().map_or(0, Vec::len);
     let l = welch_segment(n);
     let mut psd = vec![0.0; l / 2];

@@ -75,6 +75,54 @@ pub fn write_frames_csv(path: &Path, out: &Outcome, period_s: f64) -> Result<()>
     })
 }
 
+/// Reads a `frames.csv` written by [`write_frames_csv`]: its columns (the names of its header)
+/// with each row's value, NaN where a cell is empty (not measured). A file with another header
+/// or a cell that is not a number is an error naming the file and the line.
+pub fn read_frames_csv(path: &Path) -> Result<Vec<(String, Vec<f64>)>> {
+    let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let bad = |line: usize, problem: String| Error::Io {
+        path: path.to_path_buf(),
+        source: std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("line {line}: {problem}"),
+        ),
+    };
+    let mut lines = text.lines();
+    let header = lines.next().unwrap_or_default();
+    if header != FRAMES_CSV_HEADER {
+        return Err(bad(
+            1,
+            format!("header {header:?} is not that of a wtao frames.csv ({FRAMES_CSV_HEADER})"),
+        ));
+    }
+    let mut columns: Vec<(String, Vec<f64>)> = header
+        .split(',')
+        .map(|n| (n.to_string(), Vec::new()))
+        .collect();
+    for (i, line) in lines.enumerate().filter(|(_, l)| !l.is_empty()) {
+        let cells: Vec<&str> = line.split(',').collect();
+        if cells.len() != columns.len() {
+            return Err(bad(
+                i + 2,
+                format!("{} cells, the header has {}", cells.len(), columns.len()),
+            ));
+        }
+        for ((_, column), cell) in columns.iter_mut().zip(cells) {
+            let value = if cell.is_empty() {
+                f64::NAN
+            } else {
+                cell.parse()
+                    .map_err(|_| bad(i + 2, format!("{cell:?} is not a number")))?
+            };
+            column.push(value);
+        }
+    }
+    Ok(columns)
+}
+
 /// `psf.fits`: the long-exposure PSF (HDU `PSF`, peak of the diffraction-limited PSF = 1) and
 /// the diffraction-limited one (`PSF_DL`), with the strategy, wavelength, pixel and Strehl in
 /// the primary header.
@@ -144,4 +192,38 @@ pub fn strategy_folder(
     let dir = out.join(strategy.name());
     prepare_folder(&dir, flag)?;
     Ok(dir)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_csv_reads_back_its_columns_with_empty_cells_as_nan() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("frames.csv");
+        std::fs::write(
+            &path,
+            format!(
+                "{FRAMES_CSV_HEADER}\n0,0.000000,81.5000,900.0,0.25,0.1,0.1,0.05,0,0,,0\n\
+                 1,0.001000,79.2500,901.0,0.26,0.1,0.1,0.05,3,0,0.00000,1\n"
+            ),
+        )
+        .unwrap();
+        let columns = read_frames_csv(&path).unwrap();
+        let col = |n: &str| &columns.iter().find(|(c, _)| c == n).unwrap().1;
+        assert_eq!(col("residual_rms_nm"), &vec![81.5, 79.25]);
+        assert_eq!(col("tweeter_clipped"), &vec![0.0, 3.0]);
+        assert!(col("fighting_nm")[0].is_nan());
+        std::fs::write(&path, "frame,x\n0,1\n").unwrap();
+        let e = read_frames_csv(&path).unwrap_err().to_string();
+        assert!(e.contains("frames.csv") && e.contains("header"), "{e}");
+        std::fs::write(
+            &path,
+            format!("{FRAMES_CSV_HEADER}\n0,a,1,1,1,1,1,1,1,1,1,1\n"),
+        )
+        .unwrap();
+        let e = read_frames_csv(&path).unwrap_err().to_string();
+        assert!(e.contains("line 2") && e.contains("\"a\""), "{e}");
+    }
 }
