@@ -126,9 +126,12 @@ function arrow(ctx, x0, y0, x1, y1, cell) {
 
 const AXIS = { stroke: "#aab2bd", grid: { stroke: "#2b3038" }, ticks: { stroke: "#2b3038" } };
 
-function timeChart(el, yLabel, series, extraAxes, width) {
+// Chart width: the panel's, less its padding.
+const widthOf = (el) => Math.max(280, el.parentElement.clientWidth - 18);
+
+function timeChart(el, yLabel, series, extraAxes) {
   const opts = {
-    width: width || 540, height: 200,
+    width: widthOf(el), height: 190,
     scales: { x: { time: false } },
     axes: [{ ...AXIS, label: "time before this frame (s)" }, { ...AXIS, label: yLabel, size: 60 }]
       .concat(extraAxes || []),
@@ -142,7 +145,7 @@ function timeChart(el, yLabel, series, extraAxes, width) {
 function psdChart(el) {
   const crossover = info.geometry.crossover_hz;
   const opts = {
-    width: 1110, height: 260,
+    width: widthOf(el), height: 250,
     scales: { x: { time: false, distr: 3 }, y: { distr: 3 } },
     axes: [{ ...AXIS, label: "frequency (Hz)" },
            { ...AXIS, label: "PSD (nm² / Hz)", size: 70, values: (u, v) => v.map((x) => x.toExponential(0)) }],
@@ -170,7 +173,7 @@ function makeCharts() {
              { label: "slopes (µrad)", stroke: SLOPE, width: 1, scale: "urad", value: (u, v) => fmt(v, 3) }]
           : [{ label: "slopes (µrad)", stroke: SLOPE, width: 1.5, value: (u, v) => fmt(v, 3) }],
     known ? [{ ...AXIS, scale: "urad", side: 1, label: "slope RMS (µrad)", size: 60, grid: { show: false } }] : []);
-  charts.stroke = timeChart($("chart-stroke"), "peak stroke (% of stroke)",
+  charts.stroke = timeChart($("chart-stroke"), "peak stroke (%)",
     [{ label: "tweeter (%)", stroke: TWEETER, width: 1.5, value: (u, v) => fmt(v, 2) },
      { label: "woofer (%)", stroke: WOOFER, width: 1.5, value: (u, v) => fmt(v, 2) }]);
   charts.clipped = timeChart($("chart-clipped"), "actuators clipped",
@@ -228,7 +231,7 @@ function showState(u) {
       state.textContent = (st.closed ? "closed" : "open") + (st.guard ? ` (${st.guard})` : "");
       state.className = st.closed ? "closed" : "open";
       const l = st.latency;
-      $("latency").textContent = `p50 ${fmt(l.p50_us, 1)} µs, p99 ${fmt(l.p99_us, 1)} µs, max ${fmt(l.max_us, 1)} µs`;
+      $("latency").textContent = `p50 ${fmt(l.p50_us, 1)} · p99 ${fmt(l.p99_us, 1)} · max ${fmt(l.max_us, 0)} µs`;
       $("missed").textContent = String(st.missed);
       $("rejected").textContent = String(st.rejected);
       $("loop-frames").textContent = String(st.frames);
@@ -242,8 +245,8 @@ function showState(u) {
   } else {
     state.textContent = s.rejected ? "frame rejected (mirrors held)" : "replay";
     state.className = "";
-    $("latency").textContent = isFinite(s.latency_us) && s.latency_us !== null
-      ? `${fmt(s.latency_us, 1)} µs (this frame's step)` : "–";
+    $("latency").textContent = s.latency_us !== null && isFinite(s.latency_us)
+      ? `${fmt(s.latency_us, 1)} µs (this frame)` : "– (not in the file)";
     $("missed").textContent = String(u.totals.missing);
     $("rejected").textContent = String(u.totals.rejected);
     $("loop-frames").textContent = String(u.totals.frames);
@@ -355,6 +358,9 @@ async function main() {
   document.title = `wtao display · ${info.mode}`;
   wire();
   makeCharts();
+  window.addEventListener("resize", () => {
+    for (const c of Object.values(charts)) c.setSize({ width: widthOf(c.root.parentElement), height: c.height });
+  });
   tick();
 }
 

@@ -234,7 +234,7 @@ pub struct Frame {
     pub rejected: bool,
     /// Residual RMS, nm, where known (a simulation's frames.csv); NaN elsewhere.
     pub residual_rms_nm: f64,
-    /// The loop's latency for this frame, µs, where known (telemetry); NaN elsewhere.
+    /// The loop's latency for this frame, µs, where known (`wtao run --telemetry`); NaN elsewhere.
     pub latency_us: f64,
     /// The camera frame the slopes came from (`--input pixels`), row-major.
     pub camera: Option<Vec<f32>>,
@@ -693,7 +693,12 @@ impl Replay {
                     .as_ref()
                     .and_then(|m| m.get(&r.frame).copied())
                     .unwrap_or(f64::NAN),
-                latency_us: f64::from(r.latency_ns) * 1e-3,
+                // wtao simulate records no latency (0): not known.
+                latency_us: if r.latency_ns > 0 {
+                    f64::from(r.latency_ns) * 1e-3
+                } else {
+                    f64::NAN
+                },
                 camera: None,
             });
         })?;
@@ -905,5 +910,257 @@ impl LiveStreams {
             latency_us: f64::NAN,
             camera: self.camera.as_mut().map(|c| c.frame_mut().to_vec()),
         }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::io::stream::Datatype;
+
+    /// The small test system's design file in `dir`, and the design.
+    fn small(dir: &Path) -> (Arc<DisplayDesign>, crate::design::Design) {
+        let (design, _) = crate::simulation::tests::small(1e-5, 0.99);
+        let path = dir.join("design.fits");
+        design.write_fits(&path).unwrap();
+        (Arc::new(DisplayDesign::read(&path).unwrap()), design)
+    }
+
+    fn frame(d: &DisplayDesign, k: u64, tweeter: Vec<f32>, woofer: Vec<f32>) -> Frame {
+        Frame {
+            frame: k,
+            time_s: k as f64 * 1e-3,
+            slopes: (0..d.slopes()).map(|i| i as f32 * 1e-7).collect(),
+            tweeter,
+            woofer,
+            rejected: false,
+            residual_rms_nm: f64::NAN,
+            latency_us: f64::NAN,
+            camera: None,
+        }
+    }
+
+    #[test]
+    fn display_design_has_the_lattices_strokes_crossover_and_shared_projections() {
+        let dir = tempfile::tempdir().unwrap();
+        let (d, design) = small(dir.path());
+        let g = d.geometry();
+        assert_eq!((g.lenslets, g.tweeter.side, g.woofer.side), (8, 12, 5));
+        assert_eq!(2 * g.valid.len(), design.sensor.n_slopes());
+        assert_eq!(g.tweeter.stroke_um, 10.0);
+        assert_eq!(g.crossover_hz, design_crossover_hz(&design.params));
+        assert_eq!(g.shared_modes, design.woofer_modes.a().ncols());
+        // A woofer mode pattern on the woofer projects back onto that mode (A_w† A_w = I); its
+        // tweeter fit A_t C_wtᵀ-part on the tweeter onto M_w C_wt of it.
+        let n = g.shared_modes;
+        let mut c = vec![0.0; n];
+        c[2] = 1e-7;
+        let a_w = design.woofer_modes.a();
+        let woofer: Vec<f32> = (0..a_w.nrows())
+            .map(|i| (a_w[(i, 2)] * 1e-7) as f32)
+            .collect();
+        let a_t = design.tweeter_modes.a();
+        let tweeter: Vec<f32> = (0..a_t.nrows())
+            .map(|i| (a_t[(i, 2)] * 1e-7) as f32)
+            .collect();
+        let mut t = Trace::new(d.clone(), None);
+        t.push(&frame(&d, 0, tweeter, woofer)).unwrap();
+        for (j, (&w, &want)) in t.shared_w.iter().zip(&c).enumerate() {
+            assert!((w - want).abs() < 1e-12, "woofer mode {j}: {w}");
+        }
+        let m = &design.matrices;
+        let want_t: Vec<f64> = (0..n).map(|i| (&m.m_w * &m.c_wt)[(i, 2)] * 1e-7).collect();
+        for (j, (&v, &want)) in t.shared_t.iter().zip(&want_t).enumerate() {
+            assert!(
+                (v - want).abs() < 1e-12,
+                "tweeter's part of woofer mode {j}: {v}"
+            );
+        }
+    }
+
+    #[test]
+    fn display_trace_counts_stroke_clips_gaps_and_rejections() {
+        let dir = tempfile::tempdir().unwrap();
+        let (d, _) = small(dir.path());
+        let g = d.geometry().clone();
+        let (at, aw) = (g.tweeter.actuators, g.woofer.actuators);
+        let mut t = Trace::new(d.clone(), None);
+        let mut tweeter = vec![0.0f32; at];
+        tweeter[7] = 1e-5; // at its stroke, as the controller clips it (f32)
+        tweeter[9] = -0.5e-5;
+        let mut f = frame(&d, 10, tweeter.clone(), vec![0.25e-5; aw]);
+        t.push(&f).unwrap();
+        (f.frame, f.time_s) = (11, 0.011);
+        f.rejected = true;
+        t.push(&f).unwrap();
+        (f.frame, f.time_s) = (14, 0.014); // 12 and 13 missing
+        f.rejected = false;
+        f.tweeter[7] = 0.999e-5;
+        t.push(&f).unwrap();
+        let s0 = t.sample(0).unwrap();
+        assert!((s0.tweeter_peak - 1.0).abs() < 1e-7, "{}", s0.tweeter_peak);
+        assert_eq!(s0.tweeter_clipped, 1);
+        assert!((s0.woofer_peak - 0.25).abs() < 1e-6);
+        assert_eq!(s0.woofer_clipped, 0);
+        let u0 = t
+            .update(0, &frame(&d, 10, tweeter, vec![0.25e-5; aw]))
+            .unwrap();
+        let site = g.tweeter.sites.iter().position(|&a| a == 7).unwrap();
+        assert_eq!(u0.tweeter.saturated, vec![site]);
+        assert_eq!(u0.tweeter.map_um[site], 10.0);
+        let n_valid = g.valid.len();
+        assert_eq!(u0.slopes_x_urad.len(), n_valid);
+        assert!((u0.slopes_y_urad[0] - n_valid as f32 * 0.1).abs() < 1e-5);
+        let u = t.update(2, &f).unwrap();
+        assert_eq!(u.sample.gap, 2);
+        assert_eq!(u.sample.tweeter_clipped, 0);
+        assert_eq!(
+            (
+                u.totals.frames,
+                u.totals.rejected,
+                u.totals.missing,
+                u.totals.tweeter_clipped
+            ),
+            (3, 1, 2, 2)
+        );
+        assert_eq!(u.series.rejected, vec![0, 1, 1]);
+        assert_eq!(u.series.missing, vec![0, 0, 2]);
+        for (t, want) in u.series.time_s.iter().zip([-0.004, -0.003, 0.0]) {
+            assert!((t - want).abs() < 1e-12, "{t}");
+        }
+        assert!(u.psd.is_none(), "3 frames give no PSD");
+        let e = t.update(3, &f).unwrap_err().to_string();
+        assert!(e.contains("frame") && e.contains('3'), "{e}");
+        // A frame of another system is refused.
+        let e = t
+            .push(&frame(&d, 15, vec![0.0; at + 1], vec![0.0; aw]))
+            .unwrap_err();
+        assert!(e.to_string().contains("tweeter commands"), "{e}");
+    }
+
+    #[test]
+    fn display_series_bin_and_a_live_trace_keeps_its_counts() {
+        let dir = tempfile::tempdir().unwrap();
+        let (d, _) = small(dir.path());
+        let (at, aw) = (
+            d.geometry().tweeter.actuators,
+            d.geometry().woofer.actuators,
+        );
+        let mut t = Trace::new(d.clone(), Some(1000));
+        let mut last = None;
+        for k in 0..2500u64 {
+            let mut tweeter = vec![0.0f32; at];
+            // Every 7th frame one actuator at 60 % of its stroke, else 10 %.
+            tweeter[0] = if k % 7 == 0 { 0.6e-5 } else { 0.1e-5 };
+            let mut f = frame(&d, 2 * k, tweeter, vec![0.0; aw]);
+            f.rejected = k % 10 == 0;
+            t.push(&f).unwrap();
+            last = Some(f);
+        }
+        assert!(t.len() <= 1000 && t.len() >= 500, "{}", t.len());
+        let u = t.update(t.len() - 1, last.as_ref().unwrap()).unwrap();
+        // All 2500 frames counted, those let go included; every frame after the first is a gap
+        // of one.
+        assert_eq!(u.totals.frames, 2500);
+        assert_eq!(u.totals.rejected, 250);
+        assert_eq!(u.totals.missing, 2499);
+        assert_eq!(*u.series.rejected.last().unwrap(), 250);
+        assert!((u.totals.rate_hz.unwrap() - 1000.0).abs() < 1e-6);
+        // Fewer frames than SERIES_POINTS: one point each.
+        assert_eq!(u.series.frame.len(), t.len());
+        // A replay trace of more than SERIES_POINTS frames: binned by 3, the worst kept.
+        let mut r = Trace::new(d.clone(), None);
+        for k in 0..3000u64 {
+            let mut tweeter = vec![0.0f32; at];
+            tweeter[0] = if k % 3 == 1 { 0.6e-5 } else { 0.1e-5 };
+            r.push(&frame(&d, k, tweeter, vec![0.0; aw])).unwrap();
+        }
+        let u = r.update(2999, last.as_ref().unwrap()).unwrap();
+        assert_eq!(u.series.frame.len(), SERIES_POINTS);
+        assert!(
+            u.series
+                .tweeter_peak_pct
+                .iter()
+                .all(|&p| (p - 60.0).abs() < 1e-4)
+        );
+        assert_eq!(u.psd.as_ref().unwrap().frames, PSD_FRAMES);
+    }
+
+    #[test]
+    fn display_psd_of_a_woofer_mode_at_50_hz_peaks_there() {
+        let dir = tempfile::tempdir().unwrap();
+        let (d, design) = small(dir.path());
+        let a_w = design.woofer_modes.a();
+        let at = d.geometry().tweeter.actuators;
+        let mut t = Trace::new(d.clone(), None);
+        let mut last = None;
+        for k in 0..PSD_FRAMES as u64 {
+            let x = 1e-7 * (2.0 * std::f64::consts::PI * 50.0 * k as f64 / 1000.0).sin();
+            let woofer = (0..a_w.nrows()).map(|i| (a_w[(i, 0)] * x) as f32).collect();
+            let f = frame(&d, k, vec![0.0; at], woofer);
+            t.push(&f).unwrap();
+            last = Some(f);
+        }
+        let u = t.update(PSD_FRAMES - 1, last.as_ref().unwrap()).unwrap();
+        let p = u.psd.unwrap();
+        let (k, _) = p
+            .woofer_nm2_hz
+            .iter()
+            .enumerate()
+            .fold((0, 0.0), |a, (i, &v)| if v > a.1 { (i, v) } else { a });
+        assert!(
+            (p.frequency_hz[k] - 50.0).abs() <= 4.0,
+            "peak at {} Hz",
+            p.frequency_hz[k]
+        );
+        assert!(p.tweeter_nm2_hz.iter().all(|&v| v == 0.0));
+        assert_eq!(p.woofer_share, 1.0);
+        // ∫ PSD df is the mode's variance, (100 nm)²/2.
+        let df = p.frequency_hz[1] - p.frequency_hz[0];
+        let var: f64 = p.woofer_nm2_hz.iter().sum::<f64>() * df;
+        assert!((var / 5000.0 - 1.0).abs() < 0.05, "variance {var} nm²");
+    }
+
+    #[test]
+    fn display_live_streams_are_read_never_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let (d, _) = small(dir.path());
+        let g = d.geometry().clone();
+        let (dt, dw) = (g.tweeter.side, g.woofer.side);
+        let mut wfs = Stream::create(dir.path(), "wfs", &[d.slopes(), 1], Datatype::F32).unwrap();
+        let mut tw = Stream::create(dir.path(), "dmt", &[dt, dt], Datatype::F32).unwrap();
+        let mut wo = Stream::create(dir.path(), "dmw", &[dw, dw], Datatype::F32).unwrap();
+        // Wrong shapes are refused, naming the flag.
+        let e = LiveStreams::attach(dir.path(), ["wfs", "dmw", "dmw"], &d, None).unwrap_err();
+        assert!(e.to_string().contains("--tweeter"), "{e}");
+        let e = LiveStreams::attach(dir.path(), ["nope", "dmt", "dmw"], &d, None).unwrap_err();
+        assert!(e.to_string().contains("--wfs"), "{e}");
+        let mut live = LiveStreams::attach(dir.path(), ["wfs", "dmt", "dmw"], &d, None).unwrap();
+        assert_eq!(live.poll().unwrap(), None, "nothing written yet");
+        let slopes: Vec<f32> = (0..d.slopes()).map(|i| i as f32 * 1e-8).collect();
+        let mut map_t = vec![0.0f32; dt * dt];
+        let k = g.tweeter.sites.iter().position(|&a| a == 3).unwrap();
+        map_t[k] = 2.5; // µm
+        let map_w = vec![0.5f32; dw * dw];
+        wfs.write(&slopes).unwrap();
+        tw.write(&map_t).unwrap();
+        wo.write(&map_w).unwrap();
+        let f = live.poll().unwrap().expect("a frame");
+        assert_eq!(f.frame, 1);
+        assert_eq!(f.slopes, slopes);
+        assert!((f.tweeter[3] - 2.5e-6).abs() < 1e-12);
+        assert_eq!(f.tweeter.iter().filter(|&&v| v != 0.0).count(), 1);
+        assert!(f.woofer.iter().all(|&v| (v - 0.5e-6).abs() < 1e-12));
+        assert_eq!(live.poll().unwrap(), None, "no new frame");
+        for _ in 0..3 {
+            tw.write(&map_t).unwrap();
+            wo.write(&map_w).unwrap();
+        }
+        assert_eq!(live.poll().unwrap().unwrap().frame, 4);
+        // The display wrote nothing: each stream's counter is the writer's own.
+        assert_eq!((wfs.cnt0(), tw.cnt0(), wo.cnt0()), (1, 4, 4));
+        let mut t = Trace::new(d.clone(), Some(LIVE_FRAMES));
+        t.push(&f).unwrap();
+        assert_eq!(t.len(), 1);
     }
 }
