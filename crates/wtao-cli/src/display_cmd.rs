@@ -122,7 +122,7 @@ struct LiveTrace {
 }
 
 enum Source {
-    Replay { replay: Replay, path: PathBuf },
+    Replay { replay: Box<Replay>, path: PathBuf },
     Live(Arc<Live>),
 }
 
@@ -411,7 +411,7 @@ fn build(args: &DisplayArgs, stop: &Arc<AtomicBool>) -> Result<App, Failure> {
             let csv = path.with_file_name("frames.csv");
             let csv = csv.is_file().then_some(csv);
             Source::Replay {
-                replay: Replay::read(path, design.clone(), csv.as_deref())?,
+                replay: Box::new(Replay::read(path, design.clone(), csv.as_deref())?),
                 path: path.clone(),
             }
         }

@@ -352,7 +352,7 @@ impl Browser {
                     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
                     "--no-first-run", "--disable-background-networking",
                     "--disable-component-update", "--disable-sync",
-                    "--disable-dev-shm-usage", "--window-size=1540,1130",
+                    "--disable-dev-shm-usage", "--window-size=1540,1300",
                     "--hide-scrollbars",
                     format!("--user-data-dir={}", profile.path().display()),
                 ],

@@ -146,12 +146,13 @@ function psdChart(el) {
   const crossover = info.geometry.crossover_hz;
   const opts = {
     width: widthOf(el), height: 250,
-    scales: { x: { time: false, distr: 3 }, y: { distr: 3 } },
+    // x from the lowest frequency to the Nyquist rate, not to the next decade.
+    scales: { x: { time: false, distr: 3, range: (u, min, max) => [min, max] }, y: { distr: 3 } },
     axes: [{ ...AXIS, label: "frequency (Hz)" },
-           { ...AXIS, label: "PSD (nm² / Hz)", size: 70, values: (u, v) => v.map((x) => x.toExponential(0)) }],
+           { ...AXIS, label: "PSD (nm² / Hz)", size: 70, values: (u, v) => v.map((x) => (x == null ? "" : x.toExponential(0))) }],
     series: [{ label: "f (Hz)", value: (u, v) => fmt(v, 1) },
-             { label: "woofer", stroke: WOOFER, width: 2 },
-             { label: "tweeter", stroke: TWEETER, width: 2 }],
+             { label: "woofer (nm²/Hz)", stroke: WOOFER, width: 2, points: { show: false }, value: (u, v) => (v == null ? "–" : v.toExponential(2)) },
+             { label: "tweeter (nm²/Hz)", stroke: TWEETER, width: 2, points: { show: false }, value: (u, v) => (v == null ? "–" : v.toExponential(2)) }],
     hooks: { draw: [(u) => {
       if (!crossover) return;
       const x = u.valToPos(crossover, "x", true), ctx = u.ctx;

@@ -1162,5 +1162,29 @@ mod tests {
         let mut t = Trace::new(d.clone(), Some(LIVE_FRAMES));
         t.push(&f).unwrap();
         assert_eq!(t.len(), 1);
+
+        // Camera frames (`--input pixels`): the slopes come from the design's camera, and the
+        // frame is kept for the page's image.
+        let camera = d.camera().clone();
+        let w = camera.width();
+        let mut cam = Stream::create(dir.path(), "cam", &[w, w], Datatype::F32).unwrap();
+        let e = LiveStreams::attach(dir.path(), ["wfs", "dmt", "dmw"], &d, Some(camera.clone()))
+            .unwrap_err();
+        assert!(e.to_string().contains("camera frame"), "{e}");
+        let mut live =
+            LiveStreams::attach(dir.path(), ["cam", "dmt", "dmw"], &d, Some(camera)).unwrap();
+        let mut image = vec![0.0f32; w * w];
+        image[w + 1] = 100.0;
+        cam.write(&image).unwrap();
+        let f = live.poll().unwrap().expect("the current frame");
+        assert_eq!(f.camera.as_deref(), Some(&image[..]));
+        assert_eq!(f.slopes.len(), d.slopes());
+        t.push(&f).unwrap();
+        let u = t.update(1, &f).unwrap();
+        let c = u.camera.unwrap();
+        assert_eq!(
+            (c.width, c.max, c.pixels[w + 1], c.pixels[0]),
+            (w, 100.0, 255, 0)
+        );
     }
 }
