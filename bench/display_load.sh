@@ -59,7 +59,11 @@ PY
   sleep 0.5
   "$wtao" ctl stop >/dev/null
   wait "$run"
-  if [ -n "$display" ]; then kill "$display"; fi
+  if [ -n "$display" ]; then
+    # CPU seconds the display used (user + system clock ticks of /proc/PID/stat).
+    awk -v hz="$(getconf CLK_TCK)" '{printf "{\"display_cpu_s\": %.2f}\n", ($14 + $15) / hz}' "/proc/$display/stat"
+    kill "$display"
+  fi
   python3 -c 'import json,sys; s=json.load(open(sys.argv[1])); print(json.dumps({k: s[k] for k in ("frames","missed","rejected","timeouts")} | {"latency_p50_us": s["latency"]["p50_us"], "latency_p99_us": s["latency"]["p99_us"]}))' "$dir/run.json"
 }
 for with in 0 1 0 1; do

@@ -146,8 +146,9 @@ function psdChart(el) {
   const crossover = info.geometry.crossover_hz;
   const opts = {
     width: widthOf(el), height: 250,
-    // x from the lowest frequency to the Nyquist rate, not to the next decade.
-    scales: { x: { time: false, distr: 3, range: (u, min, max) => [min, max] }, y: { distr: 3 } },
+    // x from the decade below the lowest frequency to the Nyquist rate (not the next decade).
+    scales: { x: { time: false, distr: 3, range: (u, min, max) => [Math.pow(10, Math.floor(Math.log10(min))), max] },
+              y: { distr: 3 } },
     axes: [{ ...AXIS, label: "frequency (Hz)" },
            { ...AXIS, label: "PSD (nm² / Hz)", size: 70, values: (u, v) => v.map((x) => (x == null ? "" : x.toExponential(0))) }],
     series: [{ label: "f (Hz)", value: (u, v) => fmt(v, 1) },
