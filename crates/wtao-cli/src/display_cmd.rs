@@ -385,6 +385,17 @@ fn poll_status(live: Arc<Live>, stop: &AtomicBool) {
 }
 
 fn build(args: &DisplayArgs, stop: &Arc<AtomicBool>) -> Result<App, Failure> {
+    for (flag, path) in [
+        ("--design", Some(&args.design)),
+        ("--telemetry", args.telemetry.as_ref()),
+    ] {
+        if let Some(p) = path.filter(|p| !p.is_file()) {
+            return Err(Failure::Usage(format!(
+                "{flag} {}: no such file (give a FITS file written by wtao)",
+                p.display()
+            )));
+        }
+    }
     let design = Arc::new(DisplayDesign::read(&args.design).map_err(|e| {
         let f = Failure::from(e);
         let text = format!("--design: {}", f.message());

@@ -294,6 +294,14 @@ fn display_serves_a_replay_as_json_and_refuses_bad_input() {
             vec!["--design", telemetry.to_str().unwrap(), "--telemetry", d],
             "--design",
         ),
+        (
+            vec!["--design", d, "--telemetry", "/nonexistent/t.fits"],
+            "--telemetry",
+        ),
+        (
+            vec!["--design", "/nonexistent/d.fits", "--telemetry", d],
+            "--design",
+        ),
     ] {
         let o = wtao(dir.path())
             .arg("display")
