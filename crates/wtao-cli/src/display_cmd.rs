@@ -338,7 +338,7 @@ async fn ctl(State(app): State<Arc<App>>, body: String) -> Response {
     }
 }
 
-/// The router over `app` (public to the crate for the endpoint tests).
+/// The router over `app`.
 fn router(app: Arc<App>) -> Router {
     Router::new()
         .route("/", get(index))
