@@ -3,6 +3,8 @@
 # with the display attached (and a client asking for updates as the page does, about 20 per
 # second), and the updates per second the display served.
 # Usage: bench/display_load.sh [WTAO_BINARY] [FRAMES]   (default target/release/wtao, 20000)
+# CLIENT=0: the display attached but nobody asking for updates (its stream poller alone).
+# WAIT=semaphore: the loop waits on a semaphore (SCHED_FIFO) instead of spinning.
 set -euo pipefail
 wtao="${1:-target/release/wtao}"
 frames="${2:-20000}"
@@ -14,7 +16,7 @@ trap 'kill $(jobs -p) 2>/dev/null || true; rm -rf "$dir"' EXIT
 one_run() { # $1: with display (1) or not (0)
   rm -f "$dir"/*.im.shm
   "$wtao" run --design "$dir/shaneao.fits" --wfs wfs --tweeter dmt --woofer dmw --cpu 1 \
-    --json >"$dir/run.json" 2>"$dir/run.err" &
+    --wait "${WAIT:-spin}" --json >"$dir/run.json" 2>"$dir/run.err" &
   local run=$!
   while [ ! -e "$dir/dmw.im.shm" ]; do sleep 0.05; done
   taskset -c 0 "$wtao" bench camera --wfs wfs --design "$dir/shaneao.fits" --rate 1000 \
@@ -29,10 +31,17 @@ one_run() { # $1: with display (1) or not (0)
     while ! grep -q http "$dir/display.out"; do sleep 0.05; done
     url="$(sed -n 's/^wtao display: //p' "$dir/display.out")"
     # The page's loop: one update, then the next at most 50 ms after the previous one started.
+    [ "${CLIENT:-1}" = 1 ] || url="none"
     taskset -c 0 python3 - "$url" "$cam" <<'PY' &
 import json, os, sys, time, urllib.request
 url, cam = sys.argv[1], int(sys.argv[2])
 n, t0, took, sizes, seen = 0, time.monotonic(), [], [], set()
+while url == "none":
+    try:
+        os.kill(cam, 0)
+    except OSError:
+        sys.exit(0)
+    time.sleep(0.2)
 while True:
     try:
         os.kill(cam, 0)
