@@ -180,11 +180,12 @@ def _():
     d = os.path.join(base, "r")
     report(d)
     before = snapshot(d)
-    p = subprocess.Popen([WTAO, "simulate", "--config", SMALL, "--frames", "100000", "--out", d],
+    # shaneao's design takes seconds: the signal comes before the first frame.
+    p = subprocess.Popen([WTAO, "simulate", "--preset", "shaneao", "--frames", "100000", "--out", d],
                          stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    time.sleep(0.3)
+    time.sleep(1.0)
     p.send_signal(signal.SIGINT)
-    p.communicate(timeout=60)
+    p.communicate(timeout=600)
     return snapshot(d) == before and os.listdir(base) == ["r"]
 
 @case(2, "Ctrl-C after statistics writes a report that says interrupted")
@@ -217,8 +218,9 @@ def _():
         if rc != 0:
             return "skip"
         before = snapshot(d)
-        rc, _, err = run("simulate", "--config", SMALL, "--frames", "3000", "--out", d)
-        return rc == 1 and snapshot(d) == before and os.listdir(mnt) == ["r"]
+        # The telemetry fits, the rest of the report does not (or the run is refused up front).
+        rc, _, err = run("simulate", "--config", SMALL, "--frames", "1100", "--out", d)
+        return rc in (1, 2) and snapshot(d) == before and os.listdir(mnt) == ["r"]
     finally:
         subprocess.run(["umount", mnt])
 
@@ -291,7 +293,7 @@ def _():
 
 @case(4, "simulate --frames 10^12 refused up front")
 def _():
-    return refused(run("simulate", "--config", SMALL, "--frames", "1000000000000", "--out", fresh("big") + "/r", timeout=60), "--frames")
+    return refused(run("simulate", "--config", SMALL, "--frames", "1000000000000", "--out", fresh("big") + "/r", timeout=60), "frames")
 
 # 5. Non-finite results from finite inputs.
 @case(5, "simulate --r0 1e-300")

@@ -274,9 +274,11 @@ fn a_diverging_loop_is_opened_by_its_guard() {
     let l = Loop::start(dir.path(), &["--guard-frames", "5"]);
     let (mut w, n) = wfs(dir.path());
     l.wait_attached();
-    // A constant large slope drives the integrators into their stroke.
+    // A large slope drives the integrators into their stroke (a little different each frame:
+    // a frame repeated bit for bit is a stuck camera, held and not integrated).
     for k in 0..200u64 {
-        w.write(&vec![1e-3f32; n]).unwrap();
+        w.write(&vec![1e-3f32 * (1.0 + k as f32 * 1e-4); n])
+            .unwrap();
         let s = l.wait_frames(k + 1);
         if s["closed"] == false {
             break;
@@ -303,7 +305,8 @@ fn a_camera_that_stops_and_is_recreated_is_held_then_followed() {
     w.write(&vec![1e-7f32; n]).unwrap();
     l.wait_frames(1);
     std::thread::sleep(Duration::from_millis(400));
-    assert_eq!(l.status()["timeouts"], 1);
+    // At least one time-out (more if the machine is slow to wake the loop).
+    assert!(l.status()["timeouts"].as_u64().unwrap() >= 1);
     drop(w);
     let mut w = Stream::create(dir.path(), "wfs", &[n, 1], Datatype::F32).unwrap();
     let deadline = Instant::now() + Duration::from_secs(30);

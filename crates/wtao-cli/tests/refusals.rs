@@ -142,7 +142,7 @@ fn loop_flags_apply_over_a_system_and_unstable_loops_are_told() {
     assert!(String::from_utf8_lossy(&o.stdout).contains("rejection bandwidth: none"));
     // More modes than slopes: no least-squares reconstructor; the key is named.
     let cfg = dir.path().join("modes.toml");
-    let text = std::fs::read_to_string(small()).unwrap() + "\n[modes.tweeter]\ncount = 140\n";
+    let text = std::fs::read_to_string(small()).unwrap() + "\n[modes.tweeter]\ncount = 110\n";
     std::fs::write(&cfg, text).unwrap();
     let o = wtao(&[
         "design",

@@ -124,15 +124,22 @@ pub fn check_space(
     }
     let free = st.f_bavail as u64 * st.f_frsize as u64;
     if bytes > free {
-        let gb = |b: u64| b as f64 / 1e9;
+        let size = |b: u64| {
+            if b >= 1_000_000_000 {
+                format!("{:.1} GB", b as f64 / 1e9)
+            } else {
+                format!("{:.1} MB", b as f64 / 1e6)
+            }
+        };
         return Err(Error::invalid(
             flag,
             value,
             format!(
-                "{} would take {:.1} GB and its disk has {:.1} GB free",
-                path.display(),
-                gb(bytes),
-                gb(free)
+                "its recording ({}) needs {} and the disk of {} has {} free",
+                file_name(path),
+                size(bytes),
+                dir.display(),
+                size(free)
             ),
         ));
     }
