@@ -2,6 +2,7 @@
 //! `wtao simulate` and by Python's `wtao.simulate(out=…)`) and the analysis commands' figures,
 //! with plotters and an embedded font; and the commands' failure type.
 
+pub mod identify_plot;
 pub mod plot;
 pub mod report;
 

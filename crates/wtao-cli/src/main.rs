@@ -2,6 +2,7 @@
 
 mod bench_cmd;
 mod commands;
+mod identify_cmd;
 mod live_cmd;
 mod presets_cmd;
 mod simulate_cmd;
@@ -93,6 +94,9 @@ enum Command {
     Run(live_cmd::RunArgs),
     /// Talk to a running `wtao run`: status, open, close, gain, leak, zero, reference, stop.
     Ctl(live_cmd::CtlArgs),
+    /// Identify the loop from its telemetry (woofer lag, delay, transfer functions, noise) and
+    /// suggest the gains that minimise the residual (Gendron & Léna 1994).
+    Identify(Box<identify_cmd::IdentifyArgs>),
     /// Write one von Kármán phase screen (FFT with subharmonics) as a FITS image, radians at 500 nm.
     PhaseScreen(simulate_cmd::PhaseScreenArgs),
     /// Time response of a shared mode to a step plus a sinusoid (the paper's Figure 3).

@@ -24,6 +24,7 @@ pub mod config;
 pub mod control;
 pub mod design;
 pub mod error;
+pub mod identify;
 pub mod io;
 pub mod live;
 pub mod math;

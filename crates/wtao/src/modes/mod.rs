@@ -1279,7 +1279,7 @@ fn eigen_descending(m: MatRef<'_, f64>) -> Result<(Vec<f64>, Mat<f64>)> {
 }
 
 /// `(AᵀA)⁻¹Aᵀ` as `R⁻¹Qᵀ` from a thin QR of `A`; rank deficiency is an error.
-fn left_inverse(a: MatRef<'_, f64>) -> Result<Mat<f64>> {
+pub(crate) fn left_inverse(a: MatRef<'_, f64>) -> Result<Mat<f64>> {
     let (m, n) = (a.nrows(), a.ncols());
     if n == 0 || m < n {
         return Err(Error::shape(

@@ -827,7 +827,7 @@ fn widen(dst: &mut [f64], src: &[f32]) {
 
 /// Welch segment length for `n` samples: the largest power of two with at least 8 half-overlapping
 /// segments, at most 1024 and at least 16 (or `n` itself when shorter).
-fn welch_segment(n: usize) -> usize {
+pub(crate) fn welch_segment(n: usize) -> usize {
     let mut l = 16usize;
     while l * 2 <= 1024 && l * 2 * 9 / 2 <= n {
         l *= 2;
