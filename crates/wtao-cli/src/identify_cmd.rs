@@ -149,6 +149,13 @@ fn print_report(id: &Identification, label: &str) {
         p.design_beta,
         p.design_tau_s * 1e3
     );
+    let from = match p.method {
+        identify::Method::Transient => "from the loop's closing transient",
+        identify::Method::SteadyState => {
+            "from the steady state only (smoothness prior: may be biased by 10-15%)"
+        }
+    };
+    println!("  plant identified {from}");
     println!(
         "  delay: D = {:.3} ± {:.3} frames ({:.3} ms), extra delay d = {} (design {})",
         p.delay_frames,

@@ -309,7 +309,7 @@ fn plant(path: &Path, id: &Identification) -> Result<(), Failure> {
             chart
                 .configure_mesh()
                 .x_desc(x_desc)
-                .y_desc("Σ ln mean (Δ³ POL)²")
+                .y_desc("criterion (Σ_j ln variance)")
                 .label_style(("sans-serif", 16))
                 .axis_desc_style(("sans-serif", 18))
                 .draw()?;

@@ -27,7 +27,15 @@
 //! minimum-phase R the innovation variance of R·φ̂ equals φ̂'s (Kolmogorov–Szegő), so the
 //! textbook direct prediction-error fit with a free disturbance model is flat in (β, D)
 //! (`a_free_disturbance_model_cannot_tell_plants_apart` shows it): telemetry alone identifies
-//! the plant only through a prior on the turbulence. Two are used, in turn:
+//! the plant only through a prior on the turbulence.
+//!
+//! **From rest** (a run recorded from frame 0, as `wtao simulate` writes it) the prior is
+//! strong and nearly exact: while the loop closes the mirrors move by the whole open-loop
+//! wavefront in a few frames, and the turbulence barely moves. (β, D) minimise
+//! Σ_j ln of the variance of φ̂_j about its least-squares quadratic in k over the first
+//! 10 + ⌈D₀⌉ frames (D₀ from the smoothness criterion below; a grid, then Nelder–Mead).
+//!
+//! **In steady state** (telemetry starting mid-run) two weaker priors are used, in turn:
 //!
 //! 1. smoothness: the true plant makes the POL smoothest, V = Σ_j ln ⟨(Δ³ φ̂_j)²⟩ over the
 //!    shared modes (Δ the first difference; a grid in τ and D, then Nelder–Mead);
@@ -36,10 +44,11 @@
 //!    (the command error, a function of past frames, is orthogonal to the true plant's
 //!    innovations); repeated to a fixed point.
 //!
-//! Both priors are approximate (measurement noise, and the frozen-flow screens' interpolation,
-//! make the POL rougher than smooth turbulence), so the estimates carry a bias the
-//! uncertainties do not include: the standard errors of the mean of the same estimate made on
-//! each shared mode alone, σ = std_j / √n_w. Measured in the module tests and BENCHMARKS.md.
+//! Both are approximate (measurement noise, and the frozen-flow screens' interpolation, make
+//! the POL rougher than smooth turbulence): on the small test system they give τ and D 10–15%
+//! off, where the transient gives 2%. The uncertainties are the standard errors of the mean of
+//! the same estimate made on each shared mode alone, σ = std_j / √n_w; they do not include
+//! the priors' bias.
 //!
 //! **Transfer functions.** Measured, from Welch cross-spectra summed over the shared modes:
 //! e/d = S_φ̂e / S_φ̂φ̂ with e_k = −y_k, and the shares c_t/d = S_φ̂t / S_φ̂φ̂, c̄_w/d = S_φ̂w̄ / S_φ̂φ̂
@@ -141,8 +150,10 @@ pub struct PlantEstimate {
     pub design_tau_s: f64,
     /// The design's extra delay d.
     pub design_extra_delay_frames: usize,
-    /// Identification criterion V = Σ_j ln σ²_j at the estimate.
+    /// The minimised criterion at the estimate.
     pub criterion: f64,
+    /// Which part of the telemetry pinned the plant.
+    pub method: Method,
 }
 
 /// The shared modes' transfer functions measured and predicted, on the Welch frequencies.
@@ -550,6 +561,50 @@ fn whitened(x: &[f64], a: &[f64]) -> f64 {
     (sum / (n - p).max(1) as f64).max(1e-300).ln()
 }
 
+/// Frames of the loop's closing transient fitted, after the first correction arrives, when a
+/// run was recorded from rest (measured on the small test system: 8 to 12 frames recover τ and
+/// D within 2%, 30 frames bias τ by 20% as the frozen flow moves the turbulence on).
+const TRANSIENT_FRAMES: usize = 10;
+
+/// ln of the residual variance of `x` about its least-squares quadratic in k.
+fn off_quadratic(x: &[f64]) -> f64 {
+    let n = x.len();
+    let t: Vec<f64> = (0..n).map(|k| k as f64 / n as f64 - 0.5).collect();
+    let a = Mat::from_fn(n, 3, |i, j| t[i].powi(j as i32));
+    let b = Mat::from_fn(n, 1, |i, _| x[i]);
+    let at = a.transpose();
+    use faer::linalg::solvers::Solve;
+    let coef = (at * &a).partial_piv_lu().solve(at * &b);
+    let r: f64 = (0..n)
+        .map(|i| {
+            let f: f64 = (0..3).map(|j| coef[(j, 0)] * a[(i, j)]).sum();
+            (x[i] - f).powi(2)
+        })
+        .sum();
+    (r / n as f64).max(1e-300).ln()
+}
+
+/// The transient criterion: Σ_j ln of the POL's variance about a quadratic in k over the first
+/// `frames` frames of a run recorded from rest (the turbulence barely moves while the
+/// loop closes on it, while the mirrors move by the whole open-loop wavefront).
+fn transient_criterion(
+    s: &Series,
+    modes: std::ops::Range<usize>,
+    frames: usize,
+    beta: f64,
+    delay: f64,
+) -> f64 {
+    modes
+        .map(|j| {
+            let (ut, uw) = applied(&s.t[j], &s.w[j], beta, delay, s.from_rest);
+            let x: Vec<f64> = (0..frames.min(s.y[j].len()))
+                .map(|k| ut[k] + uw[k] - s.y[j][k])
+                .collect();
+            off_quadratic(&x)
+        })
+        .sum()
+}
+
 /// The first criterion V(β, D) = Σ_j ln ⟨(Δ³ φ̂_j)²⟩ over the shared modes `modes`.
 fn criterion(s: &Series, modes: std::ops::Range<usize>, beta: f64, delay: f64, from: usize) -> f64 {
     modes
@@ -646,7 +701,11 @@ fn nelder_mead(
 /// Estimates (β, D) from the criterion over all shared modes (a grid, then Nelder–Mead), and
 /// their standard errors from the spread of the estimates of each mode alone:
 /// σ = std_j(x_j) / √n_w.
-fn estimate_plant(s: &Series, o: &Options, from: usize) -> ([f64; 2], [f64; 2], f64) {
+fn estimate_plant(
+    s: &Series,
+    o: &Options,
+    from: usize,
+) -> ([f64; 2], [f64; 2], f64, Method, usize) {
     let n = s.shared;
     let d_max = 1.0 + o.max_delay as f64;
     let (lo, hi) = ([0.0, 1.0], [BETA_MAX, d_max]);
@@ -669,6 +728,36 @@ fn estimate_plant(s: &Series, o: &Options, from: usize) -> ([f64; 2], [f64; 2], 
     }
     let x = nelder_mead(&v, best.0, [0.02, 0.1], lo, hi);
     let mut x = nelder_mead(&v, x, [0.004, 0.02], lo, hi);
+    if s.from_rest {
+        // The loop's closing transient: the mirrors move by the whole open-loop wavefront
+        // while the turbulence barely moves.
+        let frames = TRANSIENT_FRAMES + x[1].ceil() as usize;
+        let vt = |y: [f64; 2]| transient_criterion(s, 0..n, frames, y[0], y[1]);
+        let mut best = (x, f64::INFINITY);
+        for i in 0..=(4 * o.max_delay) {
+            let d = 1.0 + 0.25 * i as f64;
+            for k in 0..=40 {
+                let b = if k == 0 {
+                    0.0
+                } else {
+                    (-1.0 / (0.2 * 1.14f64.powi(k))).exp().min(BETA_MAX)
+                };
+                let c = vt([b, d]);
+                if c < best.1 {
+                    best = ([b, d], c);
+                }
+            }
+        }
+        let x = nelder_mead(&vt, best.0, [0.01, 0.05], lo, hi);
+        let x = nelder_mead(&vt, x, [0.002, 0.01], lo, hi);
+        let per_mode: Vec<[f64; 2]> = (0..n)
+            .map(|j| {
+                let vj = |y: [f64; 2]| transient_criterion(s, j..j + 1, frames, y[0], y[1]);
+                nelder_mead(&vj, x, [0.004, 0.02], lo, hi)
+            })
+            .collect();
+        return (x, standard_errors(&per_mode), vt(x), Method::Transient, frames);
+    }
     // Refine: whiten each mode's POL at the current estimate, then minimise with the whitening
     // filters fixed (the command error a wrong plant leaves depends on past frames only, so it
     // is orthogonal to the innovations the true plant's filters leave).
@@ -691,17 +780,32 @@ fn estimate_plant(s: &Series, o: &Options, from: usize) -> ([f64; 2], [f64; 2], 
             nelder_mead(&vj, x, [0.004, 0.02], lo, hi)
         })
         .collect();
-    let sigma = if n >= 2 {
-        let se = |i: usize| {
-            let m = per_mode.iter().map(|p| p[i]).sum::<f64>() / n as f64;
-            let var = per_mode.iter().map(|p| (p[i] - m).powi(2)).sum::<f64>() / (n - 1) as f64;
-            (var / n as f64).sqrt()
-        };
-        [se(0), se(1)]
-    } else {
-        [f64::NAN, f64::NAN]
+    let v0 = whitened_criterion(s, 0..n, &filters, x[0], x[1], from);
+    (x, standard_errors(&per_mode), v0, Method::SteadyState, 0)
+}
+
+/// The standard errors of the mean of per-mode estimates, σ = std_j / √n.
+fn standard_errors(per_mode: &[[f64; 2]]) -> [f64; 2] {
+    let n = per_mode.len();
+    if n < 2 {
+        return [f64::NAN, f64::NAN];
+    }
+    let se = |i: usize| {
+        let m = per_mode.iter().map(|p| p[i]).sum::<f64>() / n as f64;
+        let var = per_mode.iter().map(|p| (p[i] - m).powi(2)).sum::<f64>() / (n - 1) as f64;
+        (var / n as f64).sqrt()
     };
-    (x, sigma, v(x))
+    [se(0), se(1)]
+}
+
+/// Which part of the telemetry pinned the plant.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// The loop's closing transient of a run recorded from frame 0 (rest).
+    Transient,
+    /// The steady state only: the smoothness and whitening priors (biased, see the module docs).
+    SteadyState,
 }
 
 /// Welch (cross-)spectra: Hann window, half-overlapping segments, mean removed per segment;
@@ -830,7 +934,7 @@ fn analyse(s: &Series, design: &LoopParams, o: &Options) -> Result<Identificatio
     } else {
         200.min(s.y[0].len() / 5)
     };
-    let (x, sigma, v0) = estimate_plant(s, o, from);
+    let (x, sigma, v0, method, window) = estimate_plant(s, o, from);
     let (beta, delay) = (x[0], x[1]);
     let tau = |b: f64| if b > 0.0 { -period / b.ln() } else { 0.0 };
     let tau_sigma = if beta > 0.0 {
@@ -852,6 +956,7 @@ fn analyse(s: &Series, design: &LoopParams, o: &Options) -> Result<Identificatio
         design_tau_s: tau(design.beta),
         design_extra_delay_frames: design.delay,
         criterion: v0,
+        method,
     };
     // The loop as identified: the design's law on the identified plant.
     let mut identified = *design;
@@ -1001,17 +1106,22 @@ fn analyse(s: &Series, design: &LoopParams, o: &Options) -> Result<Identificatio
         curve: grid.iter().map(|(g, c)| (*g, nm(total(c)))).collect(),
     };
     // The criterion's slices through the estimate, for the plot.
+    let crit = |b: f64, d: f64| match method {
+        Method::Transient => transient_criterion(s, 0..s.shared, window, b, d),
+        // The refined criterion's filters are gone; the first one shows the landscape.
+        Method::SteadyState => criterion(s, 0..s.shared, b, d, from),
+    };
     let slice_b = (0..=60)
         .map(|i| {
             let b = (beta - 0.15 + 0.005 * i as f64).clamp(0.0, BETA_MAX);
-            (b, criterion(s, 0..s.shared, b, delay, from))
+            (b, crit(b, delay))
         })
         .collect();
     let d_max = 1.0 + o.max_delay as f64;
     let slice_d = (0..=(o.max_delay * 10))
         .map(|i| {
             let d = (1.0 + 0.1 * i as f64).min(d_max);
-            (d, criterion(s, 0..s.shared, beta, d, from))
+            (d, crit(beta, d))
         })
         .collect();
     Ok(Identification {
