@@ -756,7 +756,13 @@ fn estimate_plant(
                 nelder_mead(&vj, x, [0.004, 0.02], lo, hi)
             })
             .collect();
-        return (x, standard_errors(&per_mode), vt(x), Method::Transient, frames);
+        return (
+            x,
+            standard_errors(&per_mode),
+            vt(x),
+            Method::Transient,
+            frames,
+        );
     }
     // Refine: whiten each mode's POL at the current estimate, then minimise with the whitening
     // filters fixed (the command error a wrong plant leaves depends on past frames only, so it
