@@ -501,6 +501,31 @@ fn simulate<'py>(
     }
 }
 
+/// The loop identified and tuned from its telemetry, as `wtao identify --json` prints it: the
+/// woofer lag and delay with their standard errors, the measured crossover and bandwidth, per
+/// mode the POL and noise variances and the Gendron–Léna gain, and the suggested gains with the
+/// residuals they predict. `telemetry` is a `telemetry.fits` of `simulate(out=…)` or `wtao run`;
+/// `design` the system it ran.
+#[pyfunction]
+#[pyo3(signature = (telemetry, design, *, max_delay = 4, skip = 0))]
+fn identify<'py>(
+    py: Python<'py>,
+    telemetry: PathBuf,
+    design: &Design,
+    max_delay: usize,
+    skip: usize,
+) -> PyResult<Bound<'py, PyAny>> {
+    let d = design.inner.clone();
+    let options = wtao::identify::Options {
+        max_delay,
+        skip_frames: skip,
+    };
+    let text = interruptible(py, move |_| -> Result<String, wtao::Error> {
+        Ok(wtao::identify::identify(&telemetry, &d.matrices, &d.params, &options)?.to_json())
+    })?;
+    json(py, &text)
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
@@ -509,6 +534,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(preset_toml, m)?)?;
     m.add_function(wrap_pyfunction!(stability, m)?)?;
     m.add_function(wrap_pyfunction!(simulate, m)?)?;
+    m.add_function(wrap_pyfunction!(identify, m)?)?;
     m.add_class::<Design>()?;
     m.add_class::<Controller>()?;
     m.add_class::<Run>()?;

@@ -253,3 +253,16 @@ def test_long_calls_release_the_gil_and_stop_on_ctrl_c(small):
     with pytest.raises(KeyboardInterrupt):
         wtao.simulate(config=small, frames=10_000_000, threads=1)
     timer.join()
+
+
+def test_identify_is_the_cli_json(small, cli, tmp_path):
+    run = tmp_path / "run"
+    wtao.simulate(config=small, frames=1000, out=run)
+    tel = run / "telemetry.fits"
+    want = json.loads(cli("identify", tel, "--config", small, "--json").stdout)
+    got = wtao.identify(tel, wtao.Design.from_file(small))
+    assert got == want
+    assert abs(got["plant"]["tau_s"] - 0.005) < 0.05 * 0.005
+    assert got["gains"]["suggested"][0] > 0
+    with pytest.raises(wtao.WtaoError, match="missing.fits"):
+        wtao.identify(tmp_path / "missing.fits", wtao.Design.from_file(small))

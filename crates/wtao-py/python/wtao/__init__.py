@@ -2,7 +2,8 @@
 
 The Rust library's functions on numpy arrays: build a system (`Design`), analyse its loop
 (`stability`), run its real-time controller (`Controller`), close the loop through turbulence
-(`simulate`, the numbers of `wtao simulate`; `aot=` writes ESO AOT telemetry), and run parameter
+(`simulate`, the numbers of `wtao simulate`; `aot=` writes ESO AOT telemetry), identify and tune
+the loop from its telemetry (`identify`, the figures of `wtao identify --json`), and run parameter
 sweeps on Dask (`sweep`). Errors raise `WtaoError`, a `ValueError`, with the CLI's message.
 """
 
@@ -12,6 +13,7 @@ from ._native import (
     Run,
     WtaoError,
     __version__,
+    identify,
     preset_toml,
     presets,
     simulate,
@@ -25,6 +27,7 @@ __all__ = [
     "Run",
     "WtaoError",
     "__version__",
+    "identify",
     "preset_toml",
     "presets",
     "simulate",
