@@ -152,7 +152,9 @@ fn print_report(id: &Identification, label: &str) {
     let from = match p.method {
         identify::Method::Transient => "from the loop's closing transient",
         identify::Method::SteadyState => {
-            "from the steady state only (smoothness prior: may be biased by 10-15%)"
+            "from the steady state only: unreliable (τ can be off by a factor of several), the \
+             gains are tuned on the design's β and delay; record from the loop's closing for a \
+             trustworthy fit"
         }
     };
     println!("  plant identified {from}");

@@ -207,6 +207,18 @@ fn apply_writes_the_tuned_design_and_refuses_an_unstable_one() {
         "--json",
     ]));
     let g = v["gains"]["suggested"][0].as_f64().unwrap();
+    // Telemetry that does not start at rest is flagged: the steady-state priors only.
+    let mid = json(&wtao(&[
+        "identify",
+        tel.to_str().unwrap(),
+        "--design",
+        design.to_str().unwrap(),
+        "--skip",
+        "200",
+        "--json",
+    ]));
+    assert_eq!(mid["plant"]["method"], "steady-state");
+    assert!(mid["first_frame"].as_u64().unwrap() >= 200);
     let read = wtao::rtc::RtDesign::read(&tuned).unwrap();
     assert!((read.gains.gain_tweeter - g).abs() < 1e-12);
     assert!((read.gains.gain_woofer - g).abs() < 1e-12);

@@ -45,10 +45,12 @@
 //!    innovations); repeated to a fixed point.
 //!
 //! Both are approximate (measurement noise, and the frozen-flow screens' interpolation, make
-//! the POL rougher than smooth turbulence): on the small test system they give τ and D 10–15%
-//! off, where the transient gives 2%. The uncertainties are the standard errors of the mean of
-//! the same estimate made on each shared mode alone, σ = std_j / √n_w; they do not include
-//! the priors' bias.
+//! the POL rougher than smooth turbulence, and the whitening's fixed point depends on where it
+//! starts): on the small test system with the first 200 frames skipped they give τ = 0.9 ms for
+//! 5 ms and 0 for 2 ms, D = 1.00 for 1 and 1.49 for 2, where the transient gives 2%. So the
+//! steady-state estimate is reported but not used: the gains are then tuned on the design's β
+//! and delay. The uncertainties are the standard errors of the mean of the same estimate made on
+//! each shared mode alone, σ = std_j / √n_w; they do not include the priors' bias.
 //!
 //! **Transfer functions.** Measured, from Welch cross-spectra summed over the shared modes:
 //! e/d = S_φ̂e / S_φ̂φ̂ with e_k = −y_k, and the shares c_t/d = S_φ̂t / S_φ̂φ̂, c̄_w/d = S_φ̂w̄ / S_φ̂φ̂
@@ -163,7 +165,8 @@ pub struct Transfer {
     pub measured: Vec<FrequencyPoint>,
     /// The design's prediction (its β and delay) at the same frequencies.
     pub design: Vec<FrequencyPoint>,
-    /// The prediction with the identified β and delay and the design's gains.
+    /// The prediction of the loop the gains are tuned on (the identified β and delay from a
+    /// closing transient, else the design's) with the design's gains.
     pub identified: Vec<FrequencyPoint>,
 }
 
@@ -810,7 +813,8 @@ fn standard_errors(per_mode: &[[f64; 2]]) -> [f64; 2] {
 pub enum Method {
     /// The loop's closing transient of a run recorded from frame 0 (rest).
     Transient,
-    /// The steady state only: the smoothness and whitening priors (biased, see the module docs).
+    /// The steady state only: the smoothness and whitening priors (unreliable, see the module
+    /// docs; the gains are then tuned on the design's plant).
     SteadyState,
 }
 
@@ -965,9 +969,13 @@ fn analyse(s: &Series, design: &LoopParams, o: &Options) -> Result<Identificatio
         method,
     };
     // The loop as identified: the design's law on the identified plant.
+    // The loop the gains are tuned on: the identified plant when the closing transient pinned
+    // it, the design's otherwise (the steady-state priors are not trusted that far).
     let mut identified = *design;
-    identified.beta = beta.min(BETA_MAX);
-    identified.delay = extra;
+    if method == Method::Transient {
+        identified.beta = beta.min(BETA_MAX);
+        identified.delay = extra;
+    }
 
     let n_modes = s.y.len();
     let len = s.y[0].len() - from;
