@@ -1233,14 +1233,23 @@ mod tests {
     }
 
     #[test]
-    fn a_synthetic_lag_without_extra_delay_is_recovered() {
-        let p = params((-1.0f64 / 5.0).exp(), 0, 0.4);
-        let s = closed_loop(&p, 6, 3000, 0.0, 7);
-        let e = analyse(&s, &p, &Options::default()).unwrap().plant;
-        assert!((e.tau_s * 1e3 - 5.0).abs() < 0.05 * 5.0, "{e:?}");
-        assert!((e.delay_frames - 1.0).abs() < 0.02, "{e:?}");
-        assert_eq!(e.extra_delay_frames, 0);
-        assert!(e.beta_sigma > 0.0 && e.beta_sigma < 0.02, "{e:?}");
+    fn a_synthetic_lag_and_delay_are_recovered_from_the_closing_transient() {
+        for (tau_frames, delay) in [(5.0, 0usize), (2.0, 1), (10.0, 2)] {
+            let p = params((-1.0f64 / tau_frames).exp(), delay, 0.4);
+            let s = closed_loop(&p, 6, 3000, 0.0, 7);
+            let e = analyse(&s, &p, &Options::default()).unwrap().plant;
+            assert_eq!(e.method, Method::Transient);
+            let tau = e.tau_s * 1e3;
+            assert!(
+                (tau - tau_frames).abs() < 0.05 * tau_frames,
+                "τ {tau}: {e:?}"
+            );
+            let want = 1.0 + delay as f64;
+            assert!((e.delay_frames - want).abs() < 0.05 * want, "{e:?}");
+            assert_eq!(e.extra_delay_frames, delay);
+            // The truth within 3σ of the per-mode spread.
+            assert!((e.beta - p.beta).abs() < 3.0 * e.beta_sigma, "{e:?}");
+        }
     }
 
     /// The limit of the module documentation: with a free AR disturbance model (refitted at each
