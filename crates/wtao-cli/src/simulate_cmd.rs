@@ -11,12 +11,11 @@ use wtao::atmosphere::{REFERENCE_WAVELENGTH, phase_screen as fft_screen};
 use wtao::control::response::design_crossover_hz;
 use wtao::design::Design;
 use wtao::io::fits::{self, Hdu, Key};
-use wtao::io::output::check_writable;
+use wtao::io::output::{StagedFolder, check_writable};
 use wtao::io::stream::shm_dir;
 use wtao::sensing::diffractive::MAX_PHOTONS_PER_SUBAPERTURE;
 use wtao::simulation::Summary;
 use wtao::simulation::live::{Clock, LiveBench};
-use wtao::simulation::report::{self, prepare_folder};
 use wtao::simulation::run::{Overrides, Plan, Recording, faint_star_warning, run, run_live};
 
 use crate::commands::load_system;
@@ -38,21 +37,25 @@ pub struct SimulateArgs {
     #[arg(long, value_name = "NAME")]
     strategy: Option<String>,
     /// Fried parameter r0 at 500 nm, metres (default: the TOML's [atmosphere].r0_m).
-    #[arg(long, value_name = "M", value_parser = positive, allow_negative_numbers = true)]
+    #[arg(long, value_name = "M", value_parser = positive, allow_hyphen_values = true)]
     r0: Option<f64>,
     /// Wind speed of every layer, m/s (default: the TOML's layers).
-    #[arg(long, value_name = "MPS", value_parser = crate::non_negative, allow_negative_numbers = true)]
+    #[arg(long, value_name = "MPS", value_parser = crate::non_negative, allow_hyphen_values = true)]
     wind: Option<f64>,
     /// Guide-star R magnitude: simulate the diffractive Shack-Hartmann (spots, photon and read
     /// noise, centroiding; the TOML's [sensor.lenslets] or its defaults) at this flux.
-    #[arg(long, value_name = "MAG", value_parser = crate::finite, allow_negative_numbers = true)]
+    #[arg(long, value_name = "MAG", value_parser = crate::finite, allow_hyphen_values = true)]
     magnitude: Option<f64>,
     /// Loop gain of both mirrors, overriding the TOML's [control].gain, in [0, 4].
-    #[arg(long, value_parser = crate::gain, allow_negative_numbers = true)]
+    #[arg(long, value_parser = crate::gain, allow_hyphen_values = true)]
     gain: Option<f64>,
     /// Integrator leak of both mirrors, overriding the TOML's [control].gamma, in [0, 1].
-    #[arg(long, value_parser = crate::leak, allow_negative_numbers = true)]
+    #[arg(long, value_parser = crate::leak, allow_hyphen_values = true)]
     gamma: Option<f64>,
+    /// A seeing burst: r0 drops to R0 (m at 500 nm) from START for DURATION seconds; the summary
+    /// says how many frames the loop took to recover and what clipped ("burst").
+    #[arg(long, value_name = "R0:START:DURATION")]
+    burst: Option<String>,
     /// Report folder (PNG plots, telemetry FITS, frames CSV, summary JSON).
     #[arg(long, value_name = "DIR", default_value = "wtao-report")]
     out: PathBuf,
@@ -94,13 +97,13 @@ pub struct PhaseScreenArgs {
     #[arg(long, value_parser = clap::value_parser!(u32).range(16..=8192))]
     size: u32,
     /// Pixel size, metres.
-    #[arg(long, value_name = "M", value_parser = positive, allow_negative_numbers = true)]
+    #[arg(long, value_name = "M", value_parser = positive, allow_hyphen_values = true)]
     pixel_scale: f64,
     /// Fried parameter r0 at 500 nm, metres.
-    #[arg(long, value_name = "M", value_parser = positive, allow_negative_numbers = true)]
+    #[arg(long, value_name = "M", value_parser = positive, allow_hyphen_values = true)]
     r0: f64,
     /// Outer scale L0, metres (`inf` for Kolmogorov).
-    #[arg(long = "L0", value_name = "M", default_value_t = f64::INFINITY, value_parser = outer_scale, allow_negative_numbers = true)]
+    #[arg(long = "L0", value_name = "M", default_value_t = f64::INFINITY, value_parser = outer_scale, allow_hyphen_values = true)]
     l0: f64,
     /// Random seed.
     #[arg(long, default_value_t = 1)]
@@ -141,6 +144,7 @@ impl SimulateArgs {
             magnitude: self.magnitude,
             gain: self.gain,
             gamma: self.gamma,
+            burst: self.burst.clone(),
         }
     }
 }
@@ -154,16 +158,23 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             path.display()
         )));
     }
-    prepare_folder(&args.out, "--out")?;
-    if let Some(path) = &args.aot {
-        check_writable(path, "--aot")?;
-    }
     // Ctrl-C ends the run at the current frame: the report and telemetry cover the frames run.
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
         // A handler may already be installed (tests calling twice); then Ctrl-C just kills.
         let _ = ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed));
+    }
+    // The report is written in a hidden folder beside --out and swapped in whole at the end: a
+    // run that fails or is interrupted before it has statistics leaves the previous one intact.
+    let staged = StagedFolder::begin(&args.out, "--out")?;
+    // An AOT file named inside the report folder is written with the report.
+    let aot = args.aot.as_deref().map(|p| staged.place(p, &args.out));
+    if let Some(path) = &aot {
+        check_writable(path, "--aot")?;
+    }
+    if let (Some(note), false) = (plan.settle_note(), args.json) {
+        eprintln!("note: {note}");
     }
     if !args.json {
         eprintln!("wtao simulate: {label}: building the design …");
@@ -191,10 +202,10 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             plan.frames
         );
     }
-    let telemetry = args.out.join("telemetry.fits");
+    let telemetry = staged.path().join("telemetry.fits");
     let recording = Recording {
         fits: single.then_some(telemetry.as_path()),
-        aot: args.aot.as_deref(),
+        aot: aot.as_deref(),
         label: &label,
     };
     let progress = |k: usize| {
@@ -214,11 +225,13 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             Duration::from_millis(args.timeout_ms),
             &stop,
         )?;
-        let runs = pool.install(|| {
-            run_live(
-                &plan, &design, threads, &stop, &recording, &progress, &mut bench,
-            )
-        })?;
+        let runs = pool
+            .install(|| {
+                run_live(
+                    &plan, &design, threads, &stop, &recording, &progress, &mut bench,
+                )
+            })
+            .map_err(|e| interrupted(e, &stop, &args.out))?;
         if bench.late() > 0 && !args.json {
             eprintln!(
                 "warning: {} frames were published late: the simulation is slower than --rate",
@@ -227,7 +240,8 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         }
         runs
     } else {
-        pool.install(|| run(&plan, &design, threads, &stop, &recording, &progress))?
+        pool.install(|| run(&plan, &design, threads, &stop, &recording, &progress))
+            .map_err(|e| interrupted(e, &stop, &args.out))?
     };
     bar.finish_and_clear();
     if let (Some(t), false) = (&runs.telemetry, args.json) {
@@ -235,7 +249,7 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             "telemetry: {} of {} frames written to {}{}",
             t.written,
             t.recorded,
-            telemetry.display(),
+            args.out.join("telemetry.fits").display(),
             if t.dropped > 0 {
                 format!(", {} dropped (the disk fell behind)", t.dropped)
             } else {
@@ -249,13 +263,38 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
     if runs.interrupted && !args.json {
         eprintln!("interrupted: the report covers the frames run before Ctrl-C");
     }
-    let crossover = design_crossover_hz(&design.params);
-    let period = 1.0 / design.params.rate_hz;
-    for out in &runs.outcomes {
-        let dir = report::strategy_folder(&args.out, single, out.summary.strategy, "--out")?;
-        report::write_files(&dir, out, period)?;
-        crate::report::plots(&dir, &design, out, crossover)?;
+    for s in runs.outcomes.iter().map(|o| &o.summary) {
+        if let (Some(r), false) = (s.burst, args.json) {
+            eprintln!(
+                "burst: {}: r0 {} m for {} frames from frame {}: residual {:.1} nm before, {:.1} \
+                 nm during; back within 10% {}; clipped actuator-frames {} during, {} after",
+                s.strategy,
+                r.burst.r0_m,
+                r.burst.frames,
+                r.burst.start,
+                r.residual_before_nm,
+                r.residual_during_nm,
+                r.frames_to_recover
+                    .map_or("never".into(), |k| format!("{k} frames after it")),
+                r.clipped_during,
+                r.clipped_after
+            );
+        }
+        if let Some(d) = s.diverged {
+            eprintln!(
+                "diverged: {}: from frame {} the residual ({:.0} nm RMS) stayed above {}× the \
+                 uncorrected wavefront ({:.0} nm): the loop is unstable or its mirrors saturate \
+                 (summary.json \"diverged\")",
+                s.strategy,
+                d.frame,
+                d.residual_rms_nm,
+                wtao::simulation::Divergence::RATIO,
+                d.open_loop_rms_nm
+            );
+        }
     }
+    crate::report::folder(staged, &design, &runs.outcomes)?;
+    let crossover = design_crossover_hz(&design.params);
     let summaries: Vec<&Summary> = runs.outcomes.iter().map(|o| &o.summary).collect();
     if args.json {
         let text = if let [one] = &summaries[..] {
@@ -326,6 +365,18 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
     }
     println!("  report: {}", args.out.display());
     Ok(())
+}
+
+/// A run's error, told as an interruption when Ctrl-C came before the run had statistics.
+fn interrupted(e: wtao::Error, stop: &AtomicBool, out: &std::path::Path) -> Failure {
+    if stop.load(Ordering::Relaxed) {
+        Failure::Runtime(format!(
+            "interrupted before the run had statistics ({e}); no report written, {} is as it was",
+            out.display()
+        ))
+    } else {
+        e.into()
+    }
 }
 
 fn progress(frames: usize, quiet: bool) -> ProgressBar {

@@ -17,12 +17,11 @@ use pyo3::types::{PyDict, PyList};
 
 use wtao::config::{SystemConfig, presets};
 use wtao::control::law::{Gains, Strategy};
-use wtao::control::response::design_crossover_hz;
 use wtao::control::stability::{LoopParams, ModalStability};
 use wtao::design::Design as LibDesign;
-use wtao::io::output::check_writable;
+use wtao::io::output::{StagedFolder, check_writable};
 use wtao::rtc::RtController;
-use wtao::simulation::report::{self, frame_columns, prepare_folder, strategy_folder};
+use wtao::simulation::report::frame_columns;
 use wtao::simulation::run::{Overrides, Plan, Recording, run};
 use wtao_cli::Failure;
 
@@ -404,8 +403,8 @@ impl Run {
 /// frames.csv, psf.fits, telemetry.fits and the PNG plots); `aot` an ESO AOT file of one run.
 #[pyfunction]
 #[pyo3(signature = (preset = None, config = None, *, frames = None, strategy = None, r0 = None,
-    wind = None, seed = None, gain = None, gamma = None, magnitude = None, out = None, aot = None,
-    threads = None))]
+    wind = None, seed = None, gain = None, gamma = None, magnitude = None, burst = None, out = None,
+    aot = None, threads = None))]
 #[allow(clippy::too_many_arguments)]
 fn simulate<'py>(
     py: Python<'py>,
@@ -419,6 +418,7 @@ fn simulate<'py>(
     gain: Option<f64>,
     gamma: Option<f64>,
     magnitude: Option<f64>,
+    burst: Option<String>,
     out: Option<PathBuf>,
     aot: Option<PathBuf>,
     threads: Option<usize>,
@@ -433,11 +433,19 @@ fn simulate<'py>(
         magnitude,
         gain,
         gamma,
+        burst,
     };
     let plan = Plan::new(cfg, &overrides, "simulate()").map_err(err)?;
-    if let Some(dir) = &out {
-        prepare_folder(dir, "out").map_err(err)?;
-    }
+    let staged = out
+        .as_deref()
+        .map(|dir| StagedFolder::begin(dir, "out"))
+        .transpose()
+        .map_err(err)?;
+    // An AOT file named inside the report folder is written with the report.
+    let aot = match (&staged, &out, aot) {
+        (Some(s), Some(dir), Some(p)) => Some(s.place(&p, dir)),
+        (_, _, a) => a,
+    };
     if let Some(path) = &aot {
         check_writable(path, "aot").map_err(err)?;
     }
@@ -458,7 +466,7 @@ fn simulate<'py>(
             .build()
             .map_err(|e| wtao::Error::Thread(format!("could not start {threads} threads: {e}")))?;
         let single = plan.strategies.len() == 1;
-        let telemetry = out.as_ref().map(|d| d.join("telemetry.fits"));
+        let telemetry = staged.as_ref().map(|d| d.path().join("telemetry.fits"));
         let recording = Recording {
             fits: telemetry.as_deref().filter(|_| single),
             aot: aot.as_deref(),
@@ -466,14 +474,10 @@ fn simulate<'py>(
         };
         let runs = pool.install(|| run(&plan, &design, threads, stop, &recording, &|_| {}))?;
         let period = 1.0 / design.params.rate_hz;
-        if let (Some(dir), false) = (&out, stop.load(Ordering::Relaxed)) {
+        // An interrupted call writes no report: the folder is left as it was.
+        if let (Some(staged), false) = (staged, stop.load(Ordering::Relaxed)) {
             wtao_cli::plot::register_font();
-            let crossover = design_crossover_hz(&design.params);
-            for o in &runs.outcomes {
-                let dir = strategy_folder(dir, single, o.summary.strategy, "out")?;
-                report::write_files(&dir, o, period)?;
-                wtao_cli::report::plots(&dir, &design, o, crossover)?;
-            }
+            wtao_cli::report::folder(staged, &design, &runs.outcomes)?;
         }
         Ok(runs
             .outcomes

@@ -26,9 +26,9 @@
 //! large systems its rows are split over threads kept alive between frames.
 //!
 //! **Guards**, all in passes the step makes anyway:
-//! - slopes are copied into x_k while their exponent bits are OR-tested: a frame with a NaN or an
-//!   infinite slope is *rejected*: the state and commands are held, [`Counters::rejected`] is
-//!   raised, and the matrix is not read at all;
+//! - slopes are copied into x_k while |s| ≤ [`MAX_SLOPE`] is tested: a frame with a NaN, an
+//!   infinite or an absurd (1e30) slope is *rejected*: the state and commands are held,
+//!   [`Counters::rejected`] is raised, and the matrix is not read at all;
 //! - a frame whose finite slopes still give a non-finite state (overflow) is rejected the same way;
 //! - after the leak, actuator commands are clipped to ±stroke *in the integrator state itself*
 //!   (anti-windup: the state never runs past what the mirror can do), and the clipped actuators
@@ -50,8 +50,6 @@ mod pool;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
-
-use faer::Mat;
 
 use crate::control::law::{FoldedLaw, Gains, Matrices, Strategy};
 use crate::control::stability::{LoopParams, StateSpace, is_stable_radius};
@@ -208,7 +206,8 @@ impl Shape {
 pub struct Counters {
     /// Frames given to `step` with the right length (rejected ones included).
     pub frames: u64,
-    /// Frames rejected (a NaN or infinite slope, or a non-finite result): commands held.
+    /// Frames rejected (a NaN, infinite or beyond-[`MAX_SLOPE`] slope, or a non-finite result):
+    /// commands held.
     pub rejected: u64,
     /// Tweeter actuator-frames clipped to stroke, in total.
     pub tweeter_clipped: u64,
@@ -289,7 +288,7 @@ impl RtController {
                     // Stability of the sampled loop does not depend on the frame rate.
                     rate_hz: 1.0,
                 };
-                let radius = StateSpace::new(&unit_scaled(m), &params)?
+                let radius = StateSpace::new(m, &params)?
                     .spectrum()?
                     .controllable_spectral_radius();
                 if is_stable_radius(radius) {
@@ -680,9 +679,35 @@ impl RtDesign {
         crate::control::ranges::check_delay("DELAY", delay as usize).map_err(header)?;
         let rate_hz = c.key_f64("RATE").ok();
         let shape = Shape::of(matrices.dims()?);
-        let strokes = match (c.key_f64("STROKE_T"), c.key_f64("STROKE_W")) {
-            (Ok(tweeter), Ok(woofer)) => Some(Strokes::uniform(shape, tweeter, woofer)),
-            _ => None,
+        // Absent keys leave the strokes to the caller; present ones must be strokes.
+        let stroke = |k: &str| -> Result<Option<f64>> {
+            if c.primary
+                .iter()
+                .all(|key| !key.name.eq_ignore_ascii_case(k))
+            {
+                return Ok(None);
+            }
+            let x = c.key_f64(k)?;
+            if x > 0.0 && (x as f32).is_finite() {
+                Ok(Some(x))
+            } else {
+                Err(header(Error::invalid(
+                    k,
+                    x,
+                    "must be a stroke > 0 (surface m, ±)",
+                )))
+            }
+        };
+        let strokes = match (stroke("STROKE_T")?, stroke("STROKE_W")?) {
+            (Some(tweeter), Some(woofer)) => Some(Strokes::uniform(shape, tweeter, woofer)),
+            (None, None) => None,
+            (t, _) => {
+                return Err(header(Error::invalid(
+                    if t.is_some() { "STROKE_W" } else { "STROKE_T" },
+                    "(absent)",
+                    "the file gives one mirror's stroke: give both STROKE_T and STROKE_W",
+                )));
+            }
         };
         let grids = match crate::io::fits::read_design_hdus(path, &["ACTMAP_T", "ACTMAP_W"]) {
             Ok(maps) => {
@@ -774,45 +799,24 @@ fn check_options(strokes: &Strokes, options: &RtOptions) -> Result<()> {
     Ok(())
 }
 
-/// The same design in units where A_t, A_w and H_t have entries of order one: commands divided
-/// by max|A|, slopes by max|H_t|. The closed loop's eigenvalues and their controllability do not
-/// depend on units, but the controllability test in [`crate::control::stability`] uses a tolerance relative
-/// to ‖T‖ and ‖G‖ together: in physical units (≈1e-7 m of command per mode, slopes of order one) a
-/// delayed loop's T holds H A† ≈ 1e7 while G ≈ 1e-7, and every eigenvalue would be called
-/// uncontrollable (a delay-2 loop with gain 0.9 reported "stable, radius 0").
-fn unit_scaled(m: &Matrices) -> Matrices {
-    let max_abs = |x: &Mat<f64>| {
-        let v = x
-            .col_iter()
-            .flat_map(|c| c.iter().copied())
-            .fold(0.0f64, |a, b| a.max(b.abs()));
-        if v > 0.0 && v.is_finite() { v } else { 1.0 }
-    };
-    let (st, sw, sh) = (max_abs(&m.a_t), max_abs(&m.a_w), max_abs(&m.h_t));
-    Matrices {
-        a_t: &m.a_t * (1.0 / st),
-        a_w: &m.a_w * (1.0 / sw),
-        h_t: &m.h_t * (1.0 / sh),
-        h_w: &m.h_w * (1.0 / sh),
-        recon: &m.recon * sh,
-        m_t: m.m_t.clone(),
-        m_w: m.m_w.clone(),
-        c_wt: m.c_wt.clone(),
-    }
-}
-
 /// Start row of block b of `parts` over `rows` (a multiple of 4), in multiples of 4.
 fn split(rows: usize, parts: usize, b: usize) -> usize {
     (rows / 4 * b / parts) * 4
 }
 
-/// x = [s; v; 0…] and whether every slope is finite (exponent bits not all ones), in one pass.
+/// The largest |slope| a frame may hold, in the design's slope units (radians for wtao's own,
+/// pixels for some benches): beyond it a frame is a fault (a corrupt or uninitialised buffer,
+/// 1e30) and is rejected like a NaN.
+pub const MAX_SLOPE: f32 = 1e3;
+
+/// x = [s; v; 0…] and whether every slope is usable (finite and within ±[`MAX_SLOPE`]; a NaN
+/// fails the comparison), in one pass.
 fn load(x: &mut [f32], s: &[f32], v: &[f32]) -> bool {
     let (xs, rest) = x.split_at_mut(s.len());
     let mut bad = 0u32;
     for (xi, &si) in xs.iter_mut().zip(s) {
         *xi = si;
-        bad |= u32::from((!si.to_bits() & 0x7f80_0000) == 0);
+        bad |= u32::from(!(si.abs() <= MAX_SLOPE));
     }
     rest[..v.len()].copy_from_slice(v);
     bad == 0

@@ -214,8 +214,35 @@ impl StateSpace {
     }
 
     /// The eigenvalues of T with their controllability from the sensor input G.
+    ///
+    /// The state mixes three units: actuator commands, mode coefficients (the filter v) and
+    /// slopes (the delay line and the input), whose ratios (|A|, |H A†|) are far from one in
+    /// physical units. The analysis is done on D⁻¹ T D with input D⁻¹ G u, where D holds each
+    /// state's unit: 1 for commands, 1/a for modes (a = max |A_t M_t C_wtᵀ|) and u = max |H A†|
+    /// for slopes, so that every block of T and G is of order one. Eigenvalues and controllability
+    /// do not depend on units (a similarity); only the rank decisions' tolerance sees them.
     pub fn spectrum(&self) -> Result<Spectrum> {
-        Spectrum::analyse(self.closed_loop().as_ref(), self.g.as_ref())
+        let l = &self.layout;
+        let unit = |x: f64| if x.is_finite() && x > 0.0 { x } else { 1.0 };
+        let block = |m: &Mat<f64>, rows: &std::ops::Range<usize>, cols: &std::ops::Range<usize>| {
+            m.submatrix(rows.start, cols.start, rows.len(), cols.len())
+                .norm_max()
+        };
+        let u = unit(if l.delay.is_empty() {
+            self.c.norm_max()
+        } else {
+            block(&self.f, &l.delay, &(0..l.delay.start))
+        });
+        let a = unit(block(&self.f, &l.tweeter, &l.filter));
+        let mut d = vec![1.0; self.f.nrows()];
+        d[l.filter.clone()].iter_mut().for_each(|x| *x = 1.0 / a);
+        d[l.delay.clone()].iter_mut().for_each(|x| *x = u);
+        let t = self.closed_loop();
+        let t = Mat::from_fn(t.nrows(), t.ncols(), |i, j| t[(i, j)] * d[j] / d[i]);
+        let g = Mat::from_fn(self.g.nrows(), self.g.ncols(), |i, j| {
+            self.g[(i, j)] * u / d[i]
+        });
+        Spectrum::analyse(t.as_ref(), g.as_ref())
     }
 }
 
@@ -260,13 +287,9 @@ pub struct Spectrum {
 /// Distance from the unit circle below which an eigenvalue counts as on it (no decay).
 pub const UNIT_CIRCLE_TOL: f64 = 1e-10;
 
-/// Relative tolerance below which a direction counts as not reached from the input.
-///
-/// Known limitation: the rank decisions use one tolerance, 1e-9 max(|T|, |G|). A state that
-/// mixes very different units (actuator metres of 1e-6 against slopes of 1e3 in a delay line)
-/// can be misclassified; the real-time controller analyses a unit-scaled copy for that reason.
-/// Balancing T first fixes that case but then lets actuator null-space modes leak into the
-/// controllable set on a real design, so it is not done yet.
+/// Relative tolerance below which a direction counts as not reached from the input: the rank
+/// decisions use 1e-9 max(|T|, |G|), so the state must be in commensurate units
+/// ([`StateSpace::spectrum`] puts mirror metres and slopes on one scale first).
 const CONTROLLABILITY_TOL: f64 = 1e-9;
 
 impl Spectrum {
@@ -894,5 +917,60 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("A_t") && e.contains("full column rank"), "{e}");
+    }
+
+    #[test]
+    fn the_verdict_and_radius_do_not_depend_on_units() {
+        // One shared mode in unit matrices, and the same loop in other units: mode coefficients
+        // in nm (A × 1e-9 on both mirrors: metres of command per nm), slopes in arcsec (H × 206265
+        // per m of mode, so H × 2.06e-4 per nm), and commands in µm with slopes of 1e7 per unit.
+        let unit = Matrices::shared_mode();
+        let units = |a: f64, h: f64| {
+            let mut m = Matrices::shared_mode();
+            m.a_t = &unit.a_t * a;
+            m.a_w = &unit.a_w * a;
+            m.h_t = &unit.h_t * h;
+            m.h_w = &unit.h_w * h;
+            m.recon = &unit.recon * (1.0 / h);
+            m
+        };
+        for physical in [
+            units(1e-9, 206265.0 * 1e-9),
+            units(1e6, 1e7),
+            units(1e-7, 1e5),
+        ] {
+            for delay in 0..=2 {
+                for gain in [0.4, 0.9, 1.6] {
+                    let mut p = LoopParams::figure3();
+                    p.delay = delay;
+                    p.gains.gain_tweeter = gain;
+                    p.gains.gain_woofer = gain;
+                    p.gains.gamma_tweeter = 0.99;
+                    p.gains.gamma_woofer = 0.99;
+                    let a = StateSpace::new(&unit, &p).unwrap().spectrum().unwrap();
+                    let b = StateSpace::new(&physical, &p).unwrap().spectrum().unwrap();
+                    let (ra, rb) = (
+                        a.controllable_spectral_radius(),
+                        b.controllable_spectral_radius(),
+                    );
+                    assert!(
+                        (ra - rb).abs() < 1e-9 * ra.max(1.0),
+                        "delay {delay}, g {gain}: {ra} vs {rb}"
+                    );
+                    assert!(
+                        ra > 0.5,
+                        "delay {delay}, g {gain}: the input reaches the loop ({ra})"
+                    );
+                    assert_eq!(a.stable(), b.stable(), "delay {delay}, g {gain}");
+                    let controllable =
+                        |s: &Spectrum| s.eigenvalues.iter().filter(|e| e.controllable).count();
+                    assert_eq!(
+                        controllable(&a),
+                        controllable(&b),
+                        "delay {delay}, g {gain}"
+                    );
+                }
+            }
+        }
     }
 }
