@@ -2,6 +2,7 @@
 
 mod bench_cmd;
 mod commands;
+mod identify_cmd;
 mod display_cmd;
 mod live_cmd;
 mod presets_cmd;
@@ -94,6 +95,9 @@ enum Command {
     Run(live_cmd::RunArgs),
     /// Talk to a running `wtao run`: status, open, close, gain, leak, zero, reference, stop.
     Ctl(live_cmd::CtlArgs),
+    /// Identify the loop from its telemetry (woofer lag, delay, transfer functions, noise) and
+    /// suggest the gains that minimise the residual (Gendron & Léna 1994).
+    Identify(Box<identify_cmd::IdentifyArgs>),
     /// The operator's page in the browser (127.0.0.1): a running loop live from its streams, or a
     /// telemetry file replayed; slopes, mirror maps, time series, shared-mode PSDs, ctl buttons.
     Display(display_cmd::DisplayArgs),
