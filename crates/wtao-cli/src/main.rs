@@ -2,8 +2,8 @@
 
 mod bench_cmd;
 mod commands;
-mod identify_cmd;
 mod display_cmd;
+mod identify_cmd;
 mod live_cmd;
 mod presets_cmd;
 mod simulate_cmd;
