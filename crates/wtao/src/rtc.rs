@@ -809,14 +809,14 @@ fn split(rows: usize, parts: usize, b: usize) -> usize {
 /// 1e30) and is rejected like a NaN.
 pub const MAX_SLOPE: f32 = 1e3;
 
-/// x = [s; v; 0…] and whether every slope is usable (finite and within ±[`MAX_SLOPE`]; a NaN
-/// fails the comparison), in one pass.
+/// x = [s; v; 0…] and whether every slope is usable (not NaN, within ±[`MAX_SLOPE`], which
+/// also excludes ±inf), in one pass.
 fn load(x: &mut [f32], s: &[f32], v: &[f32]) -> bool {
     let (xs, rest) = x.split_at_mut(s.len());
     let mut bad = 0u32;
     for (xi, &si) in xs.iter_mut().zip(s) {
         *xi = si;
-        bad |= u32::from(!(si.abs() <= MAX_SLOPE));
+        bad |= u32::from(si.is_nan() | (si.abs() > MAX_SLOPE));
     }
     rest[..v.len()].copy_from_slice(v);
     bad == 0
