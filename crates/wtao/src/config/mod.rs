@@ -828,7 +828,12 @@ direction_deg = 90.0
                 "woofer.removed_per_corner",
                 "triangular",
             ),
-            ("r0_m = 0.12", "r0_m = 0.0", "atmosphere.r0_m", "> 0"),
+            (
+                "r0_m = 0.12",
+                "r0_m = 0.0",
+                "atmosphere.r0_m",
+                "from 0.001 to 1000",
+            ),
         ] {
             let (_, k, _, allowed) = config_err(&with(from, to));
             assert_eq!(k, key, "{to}");
@@ -1132,7 +1137,9 @@ direction_deg = 90.0
             e.starts_with(&format!("{}: control.gain = -1", path.display())),
             "{e}"
         );
+        // A missing file is the input's fault: named, and an input error (exit 2).
         let e = SystemConfig::load(&dir.path().join("none.toml")).unwrap_err();
-        assert!(matches!(e, Error::Io { .. }), "{e}");
+        assert!(matches!(e, Error::InvalidParameter { .. }), "{e}");
+        assert!(e.to_string().contains("none.toml"), "{e}");
     }
 }

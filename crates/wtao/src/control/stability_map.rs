@@ -368,7 +368,7 @@ mod tests {
         for (text, needle) in [
             ("gain:0:1", "NAME:MIN:MAX:N"),
             ("speed:0:1:4", "NAME:MIN:MAX:N"),
-            ("gain:0:1:1", "at least 2"),
+            ("gain:0:1:1", "from 2 to 2000"),
             ("alpha:0:1:5", "[0, 1)"),
             ("gain:nan:1:5", "[0, 4]"),
             ("gain:1:0.5:5", "greater than MIN"),

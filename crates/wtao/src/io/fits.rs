@@ -704,9 +704,8 @@ fn locate_corruption(path: &Path) -> Option<String> {
             card.trim_end()
         ),
         (None, Some(e)) => format!("the header of HDU {i} at byte {end} (after {last}): {e}"),
-        (None, None) => {
-            format!("the header of HDU {i} at byte {end} (after {last}) cannot be read")
-        }
+        // A header cut short is truncation, reported as such by the caller.
+        (None, None) => return None,
     })
 }
 
@@ -1221,9 +1220,9 @@ mod tests {
     }
 
     #[test]
-    fn missing_file_is_an_io_error_naming_it() {
+    fn missing_file_is_an_input_error_naming_it() {
         let e = read(Path::new("/no/such/design.fits")).unwrap_err();
-        assert!(matches!(e, Error::Io { .. }), "{e}");
+        assert!(matches!(e, Error::Fits { .. }), "{e}");
         assert!(e.to_string().contains("/no/such/design.fits"), "{e}");
     }
 

@@ -1273,9 +1273,10 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(e.contains("map 5 at (y, x) = (3, 7) = NaN"), "{e}");
+        // A map that is zero on the pupil is an actuator outside it: an empty column.
         let mut zero = maps.clone();
         zero[2 * n2..3 * n2].fill(0.0);
-        let e = Mirror::new(
+        let m = Mirror::new(
             &pupil,
             &layout,
             1.0,
@@ -1285,9 +1286,12 @@ mod tests {
             },
             &Stroke::Uniform(1.0),
         )
-        .unwrap_err()
-        .to_string();
-        assert!(e.contains("measured influence map 2"), "{e}");
+        .unwrap();
+        assert_eq!(
+            m.opd_influence().col_range(2).len(),
+            0,
+            "actuator 2 reaches nothing"
+        );
     }
 
     #[test]
