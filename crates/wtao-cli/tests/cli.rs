@@ -186,7 +186,7 @@ fn bad_input_is_refused_with_the_flag_and_range() {
         ),
         (
             &["step-response", "--csv", c, "--frames", "0"],
-            &["--frames", ">= 1"],
+            &["--frames", "from 1 to 1000000"],
         ),
         (
             &["step-response", "--csv", c, "--noise-rms", "-0.1"],
@@ -203,7 +203,7 @@ fn bad_input_is_refused_with_the_flag_and_range() {
         (&["step-response"], &["--csv"]),
         (
             &["transfer", "--csv", c, "--points", "1"],
-            &["--points", ">= 2"],
+            &["--points", "from 2 to 100000"],
         ),
         (
             &[
@@ -215,7 +215,7 @@ fn bad_input_is_refused_with_the_flag_and_range() {
                 "--csv",
                 c,
             ],
-            &["--x N", "at least 2"],
+            &["--x N", "from 2 to 2000"],
         ),
         (
             &[
