@@ -87,11 +87,6 @@ impl LoopOverrides {
             rate_hz: self.rate_hz.unwrap_or(base.rate_hz),
         }
     }
-
-    /// Whether any value is given.
-    pub fn any(&self) -> bool {
-        *self != LoopOverrides::default()
-    }
 }
 
 impl ControlConfig {

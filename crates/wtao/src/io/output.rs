@@ -330,11 +330,6 @@ impl StagedFolder {
         }
     }
 
-    /// The folder the report will replace.
-    pub fn target(&self) -> &Path {
-        &self.target
-    }
-
     /// Swaps the staged folder into place; the previous report is then removed.
     pub fn commit(mut self) -> Result<()> {
         let io_err = |source| Error::Io {
