@@ -98,8 +98,8 @@ const INDEX: &str = include_str!("../assets/display/index.html");
 
 /// How often the loop's status is asked for (its socket serves between frames).
 const STATUS_EVERY: Duration = Duration::from_millis(500);
-/// How long the stream poller sleeps when no new frame is there.
-const POLL_SLEEP: Duration = Duration::from_micros(200);
+/// How long the stream poller waits at most for the loop's next frame.
+const POLL_WAIT: Duration = Duration::from_millis(100);
 /// Frames the poller may hand over between two page updates before it drops them.
 const HANDOVER: usize = 4096;
 
@@ -364,7 +364,13 @@ fn poll_streams(
                 }
                 live.torn.store(streams.torn, Ordering::Relaxed);
             }
-            Ok(None) => std::thread::sleep(POLL_SLEEP),
+            Ok(None) => {
+                if let Err(e) = streams.wait(POLL_WAIT) {
+                    *live.poll_error.lock().unwrap_or_else(|e| e.into_inner()) =
+                        Some(e.to_string());
+                    std::thread::sleep(POLL_WAIT);
+                }
+            }
             Err(e) => {
                 *live.poll_error.lock().unwrap_or_else(|e| e.into_inner()) = Some(e.to_string());
                 std::thread::sleep(Duration::from_millis(100));

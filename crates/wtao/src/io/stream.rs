@@ -804,6 +804,11 @@ impl Stream {
         (clean && self.cnt0() == before).then_some(before)
     }
 
+    /// The stream's semaphores (md.sem).
+    pub fn semaphores(&self) -> usize {
+        self.sem
+    }
+
     /// Claims a semaphore to wait on (see the [module documentation](self)), preferring
     /// `preferred`; flushes its stale posts. Errors if every semaphore is taken by a live process.
     pub fn claim_semaphore(&mut self, preferred: usize) -> Result<usize> {

@@ -18,9 +18,12 @@
 //!
 //! **Sources.** [`Replay`] holds a telemetry file (`wtao simulate`'s `telemetry.fits`, `wtao run
 //! --telemetry`) and, where `frames.csv` lies beside it, each frame's residual RMS. [`LiveStreams`]
-//! reads the three streams of a running loop: it never writes them, never claims a semaphore and
-//! never waits on one; [`LiveStreams::poll`] returns at once, with a new frame if the woofer's
-//! stream (the loop's second write of a frame) has one. A torn copy is skipped, not retried.
+//! reads the three streams of a running loop: it never writes their data or counters;
+//! [`LiveStreams::poll`] returns at once, with a new frame if the woofer's stream (the loop's
+//! second write of a frame) has one, and [`LiveStreams::wait`] sleeps until the loop posts the
+//! woofer stream's last free semaphore, which the display claims as any ImageStreamIO reader does
+//! (its semReadPID set; polling every 0.2 ms if none is free). A torn copy is skipped, not
+//! retried.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -44,11 +47,15 @@ pub const PSD_FRAMES: usize = 2048;
 /// Frames the time series cover.
 pub const SERIES_FRAMES: usize = 5000;
 /// Points per time series at most (frames are binned above it).
-pub const SERIES_POINTS: usize = 1000;
+pub const SERIES_POINTS: usize = 500;
 /// Frames a live trace keeps (its samples and shared modes; the vectors of the last frame only).
 pub const LIVE_FRAMES: usize = 8192;
 /// Fewest frames a PSD is estimated from.
 const PSD_MIN_FRAMES: usize = 64;
+/// Loop time, s, a live trace's PSDs are kept before they are estimated again (replay estimates
+/// them at the frame asked for): a 2048-frame Welch estimate 20 times a second was a third of the
+/// display's CPU.
+pub const PSD_EVERY_S: f64 = 0.25;
 /// A command within this fraction of its stroke is clipped: the controller clips to the f32
 /// stroke, so a clipped command differs from the f64 stroke by its rounding only.
 const CLIP_TOLERANCE: f64 = 1e-6;
@@ -309,6 +316,11 @@ pub struct Series {
 pub struct SharedPsd {
     /// Frames estimated from.
     pub frames: usize,
+    /// The loop's frame counter at the last of them.
+    pub end_frame: u64,
+    /// The loop's time at the last of them, s.
+    #[serde(skip)]
+    end_time_s: f64,
     /// Frequencies, Hz.
     pub frequency_hz: Vec<f64>,
     /// Woofer, nm²/Hz.
@@ -376,7 +388,7 @@ pub struct Update {
 
 /// The frames seen so far, as figures and shared-mode coefficients; see the
 /// [module documentation](self).
-#[derive(Clone, Debug)]
+#[derive(Debug)]
 pub struct Trace {
     design: Arc<DisplayDesign>,
     samples: Vec<Sample>,
@@ -389,6 +401,8 @@ pub struct Trace {
     dropped: Totals,
     last_frame: Option<u64>,
     scratch: (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>),
+    /// A live trace's last PSDs (see [`PSD_EVERY_S`]).
+    psd_cache: std::sync::Mutex<Option<SharedPsd>>,
 }
 
 impl Trace {
@@ -408,6 +422,7 @@ impl Trace {
             dropped: Totals::default(),
             last_frame: None,
             scratch: (vec![0.0; at], vec![0.0; aw], vec![0.0; n], vec![0.0; n]),
+            psd_cache: std::sync::Mutex::new(None),
         }
     }
 
@@ -539,8 +554,25 @@ impl Trace {
         })
     }
 
-    /// The shared-mode PSDs over the [`PSD_FRAMES`] frames up to `index`.
+    /// The shared-mode PSDs over the [`PSD_FRAMES`] frames up to `index`; a live trace gives its
+    /// last ones again while they are less than [`PSD_EVERY_S`] older than the frame.
     fn psd(&self, index: usize) -> Option<SharedPsd> {
+        let now = self.samples[index];
+        if self.keep.is_none() {
+            return self.estimate_psd(index);
+        }
+        let mut cache = self.psd_cache.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(c) = cache.as_ref()
+            && c.end_frame <= now.frame
+            && now.time_s - c.end_time_s < PSD_EVERY_S
+        {
+            return Some(c.clone());
+        }
+        *cache = self.estimate_psd(index);
+        cache.clone()
+    }
+
+    fn estimate_psd(&self, index: usize) -> Option<SharedPsd> {
         let n = self.design.geometry.shared_modes;
         let end = index + 1;
         let start = end.saturating_sub(PSD_FRAMES);
@@ -560,6 +592,8 @@ impl Trace {
         let nm2 = |p: Vec<f64>| p.into_iter().map(|v| v * 1e18).collect();
         Some(SharedPsd {
             frames,
+            end_frame: self.samples[index].frame,
+            end_time_s: self.samples[index].time_s,
             frequency_hz: welch_frequencies(frames, rate),
             woofer_nm2_hz: nm2(welch_sum(&w, rate)),
             tweeter_nm2_hz: nm2(welch_sum(&t, rate)),
@@ -787,7 +821,12 @@ pub struct LiveStreams {
     buf_s: Vec<f32>,
     /// Torn copies skipped (the loop was writing).
     pub torn: u64,
+    /// The woofer stream's semaphore claimed, if one was free.
+    semaphore: Option<usize>,
 }
+
+/// How long [`LiveStreams::wait`] sleeps without a semaphore.
+const POLL_SLEEP: std::time::Duration = std::time::Duration::from_micros(200);
 
 impl LiveStreams {
     /// Attaches to the streams `wfs`, `tweeter` and `woofer` in `dir` (as `wtao run` names them);
@@ -844,7 +883,11 @@ impl LiveStreams {
                 },
             ));
         }
+        let mut w = w;
+        let last = w.semaphores().checked_sub(1);
+        let semaphore = last.and_then(|i| w.claim_semaphore(i).ok());
         Ok(LiveStreams {
+            semaphore,
             buf_t: vec![0.0; t.len()],
             buf_w: vec![0.0; w.len()],
             buf_s: vec![0.0; design.slopes()],
@@ -861,6 +904,18 @@ impl LiveStreams {
     /// The woofer stream's frame counter when last read (none before the first frame).
     pub fn last_frame(&self) -> Option<u64> {
         self.last
+    }
+
+    /// Waits at most `timeout` for the loop's next write of the woofer stream: on the claimed
+    /// semaphore, or 0.2 ms without one.
+    pub fn wait(&mut self, timeout: std::time::Duration) -> Result<()> {
+        match self.semaphore {
+            Some(_) => self.woofer.wait(timeout).map(drop),
+            None => {
+                std::thread::sleep(POLL_SLEEP.min(timeout));
+                Ok(())
+            }
+        }
     }
 
     /// The streams' current frame on the first call, then a new frame whenever the loop wrote
@@ -1066,9 +1121,11 @@ mod tests {
         assert_eq!(u.totals.missing, 2499);
         assert_eq!(*u.series.rejected.last().unwrap(), 250);
         assert!((u.totals.rate_hz.unwrap() - 1000.0).abs() < 1e-6);
-        // Fewer frames than SERIES_POINTS: one point each.
-        assert_eq!(u.series.frame.len(), t.len());
-        // A replay trace of more than SERIES_POINTS frames: binned by 3, the worst kept.
+        // Binned to SERIES_POINTS at most, the last point ending at the last frame.
+        let bin = t.len().div_ceil(SERIES_POINTS);
+        assert_eq!(u.series.frame.len(), t.len().div_ceil(bin));
+        assert_eq!(*u.series.frame.last().unwrap(), 2 * 2499);
+        // A replay trace of more than SERIES_POINTS frames: binned by 6, the worst kept.
         let mut r = Trace::new(d.clone(), None);
         for k in 0..3000u64 {
             let mut tweeter = vec![0.0f32; at];
@@ -1122,6 +1179,41 @@ mod tests {
     }
 
     #[test]
+    fn display_a_live_trace_estimates_its_psd_every_quarter_second() {
+        let dir = tempfile::tempdir().unwrap();
+        let (d, _) = small(dir.path());
+        let (at, aw) = (
+            d.geometry().tweeter.actuators,
+            d.geometry().woofer.actuators,
+        );
+        let mut live = Trace::new(d.clone(), Some(LIVE_FRAMES));
+        let mut replay = Trace::new(d.clone(), None);
+        // Pushes frames up to `upto` and gives both traces' PSDs at the last one.
+        let mut upto = |end: u64| {
+            for k in live.len() as u64..=end {
+                let woofer = (0..aw)
+                    .map(|i| ((i as u64 + k) % 5) as f32 * 1e-8)
+                    .collect();
+                let f = frame(&d, k, vec![1e-9; at], woofer);
+                live.push(&f).unwrap();
+                replay.push(&f).unwrap();
+            }
+            let f = frame(&d, end, vec![1e-9; at], vec![0.0; aw]);
+            let psd = |t: &Trace| t.update(t.len() - 1, &f).unwrap().psd.unwrap();
+            (psd(&live), psd(&replay))
+        };
+        let (first, _) = upto(99);
+        assert_eq!((first.frames, first.end_frame), (100, 99));
+        // 0.249 s later the live trace gives the same estimate; replay estimates at the frame.
+        let (live_psd, replay_psd) = upto(348);
+        assert_eq!(live_psd, first);
+        assert_eq!((replay_psd.frames, replay_psd.end_frame), (349, 348));
+        let (live_psd, replay_psd) = upto(350);
+        assert_eq!(live_psd, replay_psd, "0.251 s on: estimated again");
+        assert_eq!(live_psd.end_frame, 350);
+    }
+
+    #[test]
     fn display_live_streams_are_read_never_written() {
         let dir = tempfile::tempdir().unwrap();
         let (d, _) = small(dir.path());
@@ -1137,6 +1229,8 @@ mod tests {
         assert!(e.to_string().contains("--wfs"), "{e}");
         let mut live = LiveStreams::attach(dir.path(), ["wfs", "dmt", "dmw"], &d, None).unwrap();
         assert_eq!(live.poll().unwrap(), None, "nothing written yet");
+        // It waits on the woofer stream's last semaphore, which the loop's write posts.
+        assert_eq!(live.semaphore, Some(wo.semaphores() - 1));
         let slopes: Vec<f32> = (0..d.slopes()).map(|i| i as f32 * 1e-8).collect();
         let mut map_t = vec![0.0f32; dt * dt];
         let k = g.tweeter.sites.iter().position(|&a| a == 3).unwrap();
@@ -1145,6 +1239,7 @@ mod tests {
         wfs.write(&slopes).unwrap();
         tw.write(&map_t).unwrap();
         wo.write(&map_w).unwrap();
+        live.wait(std::time::Duration::from_secs(60)).unwrap();
         let f = live.poll().unwrap().expect("a frame");
         assert_eq!(f.frame, 1);
         assert_eq!(f.slopes, slopes);
