@@ -51,10 +51,16 @@ pub fn identify(args: &IdentifyArgs) -> Result<(), Failure> {
     if let Some(dir) = &args.plots
         && !dir.is_dir()
     {
-        return Err(Failure::Usage(format!(
-            "--plots = {} is not allowed: must be an existing folder",
-            dir.display()
-        )));
+        let parent = match dir.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p,
+            _ => std::path::Path::new("."),
+        };
+        if dir.exists() || !parent.is_dir() {
+            return Err(Failure::Usage(format!(
+                "--plots = {} is not allowed: must be a folder, or a new one in an existing folder",
+                dir.display()
+            )));
+        }
     }
     if let Some(out) = &args.out {
         check_writable(out, "--out")?;
@@ -87,7 +93,14 @@ pub fn identify(args: &IdentifyArgs) -> Result<(), Failure> {
     };
     let id = identify::identify(&args.telemetry, &matrices, &params, &options)?;
     let plots = match &args.plots {
-        Some(dir) => wtao_cli::identify_plot::identify_plots(dir, &id)?,
+        Some(dir) => {
+            if !dir.is_dir() {
+                std::fs::create_dir(dir).map_err(|e| {
+                    Failure::Usage(format!("--plots = {}: cannot create it: {e}", dir.display()))
+                })?;
+            }
+            wtao_cli::identify_plot::identify_plots(dir, &id)?
+        }
         None => vec![],
     };
     let tuned = match (&args.apply, &args.out) {

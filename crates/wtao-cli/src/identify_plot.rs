@@ -4,11 +4,13 @@
 use std::path::{Path, PathBuf};
 
 use plotters::prelude::*;
-use wtao::control::response::{FrequencyPoint, db};
+use wtao::control::response::FrequencyPoint;
 use wtao::identify::Identification;
 
 use crate::Failure;
-use crate::plot::{DrawResult, RESIDUAL, TWEETER, WOOFER, crossover_marker, legend, render};
+use crate::plot::{
+    DrawResult, RESIDUAL, SHARE_CURVES, TWEETER, WOOFER, crossover_marker, db_chart, legend, render,
+};
 
 const MODEL: RGBColor = RGBColor(120, 120, 120);
 
@@ -25,38 +27,22 @@ pub fn identify_plots(dir: &Path, id: &Identification) -> Result<Vec<PathBuf>, F
     Ok(paths)
 }
 
-type Get = fn(&FrequencyPoint) -> f64;
-
 fn transfer(path: &Path, id: &Identification) -> Result<(), Failure> {
     let t = &id.transfer;
     render(path, (1100, 720), |root| {
         let (f0, f1) = (id.psd_freqs_hz[0], *id.psd_freqs_hz.last().unwrap_or(&1.0));
         let (lo, hi) = (-50.0, 12.0);
-        let mut chart = ChartBuilder::on(root)
-            .caption(
-                format!(
-                    "Shared modes: measured (solid) against the design (dashed); identified β = {:.3}, D = {:.2} frames",
-                    id.plant.beta, id.plant.delay_frames
-                ),
-                ("sans-serif", 20),
-            )
-            .margin(16)
-            .x_label_area_size(48)
-            .y_label_area_size(64)
-            .build_cartesian_2d((f0..f1).log_scale(), lo..hi)?;
-        chart
-            .configure_mesh()
-            .x_desc("frequency (Hz)")
-            .y_desc("magnitude (dB)")
-            .label_style(("sans-serif", 16))
-            .axis_desc_style(("sans-serif", 18))
-            .draw()?;
-        let curves: [(Get, RGBColor, &str); 3] = [
-            (|p| db(p.rejection), RESIDUAL, "rejection e/d"),
-            (|p| db(p.woofer), WOOFER, "woofer share cbar_w/d"),
-            (|p| db(p.tweeter), TWEETER, "tweeter share c_t/d"),
-        ];
-        for (get, color, label) in curves {
+        let mut chart = db_chart(
+            root,
+            format!(
+                "Shared modes: measured (solid) against the design (dashed); identified β = {:.3}, D = {:.2} frames",
+                id.plant.beta, id.plant.delay_frames
+            ),
+            20,
+            (f0, f1),
+            (lo, hi),
+        )?;
+        for (get, color, label) in SHARE_CURVES {
             let pts = |v: &[FrequencyPoint]| -> Vec<(f64, f64)> {
                 v.iter()
                     .map(|p| (p.freq_hz, get(p).clamp(lo, hi)))

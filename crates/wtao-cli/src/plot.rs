@@ -71,6 +71,46 @@ pub(crate) fn legend<'a, CT: plotters::coord::CoordTranslate>(
     Ok(())
 }
 
+/// The three curves of a shared mode's transfer-function chart: the value in dB, colour, label.
+pub(crate) type ShareCurve = (fn(&FrequencyPoint) -> f64, RGBColor, &'static str);
+pub(crate) const SHARE_CURVES: [ShareCurve; 3] = [
+    (|p| response::db(p.rejection), RESIDUAL, "rejection e/d"),
+    (|p| response::db(p.woofer), WOOFER, "woofer share cbar_w/d"),
+    (|p| response::db(p.tweeter), TWEETER, "tweeter share c_t/d"),
+];
+
+/// A chart of magnitude (dB, `lo..hi`) against log frequency (Hz, `f0..f1`) with its caption
+/// and mesh drawn: the transfer-function charts of `wtao transfer` and `wtao identify`.
+pub(crate) fn db_chart<'a>(
+    root: &Area<'a>,
+    caption: String,
+    caption_size: u32,
+    (f0, f1): (f64, f64),
+    (lo, hi): (f64, f64),
+) -> Result<
+    ChartContext<
+        'a,
+        BitMapBackend<'a>,
+        Cartesian2d<LogCoord<f64>, plotters::coord::types::RangedCoordf64>,
+    >,
+    Box<dyn std::error::Error>,
+> {
+    let mut chart = ChartBuilder::on(root)
+        .caption(caption, ("sans-serif", caption_size))
+        .margin(16)
+        .x_label_area_size(48)
+        .y_label_area_size(64)
+        .build_cartesian_2d((f0..f1).log_scale(), lo..hi)?;
+    chart
+        .configure_mesh()
+        .x_desc("frequency (Hz)")
+        .y_desc("magnitude (dB)")
+        .label_style(("sans-serif", 16))
+        .axis_desc_style(("sans-serif", 18))
+        .draw()?;
+    Ok(chart)
+}
+
 pub(crate) fn render(
     path: &Path,
     size: (u32, u32),
@@ -200,44 +240,17 @@ pub fn transfer(
                 (a.min(x), b.max(x))
             });
         let (lo, hi) = (lo.max(-80.0) - 3.0, hi + 3.0);
-        let mut chart = ChartBuilder::on(root)
-            .caption(
-                format!("Shared mode transfer functions;  {}", caption(p)),
-                ("sans-serif", 22),
-            )
-            .margin(16)
-            .x_label_area_size(48)
-            .y_label_area_size(64)
-            .build_cartesian_2d((f0..f1).log_scale(), lo..hi)?;
-        chart
-            .configure_mesh()
-            .x_desc("frequency (Hz)")
-            .y_desc("magnitude (dB)")
-            .label_style(("sans-serif", 16))
-            .axis_desc_style(("sans-serif", 18))
-            .draw()?;
-        let line = |get: fn(&FrequencyPoint) -> f64| {
-            fr.iter().map(move |pt| (pt.freq_hz, get(pt).max(lo)))
-        };
-        for (get, color, label) in [
-            (
-                (|pt: &FrequencyPoint| response::db(pt.rejection)) as fn(&FrequencyPoint) -> f64,
-                RESIDUAL,
-                "rejection e/d",
-            ),
-            (
-                |pt: &FrequencyPoint| response::db(pt.woofer),
-                WOOFER,
-                "woofer share cbar_w/d",
-            ),
-            (
-                |pt: &FrequencyPoint| response::db(pt.tweeter),
-                TWEETER,
-                "tweeter share c_t/d",
-            ),
-        ] {
+        let mut chart = db_chart(
+            root,
+            format!("Shared mode transfer functions;  {}", caption(p)),
+            22,
+            (f0, f1),
+            (lo, hi),
+        )?;
+        for (get, color, label) in SHARE_CURVES {
+            let line = fr.iter().map(|pt| (pt.freq_hz, get(pt).max(lo)));
             chart
-                .draw_series(LineSeries::new(line(get), color.stroke_width(2)))?
+                .draw_series(LineSeries::new(line, color.stroke_width(2)))?
                 .label(label)
                 .legend(move |(x, y)| {
                     PathElement::new([(x, y), (x + 24, y)], color.stroke_width(2))

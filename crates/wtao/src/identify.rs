@@ -75,8 +75,6 @@
 //! all modes; the per-mode optima are reported beside it.
 
 use faer::{Mat, c64};
-use rustfft::FftPlanner;
-use rustfft::num_complex::Complex64;
 
 use crate::control::law::{Gains, Matrices};
 use crate::control::ranges::{GAIN, MAX_DELAY};
@@ -85,6 +83,7 @@ use crate::control::response::{
 };
 use crate::control::stability::{LoopParams, ModalStability};
 use crate::io::telemetry::{self, Record};
+use crate::spectrum::Welch;
 use crate::{Error, Result};
 
 /// The fewest usable (consecutive, unrejected) frames an identification accepts.
@@ -816,70 +815,6 @@ pub enum Method {
     /// The steady state only: the smoothness and whitening priors (unreliable, see the module
     /// docs; the gains are then tuned on the design's plant).
     SteadyState,
-}
-
-/// Welch (cross-)spectra: Hann window, half-overlapping segments, mean removed per segment;
-/// one-sided, frequencies k·rate/L for k = 1 … L/2.
-struct Welch {
-    l: usize,
-    window: Vec<f64>,
-    power: f64,
-    fft: std::sync::Arc<dyn rustfft::Fft<f64>>,
-}
-
-impl Welch {
-    fn new(n: usize) -> Welch {
-        let l = crate::simulation::welch_segment(n);
-        let window: Vec<f64> = (0..l)
-            .map(|i| 0.5 - 0.5 * (2.0 * std::f64::consts::PI * i as f64 / l as f64).cos())
-            .collect();
-        let power = window.iter().map(|w| w * w).sum();
-        Welch {
-            l,
-            window,
-            power,
-            fft: FftPlanner::new().plan_fft_forward(l),
-        }
-    }
-
-    fn freqs(&self, rate: f64) -> Vec<f64> {
-        (1..=self.l / 2)
-            .map(|k| k as f64 * rate / self.l as f64)
-            .collect()
-    }
-
-    /// The segments' spectra (bins 1 … L/2) of `x`.
-    fn segments(&self, x: &[f64]) -> Vec<Vec<Complex64>> {
-        let l = self.l;
-        let mut out = vec![];
-        let mut start = 0;
-        while start + l <= x.len() {
-            let seg = &x[start..start + l];
-            let mean = seg.iter().sum::<f64>() / l as f64;
-            let mut buf: Vec<Complex64> = seg
-                .iter()
-                .zip(&self.window)
-                .map(|(&v, &w)| Complex64::new((v - mean) * w, 0.0))
-                .collect();
-            self.fft.process(&mut buf);
-            out.push(buf[1..=l / 2].to_vec());
-            start += l / 2;
-        }
-        out
-    }
-
-    /// One-sided cross-spectrum density S_ab (conj(A) B) summed into `acc`, from segment spectra.
-    fn accumulate(&self, a: &[Vec<Complex64>], b: &[Vec<Complex64>], rate: f64, acc: &mut [c64]) {
-        let scale = 1.0 / (rate * self.power * a.len().max(1) as f64);
-        let half = self.l / 2;
-        for (sa, sb) in a.iter().zip(b) {
-            for (k, x) in acc.iter_mut().enumerate() {
-                let two = if k + 1 == half { 1.0 } else { 2.0 };
-                let v = sa[k].conj() * sb[k] * (two * scale);
-                *x += c64::new(v.re, v.im);
-            }
-        }
-    }
 }
 
 /// An isolated tweeter mode's rejection e/d = 1 / (1 + g z^−D / (1 − γ z^−1)) at `freqs`.

@@ -33,6 +33,7 @@ pub mod optics;
 pub mod rtc;
 pub mod sensing;
 pub mod simulation;
+mod spectrum;
 
 pub use error::{Error, Result};
 

@@ -39,7 +39,8 @@ use crate::live::{GainsView, UM_PER_M};
 use crate::math::mat_vec;
 use crate::optics::mirror::ActuatorGrid;
 use crate::rtc::{RtDesign, Strokes};
-use crate::simulation::{stroke_use, welch_frequencies, welch_sum};
+use crate::simulation::stroke_use;
+use crate::spectrum::{welch_frequencies, welch_sum};
 use crate::{Error, Result};
 
 /// Frames the shared-mode PSDs are estimated over (about 2 s at 1 kHz: 256-frame segments).

@@ -60,8 +60,6 @@ use std::time::Instant;
 use faer::{Mat, Par};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rustfft::FftPlanner;
-use rustfft::num_complex::Complex64;
 
 use crate::atmosphere::{Atmosphere, AtmosphereConfig, Layer, VonKarman};
 use crate::control::law::Strategy;
@@ -71,6 +69,7 @@ use crate::math::mat_vec;
 use crate::optics::psf::Imager;
 use crate::rtc::RtController;
 use crate::sensing::diffractive::{DiffractiveShackHartmann, Lenslets, LensletsConfig};
+use crate::spectrum::{welch_frequencies, welch_sum};
 use crate::{Error, Result};
 
 /// Outer scale used when the configuration asks for pure Kolmogorov turbulence (`l0_m = inf`):
@@ -1011,61 +1010,6 @@ fn widen(dst: &mut [f64], src: &[f32]) {
         .for_each(|(d, &s)| *d = f64::from(s));
 }
 
-/// Welch segment length for `n` samples: the largest power of two with at least 8 half-overlapping
-/// segments, at most 1024 and at least 16 (or `n` itself when shorter).
-pub(crate) fn welch_segment(n: usize) -> usize {
-    let mut l = 16usize;
-    while l * 2 <= 1024 && l * 2 * 9 / 2 <= n {
-        l *= 2;
-    }
-    l.min(n.max(2))
-}
-
-/// The frequencies of [`welch_sum`]: k·rate/L for k = 1 … L/2.
-pub(crate) fn welch_frequencies(n: usize, rate: f64) -> Vec<f64> {
-    let l = welch_segment(n);
-    (1..=l / 2).map(|k| k as f64 * rate / l as f64).collect()
-}
-
-/// One-sided Welch PSD (Hann window, half-overlapping segments, mean removed per segment), summed
-/// over the series, without the zero frequency; units of the series² per Hz.
-pub(crate) fn welch_sum(series: &[Vec<f64>], rate: f64) -> Vec<f64> {
-    let n = series.first().map_or(0, Vec::len);
-    let l = welch_segment(n);
-    let mut psd = vec![0.0; l / 2];
-    if n < l {
-        return psd;
-    }
-    let window: Vec<f64> = (0..l)
-        .map(|i| 0.5 - 0.5 * (2.0 * std::f64::consts::PI * i as f64 / l as f64).cos())
-        .collect();
-    let power: f64 = window.iter().map(|w| w * w).sum();
-    let fft = FftPlanner::new().plan_fft_forward(l);
-    let mut buf = vec![Complex64::ZERO; l];
-    let mut segments = 0usize;
-    for x in series {
-        let mut start = 0;
-        while start + l <= n {
-            let seg = &x[start..start + l];
-            let mean = seg.iter().sum::<f64>() / l as f64;
-            for ((b, &v), &w) in buf.iter_mut().zip(seg).zip(&window) {
-                *b = Complex64::new((v - mean) * w, 0.0);
-            }
-            fft.process(&mut buf);
-            for (k, p) in psd.iter_mut().enumerate() {
-                // One-sided: twice the power at 0 < f < Nyquist.
-                let two = if k + 1 == l / 2 { 1.0 } else { 2.0 };
-                *p += two * buf[k + 1].norm_sqr() / (rate * power);
-            }
-            segments += 1;
-            start += l / 2;
-        }
-    }
-    let per_series = (segments / series.len().max(1)).max(1) as f64;
-    psd.iter_mut().for_each(|p| *p /= per_series);
-    psd
-}
-
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
@@ -1262,23 +1206,6 @@ wind_speed_mps = 10.0
         o.settle_frames = 100;
         let e = Simulation::new(&d, &atm, o).unwrap_err().to_string();
         assert!(e.contains("frames = 100"), "{e}");
-    }
-
-    #[test]
-    fn welch_psd_integrates_to_the_variance_and_finds_a_sinusoid() {
-        // A sinusoid of amplitude a at 50 Hz sampled at 1 kHz: variance a²/2, peak at 50 Hz.
-        let rate = 1000.0;
-        let a = 3.0;
-        let x: Vec<f64> = (0..8192)
-            .map(|k| a * (2.0 * std::f64::consts::PI * 50.0 * k as f64 / rate).sin())
-            .collect();
-        let f = welch_frequencies(x.len(), rate);
-        let p = welch_sum(std::slice::from_ref(&x), rate);
-        let df = f[1] - f[0];
-        let total: f64 = p.iter().sum::<f64>() * df;
-        assert!((total / (a * a / 2.0) - 1.0).abs() < 0.02, "∫PSD = {total}");
-        let imax = (0..p.len()).max_by(|&i, &j| p[i].total_cmp(&p[j])).unwrap();
-        assert!((f[imax] - 50.0).abs() <= df, "peak at {} Hz", f[imax]);
     }
 
     #[test]
