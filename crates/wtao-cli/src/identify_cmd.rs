@@ -96,7 +96,10 @@ pub fn identify(args: &IdentifyArgs) -> Result<(), Failure> {
         Some(dir) => {
             if !dir.is_dir() {
                 std::fs::create_dir(dir).map_err(|e| {
-                    Failure::Usage(format!("--plots = {}: cannot create it: {e}", dir.display()))
+                    Failure::Usage(format!(
+                        "--plots = {}: cannot create it: {e}",
+                        dir.display()
+                    ))
                 })?;
             }
             wtao_cli::identify_plot::identify_plots(dir, &id)?

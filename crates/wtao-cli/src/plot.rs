@@ -79,6 +79,13 @@ pub(crate) const SHARE_CURVES: [ShareCurve; 3] = [
     (|p| response::db(p.tweeter), TWEETER, "tweeter share c_t/d"),
 ];
 
+/// A chart of dB against log frequency.
+pub(crate) type DbChart<'a> = ChartContext<
+    'a,
+    BitMapBackend<'a>,
+    Cartesian2d<LogCoord<f64>, plotters::coord::types::RangedCoordf64>,
+>;
+
 /// A chart of magnitude (dB, `lo..hi`) against log frequency (Hz, `f0..f1`) with its caption
 /// and mesh drawn: the transfer-function charts of `wtao transfer` and `wtao identify`.
 pub(crate) fn db_chart<'a>(
@@ -87,14 +94,7 @@ pub(crate) fn db_chart<'a>(
     caption_size: u32,
     (f0, f1): (f64, f64),
     (lo, hi): (f64, f64),
-) -> Result<
-    ChartContext<
-        'a,
-        BitMapBackend<'a>,
-        Cartesian2d<LogCoord<f64>, plotters::coord::types::RangedCoordf64>,
-    >,
-    Box<dyn std::error::Error>,
-> {
+) -> Result<DbChart<'a>, Box<dyn std::error::Error>> {
     let mut chart = ChartBuilder::on(root)
         .caption(caption, ("sans-serif", caption_size))
         .margin(16)

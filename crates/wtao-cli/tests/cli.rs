@@ -1,23 +1,9 @@
 //! The command line as a user meets it: outputs, JSON fields and every refused input.
 
+mod common;
+use common::*;
+
 use std::path::Path;
-use std::process::{Command, Output};
-
-fn wtao(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_wtao"))
-        .args(args)
-        .output()
-        .expect("run wtao")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn json(o: &Output) -> serde_json::Value {
-    assert!(o.status.success(), "{}", stderr(o));
-    serde_json::from_slice(&o.stdout).expect("one JSON object")
-}
 
 #[test]
 fn stability_json_has_the_contract_fields_for_figure3() {

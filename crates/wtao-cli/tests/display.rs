@@ -7,6 +7,9 @@
 //!
 //! Without chromium and chromedriver the browser tests fail, saying what to install.
 
+mod common;
+use common::*;
+
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpStream;
 use std::path::{Path, PathBuf};
@@ -18,14 +21,6 @@ use wtao::io::stream::Stream;
 use wtao::io::telemetry::{FLAG_REJECTED, read_fits};
 use wtao::optics::mirror::ActuatorGrid;
 use wtao::rtc::RtDesign;
-
-const SMALL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/small.toml");
-
-fn wtao(dir: &Path) -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_wtao"));
-    c.env("MILK_SHM_DIR", dir);
-    c
-}
 
 fn ok(c: &mut Command) -> std::process::Output {
     let o = c.output().unwrap();
@@ -40,11 +35,11 @@ fn ok(c: &mut Command) -> std::process::Output {
 /// The small system's design file and a 300-frame `wtao simulate` report folder of it.
 fn simulated(dir: &Path) -> (PathBuf, PathBuf) {
     let design = dir.join("design.fits");
-    ok(wtao(dir)
+    ok(wtao_in(dir)
         .args(["design", "--config", SMALL, "--out"])
         .arg(&design));
     let report = dir.join("report");
-    ok(wtao(dir)
+    ok(wtao_in(dir)
         .args([
             "simulate",
             "--config",
@@ -71,7 +66,7 @@ impl Drop for Process {
 
 /// `wtao display` with `args`, and its URL (the line it prints).
 fn start_display(dir: &Path, args: &[&str]) -> (Process, String) {
-    let mut child = wtao(dir)
+    let mut child = wtao_in(dir)
         .arg("display")
         .args(args)
         .stdout(Stdio::piped())
@@ -303,7 +298,7 @@ fn display_serves_a_replay_as_json_and_refuses_bad_input() {
             "--design",
         ),
     ] {
-        let o = wtao(dir.path())
+        let o = wtao_in(dir.path())
             .arg("display")
             .args(&args)
             .output()
@@ -546,7 +541,7 @@ fn display_page_replays_a_simulation_in_a_browser() {
 
 /// `wtao run` on the streams wfs, dmt, dmw of `dir` (semaphore wait: tests share few cores).
 fn start_loop(dir: &Path, design: &Path) -> Process {
-    let child = wtao(dir)
+    let child = wtao_in(dir)
         .args(["run", "--design"])
         .arg(design)
         .args(["--wfs", "wfs", "--tweeter", "dmt", "--woofer", "dmw"])
@@ -564,7 +559,7 @@ fn start_loop(dir: &Path, design: &Path) -> Process {
 }
 
 fn status(dir: &Path) -> serde_json::Value {
-    let o = ok(wtao(dir).args(["ctl", "status", "--json"]));
+    let o = ok(wtao_in(dir).args(["ctl", "status", "--json"]));
     serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["status"].clone()
 }
 
@@ -573,13 +568,13 @@ fn display_page_shows_a_live_loop_and_drives_it() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let design = d.join("design.fits");
-    ok(wtao(d)
+    ok(wtao_in(d)
         .args(["design", "--config", SMALL, "--out"])
         .arg(&design));
     let _loop = start_loop(d, &design);
     // The bench creates the WFS stream; the display attaches once all three exist.
     let mut bench = Process(
-        wtao(d)
+        wtao_in(d)
             .args([
                 "simulate",
                 "--config",

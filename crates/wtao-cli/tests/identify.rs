@@ -1,20 +1,10 @@
 //! `wtao identify` end to end: `wtao simulate` telemetry of a known plant, identified, tuned and
 //! run again; noisy telemetry; the tuned design file; bad input.
 
+mod common;
+use common::*;
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-
-fn wtao(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_wtao"))
-        .args(args)
-        .output()
-        .expect("run wtao")
-}
-
-fn json(o: &Output) -> serde_json::Value {
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    serde_json::from_slice(&o.stdout).expect("one JSON object")
-}
 
 /// The small test system with `edits` applied: (line start to replace, new line).
 fn system(dir: &Path, name: &str, edits: &[(&str, &str)]) -> PathBuf {

@@ -1,9 +1,12 @@
 //! `wtao run` and `wtao ctl` in their own processes, through real stream files in a temporary
 //! directory; the bench side is this test process (the library's streams and simulation).
 
+mod common;
+use common::*;
+
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, Output, Stdio};
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
@@ -13,18 +16,10 @@ use wtao::io::stream::{Datatype, Stream};
 use wtao::simulation::live::{Clock, LiveBench};
 use wtao::simulation::{Options, Simulation};
 
-const SMALL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/small.toml");
-
-fn wtao(dir: &Path) -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_wtao"));
-    c.env("MILK_SHM_DIR", dir);
-    c
-}
-
 /// The small system's design file in `dir`.
 fn design_file(dir: &Path) -> PathBuf {
     let path = dir.join("design.fits");
-    let o = wtao(dir)
+    let o = wtao_in(dir)
         .args(["design", "--config", SMALL, "--out"])
         .arg(&path)
         .output()
@@ -47,7 +42,7 @@ impl Loop {
 
     fn start_with(dir: &Path, design: &Path, extra: &[&str]) -> Loop {
         let err = dir.join("run.err");
-        let child = wtao(dir)
+        let child = wtao_in(dir)
             .args(["run", "--design"])
             .arg(design)
             .args([
@@ -89,7 +84,7 @@ impl Loop {
     }
 
     fn ctl(&self, args: &[&str]) -> Output {
-        wtao(&self.dir).arg("ctl").args(args).output().unwrap()
+        wtao_in(&self.dir).arg("ctl").args(args).output().unwrap()
     }
 
     fn status(&self) -> serde_json::Value {

@@ -3,20 +3,12 @@
 //! not be ignored, bounded counts, inputs that would give non-finite numbers, and errors that
 //! name the right thing with the right exit code (2: the input is wrong; 1: the run failed).
 
+mod common;
+use common::*;
+
 use std::os::unix::fs::FileTypeExt;
 use std::path::Path;
-use std::process::{Command, Output};
-
-fn wtao(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_wtao"))
-        .args(args)
-        .output()
-        .expect("run wtao")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
+use std::process::Output;
 
 /// Exit 2, one `error:` line naming each of `names`, no panic.
 fn assert_refused(o: &Output, names: &[&str]) {
