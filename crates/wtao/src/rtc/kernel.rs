@@ -581,12 +581,16 @@ fn sum<const L: usize>(lines: &[Line<f32>]) -> f32 {
     let quads = lines.chunks_exact(4);
     let rest = quads.remainder();
     for q in quads {
+        // Written as the product's inner loop is (indices, four lines side by side): the
+        // iterator form compiled to shuffles and spills at half the product's speed.
+        let (l0, l1, l2, l3) = (&q[0].0, &q[1].0, &q[2].0, &q[3].0);
         for part in 0..LINE / L {
             let o = part * L;
-            for (a, l) in acc.iter_mut().zip(q) {
-                for (ak, &v) in a.iter_mut().zip(&l.0[o..o + L]) {
-                    *ak += v;
-                }
+            for k in 0..L {
+                acc[0][k] += l0[o + k];
+                acc[1][k] += l1[o + k];
+                acc[2][k] += l2[o + k];
+                acc[3][k] += l3[o + k];
             }
         }
     }
