@@ -7,7 +7,7 @@
 #
 # One JSON line per case, each prefixed with the case name and a tab. numpy runs the stacked matrix's
 # own shape (rows = tweeter + woofer actuators + woofer modes, cols = slopes + woofer modes) and the
-# issue's reference shape, before and after the wtao runs. The elt-like f32 two-thread run goes
+# issue's reference shape, before and after the wtao runs. SHANEAO_ONLY=1 stops after the ShaneAO cases. The elt-like f32 two-thread run goes
 # through /usr/bin/time -v for its peak memory (its report goes to $OUT/elt_time.txt).
 set -eu
 PY=${PY:-bench/.venv/bin/python}
@@ -27,8 +27,12 @@ case_ shaneao_f32 rtc --preset shaneao --frames "$FRAMES" --plot "$OUT/shaneao_f
 case_ shaneao_f32_tlm rtc --preset shaneao --frames "$FRAMES" --telemetry "$OUT/shaneao.fits"
 case_ shaneao_bf16 rtc --preset shaneao --frames "$FRAMES" --precision bf16
 case_ shaneao_f32_2t rtc --preset shaneao --frames "$FRAMES" --threads 2
+case_ shaneao_f16 rtc --preset shaneao --frames "$FRAMES" --precision f16
+case_ shaneao_f16_2t rtc --preset shaneao --frames "$FRAMES" --precision f16 --threads 2
 case_ numpy_1128x340_b np --rows 1128 --cols 340 --frames "$FRAMES"
 case_ shaneao_f32_b rtc --preset shaneao --frames "$FRAMES"
+case_ shaneao_f16_b rtc --preset shaneao --frames "$FRAMES" --precision f16
+if [ "${SHANEAO_ONLY:-0}" = 1 ]; then echo "# done $(date -u +%FT%TZ) load: $(cut -d' ' -f1-3 /proc/loadavg)"; exit 0; fi
 echo "# elt-like, load: $(cut -d' ' -f1-3 /proc/loadavg)"
 case_ numpy_5800x9400_1t np --rows 5800 --cols 9400 --frames "$ELT_FRAMES" --threads 1
 case_ numpy_5800x9400_2t np --rows 5800 --cols 9400 --frames "$ELT_FRAMES" --threads 2
@@ -38,6 +42,8 @@ case_ elt_f32_2t /usr/bin/time -v -o "$OUT/elt_time.txt" "$W" bench rtc --json -
 case_ elt_f32_2t_tlm rtc --preset elt-like --frames "$ELT_FRAMES" --threads 2 --telemetry "$OUT/elt.fits"
 case_ elt_bf16_1t rtc --preset elt-like --frames "$ELT_FRAMES" --threads 1 --precision bf16
 case_ elt_bf16_2t rtc --preset elt-like --frames "$ELT_FRAMES" --threads 2 --precision bf16
+case_ elt_f16_1t rtc --preset elt-like --frames "$ELT_FRAMES" --threads 1 --precision f16
+case_ elt_f16_2t rtc --preset elt-like --frames "$ELT_FRAMES" --threads 2 --precision f16
 case_ numpy_5000x9000_2t np --rows 5000 --cols 9000 --frames "$ELT_FRAMES" --threads 2
 echo "# peak RSS of elt_f32_2t: $(grep 'Maximum resident' "$OUT/elt_time.txt")"
 echo "# done $(date -u +%FT%TZ) load: $(cut -d' ' -f1-3 /proc/loadavg)"

@@ -102,6 +102,16 @@ mod shaneao {
         bench_step(b, Shape::shaneao(), 1, Precision::Bf16);
     }
 
+    #[divan::bench(consts = [1, 2])]
+    fn step_f16<const T: usize>(b: Bencher) {
+        bench_step(b, Shape::shaneao(), T, Precision::F16);
+    }
+
+    #[divan::bench]
+    fn kernel_f16(b: Bencher) {
+        bench_kernel(b, Shape::shaneao(), Precision::F16);
+    }
+
     #[divan::bench]
     fn kernel_f32(b: Bencher) {
         bench_kernel(b, Shape::shaneao(), Precision::F32);
@@ -134,6 +144,11 @@ mod elt_like {
     #[divan::bench(consts = [1, 2], sample_count = 30)]
     fn step_bf16<const T: usize>(b: Bencher) {
         bench_step(b, Shape::elt_like(), T, Precision::Bf16);
+    }
+
+    #[divan::bench(consts = [1, 2], sample_count = 30)]
+    fn step_f16<const T: usize>(b: Bencher) {
+        bench_step(b, Shape::elt_like(), T, Precision::F16);
     }
 
     #[divan::bench(sample_count = 30)]

@@ -10,11 +10,15 @@
 //! when the matrix is built, and the same arithmetic is compiled for each; [`mul_vec_reference`]
 //! is the plain, obviously correct loop the kernel is tested against.
 //!
-//! Entries are stored as f32 or, optionally, as bf16 (the upper half of an f32: 8 significant
-//! bits, relative rounding error ≤ 2⁻⁹), which halves the bytes that bound a large product.
-//! Accumulation is always f32.
+//! Entries are stored as f32 or, optionally, in two bytes, which halves the bytes that bound a
+//! large product: bf16 (the upper half of an f32: 8 significant bits, relative rounding error
+//! ≤ 2⁻⁹, widened by a shift everywhere) or IEEE f16 (11 significant bits, error ≤ 2⁻¹², widened
+//! by the F16C instruction `vcvtph2ps` where the CPU has it, by the `half` crate's conversion
+//! elsewhere). f16's range is ±65504, so an f16 matrix is stored as A / s with s a power of two
+//! that puts max |A_ij| / s in (2¹⁴, 2¹⁵]; the product is multiplied by s (exact). Accumulation is
+//! always f32.
 
-use half::bf16;
+use half::{bf16, f16};
 
 use crate::{Error, Result};
 
@@ -29,6 +33,9 @@ pub enum Precision {
     F32,
     /// bfloat16 (8 significant bits, f32's range): 2 bytes per entry, relative error ≤ 2⁻⁹.
     Bf16,
+    /// IEEE half (11 significant bits, scaled into its range): 2 bytes per entry, relative
+    /// error ≤ 2⁻¹²; F16C widens it in one instruction on AVX2 and AVX-512 CPUs.
+    F16,
 }
 
 impl Precision {
@@ -36,15 +43,16 @@ impl Precision {
     pub fn bytes(self) -> usize {
         match self {
             Precision::F32 => 4,
-            Precision::Bf16 => 2,
+            Precision::Bf16 | Precision::F16 => 2,
         }
     }
 
-    /// The name used on the command line and in reports (`f32`, `bf16`).
+    /// The name used on the command line and in reports (`f32`, `bf16`, `f16`).
     pub fn name(self) -> &'static str {
         match self {
             Precision::F32 => "f32",
             Precision::Bf16 => "bf16",
+            Precision::F16 => "f16",
         }
     }
 }
@@ -55,7 +63,8 @@ impl std::str::FromStr for Precision {
         match s {
             "f32" => Ok(Precision::F32),
             "bf16" => Ok(Precision::Bf16),
-            _ => Err(Error::invalid("precision", s, "must be f32 or bf16")),
+            "f16" => Ok(Precision::F16),
+            _ => Err(Error::invalid("precision", s, "must be f32, f16 or bf16")),
         }
     }
 }
@@ -107,7 +116,7 @@ impl Isa {
 #[repr(C, align(64))]
 pub struct Line<E>(pub [E; LINE]);
 
-/// Storage of matrix entries: f32 or bf16, widened to f32 in the kernel.
+/// Storage of matrix entries: f32, bf16 or f16, widened to f32 in the kernel.
 pub trait Elem: Copy + Send + Sync + 'static {
     /// The zero entry (padding).
     const ZERO: Self;
@@ -142,6 +151,18 @@ impl Elem for bf16 {
     }
 }
 
+impl Elem for f16 {
+    const ZERO: Self = f16::ZERO;
+    #[inline(always)]
+    fn narrow(x: f64) -> Self {
+        f16::from_f64(x)
+    }
+    #[inline(always)]
+    fn widen(self) -> f32 {
+        self.to_f32()
+    }
+}
+
 /// A row-major matrix padded for the kernel; see the [module documentation](self).
 #[derive(Clone, Debug)]
 pub struct PackedMatrix {
@@ -155,6 +176,11 @@ pub struct PackedMatrix {
 enum Storage {
     F32(Vec<Line<f32>>),
     Bf16(Vec<Line<bf16>>),
+    /// Entries A_ij / scale.
+    F16 {
+        lines: Vec<Line<f16>>,
+        scale: f32,
+    },
 }
 
 impl PackedMatrix {
@@ -169,6 +195,7 @@ impl PackedMatrix {
         let storage = match precision {
             Precision::F32 => Storage::F32(pack(rows, cols, f)?),
             Precision::Bf16 => Storage::Bf16(pack(rows, cols, f)?),
+            Precision::F16 => pack_f16(pack(rows, cols, f)?),
         };
         Ok(PackedMatrix {
             rows,
@@ -230,6 +257,7 @@ impl PackedMatrix {
         match self.storage {
             Storage::F32(_) => Precision::F32,
             Storage::Bf16(_) => Precision::Bf16,
+            Storage::F16 { .. } => Precision::F16,
         }
     }
 
@@ -252,6 +280,7 @@ impl PackedMatrix {
         match &self.storage {
             Storage::F32(v) => v[at].0[j % LINE],
             Storage::Bf16(v) => v[at].0[j % LINE].widen(),
+            Storage::F16 { lines, scale } => lines[at].0[j % LINE].widen() * scale,
         }
     }
 
@@ -290,6 +319,16 @@ impl PackedMatrix {
         match &self.storage {
             Storage::F32(v) => dispatch(self.isa, &v[start * lpr..end * lpr], lpr, x, y),
             Storage::Bf16(v) => dispatch(self.isa, &v[start * lpr..end * lpr], lpr, x, y),
+            Storage::F16 { lines, scale } => {
+                let a = &lines[start * lpr..end * lpr];
+                match self.isa {
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: F16C, AVX2 and FMA were detected just now.
+                    Isa::Avx2 | Isa::Avx512 if f16c() => unsafe { mv_f16c(a, lpr, x, y) },
+                    _ => mv::<f16, 8, false, false>(a, lpr, x, y),
+                }
+                y.iter_mut().for_each(|v| *v *= scale);
+            }
         }
         Ok(())
     }
@@ -318,6 +357,78 @@ fn pack<E: Elem>(
         }
     }
     Ok(data)
+}
+
+/// f32 entries as f16 divided by a power of two s that puts the largest |A_ij| / s in
+/// (2¹⁴, 2¹⁵] (f16's largest finite value is 65504): entries stay in f16's normal range down
+/// to 2⁻²⁹ of the largest; the scale is exact.
+fn pack_f16(staged: Vec<Line<f32>>) -> Storage {
+    let max = staged
+        .iter()
+        .flat_map(|l| l.0.iter())
+        .fold(0.0f32, |m, v| m.max(v.abs()));
+    let scale = if max > 0.0 {
+        2f32.powi(max.log2().ceil() as i32 - 15)
+    } else {
+        1.0
+    };
+    let lines = staged
+        .iter()
+        .map(|l| Line(l.0.map(|v| f16::from_f32(v / scale))))
+        .collect();
+    Storage::F16 { lines, scale }
+}
+
+/// Whether the CPU widens f16 in hardware (F16C) with AVX2 and FMA.
+fn f16c() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("f16c")
+            && std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// The f16 product with F16C: four rows at a time, each 16-entry half-line widened by two
+/// `vcvtph2ps` into two ymm registers and fused-multiply-added with x; eight accumulators.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,f16c")]
+unsafe fn mv_f16c(a: &[Line<f16>], lpr: usize, x: &[f32], y: &mut [f32]) {
+    use std::arch::x86_64::*;
+    if lpr == 0 {
+        y.fill(0.0);
+        return;
+    }
+    let x = &x[..lpr * LINE];
+    for (rows, out) in a.chunks_exact(4 * lpr).zip(y.chunks_exact_mut(4)) {
+        let mut acc = [_mm256_setzero_ps(); 8];
+        for (l, xl) in x.chunks_exact(LINE).enumerate() {
+            for o in [0, 16] {
+                // SAFETY: xl holds LINE = 32 f32; o + 16 ≤ 32 (unaligned loads allowed).
+                let (x0, x1) = unsafe {
+                    (
+                        _mm256_loadu_ps(xl.as_ptr().add(o)),
+                        _mm256_loadu_ps(xl.as_ptr().add(o + 8)),
+                    )
+                };
+                for r in 0..4 {
+                    let p = rows[r * lpr + l].0[o..o + 16].as_ptr().cast::<__m128i>();
+                    // SAFETY: 16 f16 = two 16-byte loads inside the line (unaligned allowed).
+                    let (h0, h1) = unsafe { (_mm_loadu_si128(p), _mm_loadu_si128(p.add(1))) };
+                    acc[2 * r] = _mm256_fmadd_ps(_mm256_cvtph_ps(h0), x0, acc[2 * r]);
+                    acc[2 * r + 1] = _mm256_fmadd_ps(_mm256_cvtph_ps(h1), x1, acc[2 * r + 1]);
+                }
+            }
+        }
+        let s = |r: usize| _mm256_add_ps(acc[2 * r], acc[2 * r + 1]);
+        // Three horizontal adds transpose and sum the four rows' eight lanes.
+        let t = _mm256_hadd_ps(_mm256_hadd_ps(s(0), s(1)), _mm256_hadd_ps(s(2), s(3)));
+        let sums = _mm_add_ps(_mm256_castps256_ps128(t), _mm256_extractf128_ps::<1>(t));
+        // SAFETY: out holds 4 f32.
+        unsafe { _mm_storeu_ps(out.as_mut_ptr(), sums) };
+    }
 }
 
 /// The plain reference: y_i = Σ_j A_ij x_j over the unpadded entries, accumulated in f64.
@@ -657,7 +768,7 @@ mod tests {
             isas.push(Isa::Avx512);
         }
         for &isa in &isas {
-            for precision in [Precision::F32, Precision::Bf16] {
+            for precision in [Precision::F32, Precision::Bf16, Precision::F16] {
                 for (rows, cols) in [
                     (0, 0),
                     (0, 7),
@@ -706,37 +817,44 @@ mod tests {
     }
 
     #[test]
-    fn rtc_bf16_error_is_bounded_against_f32() {
+    fn rtc_half_precisions_error_is_bounded_against_f32() {
         let (rows, cols) = (200, 300);
         let mut r = lcg(11);
-        let vals: Vec<f64> = (0..rows * cols).map(|_| r()).collect();
+        // Entries of order 1e-7 (m per rad, say): f16 needs its scale to hold them.
+        let vals: Vec<f64> = (0..rows * cols).map(|_| r() * 1e-7).collect();
         let a32 =
             PackedMatrix::from_fn(rows, cols, Precision::F32, |i, j| vals[i * cols + j]).unwrap();
-        let a16 =
-            PackedMatrix::from_fn(rows, cols, Precision::Bf16, |i, j| vals[i * cols + j]).unwrap();
-        assert_eq!(a16.bytes() * 2, a32.bytes());
         let mut x = vec![0.0f32; a32.stride()];
         for v in x.iter_mut().take(cols) {
             *v = r() as f32;
         }
-        let (mut y32, mut y16) = (vec![0.0; a32.padded_rows()], vec![0.0; a16.padded_rows()]);
+        let mut y32 = vec![0.0; a32.padded_rows()];
         a32.mul_vec(&x, &mut y32).unwrap();
-        a16.mul_vec(&x, &mut y16).unwrap();
-        let mut worst = 0.0f64;
-        for i in 0..rows {
-            // Each entry is rounded by at most 2⁻⁹ of itself: |Δy_i| ≤ 2⁻⁹ Σ_j |A_ij x_j| (+ f32 sums).
-            let l1: f64 = (0..cols)
-                .map(|j| (f64::from(a32.get(i, j)) * f64::from(x[j])).abs())
-                .sum();
-            let err = f64::from(y16[i] - y32[i]).abs();
+        // Each entry is rounded by at most 2^-bits of itself: |Δy_i| ≤ 2^-bits Σ_j |A_ij x_j|.
+        for (precision, bits) in [(Precision::Bf16, 9), (Precision::F16, 12)] {
+            let a16 =
+                PackedMatrix::from_fn(rows, cols, precision, |i, j| vals[i * cols + j]).unwrap();
+            assert_eq!(a16.bytes() * 2, a32.bytes());
+            let mut y16 = vec![0.0; a16.padded_rows()];
+            a16.mul_vec(&x, &mut y16).unwrap();
+            let mut worst = 0.0f64;
+            for i in 0..rows {
+                let l1: f64 = (0..cols)
+                    .map(|j| (f64::from(a32.get(i, j)) * f64::from(x[j])).abs())
+                    .sum();
+                let err = f64::from(y16[i] - y32[i]).abs();
+                assert!(
+                    err <= l1 * (2f64.powi(-bits) + 1e-5),
+                    "{precision:?} row {i}: {err:e} > 2^-{bits}·{l1:e}"
+                );
+                worst = worst.max(err / l1);
+            }
+            // Rounding errors are random in sign: the typical error is far below the bound.
             assert!(
-                err <= l1 * (2f64.powi(-9) + 1e-5),
-                "row {i}: {err:e} > 2^-9·{l1:e}"
+                worst < 2f64.powi(-bits - 2),
+                "{precision:?}: worst relative error {worst:e}"
             );
-            worst = worst.max(err / l1);
         }
-        // Rounding errors are random in sign: the typical error is far below the bound.
-        assert!(worst < 2f64.powi(-11), "worst relative error {worst:e}");
     }
 
     #[test]

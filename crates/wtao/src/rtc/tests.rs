@@ -178,7 +178,7 @@ fn rtc_pure_integrators_stay_within_f32_precision_too() {
 }
 
 #[test]
-fn rtc_two_threads_and_bf16_match_the_f64_law() {
+fn rtc_two_threads_and_half_precisions_match_the_f64_law() {
     let gains = Gains::paper(0.82, 0.99, 0.4);
     let (t, w, rt) = compare(gains, 1000, Precision::F32, 2);
     assert_eq!(rt.threads(), 2);
@@ -190,6 +190,14 @@ fn rtc_two_threads_and_bf16_match_the_f64_law() {
     eprintln!("bf16 vs f64: tweeter {t:.2e}, woofer {w:.2e}");
     // bf16 entries carry 2⁻⁹ relative error; the commands a fraction of that.
     assert!(t < 1e-2 && w < 1e-2, "bf16: tweeter {t:e}, woofer {w:e}");
+    // f16 (scaled into its range) carries 2⁻¹²: eight times less, on two threads too.
+    let (t16, w16, rt) = compare(gains, 1000, Precision::F16, 2);
+    eprintln!("f16 vs f64: tweeter {t16:.2e}, woofer {w16:.2e}");
+    assert_eq!(rt.threads(), 2);
+    assert!(
+        t16 < 2e-3 && w16 < 2e-3 && t16 < t && w16 < w,
+        "f16: tweeter {t16:e}, woofer {w16:e} (bf16 {t:e}, {w:e})"
+    );
 }
 
 fn small() -> (Matrices, Gains) {
