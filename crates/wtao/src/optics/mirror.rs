@@ -212,6 +212,55 @@ pub struct Mirror {
     stroke: Vec<f64>,
     n_points: usize,
     opd_influence: SparseColMat<usize, f64>,
+    /// R_opd again by rows with u32 columns: what [`Mirror::opd`] runs every frame.
+    rows: Rows,
+}
+
+/// A sparse matrix by rows with u32 column indices: three quarters of the bytes of the usize
+/// CSC, and a gather that writes each output once (the CSC product is a scatter that reads and
+/// writes every output once per actuator covering it).
+#[derive(Debug, Clone)]
+struct Rows {
+    row_ptr: Vec<u32>,
+    col: Vec<u32>,
+    val: Vec<f64>,
+}
+
+impl Rows {
+    fn new(m: &SparseColMat<usize, f64>) -> Rows {
+        let t = m
+            .to_row_major()
+            .expect("a CSR copy of the influence matrix");
+        let (symbolic, val) = t.parts();
+        let narrow = |v: &[usize]| v.iter().map(|&x| x as u32).collect::<Vec<u32>>();
+        Rows {
+            row_ptr: narrow(symbolic.row_ptr()),
+            col: narrow(symbolic.col_idx()),
+            val: val.to_vec(),
+        }
+    }
+
+    /// out_k ← α Σ_j R_kj a_j, added to out_k when `add`.
+    fn apply(&self, a: &[f64], alpha: f64, add: bool, out: &mut [f64]) {
+        for (k, o) in out.iter_mut().enumerate() {
+            let range = self.row_ptr[k] as usize..self.row_ptr[k + 1] as usize;
+            let (cols, vals) = (&self.col[range.clone()], &self.val[range]);
+            // Four independent sums: the gather is bound by the adds' latency otherwise.
+            let mut acc = [0.0f64; 4];
+            let mut quads = cols.chunks_exact(4).zip(vals.chunks_exact(4));
+            for (c, v) in &mut quads {
+                for i in 0..4 {
+                    acc[i] += v[i] * a[c[i] as usize];
+                }
+            }
+            let tail = cols.len() - cols.len() % 4;
+            for (c, v) in cols[tail..].iter().zip(&vals[tail..]) {
+                acc[0] += v * a[*c as usize];
+            }
+            let v = alpha * ((acc[0] + acc[1]) + (acc[2] + acc[3]));
+            *o = if add { *o + v } else { v };
+        }
+    }
 }
 
 impl Mirror {
@@ -257,13 +306,22 @@ impl Mirror {
             }
             Influence::Measured { maps, cutoff } => measured_columns(pupil, n_act, maps, cutoff)?,
         };
+        let opd_influence = columns.into_matrix(pupil.n_valid());
+        if opd_influence.compute_nnz() > u32::MAX as usize {
+            return Err(Error::invalid(
+                "influence matrix entries",
+                opd_influence.compute_nnz(),
+                "must be below 2^32",
+            ));
+        }
         Ok(Mirror {
             layout: layout.clone(),
             pitch,
             positions,
             stroke,
             n_points: pupil.n_valid(),
-            opd_influence: columns.into_matrix(pupil.n_valid()),
+            rows: Rows::new(&opd_influence),
+            opd_influence,
         })
     }
 
@@ -329,8 +387,7 @@ impl Mirror {
     /// into `out`, without allocating. Errors if a length is wrong.
     pub fn opd(&self, commands: &[f64], out: &mut [f64]) -> Result<()> {
         self.check_lengths(commands, out)?;
-        out.fill(0.0);
-        self.accumulate(commands, 1.0, out);
+        self.rows.apply(commands, 1.0, false, out);
         Ok(())
     }
 
@@ -338,7 +395,7 @@ impl Mirror {
     /// mirror's correction from a wavefront in place. Errors if a length is wrong.
     pub fn add_opd(&self, commands: &[f64], scale: f64, out: &mut [f64]) -> Result<()> {
         self.check_lengths(commands, out)?;
-        self.accumulate(commands, scale, out);
+        self.rows.apply(commands, scale, true, out);
         Ok(())
     }
 
@@ -358,21 +415,6 @@ impl Mirror {
             ));
         }
         Ok(())
-    }
-
-    fn accumulate(&self, commands: &[f64], scale: f64, out: &mut [f64]) {
-        let (symbolic, val) = self.opd_influence.parts();
-        let (col_ptr, row_idx) = (symbolic.col_ptr(), symbolic.row_idx());
-        for (j, &a) in commands.iter().enumerate() {
-            if a == 0.0 {
-                continue;
-            }
-            let a = scale * a;
-            let range = col_ptr[j]..col_ptr[j + 1];
-            for (&k, &r) in row_idx[range.clone()].iter().zip(&val[range]) {
-                out[k] += r * a;
-            }
-        }
     }
 }
 
