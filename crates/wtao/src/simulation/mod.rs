@@ -50,6 +50,7 @@
 //! woofer-tweeter law with γ = 1 it is the paper's invariant v_k = (1−α) c_t,k. With unequal leaks
 //! it is a diagnostic, not an invariant.
 
+mod exposure;
 pub mod live;
 pub mod report;
 pub mod run;
@@ -71,6 +72,7 @@ use crate::rtc::RtController;
 use crate::sensing::diffractive::{DiffractiveShackHartmann, Lenslets, LensletsConfig};
 use crate::spectrum::{welch_frequencies, welch_sum};
 use crate::{Error, Result};
+use exposure::Exposure;
 
 /// Outer scale used when the configuration asks for pure Kolmogorov turbulence (`l0_m = inf`):
 /// the infinite screens need a finite one; at 1 km it is Kolmogorov on any telescope.
@@ -476,7 +478,8 @@ pub struct Simulation<'d> {
     /// The law as deployed: f32, one stacked product, clip in the state, guards.
     controller: RtController,
     plant: Plant,
-    imager: Imager,
+    /// The long-exposure PSF (on its own thread with more than one).
+    exposure: Exposure,
     diffractive: Option<DiffractiveShackHartmann>,
     rng: ChaCha8Rng,
     period: f64,
@@ -607,6 +610,7 @@ impl<'d> Simulation<'d> {
             options.science_wavelength_m,
             options.psf_oversampling,
         )?;
+        let exposure = Exposure::new(imager, options.threads > 1)?;
         let tweeter_shared = &m.m_w * &m.c_wt * design.tweeter_modes.a_pinv()?;
         let woofer_pinv = design.woofer_modes.a_pinv()?.to_owned();
         let diffractive = options
@@ -621,7 +625,7 @@ impl<'d> Simulation<'d> {
             atmosphere,
             controller,
             plant,
-            imager,
+            exposure,
             diffractive,
             rng: ChaCha8Rng::seed_from_u64(options.seed),
             period: 1.0 / p.rate_hz,
@@ -780,7 +784,7 @@ impl<'d> Simulation<'d> {
                 self.history_t[j].push(t);
             }
             if (self.k - self.options.settle_frames).is_multiple_of(self.options.psf_every) {
-                self.imager.add_frame(&self.residual)?;
+                self.exposure.add(&self.residual)?;
             }
         }
         self.times.metrics += lap(&mut clock);
@@ -881,7 +885,6 @@ impl<'d> Simulation<'d> {
                 break;
             }
         }
-        let seconds = start.elapsed().as_secs_f64();
         if frames.len() <= self.options.settle_frames {
             return Err(Error::invalid(
                 "simulation",
@@ -893,7 +896,7 @@ impl<'d> Simulation<'d> {
             ));
         }
         let external = corrector.is_some();
-        let mut out = self.finish(frames, seconds)?;
+        let mut out = self.finish(frames, start)?;
         if external {
             // Counted by the other controller, not seen here.
             let s = &mut out.summary;
@@ -903,7 +906,10 @@ impl<'d> Simulation<'d> {
         Ok(out)
     }
 
-    fn finish(self, frames: Vec<FrameStats>, seconds: f64) -> Result<Outcome> {
+    /// The outcome of `frames` run since `start` (the PSF thread's last frames included).
+    fn finish(self, frames: Vec<FrameStats>, start: Instant) -> Result<Outcome> {
+        let imager = self.exposure.finish()?;
+        let seconds = start.elapsed().as_secs_f64();
         let mut o = self.options;
         o.frames = frames.len();
         let per_frame = |t: f64| 1e6 * t / frames.len() as f64;
@@ -934,10 +940,10 @@ impl<'d> Simulation<'d> {
             r0_m: self.r0_m,
             strehl: Strehl {
                 wavelength_m: lambda,
-                psf: self.imager.strehl()?,
+                psf: imager.strehl()?,
                 marechal: (-sigma * sigma).exp(),
             },
-            psf_fwhm_arcsec: self.imager.fwhm()?.to_degrees() * 3600.0,
+            psf_fwhm_arcsec: imager.fwhm()?.to_degrees() * 3600.0,
             tweeter_stroke_peak_fraction: peak(|s| s.tweeter_peak_fraction),
             tweeter_stroke_rms_fraction: quad(|s| s.tweeter_rms_fraction),
             woofer_stroke_peak_fraction: peak(|s| s.woofer_peak_fraction),
@@ -976,9 +982,9 @@ impl<'d> Simulation<'d> {
             summary,
             frames,
             spectra,
-            psf: self.imager.long_exposure()?,
-            psf_diffraction: self.imager.diffraction_limited(),
-            psf_pixel_rad: self.imager.pixel_scale(),
+            psf: imager.long_exposure()?,
+            psf_diffraction: imager.diffraction_limited(),
+            psf_pixel_rad: imager.pixel_scale(),
             last_tweeter: self.tweeter,
             last_woofer: self.woofer,
         })
@@ -1103,6 +1109,31 @@ wind_speed_mps = 10.0
         // Same seeds, same run.
         let again = run(&d, &atm, Strategy::WooferTweeter);
         assert_eq!(again.summary.residual_rms_nm, s.residual_rms_nm);
+    }
+
+    /// Two threads (the tweeter's surface beside the atmosphere, the PSF on a thread of its own)
+    /// give the run of one, bit for bit.
+    #[test]
+    fn two_threads_give_the_same_run_and_image() {
+        let (d, atm) = small(1e-5, 0.99);
+        let runs: Vec<Outcome> = [1, 2]
+            .iter()
+            .map(|&threads| {
+                let mut o = Options::new(300);
+                o.settle_frames = 50;
+                o.psf_every = 3;
+                o.threads = threads;
+                Simulation::new(&d, &atm, o)
+                    .unwrap()
+                    .run(|_| ControlFlow::Continue(()))
+                    .unwrap()
+            })
+            .collect();
+        let (a, b) = (&runs[0], &runs[1]);
+        assert_eq!(a.psf, b.psf);
+        assert_eq!(a.summary.strehl.psf, b.summary.strehl.psf);
+        assert_eq!(a.summary.residual_rms_nm, b.summary.residual_rms_nm);
+        assert!(a.summary.strehl.psf > 0.0);
     }
 
     /// Each strategy splits the shared modes as its name says.
