@@ -335,6 +335,12 @@ fn main() -> ExitCode {
         }
     };
     plot::register_font();
+    if !matches!(
+        cli.command,
+        TopCommand::Core(Command::Run(_) | Command::Display(_)) | TopCommand::Bench(_)
+    ) {
+        wtao::io::output::end_quietly_on_closed_pipe();
+    }
     // The design's large products and decompositions may use every core; per-frame work takes
     // its threads from its own flags.
     wtao::set_threads(std::thread::available_parallelism().map_or(1, |n| n.get()));

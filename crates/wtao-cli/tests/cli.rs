@@ -730,3 +730,31 @@ fn simulate_and_phase_screen_refuse_bad_input_by_name() {
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("--pixel-scale"), "{}", stderr(&o));
 }
+
+/// A reader that stops early (`| head`) ends the command quietly, as for other Unix tools.
+#[test]
+fn a_closed_output_pipe_ends_the_command_without_a_panic() {
+    use std::io::{BufRead, BufReader};
+    use std::os::unix::process::ExitStatusExt;
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_wtao"))
+        .args(["transfer", "--points", "100000", "--csv", "/dev/stdout"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut first)
+        .unwrap();
+    assert!(first.starts_with("freq_hz"), "{first}");
+    // The reader is gone: the rest of the 100 000 rows meet a closed pipe.
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    assert_eq!(
+        out.status.signal(),
+        Some(13),
+        "SIGPIPE: {:?} {err}",
+        out.status
+    );
+}

@@ -407,7 +407,8 @@ pub fn stream_clock_ns() -> u64 {
 impl Stream {
     /// Creates stream `name` in `dir` with axes `size` (1 to 3 of them, x first) of `datatype`,
     /// replacing any file of that name, with [`SEMAPHORES`] semaphores, no keywords and no
-    /// circular buffer; cnt0 = 0 and the data zero. The version is written last.
+    /// circular buffer; cnt0 = 0 and the data zero. The version is written last. A name that is
+    /// a symbolic link stays one: the file it points to is replaced.
     pub fn create(dir: &Path, name: &str, size: &[usize], datatype: Datatype) -> Result<Stream> {
         check_name(name)?;
         if !(1..=3).contains(&size.len()) || size.iter().any(|&n| n == 0 || n > u32::MAX as usize) {
@@ -433,22 +434,31 @@ impl Stream {
         let layout =
             Layout::new(bytes, 0, SEMAPHORES, PROC_TRACES, None, 0).ok_or_else(too_large)?;
         let path = stream_path(dir, name);
+        // A name that is a symbolic link (to a hugepage mount, say) keeps its link: the file is
+        // replaced where the link points.
+        let target = match std::fs::symlink_metadata(&path) {
+            Ok(m) if m.file_type().is_symlink() => {
+                let to = std::fs::read_link(&path).map_err(|e| io_error(&path, e))?;
+                dir.join(to)
+            }
+            _ => path.clone(),
+        };
         let open = || {
             OpenOptions::new()
                 .read(true)
                 .write(true)
                 .create_new(true)
                 .mode(0o666)
-                .open(&path)
+                .open(&target)
         };
         let file = match open() {
             Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
-                std::fs::remove_file(&path).map_err(|e| io_error(&path, e))?;
+                std::fs::remove_file(&target).map_err(|e| io_error(&target, e))?;
                 open()
             }
             r => r,
         }
-        .map_err(|e| io_error(&path, e))?;
+        .map_err(|e| io_error(&target, e))?;
         // 0666 whatever the umask, as ImageStreamIO creates it, so other users' processes attach.
         let _ = file.set_permissions(std::fs::Permissions::from_mode(0o666));
         file.set_len(layout.total as u64)
@@ -1188,5 +1198,30 @@ mod tests {
         drop(w);
         Stream::create(dir.path(), "c", &[3], Datatype::F32).unwrap();
         assert!(r.reopen().is_err());
+    }
+
+    #[test]
+    fn a_stream_name_that_is_a_link_stays_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let elsewhere = tempfile::tempdir().unwrap();
+        let target = elsewhere.path().join("wfs.im.shm");
+        let link = stream_path(dir.path(), "wfs");
+        std::os::unix::fs::symlink(&target, &link).unwrap();
+        // Dangling at first, then pointing at the stream; created twice, the link stays.
+        for k in 0..2 {
+            let mut w = Stream::create(dir.path(), "wfs", &[2], Datatype::F32).unwrap();
+            w.write(&[k as f32, 1.0]).unwrap();
+            assert!(
+                std::fs::symlink_metadata(&link)
+                    .unwrap()
+                    .file_type()
+                    .is_symlink()
+            );
+            assert!(target.is_file());
+            let r = Stream::open(dir.path(), "wfs").unwrap();
+            let mut out = [0f32; 2];
+            assert_eq!(r.read(&mut out).unwrap(), Some(1));
+            assert_eq!(out, [k as f32, 1.0]);
+        }
     }
 }
