@@ -450,6 +450,17 @@ fn remove_stale(parent: &Path, name: &str) {
         }
     }
 }
+/// Restores the default action of SIGPIPE (Rust ignores it): a command whose standard output is a
+/// pipe the reader has closed (`wtao transfer --csv /dev/stdout | head`) then ends quietly, as
+/// other Unix tools do, instead of panicking on the failed print. Not for the live loop, which
+/// must not die because a reader went away.
+pub fn end_quietly_on_closed_pipe() {
+    // SAFETY: setting a signal's disposition to SIG_DFL has no preconditions.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -610,16 +621,5 @@ mod tests {
         drop(StagedFolder::begin(&out, "--out").unwrap());
         assert!(!stale.exists());
         fs::remove_dir_all(&dir).unwrap();
-    }
-}
-
-/// Restores the default action of SIGPIPE (Rust ignores it): a command whose standard output is a
-/// pipe the reader has closed (`wtao transfer --csv /dev/stdout | head`) then ends quietly, as
-/// other Unix tools do, instead of panicking on the failed print. Not for the live loop, which
-/// must not die because a reader went away.
-pub fn end_quietly_on_closed_pipe() {
-    // SAFETY: setting a signal's disposition to SIG_DFL has no preconditions.
-    unsafe {
-        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
 }
