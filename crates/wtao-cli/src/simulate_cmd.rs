@@ -56,6 +56,10 @@ pub struct SimulateArgs {
     /// says how many frames the loop took to recover and what clipped ("burst").
     #[arg(long, value_name = "R0:START:DURATION")]
     burst: Option<String>,
+    /// Storage of the real-time controller's matrix: f32, f16 or bf16 (f32 accumulation), as
+    /// `wtao run --precision` would deploy it.
+    #[arg(long, value_name = "f32|f16|bf16")]
+    precision: Option<String>,
     /// Report folder (PNG plots, telemetry FITS, frames CSV, summary JSON).
     #[arg(long, value_name = "DIR", default_value = "wtao-report")]
     out: PathBuf,
@@ -145,6 +149,7 @@ impl SimulateArgs {
             gain: self.gain,
             gamma: self.gamma,
             burst: self.burst.clone(),
+            precision: self.precision.clone(),
         }
     }
 }

@@ -310,7 +310,9 @@ impl Controller {
     fn new(py: Python<'_>, design: &Design, strategy: &str) -> PyResult<Controller> {
         let strategy = Strategy::parse("strategy", strategy).map_err(err)?;
         let d = design.inner.clone();
-        let rt = interruptible(py, move |_| d.rt_controller(strategy, faer::Par::Seq))?;
+        let rt = interruptible(py, move |_| {
+            d.rt_controller(strategy, faer::Par::Seq, wtao::rtc::kernel::Precision::F32)
+        })?;
         Ok(Controller { rt })
     }
 
@@ -403,8 +405,8 @@ impl Run {
 /// frames.csv, psf.fits, telemetry.fits and the PNG plots); `aot` an ESO AOT file of one run.
 #[pyfunction]
 #[pyo3(signature = (preset = None, config = None, *, frames = None, strategy = None, r0 = None,
-    wind = None, seed = None, gain = None, gamma = None, magnitude = None, burst = None, out = None,
-    aot = None, threads = None))]
+    wind = None, seed = None, gain = None, gamma = None, magnitude = None, burst = None,
+    precision = None, out = None, aot = None, threads = None))]
 #[allow(clippy::too_many_arguments)]
 fn simulate<'py>(
     py: Python<'py>,
@@ -419,6 +421,7 @@ fn simulate<'py>(
     gamma: Option<f64>,
     magnitude: Option<f64>,
     burst: Option<String>,
+    precision: Option<String>,
     out: Option<PathBuf>,
     aot: Option<PathBuf>,
     threads: Option<usize>,
@@ -434,6 +437,7 @@ fn simulate<'py>(
         gain,
         gamma,
         burst,
+        precision,
     };
     let plan = Plan::new(cfg, &overrides, "simulate()").map_err(err)?;
     let staged = out

@@ -163,6 +163,16 @@ def test_simulate_gives_the_cli_s_numbers_and_report(small, cli, tmp_path):
             np.testing.assert_array_equal(pa["PSF"].data, pb["PSF"].data)
 
 
+def test_simulate_with_f16_storage_keeps_the_cli_s_numbers(small, cli, tmp_path):
+    want = json.loads(
+        cli("simulate", "--config", small, "--frames", 300, "--precision", "f16", "--json", "--out", tmp_path).stdout
+    )
+    got = wtao.simulate(config=small, frames=300, precision="f16").summary
+    assert got["residual_rms_nm"] == want["residual_rms_nm"]
+    f32 = wtao.simulate(config=small, frames=300).summary
+    assert abs(got["residual_rms_nm"] / f32["residual_rms_nm"] - 1) < 0.01
+
+
 def test_simulate_every_strategy(small, tmp_path):
     runs = wtao.simulate(config=small, frames=200, strategy="all", out=tmp_path)
     assert [r.summary["strategy"] for r in runs] == [
@@ -185,6 +195,7 @@ def test_simulate_refuses_bad_input_with_the_cli_s_messages(small, cli, tmp_path
         ({"aot": tmp_path / "no" / "a.fits"}, "aot"),
         ({"strategy": "all", "aot": tmp_path / "a.fits"}, "one strategy"),
         ({"threads": 0}, "threads"),
+        ({"precision": "f64"}, "precision = f64 is not allowed: must be f32, f16 or bf16"),
     ]:
         with pytest.raises(wtao.WtaoError, match=needle):
             wtao.simulate(**{"config": small, "frames": 20, **kwargs})

@@ -679,14 +679,21 @@ impl Design {
 
     /// The real-time controller of this design for `strategy`: its gains, the mirrors' strokes,
     /// its β and delay (the law folded on `par`); what simulation and Python's `Controller` run.
-    pub fn rt_controller(&self, strategy: Strategy, par: faer::Par) -> Result<RtController> {
+    pub fn rt_controller(
+        &self,
+        strategy: Strategy,
+        par: faer::Par,
+        precision: crate::rtc::kernel::Precision,
+    ) -> Result<RtController> {
         let p = &self.params;
         let law = FoldedLaw::new(&self.matrices, p.gains, strategy, par)?;
         let strokes = Strokes {
             tweeter: self.tweeter.stroke().to_vec(),
             woofer: self.woofer.stroke().to_vec(),
         };
-        RtController::from_law(&law, strokes, RtOptions::new(p.beta, p.delay))
+        let mut options = RtOptions::new(p.beta, p.delay);
+        options.precision = precision;
+        RtController::from_law(&law, strokes, options)
     }
 
     /// Writes the design file: one named image HDU per matrix, the pupil mask, the influence

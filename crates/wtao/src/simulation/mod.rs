@@ -105,6 +105,8 @@ pub struct Options {
     pub lenslets: Option<Lenslets>,
     /// A seeing burst during the run, if any.
     pub burst: Option<Burst>,
+    /// Storage of the real-time controller's stacked matrix (f32 accumulation either way).
+    pub precision: crate::rtc::kernel::Precision,
 }
 
 /// A seeing burst: from frame `start`, for `frames` frames, the Fried parameter drops to
@@ -229,6 +231,7 @@ impl Options {
             psf_oversampling: 2,
             lenslets: None,
             burst: None,
+            precision: crate::rtc::kernel::Precision::F32,
         }
     }
 
@@ -603,7 +606,7 @@ impl<'d> Simulation<'d> {
         } else {
             Par::Seq
         };
-        let controller = design.rt_controller(options.strategy, par)?;
+        let controller = design.rt_controller(options.strategy, par, options.precision)?;
         let plant = Plant::new(d.tweeter_actuators, d.woofer_actuators, p.beta, p.delay)?;
         let imager = Imager::new(
             pupil,
@@ -1134,6 +1137,37 @@ wind_speed_mps = 10.0
         assert_eq!(a.summary.strehl.psf, b.summary.strehl.psf);
         assert_eq!(a.summary.residual_rms_nm, b.summary.residual_rms_nm);
         assert!(a.summary.strehl.psf > 0.0);
+    }
+
+    /// The controller's matrix stored in f16 or bf16 gives the residual and Strehl of f32
+    /// within 1 % (speed must not change the physics).
+    #[test]
+    fn half_precision_storage_keeps_the_residual_and_strehl() {
+        use crate::rtc::kernel::Precision;
+        let (d, atm) = small(1e-5, 0.99);
+        let run = |precision| {
+            let mut o = Options::new(400);
+            o.settle_frames = 100;
+            o.psf_every = 10;
+            o.precision = precision;
+            Simulation::new(&d, &atm, o)
+                .unwrap()
+                .run(|_| ControlFlow::Continue(()))
+                .unwrap()
+                .summary
+        };
+        let f32_run = run(Precision::F32);
+        for p in [Precision::F16, Precision::Bf16] {
+            let s = run(p);
+            let rel = |a: f64, b: f64| (a / b - 1.0).abs();
+            assert!(
+                rel(s.residual_rms_nm, f32_run.residual_rms_nm) < 0.01,
+                "{p:?}: {} nm against {} nm",
+                s.residual_rms_nm,
+                f32_run.residual_rms_nm
+            );
+            assert!(rel(s.strehl.psf, f32_run.strehl.psf) < 0.01, "{p:?}");
+        }
     }
 
     /// Each strategy splits the shared modes as its name says.

@@ -18,6 +18,7 @@ use crate::io::aot::{AotSink, AotSystem};
 use crate::io::telemetry::{
     FitsSink, RecordLayout, Tee, Telemetry, TelemetrySink, TelemetrySummary,
 };
+use crate::rtc::kernel::Precision;
 use crate::sensing::diffractive::{Centroid, Lenslets};
 use crate::simulation::live::LiveBench;
 use crate::simulation::{Corrector, FrameView, Options, Outcome, Simulation};
@@ -51,6 +52,8 @@ pub struct Overrides {
     pub gamma: Option<f64>,
     /// A seeing burst, `R0:START:DURATION` (m at 500 nm, s, s): [`crate::simulation::Burst`].
     pub burst: Option<String>,
+    /// Storage of the real-time controller's matrix: `f32` (default), `f16` or `bf16`.
+    pub precision: Option<String>,
 }
 
 impl Overrides {
@@ -114,6 +117,8 @@ pub struct Plan {
     pub frames: usize,
     /// The seeing burst of each run, if any.
     pub burst: Option<crate::simulation::Burst>,
+    /// Storage of the controller's matrix.
+    pub precision: Precision,
 }
 
 impl Plan {
@@ -163,6 +168,10 @@ impl Plan {
             .transpose()?;
         Ok(Plan {
             burst,
+            precision: match &o.precision {
+                Some(p) => p.parse()?,
+                None => Precision::F32,
+            },
             frames: o.frames.unwrap_or(config.simulation.frames),
             config,
             atmosphere,
@@ -216,6 +225,7 @@ impl Plan {
         o.slope_noise_rad = self.config.sensor.slope_noise_rad;
         o.lenslets = lenslets;
         o.burst = self.burst;
+        o.precision = self.precision;
         o
     }
 }
