@@ -368,7 +368,8 @@ fn pack_f16(staged: Vec<Line<f32>>) -> Storage {
         .flat_map(|l| l.0.iter())
         .fold(0.0f32, |m, v| m.max(v.abs()));
     let scale = if max > 0.0 {
-        2f32.powi(max.log2().ceil() as i32 - 15)
+        // At least 2⁻¹²⁶ (f32's smallest normal), so that the scale itself is never zero.
+        2f32.powi((max.log2().ceil() as i32 - 15).max(-126))
     } else {
         1.0
     };
