@@ -2,6 +2,7 @@
 
 use std::path::Path;
 
+use wtao::control::krylov::{ClosedLoop, KrylovOptions, SpectrumMethod};
 use wtao::control::response::{self, Disturbance, Frame};
 use wtao::control::stability::{
     LoopParams, ModalStability, Spectrum, is_stable_radius, response_time,
@@ -15,7 +16,7 @@ use wtao::control::config::LoopOverrides;
 use wtao::design::{Design, Which, mirror_basis, write_modes};
 use wtao::modes::Basis;
 
-use crate::{BasisArg, Command, Failure, MirrorArg, SystemArgs, plot};
+use crate::{BasisArg, Command, Failure, MethodArg, MirrorArg, SystemArgs, plot};
 
 pub fn run(command: Command) -> Result<(), Failure> {
     match command {
@@ -27,9 +28,26 @@ pub fn run(command: Command) -> Result<(), Failure> {
             params,
             system,
             json,
+            method,
+            krylov_dim,
         } => {
             if system.config.is_some() || system.preset.is_some() {
-                design_stability(&system, &params.overrides(), json)
+                let method = match method {
+                    MethodArg::Dense => SpectrumMethod::Dense,
+                    MethodArg::Krylov => SpectrumMethod::Krylov,
+                    MethodArg::Auto => SpectrumMethod::Auto,
+                };
+                let mut opts = KrylovOptions::default();
+                if let Some(m) = krylov_dim {
+                    opts.max_dim = m;
+                }
+                design_stability(&system, &params.overrides(), json, method, &opts)
+            } else if method != MethodArg::Auto || krylov_dim.is_some() {
+                Err(Failure::Usage(
+                    "--method and --krylov-dim need --config or --preset: without a system the \
+                     loop is the modal form's few states, always analysed densely"
+                        .into(),
+                ))
             } else {
                 stability(&params.params(), json)
             }
@@ -368,8 +386,8 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
     }
     let (cfg, label) = load_system(system)?;
     let d = Design::build(&cfg)?;
-    let spectrum = d.affordable_spectrum()?;
-    let s = d.summary(spectrum.as_ref());
+    let closed_loop = d.closed_loop(SpectrumMethod::Auto, &KrylovOptions::default())?;
+    let s = d.summary(Some(&closed_loop));
     println!("wtao design: {label} ({})", s.description);
     println!(
         "  pupil: {0}×{0} points over {1} m, obstruction {2} m, {3} illuminated",
@@ -421,20 +439,24 @@ fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<
         s.condition_h_t, s.condition_h_w, s.reconstructor, s.condition_system, s.noise_propagation
     );
     let p = &d.params;
-    match (&s.closed_loop, &s.closed_loop_not_analysed) {
-        (Some(c), _) => println!(
-            "  closed loop ({}): full T of {} states: spectral radius {:.6}, controllable {:.6} → {}",
+    if let Some(c) = &s.closed_loop {
+        let how = match (c.krylov_dim, c.max_ritz_residual, c.spectral_radius) {
+            (Some(m), Some(r), _) => format!(
+                "controllable spectral radius {:.6} by Krylov (subspace {m}, largest Ritz residual {r:.1e})",
+                c.controllable_spectral_radius
+            ),
+            (_, _, radius) => format!(
+                "spectral radius {:.6}, controllable {:.6}",
+                radius.unwrap_or(f64::NAN),
+                c.controllable_spectral_radius
+            ),
+        };
+        println!(
+            "  closed loop ({}): full T of {} states: {how} → {}",
             p,
             c.states,
-            c.spectral_radius,
-            c.controllable_spectral_radius,
             if c.stable { "stable" } else { "NOT STABLE" }
-        ),
-        (None, reason) => println!(
-            "  closed loop ({}): not analysed here: {}; `wtao stability --config FILE` analyses it anyway",
-            p,
-            reason.clone().unwrap_or_default()
-        ),
+        );
     }
     let skipped = d.write_fits(out)?;
     println!(
@@ -470,35 +492,75 @@ fn design_stability(
     system: &SystemArgs,
     flags: &LoopOverrides,
     as_json: bool,
+    method: SpectrumMethod,
+    opts: &KrylovOptions,
 ) -> Result<(), Failure> {
+    opts.validate()?;
     let (mut cfg, label) = load_system(system)?;
     // The loop flags given replace the system's [control] values.
     cfg.control.apply(flags);
     cfg.validate("the command line")?;
     let d = Design::build(&cfg)?;
+    let full = d.closed_loop(method, opts)?;
     if as_json {
-        println!("{}", d.stability_report(&label)?.to_json());
+        println!("{}", d.stability_report_of(&label, &full)?.to_json());
         return Ok(());
     }
-    let full = d.spectrum()?;
     let p = &d.params;
     let period = p.period_s();
     let modal = ModalStability::new(p)?;
     println!("wtao stability: {label}: {}", p);
     let modal = modal.controllable_spectral_radius();
-    println!(
-        "  full closed-loop T over [a_t, a_w, v, ā_w] ({} states): spectral radius {:.6}, controllable {:.6} (response time {})",
-        full.eigenvalues.len(),
-        full.spectral_radius(),
-        full.controllable_spectral_radius(),
-        response_time(full.controllable_spectral_radius(), period)
-            .map_or("none".into(), |t| format!("{:.3} ms", t * 1e3))
-    );
+    let ms =
+        |r: f64| response_time(r, period).map_or("none".into(), |t| format!("{:.3} ms", t * 1e3));
+    let states = d.full_states()?;
+    match &full {
+        ClosedLoop::Dense(s) => {
+            println!(
+                "  full closed-loop T over [a_t, a_w, v, ā_w] ({states} states, dense): spectral radius {:.6}, controllable {:.6} (response time {})",
+                s.spectral_radius(),
+                s.controllable_spectral_radius(),
+                ms(s.controllable_spectral_radius())
+            );
+        }
+        ClosedLoop::Krylov(k) => {
+            println!(
+                "  full closed-loop T over [a_t, a_w, v, ā_w] ({states} states, krylov on the {}-state modal T): controllable spectral radius {:.6} (response time {})",
+                k.states,
+                k.controllable_spectral_radius(),
+                ms(k.controllable_spectral_radius())
+            );
+            println!(
+                "  krylov: subspace {} ({} start columns, {} products with T, {}), largest Ritz residual {:.2e} over the top {} eigenvalues:",
+                k.dim,
+                k.block,
+                k.matvecs,
+                if k.exhausted {
+                    "exhausted: the whole reachable subspace"
+                } else {
+                    "converged"
+                },
+                k.max_residual(),
+                k.eigenvalues.len()
+            );
+            for (v, r) in k.eigenvalues.iter().zip(&k.residuals) {
+                let sign = if v.im < 0.0 { '-' } else { '+' };
+                println!(
+                    "    {:>11.6} {sign} {:>9.6}i  |λ| {:>9.6}  residual {r:.1e}",
+                    v.re,
+                    v.im.abs(),
+                    v.norm()
+                );
+            }
+        }
+    }
     println!("  modal form (shared and isolated modes): controllable spectral radius {modal:.6}");
-    println!(
-        "  {} uncontrollable eigenvalues (actuator null spaces, the fighting modes)",
-        full.uncontrollable().count()
-    );
+    if let ClosedLoop::Dense(s) = &full {
+        println!(
+            "  {} uncontrollable eigenvalues (actuator null spaces, the fighting modes)",
+            s.uncontrollable().count()
+        );
+    }
     println!("stable: {}", if full.stable() { "yes" } else { "NO" });
     Ok(())
 }

@@ -54,6 +54,14 @@ enum Command {
         /// Print one JSON object instead of a table.
         #[arg(long)]
         json: bool,
+        /// How the full T of a designed system is analysed: dense (every eigenvalue), krylov
+        /// (block Arnoldi on T's action: the largest controllable ones) or auto (dense up to
+        /// 3000 states of the dense eigenproblem, krylov above).
+        #[arg(long, value_enum, default_value = "auto")]
+        method: MethodArg,
+        /// Largest Krylov dimension before the iteration gives up [2000].
+        #[arg(long, value_name = "N")]
+        krylov_dim: Option<usize>,
     },
     /// Build a system from its description: modes, cross-fits, interaction matrices, reconstructor,
     /// and the closed loop's stability; write every matrix to a FITS file.
@@ -185,6 +193,17 @@ enum BasisArg {
     Zernike,
     /// Karhunen–Loève modes of von Kármán turbulence on the mirror's space.
     Kl,
+}
+
+/// Spectrum methods for `wtao stability --method`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum MethodArg {
+    /// Dense staircase decomposition and eigenvalues (the reference).
+    Dense,
+    /// Block Arnoldi on T's action.
+    Krylov,
+    /// Dense up to 3000 states, Krylov above.
+    Auto,
 }
 
 /// Mirrors for `wtao modes`.

@@ -218,8 +218,11 @@ impl Design {
     fn report<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
         let d = self.inner.clone();
         let text = interruptible(py, move |_| -> wtao::Result<String> {
-            let spectrum = d.affordable_spectrum()?;
-            Ok(serde_json::to_string(&d.summary(spectrum.as_ref())).unwrap_or_default())
+            let closed_loop = d.closed_loop(
+                wtao::control::krylov::SpectrumMethod::Auto,
+                &wtao::control::krylov::KrylovOptions::default(),
+            )?;
+            Ok(serde_json::to_string(&d.summary(Some(&closed_loop))).unwrap_or_default())
         })?;
         json(py, &text)
     }

@@ -19,6 +19,9 @@ use faer::sparse::SparseColMatRef;
 
 use crate::atmosphere::VonKarman;
 use crate::config::SystemConfig;
+use crate::control::krylov::{
+    ClosedLoop, KrylovOptions, KrylovSpectrum, LoopOperator, SpectrumMethod,
+};
 use crate::control::law::{FoldedLaw, Matrices, Strategy};
 use crate::control::stability::{
     Eigenvalue, LoopParams, ModalStability, ParametersReport, Spectrum, StabilityReport, StateSpace,
@@ -76,10 +79,6 @@ pub const FIT_WARNING: f64 = 0.1;
 /// A woofer mode whose [`sensed_errors`] entry exceeds this is reported as seen unlike its
 /// tweeter fit (shaneao's worst is 0.06).
 pub const SENSED_WARNING: f64 = 0.2;
-
-/// Tweeter modes above which the closed loop's spectrum is slow unless the isolated tweeter modes
-/// split off (no extra delay, Gram–Schmidt and least squares: [`Design::spectrum`]).
-pub const SLOW_SPECTRUM_MODES: usize = 2000;
 
 /// The median and the largest value of `v` (0, 0 when empty).
 pub fn median_and_max(v: &[f64]) -> (f64, f64) {
@@ -209,8 +208,6 @@ pub struct Summary {
     pub parameters: ParametersReport,
     /// The full closed loop's verdict, when analysed.
     pub closed_loop: Option<ClosedLoopSummary>,
-    /// Why the closed loop was not analysed, when it was not.
-    pub closed_loop_not_analysed: Option<String>,
     /// The design's warnings ([`Design::warnings`]).
     pub warnings: Vec<String>,
     /// Seconds the build took, in all and per stage.
@@ -235,8 +232,14 @@ pub struct MirrorSummary {
 pub struct ClosedLoopSummary {
     /// States of T.
     pub states: usize,
-    /// Largest |λ|.
-    pub spectral_radius: f64,
+    /// `"dense"` or `"krylov"` ([`ClosedLoop::method`]).
+    pub method: &'static str,
+    /// Krylov dimension reached, for Krylov.
+    pub krylov_dim: Option<usize>,
+    /// Largest Ritz residual of the reported eigenvalues, for Krylov.
+    pub max_ritz_residual: Option<f64>,
+    /// Largest |λ| (dense only: Krylov sees only the controllable part).
+    pub spectral_radius: Option<f64>,
     /// Largest controllable |λ|.
     pub controllable_spectral_radius: f64,
     /// Every controllable eigenvalue inside the unit circle.
@@ -477,24 +480,6 @@ impl Design {
         })
     }
 
-    /// Why the full closed loop's spectrum is not analysed by default (a dense eigenproblem of
-    /// every mode state, too slow at ELT size), or `None` when it is affordable.
-    pub fn spectrum_too_large(&self) -> Option<String> {
-        let c = &self.config;
-        let splits = self.params.delay == 0
-            && c.modes.gram_schmidt
-            && c.reconstructor.kind
-                == crate::sensing::reconstructor::ReconstructorKind::LeastSquares;
-        let n = self.tweeter_modes.n_modes();
-        (!splits && n > SLOW_SPECTRUM_MODES).then(|| {
-            format!(
-                "{n} tweeter modes with a delay, no Gram–Schmidt or a regularised reconstructor make \
-                 the full T an eigenproblem of {} states",
-                n + 3 * self.woofer_modes.n_modes() + self.matrices.h_t.nrows() * self.params.delay
-            )
-        })
-    }
-
     /// What a user must be warned of before trusting this design: woofer modes the tweeter fits
     /// poorly (the paper's key assumption fails for them, [`FIT_WARNING`]) and woofer modes the
     /// sensor sees unlike their tweeter fit ([`SENSED_WARNING`]), with the spider petals' part in
@@ -565,8 +550,13 @@ impl Design {
     /// ELT-size design affordable (a 1200-state instead of a 5532-state eigenproblem and
     /// staircase). Otherwise the modal closed loop is analysed whole.
     pub fn spectrum(&self) -> Result<Spectrum> {
+        self.spectrum_split(isolated_modes_split(&self.matrices, &self.params)?)
+    }
+
+    /// [`Design::spectrum`] with the isolated modes split off or not.
+    fn spectrum_split(&self, split: bool) -> Result<Spectrum> {
         let d = self.matrices.dims()?;
-        let (mut spectrum, _) = modal_spectrum(&self.matrices, &self.params)?;
+        let (mut spectrum, _) = modal_spectrum(&self.matrices, &self.params, split)?;
         let g = &self.params.gains;
         let null = |value: f64, count: usize| {
             std::iter::repeat_n(
@@ -598,17 +588,53 @@ impl Design {
         StateSpace::new(&self.matrices, &self.params)?.spectrum()
     }
 
-    /// [`Design::spectrum`] unless [`Design::spectrum_too_large`] says it is not affordable.
-    pub fn affordable_spectrum(&self) -> Result<Option<Spectrum>> {
-        match self.spectrum_too_large() {
-            None => self.spectrum().map(Some),
-            Some(_) => Ok(None),
-        }
+    /// States of the full closed-loop T over [a_t, a_w, v, ā_w (, delay)]: n_at + 2 n_aw + n_w + d n_s.
+    pub fn full_states(&self) -> Result<usize> {
+        let d = self.matrices.dims()?;
+        Ok(d.tweeter_actuators
+            + 2 * d.woofer_actuators
+            + d.woofer_modes
+            + self.params.delay * d.slopes)
     }
 
-    /// What `wtao design` prints, with the full closed loop's `spectrum` when it was analysed
-    /// (otherwise the reason from [`Design::spectrum_too_large`]).
-    pub fn summary(&self, spectrum: Option<&Spectrum>) -> Summary {
+    /// The largest controllable eigenvalues of the full T by block Arnoldi on the modal closed
+    /// loop's action ([`LoopOperator::modal`]; the actuator null spaces are uncontrollable).
+    pub fn krylov_spectrum(&self, opts: &KrylovOptions) -> Result<KrylovSpectrum> {
+        LoopOperator::modal(&self.matrices, &self.params)?.spectrum(opts)
+    }
+
+    /// The full T analysed by `method`: [`SpectrumMethod::Auto`] is dense when the dense eigenproblem
+    /// (the shared block when the isolated modes split off, else the whole modal T) has at most
+    /// [`crate::control::krylov::KRYLOV_ABOVE_STATES`] states, Krylov otherwise.
+    pub fn closed_loop(&self, method: SpectrumMethod, opts: &KrylovOptions) -> Result<ClosedLoop> {
+        opts.validate()?;
+        let d = self.matrices.dims()?;
+        let (nt, nw) = (d.tweeter_modes, d.woofer_modes);
+        let modal = nt + 3 * nw + self.params.delay * d.slopes;
+        // The split check is a product of H_t† with H_t's isolated columns: done once.
+        let mut split = None;
+        let dense = match method {
+            SpectrumMethod::Dense => true,
+            SpectrumMethod::Krylov => false,
+            SpectrumMethod::Auto if !method.uses_krylov(modal) => true,
+            SpectrumMethod::Auto => {
+                let s = isolated_modes_split(&self.matrices, &self.params)?;
+                split = Some(s);
+                s && !method.uses_krylov(4 * nw)
+            }
+        };
+        if !dense {
+            return Ok(ClosedLoop::Krylov(self.krylov_spectrum(opts)?));
+        }
+        let split = match split {
+            Some(s) => s,
+            None => isolated_modes_split(&self.matrices, &self.params)?,
+        };
+        Ok(ClosedLoop::Dense(self.spectrum_split(split)?))
+    }
+
+    /// What `wtao design` prints, with the full closed loop when it was analysed.
+    pub fn summary(&self, closed_loop: Option<&ClosedLoop>) -> Summary {
         let (c, r, m) = (&self.config, &self.report, &self.matrices);
         let (fit_med, fit_max) = median_and_max(&r.woofer_fit_errors);
         let (sensed_med, sensed_max) = median_and_max(&r.woofer_sensed_errors);
@@ -645,16 +671,21 @@ impl Design {
             condition_system: r.reconstructor.condition_system,
             noise_propagation: r.reconstructor.noise_propagation,
             parameters: ParametersReport::new(&self.params),
-            closed_loop: spectrum.map(|s| ClosedLoopSummary {
-                states: s.eigenvalues.len(),
+            closed_loop: closed_loop.map(|s| ClosedLoopSummary {
+                states: self.full_states().unwrap_or_default(),
+                method: s.method(),
+                krylov_dim: match s {
+                    ClosedLoop::Krylov(k) => Some(k.dim),
+                    ClosedLoop::Dense(_) => None,
+                },
+                max_ritz_residual: match s {
+                    ClosedLoop::Krylov(k) => Some(k.max_residual()),
+                    ClosedLoop::Dense(_) => None,
+                },
                 spectral_radius: s.spectral_radius(),
                 controllable_spectral_radius: s.controllable_spectral_radius(),
                 stable: s.stable(),
             }),
-            closed_loop_not_analysed: match spectrum {
-                Some(_) => None,
-                None => self.spectrum_too_large(),
-            },
             warnings: self.warnings(),
             build_seconds: r.build_seconds,
             stage_seconds: r
@@ -666,13 +697,25 @@ impl Design {
     }
 
     /// What `wtao stability --config/--preset … --json` prints: the modal verdict of the loop
-    /// parameters, and the full closed loop of this design (which decides `stable`); `system`
-    /// names it.
+    /// parameters, and the full closed loop of this design by [`SpectrumMethod::Auto`] (which decides
+    /// `stable`); `system` names it.
     pub fn stability_report(&self, system: &str) -> Result<StabilityReport> {
-        let full = self.spectrum()?;
+        let full = self.closed_loop(SpectrumMethod::Auto, &KrylovOptions::default())?;
+        self.stability_report_of(system, &full)
+    }
+
+    /// [`Design::stability_report`] for a closed loop already analysed: `full` for the dense
+    /// method, `krylov` for the Krylov one, and `method` names which ran.
+    pub fn stability_report_of(&self, system: &str, full: &ClosedLoop) -> Result<StabilityReport> {
+        let period = self.params.period_s();
         let mut report = ModalStability::new(&self.params)?.report();
         report.system = Some(system.to_string());
-        report.full = Some(full.report(self.params.period_s()));
+        report.method = Some(full.method().to_string());
+        report.full_states = Some(self.full_states()?);
+        match full {
+            ClosedLoop::Dense(s) => report.full = Some(s.report(period)),
+            ClosedLoop::Krylov(k) => report.krylov = Some(k.report(period)),
+        }
         report.stable = full.stable();
         Ok(report)
     }
@@ -826,11 +869,11 @@ pub const DECOUPLED_TOL: f64 = 1e-9;
 
 /// The spectrum of the modal closed loop, and whether the isolated tweeter modes were split
 /// off (see [`Design::spectrum`]).
-fn modal_spectrum(m: &Matrices, p: &LoopParams) -> Result<(Spectrum, bool)> {
+fn modal_spectrum(m: &Matrices, p: &LoopParams, split: bool) -> Result<(Spectrum, bool)> {
     let ss = modal_state_space(m, p)?;
     let d = m.dims()?;
     let (nt, nw, ns) = (d.tweeter_modes, d.woofer_modes, d.slopes);
-    if p.delay == 0 && nt > nw && isolated_modes_decouple(m, nw)? {
+    if split {
         let idx: Vec<usize> = (0..nw).chain(nt..nt + 3 * nw).collect();
         let n1 = idx.len();
         let g1 = Mat::from_fn(n1, ns, |i, j| ss.g[(idx[i], j)]);
@@ -853,6 +896,15 @@ fn modal_spectrum(m: &Matrices, p: &LoopParams) -> Result<(Spectrum, bool)> {
         }
     }
     Ok((ss.spectrum()?, false))
+}
+
+/// Whether [`Design::spectrum`] splits the isolated tweeter modes off: no extra delay, more
+/// tweeter modes than woofer modes, and [`isolated_modes_decouple`].
+fn isolated_modes_split(m: &Matrices, p: &LoopParams) -> Result<bool> {
+    let d = m.dims()?;
+    Ok(p.delay == 0
+        && d.tweeter_modes > d.woofer_modes
+        && isolated_modes_decouple(m, d.woofer_modes)?)
 }
 
 /// Whether H_t† H_t = I and M_w C_wt = 0 hold to [`DECOUPLED_TOL`] on the tweeter modes
@@ -1465,12 +1517,12 @@ mod tests {
         cfg.control.delay_frames = 1;
         cfg.validate("test").unwrap();
         let d = Design::build(&cfg).unwrap();
-        assert!(!modal_spectrum(&d.matrices, &d.params).unwrap().1);
+        assert!(!isolated_modes_split(&d.matrices, &d.params).unwrap());
         check_spectra_agree(&d);
         // Without the extra delay the isolated tweeter modes split off; still the full T's.
         let mut d0 = d;
         d0.params.delay = 0;
-        assert!(modal_spectrum(&d0.matrices, &d0.params).unwrap().1);
+        assert!(isolated_modes_split(&d0.matrices, &d0.params).unwrap());
         check_spectra_agree(&d0);
         assert_eq!(d0.report.stage_seconds.len(), 6);
         // The modal builder is StateSpace::new with A_t = I, A_w = I.

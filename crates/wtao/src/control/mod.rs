@@ -6,10 +6,12 @@
 //! - [`plant`]: the woofer's lag β (eq. wooferLag) and the loop delay;
 //! - [`stability`]: the closed-loop matrix T = F + G C (eq. overlapDynamics), its eigenvalues and
 //!   their controllability;
+//! - [`krylov`]: the same controllable spectrum by block Arnoldi on T's action, for large loops;
 //! - [`response`]: step and frequency responses of a shared mode (the paper's Figure 3);
 //! - [`stability_map`]: the controllable spectral radius over a grid of two loop parameters.
 
 pub mod config;
+pub mod krylov;
 pub mod law;
 pub mod plant;
 pub mod ranges;

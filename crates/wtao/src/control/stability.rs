@@ -247,7 +247,7 @@ impl StateSpace {
 }
 
 /// (AᵀA)⁻¹Aᵀ for a full-column-rank A, by SVD; refuses a rank-deficient A.
-fn left_inverse(a: MatRef<'_, f64>, name: &str) -> Result<Mat<f64>> {
+pub(crate) fn left_inverse(a: MatRef<'_, f64>, name: &str) -> Result<Mat<f64>> {
     if a.ncols() == 0 || a.nrows() == 0 {
         return Ok(Mat::zeros(a.ncols(), a.nrows()));
     }
@@ -290,7 +290,7 @@ pub const UNIT_CIRCLE_TOL: f64 = 1e-10;
 /// Relative tolerance below which a direction counts as not reached from the input: the rank
 /// decisions use 1e-9 max(|T|, |G|), so the state must be in commensurate units
 /// ([`StateSpace::spectrum`] puts mirror metres and slopes on one scale first).
-const CONTROLLABILITY_TOL: f64 = 1e-9;
+pub(crate) const CONTROLLABILITY_TOL: f64 = 1e-9;
 
 impl Spectrum {
     /// Eigenvalues of `t` split into the controllable and uncontrollable parts for input `b`
@@ -410,7 +410,10 @@ impl ModalStability {
         StabilityReport {
             system: None,
             parameters: ParametersReport::new(&self.params),
+            method: None,
+            full_states: None,
             full: None,
+            krylov: None,
             shared: self.shared.report(period),
             isolated: self.isolated.report(period),
             stable: self.stable(),
@@ -419,7 +422,8 @@ impl ModalStability {
 }
 
 /// `wtao stability --json`: the loop's parameters, its modal spectra, the full T of a designed
-/// system when there is one, and the verdict (the full T's when present, else the modal form's).
+/// system when there is one (dense: `full`; Krylov: `krylov`), and the verdict (the full T's when
+/// present, else the modal form's).
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct StabilityReport {
     /// The system analysed (a file or preset), for a designed system.
@@ -427,9 +431,18 @@ pub struct StabilityReport {
     pub system: Option<String>,
     /// The loop parameters.
     pub parameters: ParametersReport,
-    /// The full closed-loop T of a designed system.
+    /// How the full T of a designed system was analysed: `"dense"` or `"krylov"`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub method: Option<String>,
+    /// States of the full T of a designed system.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub full_states: Option<usize>,
+    /// The full closed-loop T of a designed system, analysed densely.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub full: Option<SpectrumReport>,
+    /// Its largest controllable eigenvalues by Krylov iteration, when that method ran.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub krylov: Option<crate::control::krylov::KrylovReport>,
     /// The shared-mode system.
     pub shared: SpectrumReport,
     /// The isolated tweeter mode.
@@ -622,7 +635,7 @@ fn orthogonal_complement(q: MatRef<'_, f64>, n: usize) -> Mat<f64> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     fn params(alpha: f64, beta: f64, gamma: f64, gain: f64, delay: usize) -> LoopParams {
@@ -803,7 +816,13 @@ mod tests {
 
     /// A hand-built system whose woofer modes are an orthonormal subset of the tweeter's:
     /// H_t† H_t = I, C_wt = [I 0], M = I, H_w = H_t[:, :n_w].
-    fn nested_system(ns: usize, nt: usize, nw: usize, nat: usize, naw: usize) -> Matrices {
+    pub(crate) fn nested_system(
+        ns: usize,
+        nt: usize,
+        nw: usize,
+        nat: usize,
+        naw: usize,
+    ) -> Matrices {
         let h_t = random(ns, nt, 11);
         let recon = h_t.thin_svd().unwrap().pseudoinverse();
         let h_w = h_t.subcols(0, nw).to_owned();
