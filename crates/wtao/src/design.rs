@@ -1565,6 +1565,68 @@ mod tests {
         }
     }
 
+    /// Krylov (block Arnoldi on the modal T's action) against the dense full T on a preset at
+    /// delays 0, 1 and 2: controllable radius to 1e-6 relative, the same verdict; with an unstable
+    /// gain and at γ = 1 (the fighting modes at λ = 1 are uncontrollable, never found).
+    fn check_krylov_agrees(preset: &str, cases: &[(usize, f64, f64)]) {
+        crate::set_threads(1);
+        let mut d = Design::build(&crate::config::presets::get(preset).unwrap()).unwrap();
+        for &(delay, gamma, gain) in cases {
+            d.params.delay = delay;
+            d.params.gains = crate::control::law::Gains::paper(d.params.gains.alpha, gamma, gain);
+            let what = format!("{preset}, d {delay}, γ {gamma}, g {gain}");
+            let dense = d.spectrum().unwrap();
+            let k = d.krylov_spectrum(&KrylovOptions::default()).unwrap();
+            let (rd, rk) = (
+                dense.controllable_spectral_radius(),
+                k.controllable_spectral_radius(),
+            );
+            assert!(
+                (rd - rk).abs() <= 1e-6 * rd,
+                "{what}: dense {rd} vs krylov {rk} (m {}, residual {:e})",
+                k.dim,
+                k.max_residual()
+            );
+            assert_eq!(dense.stable(), k.stable(), "{what}");
+            assert!(k.max_residual() <= 1e-10 * rk, "{what}: {k:?}");
+            if gamma == 1.0 {
+                assert!(
+                    dense.spectral_radius() >= 1.0 - 1e-9,
+                    "{what}: fighting mode at 1"
+                );
+            }
+            // Auto is dense at this size and gives the dense answer.
+            let auto = d
+                .closed_loop(SpectrumMethod::Auto, &KrylovOptions::default())
+                .unwrap();
+            assert_eq!(auto.method(), "dense", "{what}");
+            assert_eq!(auto.controllable_spectral_radius(), rd, "{what}");
+        }
+    }
+
+    #[test]
+    fn krylov_agrees_with_the_dense_full_t_on_shaneao_8x() {
+        let mut cases = vec![];
+        for delay in 0..=2 {
+            cases.extend([(delay, 0.99, 0.4), (delay, 1.0, 0.4), (delay, 0.99, 3.0)]);
+        }
+        check_krylov_agrees("shaneao-8x", &cases);
+    }
+
+    #[test]
+    fn krylov_agrees_with_the_dense_full_t_on_shaneao() {
+        check_krylov_agrees(
+            "shaneao",
+            &[
+                (0, 0.99, 0.4),
+                (0, 0.99, 3.0),
+                (1, 0.99, 0.4),
+                (1, 1.0, 0.4),
+                (2, 0.99, 0.4),
+            ],
+        );
+    }
+
     #[test]
     fn design_file_round_trips_with_the_papers_shapes() {
         let d = shaneao();

@@ -1,7 +1,7 @@
 //! The controllable spectrum of the closed loop by block Arnoldi on T's action (issue 14).
 //!
 //! [`crate::control::stability`] forms T = F + G C densely and decomposes it: O(n³) work, minutes
-//! at ELT size. Here T is only *applied*, through the factors of [`StateSpace::new`]:
+//! at ELT size. Here T is only *applied*, through the factors of `StateSpace::new`:
 //!
 //! ```text
 //! s = C x = Z_t x_t + Z_w x_w̄          (d = 0; s = p_d when d > 0)
@@ -23,9 +23,19 @@
 //! eigenvector w with wᵀ G ≠ 0, hence wᵀ G S ≠ 0 for a random S: the block start reaches it.
 //! The basis is kept orthonormal by classical Gram–Schmidt twice, and a new block's rank is
 //! decided by SVD with the dense staircase's tolerance, in the same balanced units D as
-//! [`StateSpace::spectrum`] (T̃ = D⁻¹ T D, G̃ = D⁻¹ G u). A block of rank zero means the Krylov
+//! `StateSpace::spectrum` (T̃ = D⁻¹ T D, G̃ = D⁻¹ G u). A block of rank zero means the Krylov
 //! space is T-invariant: it is then the whole reachable subspace and the Ritz values are exact.
-//! Otherwise the iteration stops when the top [`KrylovOptions::nev`] Ritz pairs (θ, Q y) have
+//!
+//! Rounding breaks that invariance by ~1e-16 per step, and an uncontrollable eigenvalue at or
+//! above the controllable radius (the fighting modes at λ = γ ≥ it) keeps what it receives while
+//! the reachable components decay: near invariance Arnoldi's normalisation amplifies it into a
+//! spurious Ritz value (seen on shaneao: 0.99 instead of 0.838). So every block is also made
+//! orthogonal (twice) to the known left-uncontrollable directions D W: the fighting modes' left
+//! eigenvectors when γ_t = γ_w (Wᵀ G = 0, Wᵀ T = γ Wᵀ; [`LoopOperator::known_uncontrollable`])
+//! and, in actuator space, the actuator null spaces. In exact arithmetic the Krylov space is
+//! orthogonal to them already, so this changes nothing but the rounding.
+//!
+//! Short of invariance the iteration stops when the top [`KrylovOptions::nev`] Ritz pairs (θ, Q y) have
 //! residuals ‖T̃ Q y − θ Q y‖ = ‖B_m y_m‖ ≤ tol |θ_1|, B_m being the last block's coupling to the
 //! next, and fails (an error, never a guess) when that has not happened at
 //! [`KrylovOptions::max_dim`].
@@ -114,6 +124,8 @@ pub struct KrylovSpectrum {
     pub matvecs: usize,
     /// Whether the Krylov space became T-invariant (then every Ritz value is exact).
     pub exhausted: bool,
+    /// At each convergence check: (dimension, largest |θ|, largest residual of the top values).
+    pub history: Vec<(usize, f64, f64)>,
 }
 
 impl KrylovSpectrum {
@@ -156,6 +168,9 @@ pub struct LoopOperator<'a> {
     p: Mat<f64>,
     /// K = A_t M_t C_wtᵀ (tweeter states × woofer modes).
     k: Mat<f64>,
+    /// Known left-uncontrollable directions (n × k, physical units): the fighting modes' left
+    /// eigenvectors when γ_t = γ_w, and in actuator space the actuator null spaces.
+    fighting: Option<Mat<f64>>,
     /// Unit of the filter states (1/a, a = max |K|).
     unit_v: f64,
     /// Unit of the slopes (u = max |Z|).
@@ -176,10 +191,37 @@ impl<'a> LoopOperator<'a> {
         p.validate()?;
         let d = m.dims()?;
         let proj = &m.m_w * &m.c_wt * &m.recon;
-        let z_t = &m.h_t * left_inverse(m.a_t.as_ref(), "A_t")?;
-        let z_w = &m.h_w * left_inverse(m.a_w.as_ref(), "A_w")?;
+        let pinv_t = left_inverse(m.a_t.as_ref(), "A_t")?;
+        let pinv_w = left_inverse(m.a_w.as_ref(), "A_w")?;
+        let z_t = &m.h_t * &pinv_t;
+        let z_w = &m.h_w * &pinv_w;
+        let fighting = fighting_left_vectors(m, p, Some((pinv_t.as_ref(), pinv_w.as_ref())))?;
+        // The actuator null spaces (patterns outside A's range: decay at γ_t, γ_w and β):
+        // [M, 0, 0, 0], [0, N, 0, 0] and [0, 0, 0, N] with M, N spanning null(A_tᵀ), null(A_wᵀ)
+        // are left-invariant and orthogonal to G.
+        let (nat, naw, nw) = (d.tweeter_actuators, d.woofer_actuators, d.woofer_modes);
+        let null_t = orthogonal_complement(m.a_t.as_ref());
+        let null_w = orthogonal_complement(m.a_w.as_ref());
+        let (kf, kt, kw) = (
+            fighting.as_ref().map_or(0, |w| w.ncols()),
+            null_t.ncols(),
+            null_w.ncols(),
+        );
+        let mut known = Mat::<f64>::zeros(nat + 2 * naw + nw, kf + kt + 2 * kw);
+        if let Some(w) = &fighting {
+            known.subcols_mut(0, kf).copy_from(w);
+        }
+        known.submatrix_mut(0, kf, nat, kt).copy_from(&null_t);
+        known
+            .submatrix_mut(nat, kf + kt, naw, kw)
+            .copy_from(&null_w);
+        known
+            .submatrix_mut(nat + naw + nw, kf + kt + kw, naw, kw)
+            .copy_from(&null_w);
+        let fighting = (known.ncols() > 0).then_some(known);
         Ok(Self::from_blocks(
             p,
+            fighting,
             d.slopes,
             (d.tweeter_actuators, d.woofer_actuators, d.woofer_modes),
             [
@@ -199,8 +241,10 @@ impl<'a> LoopOperator<'a> {
         p.validate()?;
         let d = m.dims()?;
         let proj = &m.m_w * &m.c_wt * &m.recon;
+        let fighting = fighting_left_vectors(m, p, None)?;
         Ok(Self::from_blocks(
             p,
+            fighting,
             d.slopes,
             (d.tweeter_modes, d.woofer_modes, d.woofer_modes),
             [
@@ -214,8 +258,10 @@ impl<'a> LoopOperator<'a> {
         ))
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn from_blocks(
         p: &LoopParams,
+        fighting: Option<Mat<f64>>,
         slopes: usize,
         (nat, naw, nw): (usize, usize, usize),
         [z_t, z_w, r_t]: [Cow<'a, Mat<f64>>; 3],
@@ -235,7 +281,7 @@ impl<'a> LoopOperator<'a> {
         let unit_v = 1.0 / unit(k.norm_max());
         let unit_s = unit(z_t.norm_max().max(z_w.norm_max()));
         LoopOperator {
-            layout,
+            layout: layout.clone(),
             gains: p.gains,
             beta: p.beta,
             delay: p.delay,
@@ -246,6 +292,11 @@ impl<'a> LoopOperator<'a> {
             r_w,
             p: proj,
             k,
+            fighting: fighting.map(|w| {
+                let mut full = Mat::<f64>::zeros(layout.delay.end, w.ncols());
+                full.subrows_mut(0, w.nrows()).copy_from(&w);
+                full
+            }),
             unit_v,
             unit_s,
         }
@@ -259,6 +310,21 @@ impl<'a> LoopOperator<'a> {
     /// The state's layout.
     pub fn layout(&self) -> &StateLayout {
         &self.layout
+    }
+
+    /// Known left-uncontrollable directions W (n × k, physical units): Wᵀ G = 0 and Wᵀ T = Λ Wᵀ
+    /// with span W left-invariant. The fighting modes' left eigenvectors at λ = γ when γ_t = γ_w
+    /// ([`fighting_left_vectors`]); in actuator space also the actuator null spaces.
+    pub fn known_uncontrollable(&self) -> Option<&Mat<f64>> {
+        self.fighting.as_ref()
+    }
+
+    /// Orthonormal basis of D W (balanced units): directions no Krylov vector may have.
+    fn deflation(&self) -> Option<Mat<f64>> {
+        let w = self.fighting.as_ref()?;
+        let dw = Mat::from_fn(w.nrows(), w.ncols(), |i, j| w[(i, j)] * self.unit(i));
+        let (q, _) = orthonormal_block(dw.as_ref(), 1e-12 * dw.norm_l2()).ok()?;
+        Some(q)
     }
 
     /// Each state's unit D (1 for commands, 1/a for the filter, u for slopes).
@@ -412,11 +478,22 @@ impl<'a> LoopOperator<'a> {
             block: b,
             matvecs: 0,
             exhausted: true,
+            history: vec![],
         };
         if n == 0 || self.slopes == 0 {
             return Ok(out);
         }
-        let start = self.input_balanced(random(self.slopes, b, opts.seed).as_ref());
+        let deflation = self.deflation();
+        let deflate = |w: &mut Mat<f64>| {
+            if let Some(u) = &deflation {
+                for _ in 0..2 {
+                    let c = u.transpose() * &*w;
+                    mm(w.as_mut(), Accum::Add, u.as_ref(), c.as_ref(), -1.0);
+                }
+            }
+        };
+        let mut start = self.input_balanced(random(self.slopes, b, opts.seed).as_ref());
+        deflate(&mut start);
         let mut scale = self.input_norm().max(f64::MIN_POSITIVE);
         // Q: n × (max_dim + b) orthonormal columns; h: their T̃ images' coefficients.
         let cap = max_dim + b;
@@ -432,6 +509,9 @@ impl<'a> LoopOperator<'a> {
             let r = m - c0;
             let mut w = self.apply_balanced(q.subcols(c0, r));
             out.matvecs += r;
+            // Rounding leaves components along the uncontrollable fighting modes that Arnoldi
+            // would amplify as the space nears invariance: removed (exact arithmetic has none).
+            deflate(&mut w);
             let basis = q.subcols(0, m);
             for _ in 0..2 {
                 let coeff = basis.transpose() * &w;
@@ -455,6 +535,11 @@ impl<'a> LoopOperator<'a> {
                     h.submatrix(done, 0, r_new, done),
                     opts.nev,
                 )?;
+                out.history.push((
+                    done,
+                    ritz.first().map_or(0.0, |p| p.0.norm()),
+                    ritz.iter().map(|p| p.1).fold(0.0, f64::max),
+                ));
                 let converged = exhausted || {
                     let top = ritz.first().map_or(0.0, |p| p.0.norm());
                     let tol = opts.tol * top.max(f64::MIN_POSITIVE);
@@ -482,6 +567,60 @@ impl<'a> LoopOperator<'a> {
             m += r_new;
         }
     }
+}
+
+/// Left eigenvectors W (rows over [a_t, a_w, v, ā_w], n_w columns) of the fighting modes at
+/// λ = γ when γ_t = γ_w (else `None`): for each q, w_v = q, y = −(α − γ) Ω⁻¹ q,
+/// w_w = (g_t / g_w) A_w†ᵀ (y − (1 − α) q), w_t = −A_t†ᵀ Ψᵀ y, w_w̄ = 0, with Ψ = M_w C_wt and
+/// Ω = C_wt M_t Ψᵀ; then Wᵀ G = 0 and Wᵀ T = γ Wᵀ. `pinv` holds (A_t†, A_w†) in actuator space
+/// (`None`: the modal form, A = I).
+fn fighting_left_vectors(
+    m: &Matrices,
+    p: &LoopParams,
+    pinv: Option<(MatRef<'_, f64>, MatRef<'_, f64>)>,
+) -> Result<Option<Mat<f64>>> {
+    use faer::linalg::solvers::DenseSolveCore;
+    let g = &p.gains;
+    let nw = m.c_wt.nrows();
+    if g.gamma_tweeter != g.gamma_woofer || g.gain_woofer == 0.0 || nw == 0 {
+        return Ok(None);
+    }
+    let gamma = g.gamma_tweeter;
+    let psi = &m.m_w * &m.c_wt; // n_w × n_t
+    let omega = &m.c_wt * &m.m_t * psi.transpose();
+    let omega_inv = omega.partial_piv_lu().inverse();
+    if !omega_inv.norm_max().is_finite() {
+        return Ok(None);
+    }
+    let y = -(g.alpha - gamma) * &omega_inv;
+    let z = &y - (1.0 - g.alpha) * Mat::<f64>::identity(nw, nw);
+    let (w_t, w_w) = match pinv {
+        None => (
+            -(psi.transpose() * &y),
+            (g.gain_tweeter / g.gain_woofer) * &z,
+        ),
+        Some((pt, pw)) => (
+            -(pt.transpose() * (psi.transpose() * &y)),
+            (g.gain_tweeter / g.gain_woofer) * (pw.transpose() * &z),
+        ),
+    };
+    let (nat, naw) = (w_t.nrows(), w_w.nrows());
+    let mut w = Mat::<f64>::zeros(nat + 2 * naw + nw, nw);
+    w.subrows_mut(0, nat).copy_from(&w_t);
+    w.subrows_mut(nat, naw).copy_from(&w_w);
+    w.subrows_mut(nat + naw, nw)
+        .copy_from(Mat::<f64>::identity(nw, nw));
+    Ok(Some(w))
+}
+
+/// Orthonormal basis of the complement of the range of a full-column-rank `a`.
+fn orthogonal_complement(a: MatRef<'_, f64>) -> Mat<f64> {
+    let (r, k) = (a.nrows(), a.ncols());
+    if k == 0 {
+        return Mat::identity(r, r);
+    }
+    let q = a.qr().compute_Q();
+    q.subcols(k, r - k).to_owned()
 }
 
 /// Orthonormal basis U_r of the range of `w` (singular values above `tol`) and its coefficients
@@ -730,6 +869,93 @@ mod tests {
             .spectrum(&KrylovOptions::default())
             .unwrap();
         assert!(k.stable() && k.controllable_spectral_radius() < 0.99);
+    }
+
+    /// A system without the paper's structure: random H_t, H_w, C_wt and SPD M_t, M_w.
+    fn unstructured_system() -> Matrices {
+        let (ns, nt, nw, nat, naw) = (16, 6, 3, 8, 5);
+        let h_t = random(ns, nt, 21);
+        let spd = |n: usize, seed: u64| {
+            let x = random(n, n, seed);
+            &x * x.transpose() + Mat::<f64>::identity(n, n)
+        };
+        Matrices {
+            a_t: random(nat, nt, 22),
+            a_w: random(naw, nw, 23),
+            recon: h_t.thin_svd().unwrap().pseudoinverse(),
+            h_t,
+            h_w: random(ns, nw, 24),
+            m_t: spd(nt, 25),
+            m_w: spd(nw, 26),
+            c_wt: random(nw, nt, 27),
+        }
+    }
+
+    #[test]
+    fn the_known_uncontrollable_directions_are_left_invariant_and_orthogonal_to_g() {
+        let m = unstructured_system();
+        for delay in 0..=2 {
+            let mut p = params(0.7, 0.97, 0.6, delay);
+            p.gains.gain_woofer = 0.3;
+            let ss = StateSpace::new(&m, &p).unwrap();
+            let t = ss.closed_loop();
+            for op in [
+                LoopOperator::actuator_space(&m, &p).unwrap(),
+                LoopOperator::modal(&m, &p).unwrap(),
+            ] {
+                let w = op.known_uncontrollable().unwrap().clone();
+                let n = op.states();
+                let (t, g) = if n == t.nrows() {
+                    (t.clone(), ss.g.clone())
+                } else {
+                    let mut mm = m.clone();
+                    mm.a_t = Mat::identity(m.h_t.ncols(), m.h_t.ncols());
+                    mm.a_w = Mat::identity(m.h_w.ncols(), m.h_w.ncols());
+                    let s = StateSpace::new(&mm, &p).unwrap();
+                    (s.closed_loop(), s.g)
+                };
+                assert!((w.transpose() * &g).norm_max() < 1e-12, "d {delay}");
+                // Wᵀ T stays in span Wᵀ; the first n_w columns are eigenvectors at γ.
+                let wt = t.transpose() * &w;
+                let q = w.thin_svd().unwrap().U().to_owned();
+                let off = &wt - &q * (q.transpose() * &wt);
+                assert!(off.norm_max() < 1e-10, "d {delay}: {:e}", off.norm_max());
+                let nw = m.c_wt.nrows();
+                let fight = wt.subcols(0, nw) - 0.97 * w.subcols(0, nw);
+                assert!(
+                    fight.norm_max() < 1e-10,
+                    "d {delay}: {:e}",
+                    fight.norm_max()
+                );
+            }
+            // Unequal leaks couple the fighting modes to the input: not deflated.
+            p.gains.gamma_woofer = 0.95;
+            assert!(
+                LoopOperator::modal(&m, &p)
+                    .unwrap()
+                    .known_uncontrollable()
+                    .is_none()
+            );
+        }
+    }
+
+    #[test]
+    fn krylov_agrees_with_the_dense_staircase_without_the_papers_structure() {
+        let m = unstructured_system();
+        for delay in 0..=2 {
+            for (gamma, gamma_w, gain) in [(0.99, 0.99, 0.5), (1.0, 1.0, 0.3), (0.98, 0.9, 0.5)] {
+                let mut p = params(0.7, gamma, gain, delay);
+                p.gains.gamma_woofer = gamma_w;
+                let dense = StateSpace::new(&m, &p).unwrap().spectrum().unwrap();
+                for op in [
+                    LoopOperator::actuator_space(&m, &p).unwrap(),
+                    LoopOperator::modal(&m, &p).unwrap(),
+                ] {
+                    let k = op.spectrum(&KrylovOptions::default()).unwrap();
+                    assert_agrees(&dense, &k, &format!("d {delay}, γ {gamma}/{gamma_w}"));
+                }
+            }
+        }
     }
 
     #[test]
