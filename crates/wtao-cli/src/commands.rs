@@ -501,7 +501,9 @@ fn design_stability(
     cfg.control.apply(flags);
     cfg.validate("the command line")?;
     let d = Design::build(&cfg)?;
+    let started = std::time::Instant::now();
     let full = d.closed_loop(method, opts)?;
+    let analysis_s = started.elapsed().as_secs_f64();
     if as_json {
         println!("{}", d.stability_report_of(&label, &full)?.to_json());
         return Ok(());
@@ -561,6 +563,10 @@ fn design_stability(
             s.uncontrollable().count()
         );
     }
+    println!(
+        "  design built in {:.1} s, full T analysed in {analysis_s:.1} s",
+        d.report.build_seconds
+    );
     println!("stable: {}", if full.stable() { "yes" } else { "NO" });
     Ok(())
 }

@@ -561,7 +561,8 @@ impl<'a> LoopOperator<'a> {
                     }
                     return Ok(out);
                 }
-                next_check = (done * 3 / 2).max(done + 4 * b);
+                // Checks 20% apart: an eigenproblem of the m × m projection each.
+                next_check = (done * 6 / 5).max(done + 4 * b);
             }
             c0 = m;
             m += r_new;
