@@ -730,3 +730,61 @@ fn simulate_and_phase_screen_refuse_bad_input_by_name() {
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("--pixel-scale"), "{}", stderr(&o));
 }
+
+#[test]
+fn stability_says_which_method_ran_and_krylov_agrees_with_dense() {
+    let dense = json(&wtao(&[
+        "stability",
+        "--preset",
+        "shaneao-8x",
+        "--delay",
+        "1",
+        "--json",
+    ]));
+    assert_eq!(dense["method"], "dense");
+    assert!(dense.get("krylov").is_none());
+    let k = json(&wtao(&[
+        "stability",
+        "--preset",
+        "shaneao-8x",
+        "--delay",
+        "1",
+        "--method",
+        "krylov",
+        "--json",
+    ]));
+    assert_eq!(k["method"], "krylov");
+    assert!(k.get("full").is_none());
+    assert_eq!(k["full_states"], dense["full_states"]);
+    for key in [
+        "subspace_dim",
+        "block",
+        "matvecs",
+        "exhausted",
+        "max_ritz_residual",
+        "eigenvalues",
+    ] {
+        assert!(
+            k["krylov"].get(key).is_some(),
+            "krylov.{key} missing in {k}"
+        );
+    }
+    let (rd, rk) = (
+        dense["full"]["controllable_spectral_radius"]
+            .as_f64()
+            .unwrap(),
+        k["krylov"]["controllable_spectral_radius"]
+            .as_f64()
+            .unwrap(),
+    );
+    assert!((rd - rk).abs() < 1e-6 * rd, "{rd} vs {rk}");
+    assert_eq!(k["stable"], dense["stable"]);
+    let text = String::from_utf8_lossy(
+        &wtao(&["stability", "--preset", "shaneao-8x", "--method", "krylov"]).stdout,
+    )
+    .to_string();
+    assert!(
+        text.contains("krylov") && text.contains("Ritz residual"),
+        "{text}"
+    );
+}

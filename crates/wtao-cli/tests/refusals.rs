@@ -148,6 +148,12 @@ fn loop_flags_apply_over_a_system_and_unstable_loops_are_told() {
 
 #[test]
 fn counts_are_bounded_before_any_work() {
+    let o = wtao(&["stability", "--preset", "shaneao-8x", "--krylov-dim", "0"]);
+    assert_refused(&o, &["--krylov-dim"]);
+    let o = wtao(&["stability", "--method", "krylov"]);
+    assert_refused(&o, &["--method"]);
+    let o = wtao(&["stability", "--preset", "shaneao-8x", "--method", "qr"]);
+    assert_refused(&o, &["--method"]);
     let dir = tempfile::tempdir().unwrap();
     let csv = dir.path().join("x.csv");
     let fits = dir.path().join("x.fits");

@@ -29,6 +29,9 @@
 //! ```
 //!
 //! so the eigenvalues of T_uu are exactly those with a left eigenvector [0, w] orthogonal to G.
+//!
+//! This dense analysis is O(n³) and the reference; for large loops [`crate::control::krylov`]
+//! finds the largest controllable eigenvalues by block Arnoldi on T's action, checked against it.
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par, c64};
