@@ -766,9 +766,21 @@ impl Design {
                     )
                 })
                 .collect();
-        // The sensor's camera: what a live loop needs to turn camera frames into slopes.
-        let camera = crate::live::pixels::Camera::of(self)?;
-        let (n_sub, subaps, calib) = camera.tables();
+        // The sensor's camera: what a live loop needs to turn camera frames into slopes. A
+        // camera the TOML asks for must fit; the default one (no [sensor.lenslets]) is left out
+        // of the file, with why, where it does not fit the pupil's sampling (elt-like).
+        let camera = match crate::live::pixels::Camera::of(self) {
+            Ok(c) => Some(c),
+            Err(e) if self.config.sensor.lenslets.is_none() => {
+                skipped.push(format!(
+                    "WFS_SUBAPS, WFS_CALIB: the default camera does not fit this system ({e}); \
+                     give [sensor.lenslets] for `wtao run --input pixels` and `wtao display`"
+                ));
+                None
+            }
+            Err(e) => return Err(e),
+        };
+        let tables = camera.as_ref().map(|c| c.tables());
         let mut hdus = vec![
             fits::Hdu::matrix("H_T", m.h_t.as_ref(), "rad/m").comment(
                 "slopes x tweeter modes: slope (rad) per unit mode coefficient (m RMS OPD)",
@@ -785,26 +797,31 @@ impl Design {
             fits::Hdu::matrix("RECON", m.recon.as_ref(), "m/rad")
                 .comment("H_t dagger: tweeter modes x slopes (eq. H)"),
             fits::Hdu::array("PUPIL", &[n, n], &mask, "")?.comment("pupil mask, 1 = illuminated"),
-            fits::Hdu::array("WFS_SUBAPS", &[n_sub, n_sub], &subaps, "")?
-                .comment("valid subaperture index at each lenslet (y, x), -1 where none")
-                .key(fits::Key::int(
-                    "NPIXSUB",
-                    camera.pixels() as i64,
-                    "camera pixels per subaperture side",
-                ))
-                .key(fits::Key::str(
-                    "CENTROID",
-                    centroid_name(camera.method()),
-                    "cog, thresholded or weighted",
-                ))
-                .key(fits::Key::float(
-                    "CENTPAR",
-                    centroid_parameter(camera.method()),
-                    "threshold fraction or weight FWHM (pixels)",
-                )),
-            fits::Hdu::array("WFS_CALIB", &[calib.len() / 4, 2, 2], &calib, "rad/pixel")?
-                .comment("per valid subaperture: slopes (x, y) = M (centroid x, y in pixels)"),
         ];
+        if let (Some(camera), Some((n_sub, subaps, calib))) = (&camera, &tables) {
+            let n_sub = *n_sub;
+            hdus.extend([
+                fits::Hdu::array("WFS_SUBAPS", &[n_sub, n_sub], subaps, "")?
+                    .comment("valid subaperture index at each lenslet (y, x), -1 where none")
+                    .key(fits::Key::int(
+                        "NPIXSUB",
+                        camera.pixels() as i64,
+                        "camera pixels per subaperture side",
+                    ))
+                    .key(fits::Key::str(
+                        "CENTROID",
+                        centroid_name(camera.method()),
+                        "cog, thresholded or weighted",
+                    ))
+                    .key(fits::Key::float(
+                        "CENTPAR",
+                        centroid_parameter(camera.method()),
+                        "threshold fraction or weight FWHM (pixels)",
+                    )),
+                fits::Hdu::array("WFS_CALIB", &[calib.len() / 4, 2, 2], calib, "rad/pixel")?
+                    .comment("per valid subaperture: slopes (x, y) = M (centroid x, y in pixels)"),
+            ]);
+        }
         for (name, side, sites) in &maps {
             hdus.push(fits::Hdu::array(name, &[*side, *side], sites, "")?.comment(
                 "actuator at each lattice site (y, x), -1 where none: the 2-D command map",
@@ -1632,6 +1649,62 @@ mod tests {
                 (2, 0.99, 0.4),
             ],
         );
+    }
+
+    /// Three pupil samples per subaperture (elt-like's sampling) leave the default camera's
+    /// field of view larger than the sampled spot pattern's period: the design file is still
+    /// written, without the camera, and says why.
+    #[test]
+    fn a_design_whose_default_camera_does_not_fit_is_written_without_it() {
+        let text = r#"
+[telescope]
+diameter_m = 1.5
+obstruction_m = 0.3
+[pupil]
+grid = 48
+[tweeter]
+layout = "square"
+actuators_across = 17
+pitch_m = 0.09375
+stroke_m = 1e-5
+[tweeter.influence]
+kind = "gaussian"
+coupling = 0.15
+[woofer]
+layout = "square"
+actuators_across = 5
+pitch_m = 0.375
+stroke_m = 1e-5
+time_constant_s = 0.005
+[woofer.influence]
+kind = "gaussian"
+coupling = 0.25
+[modes]
+gram_schmidt = true
+[sensor]
+subapertures_across = 16
+[control]
+alpha = 0.82
+gamma = 0.99
+gain = 0.4
+rate_hz = 1000.0
+"#;
+        let cfg = SystemConfig::from_toml_str(text, "test").unwrap();
+        let d = Design::build(&cfg).unwrap();
+        assert!(crate::live::pixels::Camera::of(&d).is_err());
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("design.fits");
+        let skipped = d.write_fits(&path).unwrap();
+        assert!(
+            skipped
+                .iter()
+                .any(|s| s.starts_with("WFS_SUBAPS, WFS_CALIB") && s.contains("[sensor.lenslets]")),
+            "{skipped:?}"
+        );
+        // The loop's matrices are there; the camera is refused by name.
+        assert!(fits::read_design(&path, &fits::DESIGN_HDUS).is_ok());
+        let e = crate::live::pixels::Camera::from_design_file(&path).unwrap_err();
+        assert!(e.to_string().contains("WFS_SUBAPS"), "{e}");
     }
 
     #[test]
