@@ -962,13 +962,7 @@ fn modal_state_space(m: &Matrices, p: &LoopParams) -> Result<StateSpace> {
     let d = m.dims()?;
     let g = p.gains;
     let (nt, nw, ns) = (d.tweeter_modes, d.woofer_modes, d.slopes);
-    let layout = crate::control::stability::StateLayout {
-        tweeter: 0..nt,
-        woofer: nt..nt + nw,
-        filter: nt + nw..nt + 2 * nw,
-        woofer_actual: nt + 2 * nw..nt + 3 * nw,
-        delay: nt + 3 * nw..nt + 3 * nw + p.delay * ns,
-    };
+    let layout = crate::control::stability::StateLayout::new(nt, nw, nw, p.delay, ns);
     let n = layout.delay.end;
     let (t, w, v, wb) = (0, nt, nt + nw, nt + 2 * nw);
     let proj = &m.m_w * &m.c_wt * &m.recon; // M_w C_wt H_t†
@@ -1656,40 +1650,15 @@ mod tests {
     /// written, without the camera, and says why.
     #[test]
     fn a_design_whose_default_camera_does_not_fit_is_written_without_it() {
-        let text = r#"
-[telescope]
-diameter_m = 1.5
-obstruction_m = 0.3
-[pupil]
-grid = 48
-[tweeter]
-layout = "square"
-actuators_across = 17
-pitch_m = 0.09375
-stroke_m = 1e-5
-[tweeter.influence]
-kind = "gaussian"
-coupling = 0.15
-[woofer]
-layout = "square"
-actuators_across = 5
-pitch_m = 0.375
-stroke_m = 1e-5
-time_constant_s = 0.005
-[woofer.influence]
-kind = "gaussian"
-coupling = 0.25
-[modes]
-gram_schmidt = true
-[sensor]
-subapertures_across = 16
-[control]
-alpha = 0.82
-gamma = 0.99
-gain = 0.4
-rate_hz = 1000.0
-"#;
-        let cfg = SystemConfig::from_toml_str(text, "test").unwrap();
+        // The small system with a 16×16 sensor (and a 17×17 tweeter to match).
+        let text = crate::simulation::tests::small_toml(1e-5, 0.99)
+            .replace(
+                "actuators_across = 12\npitch_m = 0.13636",
+                "actuators_across = 17\npitch_m = 0.09375",
+            )
+            .replace("subapertures_across = 8", "subapertures_across = 16");
+        assert!(text.contains("subapertures_across = 16") && text.contains("across = 17"));
+        let cfg = SystemConfig::from_toml_str(&text, "test").unwrap();
         let d = Design::build(&cfg).unwrap();
         assert!(crate::live::pixels::Camera::of(&d).is_err());
         let dir = tempfile::tempdir().unwrap();

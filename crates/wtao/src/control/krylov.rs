@@ -49,7 +49,7 @@ use faer::{Accum, Mat, MatMut, MatRef, c64};
 use crate::control::law::{Gains, Matrices};
 use crate::control::stability::{
     CONTROLLABILITY_TOL, LoopParams, Spectrum, StateLayout, is_stable_radius, left_inverse,
-    response_time,
+    response_time, unit,
 };
 use crate::{Error, Result};
 
@@ -269,15 +269,8 @@ impl<'a> LoopOperator<'a> {
         proj: Mat<f64>,
         k: Mat<f64>,
     ) -> Self {
-        let layout = StateLayout {
-            tweeter: 0..nat,
-            woofer: nat..nat + naw,
-            filter: nat + naw..nat + naw + nw,
-            woofer_actual: nat + naw + nw..nat + 2 * naw + nw,
-            delay: nat + 2 * naw + nw..nat + 2 * naw + nw + p.delay * slopes,
-        };
+        let layout = StateLayout::new(nat, naw, nw, p.delay, slopes);
         // The units of StateSpace::spectrum: a = max |A_t M_t C_wtᵀ|, u = max |H A†|.
-        let unit = |x: f64| if x.is_finite() && x > 0.0 { x } else { 1.0 };
         let unit_v = 1.0 / unit(k.norm_max());
         let unit_s = unit(z_t.norm_max().max(z_w.norm_max()));
         LoopOperator {

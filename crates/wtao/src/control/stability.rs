@@ -94,6 +94,32 @@ pub struct StateLayout {
     pub delay: std::ops::Range<usize>,
 }
 
+impl StateLayout {
+    /// The state [a_t, a_w, v, ā_w, p_1 … p_d] of `tweeter` and `woofer` entries, `filter` crossover
+    /// states and `delay` copies of `slopes` slopes.
+    pub fn new(
+        tweeter: usize,
+        woofer: usize,
+        filter: usize,
+        delay: usize,
+        slopes: usize,
+    ) -> StateLayout {
+        let (t, w, v) = (tweeter, woofer, filter);
+        StateLayout {
+            tweeter: 0..t,
+            woofer: t..t + w,
+            filter: t + w..t + w + v,
+            woofer_actual: t + w + v..t + 2 * w + v,
+            delay: t + 2 * w + v..t + 2 * w + v + delay * slopes,
+        }
+    }
+}
+
+/// A block's size as the unit of its states: `x`, or 1 where `x` is zero or not finite.
+pub(crate) fn unit(x: f64) -> f64 {
+    if x.is_finite() && x > 0.0 { x } else { 1.0 }
+}
+
 /// The loop as a state-space system x_k = F x_k-1 + G s_k, s_k = C x_k-1 + w_k.
 #[derive(Clone, Debug)]
 pub struct StateSpace {
@@ -126,13 +152,7 @@ impl StateSpace {
             d.woofer_modes,
             d.slopes,
         );
-        let layout = StateLayout {
-            tweeter: 0..nat,
-            woofer: nat..nat + naw,
-            filter: nat + naw..nat + naw + nw,
-            woofer_actual: nat + naw + nw..nat + 2 * naw + nw,
-            delay: nat + 2 * naw + nw..nat + 2 * naw + nw + p.delay * ns,
-        };
+        let layout = StateLayout::new(nat, naw, nw, p.delay, ns);
         let n = layout.delay.end;
         let (t, w, v, wb) = (
             layout.tweeter.start,
@@ -226,7 +246,6 @@ impl StateSpace {
     /// do not depend on units (a similarity); only the rank decisions' tolerance sees them.
     pub fn spectrum(&self) -> Result<Spectrum> {
         let l = &self.layout;
-        let unit = |x: f64| if x.is_finite() && x > 0.0 { x } else { 1.0 };
         let block = |m: &Mat<f64>, rows: &std::ops::Range<usize>, cols: &std::ops::Range<usize>| {
             m.submatrix(rows.start, cols.start, rows.len(), cols.len())
                 .norm_max()

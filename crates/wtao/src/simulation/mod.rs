@@ -1028,7 +1028,15 @@ pub(crate) mod tests {
     /// A small woofer-tweeter system (1.5 m, 48-point pupil, 12×12 tweeter, 5×5 woofer, 8×8
     /// sensor) that builds in well under a second.
     pub(crate) fn small(tweeter_stroke: f64, gamma: f64) -> (Design, AtmosphereConfig) {
-        let text = format!(
+        let text = small_toml(tweeter_stroke, gamma);
+        let cfg = SystemConfig::from_toml_str(&text, "test").unwrap();
+        let atm = cfg.atmosphere.clone().unwrap();
+        (Design::build(&cfg).unwrap(), atm)
+    }
+
+    /// The TOML of [`small`].
+    pub(crate) fn small_toml(tweeter_stroke: f64, gamma: f64) -> String {
+        format!(
             r#"
 [telescope]
 diameter_m = 1.5
@@ -1068,10 +1076,7 @@ seed = 3
 weight = 1.0
 wind_speed_mps = 10.0
 "#
-        );
-        let cfg = SystemConfig::from_toml_str(&text, "test").unwrap();
-        let atm = cfg.atmosphere.clone().unwrap();
-        (Design::build(&cfg).unwrap(), atm)
+        )
     }
 
     fn run(d: &Design, atm: &AtmosphereConfig, strategy: Strategy) -> Outcome {
