@@ -52,6 +52,7 @@ use faer::sparse::{SparseColMat, SymbolicSparseColMat};
 
 use crate::config::{Check, shape_text};
 use crate::optics::pupil::Pupil;
+use crate::rtc::kernel::Isa;
 use crate::{Error, Result};
 
 /// Optical path added per metre of surface displacement on reflection (normal incidence). Applied
@@ -216,15 +217,31 @@ pub struct Mirror {
     rows: Rows,
 }
 
-/// A sparse matrix by rows with u32 column indices: three quarters of the bytes of the usize
-/// CSC, and a gather that writes each output once (the CSC product is a scatter that reads and
-/// writes every output once per actuator covering it).
+/// R_opd again by rows, for the per-frame surface: each row's non-zeros in chunks of four
+/// consecutive actuators (a chunk's first column, then its four values, zero where the row has no
+/// entry). A local influence function covers a few runs of neighbouring actuators (74–78 % of a
+/// chunk's slots are filled on the presets), so a chunk is one unaligned load of four commands,
+/// one of four values and one fused multiply-add: a quarter of a scalar gather's loads. Rows are
+/// grouped by their number of chunks, so that the inner loop's trip count is the same for a
+/// whole group and its exit branch is predicted: in pupil order, rows of 3 to 10 chunks
+/// mispredicted about once a row, most of the product's time. The values stay f64 (the same
+/// sums as the CSC in another order): in f32 the product was only 10 % faster.
 #[derive(Debug, Clone)]
 struct Rows {
-    row_ptr: Vec<u32>,
-    col: Vec<u32>,
-    val: Vec<f64>,
+    /// Groups of rows with the same chunk count: (chunks per row, rows), in `row` order.
+    groups: Vec<(u32, u32)>,
+    /// The output row of each grouped row, groups one after the other (pupil order within one).
+    row: Vec<u32>,
+    /// First column of each chunk (at most n − 4, so that the four columns exist), rows one
+    /// after the other in `row` order.
+    start: Vec<u32>,
+    val: Vec<[f64; CHUNK]>,
+    n_cols: usize,
+    isa: Isa,
 }
+
+/// Columns per chunk of [`Rows`].
+const CHUNK: usize = 4;
 
 impl Rows {
     fn new(m: &SparseColMat<usize, f64>) -> Rows {
@@ -232,34 +249,125 @@ impl Rows {
             .to_row_major()
             .expect("a CSR copy of the influence matrix");
         let (symbolic, val) = t.parts();
-        let narrow = |v: &[usize]| v.iter().map(|&x| x as u32).collect::<Vec<u32>>();
-        Rows {
-            row_ptr: narrow(symbolic.row_ptr()),
-            col: narrow(symbolic.col_idx()),
-            val: val.to_vec(),
+        let (ptr, cols) = (symbolic.row_ptr(), symbolic.col_idx());
+        let n_cols = m.ncols();
+        // Each row's chunks.
+        let chunks: Vec<Vec<(u32, [f64; CHUNK])>> = (0..m.nrows())
+            .map(|k| {
+                let (c, v) = (&cols[ptr[k]..ptr[k + 1]], &val[ptr[k]..ptr[k + 1]]);
+                let mut row = Vec::new();
+                let mut i = 0;
+                while i < c.len() {
+                    // The chunk holding column c[i]: shifted left at the last columns, where the
+                    // columns it gains were taken by earlier chunks (columns are sorted).
+                    let s = c[i].min(n_cols.saturating_sub(CHUNK));
+                    let mut chunk = [0.0f64; CHUNK];
+                    while i < c.len() && c[i] < s + CHUNK {
+                        chunk[c[i] - s] = v[i];
+                        i += 1;
+                    }
+                    row.push((s as u32, chunk));
+                }
+                row
+            })
+            .collect();
+        let mut order: Vec<usize> = (0..m.nrows()).collect();
+        order.sort_by_key(|&k| chunks[k].len()); // stable: pupil order within a group
+        let mut rows = Rows {
+            groups: Vec::new(),
+            row: order.iter().map(|&k| k as u32).collect(),
+            start: Vec::new(),
+            val: Vec::new(),
+            n_cols,
+            isa: Isa::detect(),
+        };
+        for &k in &order {
+            let len = chunks[k].len() as u32;
+            match rows.groups.last_mut() {
+                Some((l, n)) if *l == len => *n += 1,
+                _ => rows.groups.push((len, 1)),
+            }
+            for &(s, v) in &chunks[k] {
+                rows.start.push(s);
+                rows.val.push(v);
+            }
         }
+        rows
     }
 
     /// out_k ← α Σ_j R_kj a_j, added to out_k when `add`.
     fn apply(&self, a: &[f64], alpha: f64, add: bool, out: &mut [f64]) {
-        for (k, o) in out.iter_mut().enumerate() {
-            let range = self.row_ptr[k] as usize..self.row_ptr[k + 1] as usize;
-            let (cols, vals) = (&self.col[range.clone()], &self.val[range]);
-            // Four independent sums: the gather is bound by the adds' latency otherwise.
-            let mut acc = [0.0f64; 4];
-            let mut quads = cols.chunks_exact(4).zip(vals.chunks_exact(4));
-            for (c, v) in &mut quads {
-                for i in 0..4 {
-                    acc[i] += v[i] * a[c[i] as usize];
+        assert!(a.len() == self.n_cols && out.len() == self.row.len());
+        match self.isa {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Isa::Avx2` and `Isa::Avx512` are only set after `Isa::detect` found AVX2
+            // and FMA on this CPU; n_cols ≥ 4 is what makes every chunk's columns exist.
+            Isa::Avx2 | Isa::Avx512 if self.n_cols >= CHUNK => unsafe {
+                apply_avx2(self, a, alpha, add, out)
+            },
+            _ => apply_chunks(self, a, alpha, add, out),
+        }
+    }
+}
+
+/// [`Rows::apply`] with AVX2 and FMA: per chunk one 4-wide load of commands, one of values and
+/// one FMA (rows are independent, so out-of-order execution overlaps their
+/// accumulation chains).
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA, `r.n_cols` ≥ 4, `a.len() == r.n_cols` and
+/// `out.len() == r.row.len()`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn apply_avx2(r: &Rows, a: &[f64], alpha: f64, add: bool, out: &mut [f64]) {
+    use std::arch::x86_64::*;
+    let (ap, sp, vp) = (a.as_ptr(), r.start.as_ptr(), r.val.as_ptr());
+    let (mut c, mut i) = (0usize, 0usize);
+    for &(len, n) in &r.groups {
+        for &k in &r.row[i..i + n as usize] {
+            // SAFETY: the groups hold `start.len() == val.len()` chunks (`Rows::new`); every
+            // chunk's start is at most n_cols − 4 and `a` has n_cols elements, so each 4-wide
+            // load is inside `a`; k < out.len().
+            unsafe {
+                let mut acc = _mm256_setzero_pd();
+                for _ in 0..len {
+                    let v = _mm256_loadu_pd((*vp.add(c)).as_ptr());
+                    let x = _mm256_loadu_pd(ap.add(*sp.add(c) as usize));
+                    acc = _mm256_fmadd_pd(v, x, acc);
+                    c += 1;
+                }
+                let pair = _mm_add_pd(_mm256_castpd256_pd128(acc), _mm256_extractf128_pd(acc, 1));
+                let sum = alpha * _mm_cvtsd_f64(_mm_add_sd(pair, _mm_unpackhi_pd(pair, pair)));
+                let o = out.get_unchecked_mut(k as usize);
+                *o = if add { *o + sum } else { sum };
+            }
+        }
+        i += n as usize;
+    }
+}
+
+/// [`Rows::apply`] without AVX2 (the tested fallback; the same sums in another order).
+fn apply_chunks(r: &Rows, a: &[f64], alpha: f64, add: bool, out: &mut [f64]) {
+    let (mut c, mut i) = (0usize, 0usize);
+    for &(len, n) in &r.groups {
+        for &k in &r.row[i..i + n as usize] {
+            let mut acc = [0.0f64; CHUNK];
+            for (&s, v) in r.start[c..c + len as usize]
+                .iter()
+                .zip(&r.val[c..c + len as usize])
+            {
+                let s = s as usize;
+                // Columns past the last exist only in a mirror of fewer than four actuators.
+                for (j, acc) in acc.iter_mut().enumerate().take(a.len() - s.min(a.len())) {
+                    *acc += v[j] * a[s + j];
                 }
             }
-            let tail = cols.len() - cols.len() % 4;
-            for (c, v) in cols[tail..].iter().zip(&vals[tail..]) {
-                acc[0] += v * a[*c as usize];
-            }
-            let v = alpha * ((acc[0] + acc[1]) + (acc[2] + acc[3]));
-            *o = if add { *o + v } else { v };
+            let sum = alpha * ((acc[0] + acc[1]) + (acc[2] + acc[3]));
+            let o = &mut out[k as usize];
+            *o = if add { *o + sum } else { sum };
+            c += len as usize;
         }
+        i += n as usize;
     }
 }
 
@@ -1203,6 +1311,58 @@ mod tests {
             checked += 1;
         }
         assert!(checked > 10, "only {checked} interior actuators");
+    }
+
+    /// The per-frame product by chunks of rows, with AVX2 where the CPU has it and with the
+    /// fallback, equals the CSC product R_opd a, on mirrors of 2, 52 and 1024 actuators (the last
+    /// chunk of a row shifted left at the last columns; fewer than four columns in all).
+    #[test]
+    fn the_row_chunks_give_the_csc_product_on_every_instruction_set() {
+        let pupil = Pupil::new(64, 3.0, 0.27, None).unwrap();
+        for (n, pitch) in [(2, 3.0), (8, 3.0 / 7.0), (32, 3.0 / 31.0)] {
+            let m = Mirror::new(
+                &pupil,
+                &Layout::Square { n },
+                pitch,
+                gaussian(0.3),
+                &Stroke::Uniform(3e-6),
+            )
+            .unwrap();
+            let cmd: Vec<f64> = (0..m.n_actuators())
+                .map(|i| (i as f64 * 0.37).sin() * 1e-7)
+                .collect();
+            let mut reference = vec![0.0; pupil.n_valid()];
+            faer::sparse::linalg::matmul::sparse_dense_matmul(
+                faer::MatMut::from_column_major_slice_mut(&mut reference, pupil.n_valid(), 1),
+                faer::Accum::Replace,
+                m.opd_influence().as_ref(),
+                faer::MatRef::from_column_major_slice(&cmd, cmd.len(), 1),
+                1.0,
+                faer::Par::Seq,
+            );
+            let scale = reference.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+            assert!(scale > 0.0);
+            for isa in [Isa::detect(), Isa::Baseline] {
+                let mut rows = m.rows.clone();
+                rows.isa = isa;
+                let mut out = vec![1.0; pupil.n_valid()];
+                rows.apply(&cmd, -2.0, true, &mut out);
+                for (k, (&o, &r)) in out.iter().zip(&reference).enumerate() {
+                    assert!(
+                        (o - (1.0 - 2.0 * r)).abs() <= 1e-15,
+                        "{n}x{n}, {isa:?}, point {k}: {o} vs {}",
+                        1.0 - 2.0 * r
+                    );
+                }
+                rows.apply(&cmd, 1.0, false, &mut out);
+                for (&o, &r) in out.iter().zip(&reference) {
+                    assert!(
+                        (o - r).abs() <= 1e-14 * scale,
+                        "{n}x{n}, {isa:?}: {o} vs {r}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]

@@ -271,20 +271,14 @@ impl Pupil {
     /// ∫ f over the pupil for a field given on the valid points.
     pub fn integrate(&self, f: &[f64]) -> Result<f64> {
         self.check_field("field", f)?;
-        Ok(self.weights.iter().zip(f).map(|(w, v)| w * v).sum())
+        Ok(weighted_sum(&self.weights, f, f, |a, _| a))
     }
 
     /// The pupil inner product ⟨f, g⟩ = ∫ f g.
     pub fn inner(&self, f: &[f64], g: &[f64]) -> Result<f64> {
         self.check_field("first field", f)?;
         self.check_field("second field", g)?;
-        Ok(self
-            .weights
-            .iter()
-            .zip(f)
-            .zip(g)
-            .map(|((w, a), b)| w * a * b)
-            .sum())
+        Ok(weighted_sum(&self.weights, f, g, |a, b| a * b))
     }
 
     /// The area-weighted mean (piston) of a field, ∫ f / ∫ 1.
@@ -300,12 +294,7 @@ impl Pupil {
     /// RMS about the mean, sqrt(∫ (f − f̄)² / ∫ 1): the usual "wavefront error" of a residual.
     pub fn rms_piston_removed(&self, f: &[f64]) -> Result<f64> {
         let m = self.mean(f)?;
-        let ss: f64 = self
-            .weights
-            .iter()
-            .zip(f)
-            .map(|(w, v)| w * (v - m) * (v - m))
-            .sum();
+        let ss = weighted_sum(&self.weights, f, f, |v, _| (v - m) * (v - m));
         Ok((ss / self.area()).sqrt())
     }
 
@@ -393,6 +382,29 @@ const MIN_WEIGHT: f64 = 0.05;
 /// valid point. On a 128-pixel disk this takes the first 21 Zernikes' Gram matrix from 9.2e-3 (a 0/1
 /// mask) or 3.7e-3 (lit fractions alone) to 7.0e-4 from the identity. Should a corrected weight come
 /// out below [`MIN_WEIGHT`] p² (edges a pixel or two apart), the lit fractions are used instead.
+/// Σ_k w_k h(f_k, g_k) in eight partial sums, so that it vectorises (a plain iterator sum keeps
+/// the strict order: one add per add latency, a quarter of the frame's pupil statistics). The
+/// lengths are the caller's to check.
+#[inline]
+fn weighted_sum(w: &[f64], f: &[f64], g: &[f64], h: impl Fn(f64, f64) -> f64) -> f64 {
+    const L: usize = 8;
+    let n = w.len().min(f.len()).min(g.len());
+    let (w, f, g) = (&w[..n], &f[..n], &g[..n]);
+    let mut acc = [0.0; L];
+    for ((w, f), g) in w
+        .chunks_exact(L)
+        .zip(f.chunks_exact(L))
+        .zip(g.chunks_exact(L))
+    {
+        for i in 0..L {
+            acc[i] += w[i] * h(f[i], g[i]);
+        }
+    }
+    let tail = n - n % L;
+    let rest: f64 = (tail..n).map(|k| w[k] * h(f[k], g[k])).sum();
+    acc.iter().sum::<f64>() + rest
+}
+
 fn quadrature_weights(
     n: usize,
     p: f64,

@@ -74,6 +74,12 @@ pub struct ShackHartmann {
     centres: Vec<[f64; 2]>,
     fractions: Vec<f64>,
     gradient: SparseColMat<usize, f64>,
+    /// G again by rows (slope k's terms are `by_slope_ptr[k]..by_slope_ptr[k + 1]`), for
+    /// [`ShackHartmann::measure`]: a gather writes each slope once, where the CSC product adds
+    /// into the same few slopes point after point (a chain of dependent adds).
+    by_slope_ptr: Vec<usize>,
+    by_slope_point: Vec<u32>,
+    by_slope_coef: Vec<f64>,
 }
 
 /// Grid index range [start, end) of subaperture `s` of `n_sub` on an `n`-point axis: the points i
@@ -175,7 +181,14 @@ impl ShackHartmann {
             .map_err(|e| {
                 Error::Numerical(format!("building the sensor's gradient operator: {e:?}"))
             })?;
+        let by_rows = gradient.to_row_major().map_err(|e| {
+            Error::Numerical(format!("the sensor's gradient operator by rows: {e:?}"))
+        })?;
+        let (symbolic, coef) = by_rows.parts();
         Ok(ShackHartmann {
+            by_slope_ptr: symbolic.row_ptr().to_vec(),
+            by_slope_point: symbolic.col_idx().iter().map(|&k| k as u32).collect(),
+            by_slope_coef: coef.to_vec(),
             n_sub,
             threshold,
             subaperture_size: d,
@@ -255,14 +268,25 @@ impl ShackHartmann {
                 slopes.len(),
             ));
         }
-        slopes.fill(0.0);
-        let (symbolic, val) = self.gradient.parts();
-        let (col_ptr, row_idx) = (symbolic.col_ptr(), symbolic.row_idx());
-        for (k, &f) in phase.iter().enumerate() {
-            let range = col_ptr[k]..col_ptr[k + 1];
-            for (&r, &g) in row_idx[range.clone()].iter().zip(&val[range]) {
-                slopes[r] += g * f;
+        for (k, s) in slopes.iter_mut().enumerate() {
+            let range = self.by_slope_ptr[k]..self.by_slope_ptr[k + 1];
+            let (points, coef) = (
+                &self.by_slope_point[range.clone()],
+                &self.by_slope_coef[range],
+            );
+            // Four partial sums, against the adds' latency.
+            let mut acc = [0.0f64; 4];
+            let mut quads = points.chunks_exact(4).zip(coef.chunks_exact(4));
+            for (p, c) in &mut quads {
+                for i in 0..4 {
+                    acc[i] += c[i] * phase[p[i] as usize];
+                }
             }
+            let tail = points.len() - points.len() % 4;
+            for (&p, &c) in points[tail..].iter().zip(&coef[tail..]) {
+                acc[0] += c * phase[p as usize];
+            }
+            *s = (acc[0] + acc[1]) + (acc[2] + acc[3]);
         }
         Ok(())
     }

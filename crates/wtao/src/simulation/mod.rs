@@ -58,7 +58,7 @@ pub mod run;
 use std::ops::ControlFlow;
 use std::time::Instant;
 
-use faer::{Mat, Par};
+use faer::{Mat, MatRef, Par};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -66,7 +66,6 @@ use crate::atmosphere::{Atmosphere, AtmosphereConfig, Layer, VonKarman};
 use crate::control::law::Strategy;
 use crate::control::plant::Plant;
 use crate::design::Design;
-use crate::math::mat_vec;
 use crate::optics::psf::Imager;
 use crate::rtc::RtController;
 use crate::sensing::diffractive::{DiffractiveShackHartmann, Lenslets, LensletsConfig};
@@ -506,11 +505,13 @@ pub struct Simulation<'d> {
     woofer: Vec<f64>,
     /// The crossover state v_k, in f64 (for the fighting amplitude).
     filter: Vec<f64>,
-    c_w: Vec<f64>,
-    c_t: Vec<f64>,
-    /// The commands' shared-mode coefficients (for the fighting amplitude).
-    cmd_w: Vec<f64>,
-    cmd_t: Vec<f64>,
+    /// The shared-mode coefficients of each mirror: column 0 as applied next frame (c_w, c_t),
+    /// column 1 of the commands (for the fighting amplitude), found in one product per mirror.
+    shared_w: Mat<f64>,
+    shared_t: Mat<f64>,
+    /// The two vectors each product takes: as applied, and the commands.
+    pair_w: Mat<f64>,
+    pair_t: Mat<f64>,
     /// Shared-mode coefficients per settled frame, mode-major: [mode][frame].
     history_w: Vec<Vec<f64>>,
     history_t: Vec<Vec<f64>>,
@@ -552,6 +553,28 @@ impl std::fmt::Debug for Simulation<'_> {
             .field("frame", &self.k)
             .finish()
     }
+}
+
+/// `out` ← M [applied, commands] (two columns) in one product, through the copy `pair`: a mirror's
+/// shared-mode coefficients as applied and in its commands, reading M once.
+fn shared_modes(
+    out: &mut Mat<f64>,
+    pair: &mut Mat<f64>,
+    m: MatRef<'_, f64>,
+    applied: &[f64],
+    commands: &[f64],
+) {
+    for (j, x) in [applied, commands].into_iter().enumerate() {
+        pair.col_mut(j).iter_mut().zip(x).for_each(|(p, &v)| *p = v);
+    }
+    faer::linalg::matmul::matmul(
+        out.as_mut(),
+        faer::Accum::Replace,
+        m,
+        pair.as_ref(),
+        1.0,
+        faer::Par::Seq,
+    );
 }
 
 /// The memory a run's per-frame statistics may take.
@@ -645,10 +668,10 @@ impl<'d> Simulation<'d> {
             tweeter: vec![0.0; d.tweeter_actuators],
             woofer: vec![0.0; d.woofer_actuators],
             filter: vec![0.0; d.woofer_modes],
-            c_w: vec![0.0; d.woofer_modes],
-            c_t: vec![0.0; d.woofer_modes],
-            cmd_w: vec![0.0; d.woofer_modes],
-            cmd_t: vec![0.0; d.woofer_modes],
+            shared_w: Mat::zeros(d.woofer_modes, 2),
+            shared_t: Mat::zeros(d.woofer_modes, 2),
+            pair_w: Mat::zeros(d.woofer_actuators, 2),
+            pair_t: Mat::zeros(d.tweeter_actuators, 2),
             history_w: vec![Vec::with_capacity(settled); d.woofer_modes],
             history_t: vec![Vec::with_capacity(settled); d.woofer_modes],
             times: StageTimes::default(),
@@ -761,20 +784,20 @@ impl<'d> Simulation<'d> {
             stroke_use(&self.woofer, design.woofer.stroke());
         self.plant.advance(&self.tweeter, &self.woofer);
 
-        // The shared modes on each mirror, as applied next frame.
-        mat_vec(
-            &mut self.c_w,
+        // The shared modes on each mirror, as applied next frame and in the commands.
+        shared_modes(
+            &mut self.shared_w,
+            &mut self.pair_w,
             self.woofer_pinv.as_ref(),
             self.plant.applied_woofer(),
-            1.0,
-            false,
+            &self.woofer,
         );
-        mat_vec(
-            &mut self.c_t,
+        shared_modes(
+            &mut self.shared_t,
+            &mut self.pair_t,
             self.tweeter_shared.as_ref(),
             self.plant.applied_tweeter(),
-            1.0,
-            false,
+            &self.tweeter,
         );
         stats.fighting_m = if measured_fighting {
             self.fighting()
@@ -782,7 +805,8 @@ impl<'d> Simulation<'d> {
             f64::NAN
         };
         if self.k >= self.options.settle_frames {
-            for (j, (&w, &t)) in self.c_w.iter().zip(&self.c_t).enumerate() {
+            let (c_w, c_t) = (self.shared_w.col(0), self.shared_t.col(0));
+            for (j, (&w, &t)) in c_w.iter().zip(c_t.iter()).enumerate() {
                 self.history_w[j].push(w);
                 self.history_t[j].push(t);
             }
@@ -812,32 +836,19 @@ impl<'d> Simulation<'d> {
     }
 
     /// The fighting amplitude of the controller's state (see the [module documentation](self)).
-    fn fighting(&mut self) -> f64 {
+    fn fighting(&self) -> f64 {
         if matches!(
             self.options.strategy,
             Strategy::TweeterOnly | Strategy::OpenLoop
         ) {
             return 0.0; // one mirror or none: nothing to fight
         }
-        mat_vec(
-            &mut self.cmd_w,
-            self.woofer_pinv.as_ref(),
-            &self.woofer,
-            1.0,
-            false,
-        );
-        mat_vec(
-            &mut self.cmd_t,
-            self.tweeter_shared.as_ref(),
-            &self.tweeter,
-            1.0,
-            false,
-        );
+        let (cmd_w, cmd_t) = (self.shared_w.col(1), self.shared_t.col(1));
         let g = self.controller.gains();
         let (alpha, gamma) = (g.alpha, g.gamma_tweeter);
         let v = &self.filter;
         let f = |j: usize| -> f64 {
-            let (t, w) = (self.cmd_t[j], self.cmd_w[j]);
+            let (t, w) = (cmd_t[j], cmd_w[j]);
             match self.options.strategy {
                 Strategy::WooferTweeter => {
                     ((alpha - gamma) * t + (gamma - 1.0) * w + v[j]) / (2.0 * gamma - alpha - 1.0)
@@ -847,10 +858,7 @@ impl<'d> Simulation<'d> {
                 Strategy::TweeterOnly | Strategy::OpenLoop => 0.0,
             }
         };
-        (0..self.cmd_w.len())
-            .map(|j| f(j).powi(2))
-            .sum::<f64>()
-            .sqrt()
+        (0..cmd_w.nrows()).map(|j| f(j).powi(2)).sum::<f64>().sqrt()
     }
 
     /// Runs every frame, calling `each` after each one (for telemetry and progress; it may stop
