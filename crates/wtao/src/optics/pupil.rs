@@ -63,6 +63,8 @@ pub struct Pupil {
     grid_to_valid: Vec<usize>,
     positions: Vec<[f64; 2]>,
     weights: Vec<f64>,
+    /// Σ w_k, kept (the statistics of every frame divide by it).
+    area: f64,
 }
 
 impl Pupil {
@@ -191,6 +193,7 @@ impl Pupil {
             valid,
             grid_to_valid,
             positions,
+            area: weights.iter().sum(),
             weights,
         })
     }
@@ -265,7 +268,7 @@ impl Pupil {
 
     /// Illuminated area Σ w_k in m² (π(D² − D_obs²)/4 less the spiders, to within sampling error).
     pub fn area(&self) -> f64 {
-        self.weights.iter().sum()
+        self.area
     }
 
     /// ∫ f over the pupil for a field given on the valid points.

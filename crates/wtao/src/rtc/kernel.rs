@@ -170,6 +170,8 @@ pub struct PackedMatrix {
     cols: usize,
     storage: Storage,
     isa: Isa,
+    /// Whether this CPU widens f16 in hardware (F16C with AVX2 and FMA), found once.
+    f16c: bool,
 }
 
 #[derive(Clone, Debug)]
@@ -202,6 +204,7 @@ impl PackedMatrix {
             cols,
             storage,
             isa: Isa::detect(),
+            f16c: f16c(),
         })
     }
 
@@ -323,11 +326,15 @@ impl PackedMatrix {
                 let a = &lines[start * lpr..end * lpr];
                 match self.isa {
                     #[cfg(target_arch = "x86_64")]
-                    // SAFETY: F16C, AVX2 and FMA were detected just now.
-                    Isa::Avx2 | Isa::Avx512 if f16c() => unsafe { mv_f16c(a, lpr, x, y) },
-                    _ => mv::<f16, 8, false, false>(a, lpr, x, y),
+                    // SAFETY: F16C, AVX2 and FMA were detected when the matrix was built.
+                    Isa::Avx2 | Isa::Avx512 if self.f16c => unsafe {
+                        mv_f16c(a, lpr, x, *scale, y)
+                    },
+                    _ => {
+                        mv::<f16, 8, false, false>(a, lpr, x, y);
+                        y.iter_mut().for_each(|v| *v *= scale);
+                    }
                 }
-                y.iter_mut().for_each(|v| *v *= scale);
             }
         }
         Ok(())
@@ -393,10 +400,11 @@ fn f16c() -> bool {
 }
 
 /// The f16 product with F16C: four rows at a time, each 16-entry half-line widened by two
-/// `vcvtph2ps` into two ymm registers and fused-multiply-added with x; eight accumulators.
+/// `vcvtph2ps` into two ymm registers and fused-multiply-added with x; eight accumulators. The
+/// four sums are multiplied by the storage's `scale` as they are stored.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma,f16c")]
-unsafe fn mv_f16c(a: &[Line<f16>], lpr: usize, x: &[f32], y: &mut [f32]) {
+unsafe fn mv_f16c(a: &[Line<f16>], lpr: usize, x: &[f32], scale: f32, y: &mut [f32]) {
     use std::arch::x86_64::*;
     if lpr == 0 {
         y.fill(0.0);
@@ -427,6 +435,7 @@ unsafe fn mv_f16c(a: &[Line<f16>], lpr: usize, x: &[f32], y: &mut [f32]) {
         // Three horizontal adds transpose and sum the four rows' eight lanes.
         let t = _mm256_hadd_ps(_mm256_hadd_ps(s(0), s(1)), _mm256_hadd_ps(s(2), s(3)));
         let sums = _mm_add_ps(_mm256_castps256_ps128(t), _mm256_extractf128_ps::<1>(t));
+        let sums = _mm_mul_ps(sums, _mm_set1_ps(scale));
         // SAFETY: out holds 4 f32.
         unsafe { _mm_storeu_ps(out.as_mut_ptr(), sums) };
     }
