@@ -43,7 +43,10 @@ pub struct Imager {
     pixel_scale: f64,
     valid: Vec<usize>,
     fft: Arc<dyn Fft<f64>>,
+    /// The pupil field, N rows of M (the other rows of the zero-padded grid are zero).
     field: Vec<Complex64>,
+    /// The field transformed along x, transposed: M rows of M (y fastest).
+    columns: Vec<Complex64>,
     scratch: Vec<Complex64>,
     /// Σ |FFT|² of the frames, transposed (y fastest), unnormalised.
     sum: Vec<f64>,
@@ -91,7 +94,8 @@ impl Imager {
             pixel_scale: wavelength / (m as f64 * pupil.pixel_scale()),
             valid: pupil.valid_indices().to_vec(),
             fft,
-            field: vec![Complex64::ZERO; m * m],
+            field: vec![Complex64::ZERO; n * m],
+            columns: vec![Complex64::ZERO; m * m],
             scratch,
             sum: vec![0.0; m * m],
             frames: 0,
@@ -139,11 +143,11 @@ impl Imager {
         }
         // Rows: only the first n hold the pupil; the others transform to zero.
         self.fft
-            .process_with_scratch(&mut self.field[..n * m], &mut self.scratch);
-        transpose(&mut self.field, m);
-        self.fft
             .process_with_scratch(&mut self.field, &mut self.scratch);
-        for (s, f) in self.sum.iter_mut().zip(&self.field) {
+        transpose_padded(&self.field, n, m, &mut self.columns);
+        self.fft
+            .process_with_scratch(&mut self.columns, &mut self.scratch);
+        for (s, f) in self.sum.iter_mut().zip(&self.columns) {
             *s += f.norm_sqr();
         }
         self.frames += 1;
@@ -168,7 +172,8 @@ impl Imager {
     pub fn diffraction_limited(&self) -> Vec<f64> {
         let mut other = Imager {
             fft: self.fft.clone(),
-            field: vec![Complex64::ZERO; self.m * self.m],
+            field: vec![Complex64::ZERO; self.n * self.m],
+            columns: vec![Complex64::ZERO; self.m * self.m],
             scratch: self.scratch.clone(),
             sum: vec![0.0; self.m * self.m],
             frames: 0,
@@ -237,11 +242,23 @@ pub fn radial_profile(image: &[f64]) -> Vec<(f64, f64)> {
         .collect()
 }
 
-fn transpose(buf: &mut [Complex64], m: usize) {
-    for i in 0..m {
-        for j in i + 1..m {
-            buf.swap(i * m + j, j * m + i);
+/// `out` (M × M) ← the transpose of `rows` (N × M), zero-padded: out[j M + i] = rows[i M + j]
+/// for i < N and 0 beyond. In tiles of 16 × 16, so that both sides stay in cache (the element
+/// by element swap of the whole M × M grid was 40 % of a PSF frame).
+fn transpose_padded(rows: &[Complex64], n: usize, m: usize, out: &mut [Complex64]) {
+    const T: usize = 16;
+    for jb in (0..m).step_by(T) {
+        for ib in (0..n).step_by(T) {
+            for j in jb..(jb + T).min(m) {
+                let o = &mut out[j * m..j * m + n];
+                for i in ib..(ib + T).min(n) {
+                    o[i] = rows[i * m + j];
+                }
+            }
         }
+    }
+    for j in 0..m {
+        out[j * m + n..(j + 1) * m].fill(Complex64::ZERO);
     }
 }
 
