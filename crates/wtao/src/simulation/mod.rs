@@ -58,7 +58,7 @@ pub mod run;
 use std::ops::ControlFlow;
 use std::time::Instant;
 
-use faer::{Mat, MatRef, Par};
+use faer::{Mat, Par};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -66,6 +66,7 @@ use crate::atmosphere::{Atmosphere, AtmosphereConfig, Layer, VonKarman};
 use crate::control::law::Strategy;
 use crate::control::plant::Plant;
 use crate::design::Design;
+use crate::math::mat_vec;
 use crate::optics::psf::Imager;
 use crate::rtc::RtController;
 use crate::sensing::diffractive::{DiffractiveShackHartmann, Lenslets, LensletsConfig};
@@ -505,13 +506,14 @@ pub struct Simulation<'d> {
     woofer: Vec<f64>,
     /// The crossover state v_k, in f64 (for the fighting amplitude).
     filter: Vec<f64>,
-    /// The shared-mode coefficients of each mirror: column 0 as applied next frame (c_w, c_t),
-    /// column 1 of the commands (for the fighting amplitude), found in one product per mirror.
-    shared_w: Mat<f64>,
-    shared_t: Mat<f64>,
-    /// The two vectors each product takes: as applied, and the commands.
-    pair_w: Mat<f64>,
-    pair_t: Mat<f64>,
+    /// The commands' shared-mode coefficients (for the fighting amplitude).
+    cmd_w: Vec<f64>,
+    cmd_t: Vec<f64>,
+    /// The plant again, on the commands' shared-mode coefficients: the plant is the same linear
+    /// filter on every actuator, so it commutes with the projections, and its applied output is
+    /// c_w = A_w† ā_w and c_t = M_w C_wt A_t† a_t as applied, without projecting the applied
+    /// positions too (one product per mirror and frame instead of two).
+    modal_plant: Plant,
     /// Shared-mode coefficients per settled frame, mode-major: [mode][frame].
     history_w: Vec<Vec<f64>>,
     history_t: Vec<Vec<f64>>,
@@ -553,28 +555,6 @@ impl std::fmt::Debug for Simulation<'_> {
             .field("frame", &self.k)
             .finish()
     }
-}
-
-/// `out` ← M [applied, commands] (two columns) in one product, through the copy `pair`: a mirror's
-/// shared-mode coefficients as applied and in its commands, reading M once.
-fn shared_modes(
-    out: &mut Mat<f64>,
-    pair: &mut Mat<f64>,
-    m: MatRef<'_, f64>,
-    applied: &[f64],
-    commands: &[f64],
-) {
-    for (j, x) in [applied, commands].into_iter().enumerate() {
-        pair.col_mut(j).iter_mut().zip(x).for_each(|(p, &v)| *p = v);
-    }
-    faer::linalg::matmul::matmul(
-        out.as_mut(),
-        faer::Accum::Replace,
-        m,
-        pair.as_ref(),
-        1.0,
-        faer::Par::Seq,
-    );
 }
 
 /// The memory a run's per-frame statistics may take.
@@ -668,10 +648,9 @@ impl<'d> Simulation<'d> {
             tweeter: vec![0.0; d.tweeter_actuators],
             woofer: vec![0.0; d.woofer_actuators],
             filter: vec![0.0; d.woofer_modes],
-            shared_w: Mat::zeros(d.woofer_modes, 2),
-            shared_t: Mat::zeros(d.woofer_modes, 2),
-            pair_w: Mat::zeros(d.woofer_actuators, 2),
-            pair_t: Mat::zeros(d.tweeter_actuators, 2),
+            cmd_w: vec![0.0; d.woofer_modes],
+            cmd_t: vec![0.0; d.woofer_modes],
+            modal_plant: Plant::new(d.woofer_modes, d.woofer_modes, p.beta, p.delay)?,
             history_w: vec![Vec::with_capacity(settled); d.woofer_modes],
             history_t: vec![Vec::with_capacity(settled); d.woofer_modes],
             times: StageTimes::default(),
@@ -784,29 +763,33 @@ impl<'d> Simulation<'d> {
             stroke_use(&self.woofer, design.woofer.stroke());
         self.plant.advance(&self.tweeter, &self.woofer);
 
-        // The shared modes on each mirror, as applied next frame and in the commands.
-        shared_modes(
-            &mut self.shared_w,
-            &mut self.pair_w,
+        // The shared modes in each mirror's commands, and as applied next frame.
+        mat_vec(
+            &mut self.cmd_w,
             self.woofer_pinv.as_ref(),
-            self.plant.applied_woofer(),
             &self.woofer,
+            1.0,
+            false,
         );
-        shared_modes(
-            &mut self.shared_t,
-            &mut self.pair_t,
+        mat_vec(
+            &mut self.cmd_t,
             self.tweeter_shared.as_ref(),
-            self.plant.applied_tweeter(),
             &self.tweeter,
+            1.0,
+            false,
         );
+        self.modal_plant.advance(&self.cmd_t, &self.cmd_w);
         stats.fighting_m = if measured_fighting {
             self.fighting()
         } else {
             f64::NAN
         };
         if self.k >= self.options.settle_frames {
-            let (c_w, c_t) = (self.shared_w.col(0), self.shared_t.col(0));
-            for (j, (&w, &t)) in c_w.iter().zip(c_t.iter()).enumerate() {
+            let (c_w, c_t) = (
+                self.modal_plant.applied_woofer(),
+                self.modal_plant.applied_tweeter(),
+            );
+            for (j, (&w, &t)) in c_w.iter().zip(c_t).enumerate() {
                 self.history_w[j].push(w);
                 self.history_t[j].push(t);
             }
@@ -843,7 +826,7 @@ impl<'d> Simulation<'d> {
         ) {
             return 0.0; // one mirror or none: nothing to fight
         }
-        let (cmd_w, cmd_t) = (self.shared_w.col(1), self.shared_t.col(1));
+        let (cmd_w, cmd_t) = (&self.cmd_w, &self.cmd_t);
         let g = self.controller.gains();
         let (alpha, gamma) = (g.alpha, g.gamma_tweeter);
         let v = &self.filter;
@@ -858,7 +841,7 @@ impl<'d> Simulation<'d> {
                 Strategy::TweeterOnly | Strategy::OpenLoop => 0.0,
             }
         };
-        (0..cmd_w.nrows()).map(|j| f(j).powi(2)).sum::<f64>().sqrt()
+        (0..cmd_w.len()).map(|j| f(j).powi(2)).sum::<f64>().sqrt()
     }
 
     /// Runs every frame, calling `each` after each one (for telemetry and progress; it may stop
