@@ -33,7 +33,7 @@ use crate::optics::mirror::{self, ActuatorGrid, Mirror, Stroke};
 use crate::optics::mirror::{InfluenceConfig, MirrorConfig};
 use crate::optics::pupil::{Pupil, Spiders};
 use crate::rtc::{RtController, RtOptions, Strokes};
-use crate::sensing::calibration::{self, PushPull, SimulatedBench};
+use crate::sensing::calibration::{self, PushPull};
 use crate::sensing::calibration::{CalibrationConfig, Poke};
 use crate::sensing::diffractive::Centroid;
 use crate::sensing::reconstructor::ReconstructorKind;
@@ -1248,43 +1248,49 @@ fn interaction_matrices(
                 noise_rms: noise_rad,
                 seed,
             };
-            let poke_h =
-                |mirror: &Mirror, basis: &ModeBasis, seed_offset: u64| -> Result<Mat<f64>> {
-                    let mut bench = SimulatedBench::new(mirror, sensor)?;
-                    let how = PushPull {
-                        seed: pp.seed.wrapping_add(seed_offset),
-                        ..pp
-                    };
-                    match poke {
-                        // Modal pokes: scale each mode so its largest actuator command is one poke.
-                        Poke::Modes => {
-                            let a = basis.a();
-                            let mut scaled = a.to_owned();
-                            let mut scales = vec![1.0; a.ncols()];
-                            for (j, s) in scales.iter_mut().enumerate() {
-                                let peak = a.col(j).iter().fold(0.0f64, |m, x| m.max(x.abs()));
-                                *s = if peak > 0.0 { 1.0 / peak } else { 1.0 };
-                                for i in 0..a.nrows() {
-                                    scaled[(i, j)] *= *s;
-                                }
-                            }
-                            let mut h = calibration::push_pull(&mut bench, scaled.as_ref(), &how)?;
-                            for (j, s) in scales.iter().enumerate() {
-                                for i in 0..h.nrows() {
-                                    h[(i, j)] *= 1.0 / s;
-                                }
-                            }
-                            Ok(h)
-                        }
-                        // Zonal pokes, then H = H_zonal A.
-                        Poke::Actuators => {
-                            let eye =
-                                Mat::<f64>::identity(mirror.n_actuators(), mirror.n_actuators());
-                            let hz = calibration::push_pull(&mut bench, eye.as_ref(), &how)?;
-                            Ok(hz * basis.a())
-                        }
-                    }
+            let poke_h = |mirror: &Mirror,
+                          basis: &ModeBasis,
+                          seed_offset: u64|
+             -> Result<Mat<f64>> {
+                let how = PushPull {
+                    seed: pp.seed.wrapping_add(seed_offset),
+                    ..pp
                 };
+                match poke {
+                    // Modal pokes: scale each mode so its largest actuator command is one poke.
+                    Poke::Modes => {
+                        let a = basis.a();
+                        let mut scaled = a.to_owned();
+                        let mut scales = vec![1.0; a.ncols()];
+                        for (j, s) in scales.iter_mut().enumerate() {
+                            let peak = a.col(j).iter().fold(0.0f64, |m, x| m.max(x.abs()));
+                            *s = if peak > 0.0 { 1.0 / peak } else { 1.0 };
+                            for i in 0..a.nrows() {
+                                scaled[(i, j)] *= *s;
+                            }
+                        }
+                        let mut h = calibration::push_pull_simulated(
+                            mirror,
+                            sensor,
+                            scaled.as_ref(),
+                            &how,
+                        )?;
+                        for (j, s) in scales.iter().enumerate() {
+                            for i in 0..h.nrows() {
+                                h[(i, j)] *= 1.0 / s;
+                            }
+                        }
+                        Ok(h)
+                    }
+                    // Zonal pokes, then H = H_zonal A.
+                    Poke::Actuators => {
+                        let eye = Mat::<f64>::identity(mirror.n_actuators(), mirror.n_actuators());
+                        let hz =
+                            calibration::push_pull_simulated(mirror, sensor, eye.as_ref(), &how)?;
+                        Ok(hz * basis.a())
+                    }
+                }
+            };
             Ok((poke_h(tweeter, t_modes, 0)?, poke_h(woofer, w_modes, 1)?))
         }
     }

@@ -248,9 +248,26 @@ fn par_for(work: f64) -> Par {
 
 /// `A B` (dense), parallel when large.
 fn mul(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
+    mul_par(a, b, PARALLEL_WORK)
+}
+
+/// The Gram–Schmidt's block projections (n_s × k × 64, 10⁷–10⁹ multiply-adds each at ELT
+/// size, a few ms to 40 ms) run in parallel above this: the split costs microseconds. At
+/// [`PARALLEL_WORK`] all of elt-like's ran on one thread (10 s of the design).
+const GS_PARALLEL_WORK: f64 = 1e8;
+
+/// `A B` (dense), parallel above `threshold` multiply-adds.
+fn mul_par(a: MatRef<'_, f64>, b: MatRef<'_, f64>, threshold: f64) -> Mat<f64> {
     let mut out = Mat::zeros(a.nrows(), b.ncols());
     let work = a.nrows() as f64 * a.ncols() as f64 * b.ncols() as f64;
-    matmul(out.as_mut(), Accum::Replace, a, b, 1.0, par_for(work));
+    matmul(
+        out.as_mut(),
+        Accum::Replace,
+        a,
+        b,
+        1.0,
+        crate::math::par_above(work, threshold),
+    );
     out
 }
 
@@ -294,6 +311,45 @@ fn sparsify(m: &Mat<f64>) -> Result<SparseColMat<usize, f64>> {
     }
     SparseColMat::try_new_from_triplets(m.nrows(), m.ncols(), &t)
         .map_err(|e| Error::Numerical(format!("sparse Gram matrix: {e:?}")))
+}
+
+/// The rows of `a` with a non-zero entry (the actuators a basis uses; the others contribute
+/// exact zeros to every product over actuators).
+fn nonzero_rows(a: MatRef<'_, f64>) -> Vec<usize> {
+    let mut used = vec![false; a.nrows()];
+    for j in 0..a.ncols() {
+        for (u, &x) in used.iter_mut().zip(a.col(j).iter()) {
+            *u |= x != 0.0;
+        }
+    }
+    (0..a.nrows()).filter(|&i| used[i]).collect()
+}
+
+/// `Aᵀ G A` for a symmetric sparse `G` (actuators²): the lower triangle by one product (half
+/// the multiply-adds of the full one), mirrored.
+fn influence_gram(a: MatRef<'_, f64>, g: SparseColMatRef<'_, usize, f64>) -> Mat<f64> {
+    use faer::linalg::matmul::triangular::{self, BlockStructure};
+    let ga = sparse_mul(g, a);
+    let n = a.ncols();
+    let mut out = Mat::<f64>::zeros(n, n);
+    let work = a.nrows() as f64 * n as f64 * n as f64 / 2.0;
+    triangular::matmul(
+        out.as_mut(),
+        BlockStructure::TriangularLower,
+        Accum::Replace,
+        a.transpose(),
+        BlockStructure::Rectangular,
+        ga.as_ref(),
+        BlockStructure::Rectangular,
+        1.0,
+        par_for(work),
+    );
+    for j in 0..n {
+        for i in 0..j {
+            out[(i, j)] = out[(j, i)];
+        }
+    }
+    out
 }
 
 impl ModeBasis {
@@ -439,7 +495,10 @@ impl ModeBasis {
 
     /// The Gram matrix `[<b_i, b_j>]` in the pupil inner product (modes × modes).
     pub fn gram(&self) -> Mat<f64> {
-        self.cross(self)
+        match &self.samples {
+            Samples::Influence { gram, .. } => influence_gram(self.a.as_ref(), (**gram).as_ref()),
+            Samples::Dense(_) => self.cross(self),
+        }
     }
 
     /// The first modes of this basis, chosen by `truncation` (values must be ordered, as every
@@ -981,8 +1040,8 @@ pub fn shared_modes_excluding(
         if k > 0 {
             for _ in 0..2 {
                 let xs = x.subcols(0, k);
-                let h = mul(xs.transpose(), v.as_ref());
-                v -= mul(xs, h.as_ref());
+                let h = mul_par(xs.transpose(), v.as_ref(), GS_PARALLEL_WORK);
+                v -= mul_par(xs, h.as_ref(), GS_PARALLEL_WORK);
             }
         }
         let k_block = k;
@@ -1102,11 +1161,17 @@ pub fn shared_modes_excluding(
 }
 
 /// `m <- m L⁻ᵀ` for a lower-triangular `L`.
+/// Zero rows of `m` (unlit actuators) stay zero and are left out of the solve.
 fn solve_right_lower_transpose(m: &mut Mat<f64>, l: MatRef<'_, f64>) {
-    let mut mt = m.transpose().to_owned();
-    let work = l.nrows() as f64 * l.nrows() as f64 * m.nrows() as f64 / 2.0;
+    let rows = nonzero_rows(m.as_ref());
+    let mut mt = Mat::from_fn(m.ncols(), rows.len(), |j, k| m[(rows[k], j)]);
+    let work = l.nrows() as f64 * l.nrows() as f64 * rows.len() as f64 / 2.0;
     faer::linalg::triangular_solve::solve_lower_triangular_in_place(l, mt.as_mut(), par_for(work));
-    *m = mt.transpose().to_owned();
+    for (k, &i) in rows.iter().enumerate() {
+        for j in 0..m.ncols() {
+            m[(i, j)] = mt[(j, k)];
+        }
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1305,15 +1370,16 @@ pub(crate) fn left_inverse(a: MatRef<'_, f64>) -> Result<Mat<f64>> {
     Ok(x)
 }
 
+/// `G⁻¹` from the Cholesky factor (`L⁻ᵀ L⁻¹`, a third of the work of solving against `I`).
 fn spd_inverse(g: Mat<f64>, which: &str) -> Result<Mat<f64>> {
-    use faer::linalg::solvers::Solve;
-    let n = g.nrows();
     let llt = g.llt(Side::Lower).map_err(|_| {
         Error::Numerical(format!(
             "the {which} modes' Gram matrix is singular (modes linearly dependent)"
         ))
     })?;
-    Ok(symmetrise(llt.solve(Mat::<f64>::identity(n, n))))
+    Ok(symmetrise(faer::linalg::solvers::DenseSolveCore::inverse(
+        &llt,
+    )))
 }
 
 /// Pupil points on a regular grid, for FFT convolution with a stationary kernel.
@@ -1639,6 +1705,50 @@ pub(crate) mod tests {
             }
         }
         faer::sparse::SparseColMat::try_new_from_triplets(r.nrows(), r.ncols(), &t).unwrap()
+    }
+
+    /// The design-speed products against the plain ones they replace: the Gram matrix of a
+    /// basis on a sparse `R` (lower triangle, mirrored) against `Aᵀ (Rᵀ W R) A` in full, the
+    /// right-hand triangular solve over the non-zero rows against transposing, solving and
+    /// transposing back, and `G⁻¹` from the Cholesky factor against solving `G X = I`, to
+    /// 1e-13 relative; zero rows stay exactly zero.
+    #[test]
+    fn row_restricted_products_equal_the_full_ones() {
+        let pts = pupil(24, 3.0, 0.2);
+        let r = gaussian(&pts, 11, 3.6, 0.2);
+        let w = vec![1.0 / pts.len() as f64; pts.len()];
+        let rs = sparse(&r);
+        let g = rs.as_ref().weighted_gram(&w);
+        let gs = sparsify(&g).unwrap();
+        let n = 40;
+        // Commands on every other actuator set to zero (an unlit actuator's row).
+        let a = Mat::from_fn(r.ncols(), n, |i, j| {
+            if i % 3 == 1 {
+                0.0
+            } else {
+                ((i * 7 + j * 13) % 17) as f64 / 17.0 - 0.4
+            }
+        });
+        let full = mul(a.transpose(), mul(g.as_ref(), a.as_ref()).as_ref());
+        let fast = influence_gram(a.as_ref(), gs.as_ref());
+        let scale = max_abs(full.as_ref());
+        assert!(max_abs((&fast - &full).as_ref()) < 1e-13 * scale);
+        assert_eq!(fast, fast.transpose().to_owned(), "symmetric");
+        let spd = &fast + Mat::<f64>::identity(n, n) * faer::Scale(scale);
+        let llt = spd.llt(Side::Lower).unwrap();
+        let l = llt.L();
+        let mut m = a.clone();
+        solve_right_lower_transpose(&mut m, l);
+        let mut old = a.transpose().to_owned();
+        faer::linalg::triangular_solve::solve_lower_triangular_in_place(l, old.as_mut(), Par::Seq);
+        let old = old.transpose().to_owned();
+        assert!(max_abs((&m - &old).as_ref()) < 1e-13 * max_abs(old.as_ref()));
+        assert!((0..m.ncols()).all(|j| m[(1, j)] == 0.0));
+        // M⁻¹ from the Cholesky factor against solving M X = I.
+        use faer::linalg::solvers::Solve;
+        let inv = spd_inverse(spd.clone(), "test").unwrap();
+        let solved = symmetrise(llt.solve(Mat::<f64>::identity(n, n)));
+        assert!(max_abs((&inv - &solved).as_ref()) < 1e-13 * max_abs(solved.as_ref()));
     }
 
     #[test]

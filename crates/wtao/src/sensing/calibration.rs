@@ -195,11 +195,24 @@ pub fn push_pull<B: Bench + ?Sized>(
             format!("{} x {}", commands.nrows(), commands.ncols()),
         ));
     }
+    let mut h = Mat::<f64>::zeros(bench.n_slopes(), commands.ncols());
+    push_pull_into(bench, commands, how, h.as_mut())?;
+    Ok(h)
+}
+
+/// The loop of [`push_pull`] (arguments checked), writing H into `h`.
+fn push_pull_into<B: Bench + ?Sized>(
+    bench: &mut B,
+    commands: MatRef<'_, f64>,
+    how: &PushPull,
+    mut h: faer::MatMut<'_, f64>,
+) -> Result<()> {
+    let a = how.amplitude;
+    let n_act = bench.n_actuators();
     let n_s = bench.n_slopes();
     let mut rng = ChaCha8Rng::seed_from_u64(how.seed);
     let mut cmd = vec![0.0; n_act];
     let (mut plus, mut minus) = (vec![0.0; n_s], vec![0.0; n_s]);
-    let mut h = Mat::<f64>::zeros(n_s, commands.ncols());
     for i in 0..commands.ncols() {
         for (sign, out) in [(1.0, &mut plus), (-1.0, &mut minus)] {
             for (c, &v) in cmd.iter_mut().zip(commands.col(i).iter()) {
@@ -211,6 +224,77 @@ pub fn push_pull<B: Bench + ?Sized>(
         for (r, (p, m)) in plus.iter().zip(&minus).enumerate() {
             h[(r, i)] = (p - m) / (2.0 * a);
         }
+    }
+    Ok(())
+}
+
+/// [`push_pull`] through a [`SimulatedBench`] of `mirror` and `sensor`. Without noise the
+/// columns are independent: they are measured on the threads of [`crate::set_threads`] (one
+/// bench each), every column by the same operations as [`push_pull`], so the matrix is the same
+/// to the last bit; with noise (one seeded stream through all columns) it is [`push_pull`].
+pub fn push_pull_simulated(
+    mirror: &Mirror,
+    sensor: &ShackHartmann,
+    commands: MatRef<'_, f64>,
+    how: &PushPull,
+) -> Result<Mat<f64>> {
+    let threads = match faer::get_global_parallelism() {
+        Par::Rayon(n) => n.get(),
+        _ => 1,
+    };
+    push_pull_on(mirror, sensor, commands, how, threads)
+}
+
+/// [`push_pull_simulated`] on `threads` threads.
+fn push_pull_on(
+    mirror: &Mirror,
+    sensor: &ShackHartmann,
+    commands: MatRef<'_, f64>,
+    how: &PushPull,
+    threads: usize,
+) -> Result<Mat<f64>> {
+    let n_cols = commands.ncols();
+    if how.noise_rms != 0.0 || threads < 2 || n_cols < 2 * threads {
+        return push_pull(&mut SimulatedBench::new(mirror, sensor)?, commands, how);
+    }
+    // Argument checks and the first column on this thread, as push_pull does.
+    let first = push_pull(
+        &mut SimulatedBench::new(mirror, sensor)?,
+        commands.subcols(0, 1),
+        how,
+    )?;
+    let mut h = Mat::<f64>::zeros(first.nrows(), n_cols);
+    h.col_mut(0).copy_from(first.col(0));
+    // Each thread fills its own block of columns of h (no copy of H is made).
+    let per = (n_cols - 1).div_ceil(threads);
+    let mut blocks = Vec::with_capacity(threads);
+    let mut rest = h.as_mut().subcols_mut(1, n_cols - 1);
+    let mut start = 1;
+    while start < n_cols {
+        let w = per.min(n_cols - start);
+        let (block, tail) = rest.split_at_col_mut(w);
+        blocks.push((start, block));
+        rest = tail;
+        start += w;
+    }
+    let results: Vec<Result<()>> = {
+        use rayon::prelude::*;
+        blocks
+            .into_par_iter()
+            .map(|(start, block)| {
+                let w = block.ncols();
+                push_pull_into(
+                    &mut SimulatedBench::new(mirror, sensor)?,
+                    commands.subcols(start, w),
+                    how,
+                    block,
+                )
+            })
+            .collect()
+    };
+    // The first failing block's error is the first failing column's.
+    for r in results {
+        r?;
     }
     Ok(h)
 }
@@ -521,6 +605,55 @@ mod tests {
         .unwrap();
         let wfs = ShackHartmann::new(&pupil, 12, 0.5).unwrap();
         (pupil, m, wfs)
+    }
+
+    /// The threaded noise-free push-pull is the sequential one to the last bit, and reports
+    /// the same first error (a poke beyond stroke).
+    #[test]
+    fn threaded_push_pull_equals_the_sequential_one() {
+        let (_, m, wfs) = system();
+        let a = modes(&m, 23);
+        let how = PushPull {
+            amplitude: 1e-7,
+            noise_rms: 0.0,
+            seed: 4,
+        };
+        let seq = push_pull(
+            &mut SimulatedBench::new(&m, &wfs).unwrap(),
+            a.as_ref(),
+            &how,
+        )
+        .unwrap();
+        for threads in [1, 2, 3, 8] {
+            let par = push_pull_on(&m, &wfs, a.as_ref(), &how, threads).unwrap();
+            assert_eq!(par, seq, "{threads} threads");
+        }
+        let mut big = a.clone();
+        big[(5, 10)] = 100.0;
+        big[(6, 20)] = 200.0;
+        let e_seq = push_pull(
+            &mut SimulatedBench::new(&m, &wfs).unwrap(),
+            big.as_ref(),
+            &how,
+        )
+        .unwrap_err()
+        .to_string();
+        let e_par = push_pull_on(&m, &wfs, big.as_ref(), &how, 3)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(e_par, e_seq);
+        // With noise, one stream through every column: the sequential measurement itself.
+        let noisy = PushPull {
+            noise_rms: 1e-3,
+            ..how
+        };
+        let seq = push_pull(
+            &mut SimulatedBench::new(&m, &wfs).unwrap(),
+            a.as_ref(),
+            &noisy,
+        )
+        .unwrap();
+        assert_eq!(push_pull_on(&m, &wfs, a.as_ref(), &noisy, 2).unwrap(), seq);
     }
 
     /// A modal command matrix: smooth, non-trivial columns (cosines across the actuator grid).

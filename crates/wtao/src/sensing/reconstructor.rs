@@ -6,9 +6,9 @@
 //!
 //! | [`Method`] | `P` | `Q` | solved by |
 //! | --- | --- | --- | --- |
-//! | `LeastSquares` | `I` | `0` | SVD of `H` (full rank required) |
+//! | `LeastSquares` | `I` | `0` | Cholesky of `HᵀH` when `cond(H) ≤` [`NORMAL_EQUATIONS_MAX_CONDITION`], else SVD of `H` (full rank required) |
 //! | `TruncatedSvd` | `I` | — | SVD, singular values below `threshold σ_max` dropped |
-//! | `Tikhonov` | `I` | `λ I` | SVD filter `σ / (σ² + λ)` |
+//! | `Tikhonov` | `I` | `λ I` | Cholesky of `HᵀH + λI` as least squares, else SVD filter `σ / (σ² + λ)` |
 //! | `MinimumVariance` | `I / σ_n²` | `C⁻¹` | Cholesky in whitened coordinates |
 //!
 //! Actuator penalties add `Q += μ Aᵀ Pₐ A` with `Pₐ = p pᵀ / pᵀp` the projector onto an actuator
@@ -129,6 +129,18 @@ pub fn build_with_penalties(
     a: Option<MatRef<'_, f64>>,
     penalties: &[ActuatorPenalty],
 ) -> Result<Reconstructor> {
+    build_inner(h, method, a, penalties, true)
+}
+
+/// [`build_with_penalties`]; `normal` allows the normal-equations path (tests compare it with
+/// the SVD's).
+fn build_inner(
+    h: MatRef<'_, f64>,
+    method: &Method,
+    a: Option<MatRef<'_, f64>>,
+    penalties: &[ActuatorPenalty],
+    normal: bool,
+) -> Result<Reconstructor> {
     let (ns, nm) = (h.nrows(), h.ncols());
     if ns == 0 || nm == 0 {
         return Err(Error::shape(
@@ -144,7 +156,35 @@ pub fn build_with_penalties(
     {
         return Err(Error::invalid("H", v, "entries must be finite"));
     }
-    let (sv, u, v) = thin_svd(h)?;
+    // Penalty vectors u_k = sqrt(mu) Aᵀ p / |p| (modes), so Q_pen = Σ u_k u_kᵀ.
+    let pen = penalty_vectors(nm, a, penalties)?;
+    // Least squares and Tikhonov without penalties on a well-conditioned H: the normal equations
+    // (see [`normal_equations`]), the same matrix to rounding at a third of the SVD's cost.
+    let lambda_plain = match method {
+        Method::LeastSquares if pen.is_empty() => Some(0.0),
+        Method::Tikhonov { lambda } if pen.is_empty() && lambda.is_finite() && *lambda >= 0.0 => {
+            Some(*lambda)
+        }
+        _ => None,
+    };
+    if let Some(lambda) = lambda_plain
+        && normal
+        && let Some(r) = normal_equations(h, lambda)?
+    {
+        return Ok(r);
+    }
+    // The vectors of the SVD only where its filter forms H† (the other paths solve by Cholesky
+    // and need only the singular values, for the diagnostics).
+    let with_vectors =
+        matches!(method, Method::TruncatedSvd { .. }) || (lambda_plain.is_some() && pen.is_empty());
+    let (sv, u, v) = if with_vectors {
+        thin_svd(h)?
+    } else {
+        let sv = h
+            .singular_values()
+            .map_err(|e| Error::Numerical(format!("SVD of H failed: {e:?}")))?;
+        (sv, Mat::zeros(0, 0), Mat::zeros(0, 0))
+    };
     let (u, v) = (u.as_ref(), v.as_ref());
     let smax = sv[0];
     let smin = sv[sv.len() - 1];
@@ -157,8 +197,6 @@ pub fn build_with_penalties(
     } else {
         f64::INFINITY
     };
-    // Penalty vectors u_k = sqrt(mu) Aᵀ p / |p| (modes), so Q_pen = Σ u_k u_kᵀ.
-    let pen = penalty_vectors(nm, a, penalties)?;
 
     let svd_filter = |f: &dyn Fn(f64) -> f64| -> Mat<f64> {
         // V diag(f(σ)) Uᵀ
@@ -283,6 +321,76 @@ pub fn build_with_penalties(
             singular_values: sv,
         },
     })
+}
+
+/// Largest condition number of `H` for which [`normal_equations`] replaces the SVD. The normal
+/// matrix squares it: `H†` and the singular values computed from `HᵀH` carry relative rounding
+/// errors of order `ε κ²` (1e-10 at κ = 670; elt-like's `H_t` has κ ≈ 185, 8e-12).
+pub const NORMAL_EQUATIONS_MAX_CONDITION: f64 = 600.0;
+
+/// Least squares (`lambda` = 0) or Tikhonov without penalties by the normal equations:
+/// `N = HᵀH` (its lower triangle, one parallel product), the eigenvalues of `N` (the squared
+/// singular values of `H`, for the diagnostics) and `H† = (N + λI)⁻¹ Hᵀ` by Cholesky: the
+/// same `V diag(σ / (σ² + λ)) Uᵀ` as the SVD filter, to rounding, without `U` and `V`. For an
+/// ELT-size `H` (8800 × 4400) this is about a third of the SVD's multiply-adds, most of them in
+/// matrix products. `None` (the caller uses the SVD) when `H` has more modes than slopes, is
+/// rank deficient or has `cond(H) >` [`NORMAL_EQUATIONS_MAX_CONDITION`].
+fn normal_equations(h: MatRef<'_, f64>, lambda: f64) -> Result<Option<Reconstructor>> {
+    use faer::linalg::matmul::triangular::{self, BlockStructure};
+    let (ns, nm) = h.shape();
+    if nm > ns {
+        return Ok(None);
+    }
+    let par = crate::math::par_above(ns as f64 * nm as f64 * nm as f64 / 2.0, 2e9);
+    let mut n = Mat::<f64>::zeros(nm, nm);
+    triangular::matmul(
+        n.as_mut(),
+        BlockStructure::TriangularLower,
+        faer::Accum::Replace,
+        h.transpose(),
+        BlockStructure::Rectangular,
+        h,
+        BlockStructure::Rectangular,
+        1.0,
+        par,
+    );
+    // Increasing; only the lower triangle is read.
+    let eig = n
+        .self_adjoint_eigenvalues(Side::Lower)
+        .map_err(|e| Error::Numerical(format!("eigenvalues of HᵀH failed: {e:?}")))?;
+    let (lo, hi) = (eig[0], eig[nm - 1]);
+    let max_ratio = NORMAL_EQUATIONS_MAX_CONDITION * NORMAL_EQUATIONS_MAX_CONDITION;
+    if lo.is_nan() || lo <= 0.0 || hi > max_ratio * lo {
+        return Ok(None);
+    }
+    let sv: Vec<f64> = eig.iter().rev().map(|&l| l.sqrt()).collect();
+    let (smax, smin) = (sv[0], sv[nm - 1]);
+    let condition_h = smax / smin;
+    let condition_system = if lambda == 0.0 {
+        condition_h
+    } else {
+        (smax * smax + lambda) / (smin * smin + lambda)
+    };
+    for i in 0..nm {
+        n[(i, i)] += lambda;
+    }
+    let Ok(llt) = n.llt(Side::Lower) else {
+        return Ok(None);
+    };
+    drop(n);
+    let mut matrix = h.transpose().to_owned();
+    llt.solve_in_place(matrix.as_mut());
+    let noise_propagation = matrix.squared_norm_l2();
+    Ok(Some(Reconstructor {
+        matrix,
+        diagnostics: Diagnostics {
+            condition_h,
+            condition_system,
+            noise_propagation,
+            modes_kept: nm,
+            singular_values: sv,
+        },
+    }))
 }
 
 /// Thin SVD `H = U diag(s) Vᵀ` (singular values decreasing), on faer's parallel path for
@@ -791,6 +899,58 @@ mod tests {
         );
         let err = build(hp.as_ref(), &Method::LeastSquares).unwrap_err();
         assert!(err.to_string().contains("rank deficient"), "{err}");
+    }
+
+    /// The normal-equations path against the SVD's (the computation it replaced): the same
+    /// reconstructor, singular values and diagnostics to 1e-10 relative, least squares and
+    /// Tikhonov; and the SVD is kept where κ exceeds NORMAL_EQUATIONS_MAX_CONDITION.
+    #[test]
+    fn normal_equations_equal_the_svd() {
+        let sys = system(60);
+        let h = sys.h.subcols(1, 59).to_owned();
+        let s2 = build_inner(h.as_ref(), &Method::LeastSquares, None, &[], false)
+            .unwrap()
+            .diagnostics()
+            .singular_values[0]
+            .powi(2);
+        for method in [
+            Method::LeastSquares,
+            Method::Tikhonov { lambda: 1e-3 * s2 },
+            Method::Tikhonov { lambda: 0.0 },
+        ] {
+            let svd = build_inner(h.as_ref(), &method, None, &[], false).unwrap();
+            let ne = build_inner(h.as_ref(), &method, None, &[], true).unwrap();
+            let kappa = svd.diagnostics().condition_h;
+            assert!(
+                kappa > 10.0 && kappa < NORMAL_EQUATIONS_MAX_CONDITION,
+                "κ {kappa}"
+            );
+            let normal = normal_equations(h.as_ref(), 0.0).unwrap();
+            assert!(normal.is_some(), "the fast path is the one taken");
+            let d = rel(ne.matrix(), svd.matrix());
+            assert!(d < 1e-10, "{method:?}: H† differs by {d:e}");
+            let (a, b) = (ne.diagnostics(), svd.diagnostics());
+            let close = |x: f64, y: f64| (x - y).abs() <= 1e-10 * y.abs();
+            assert!(close(a.condition_h, b.condition_h), "{a:?} {b:?}");
+            assert!(close(a.condition_system, b.condition_system));
+            assert!(close(a.noise_propagation, b.noise_propagation));
+            assert_eq!(a.modes_kept, b.modes_kept);
+            assert_eq!(a.singular_values.len(), b.singular_values.len());
+            for (x, y) in a.singular_values.iter().zip(&b.singular_values) {
+                assert!((x - y).abs() <= 1e-10 * b.singular_values[0], "{x} {y}");
+            }
+        }
+        // An ill-conditioned H (one column nearly a copy of another) keeps the SVD.
+        let mut bad = h.clone();
+        for i in 0..bad.nrows() {
+            bad[(i, 1)] = h[(i, 0)] + 1e-6 * h[(i, 1)];
+        }
+        assert!(normal_equations(bad.as_ref(), 0.0).unwrap().is_none());
+        let a = build_inner(bad.as_ref(), &Method::LeastSquares, None, &[], true).unwrap();
+        let b = build_inner(bad.as_ref(), &Method::LeastSquares, None, &[], false).unwrap();
+        assert_eq!(a.matrix(), b.matrix());
+        // More modes than slopes: no normal path (and least squares refuses, as before).
+        assert!(normal_equations(h.transpose(), 0.0).unwrap().is_none());
     }
 
     #[test]
