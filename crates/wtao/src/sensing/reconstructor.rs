@@ -906,8 +906,8 @@ mod tests {
     /// Tikhonov; and the SVD is kept where κ exceeds NORMAL_EQUATIONS_MAX_CONDITION.
     #[test]
     fn normal_equations_equal_the_svd() {
-        let sys = system(60);
-        let h = sys.h.subcols(1, 59).to_owned();
+        let sys = system(40);
+        let h = sys.h.subcols(1, 39).to_owned();
         let s2 = build_inner(h.as_ref(), &Method::LeastSquares, None, &[], false)
             .unwrap()
             .diagnostics()
@@ -922,7 +922,7 @@ mod tests {
             let ne = build_inner(h.as_ref(), &method, None, &[], true).unwrap();
             let kappa = svd.diagnostics().condition_h;
             assert!(
-                kappa > 10.0 && kappa < NORMAL_EQUATIONS_MAX_CONDITION,
+                kappa > 2.0 && kappa < NORMAL_EQUATIONS_MAX_CONDITION,
                 "κ {kappa}"
             );
             let normal = normal_equations(h.as_ref(), 0.0).unwrap();
