@@ -18,6 +18,15 @@ Per frame, as `wtao simulate` does for shaneao:
   * every 5th frame a 1.65 um long-exposure PSF through HCIPy's FraunhoferPropagator onto
     make_focal_grid(q=2, num_airy=64) (a 256x256 FFT).
 
+With --diffractive the geometric sensor is replaced by HCIPy's own diffractive Shack-Hartmann, the
+counterpart of `wtao simulate --magnitude 6`: SquareShackHartmannWavefrontSensorOptics (16x16
+lenslets, a micro-lens array and Fresnel propagation to its focal plane) on the 128x128 grid, 8
+detector pixels per lenslet at Nyquist (f-number 2 pixels / 0.7 um), the field exp(i 2 pi OPD /
+0.7 um); photon noise (numpy Poisson) and 3 e- read noise on 913 photo-electrons per full
+subaperture and frame (wtao's R = 6 flux); ShackHartmannWavefrontSensorEstimator's centre of gravity
+on the subapertures with >= half their points lit, minus the flat-wavefront reference; the
+reconstructors from noise-free push-pull pokes through the same sensor.
+
 Only the loop is timed (the build of screens, mirrors, sensor and reconstructor is not). Prints one
 JSON object: frames_per_second, residual RMS (nm, piston removed, over frames >= 200 and at frame
 200), open-loop RMS, Strehl at 1.65 um from the long-exposure PSF, versions, and with --profile a
@@ -155,7 +164,76 @@ def truncated_pinv(m, n_modes):
     return (vt[:keep].T / sv[:keep]) @ u[:, :keep].T
 
 
-def build(seed, interpolation=True):
+WFS_WL = 0.7e-6
+PHOTONS_PER_SUBAPERTURE = 913.0  # wtao's R = 6 over a 0.1905 m subaperture, 0.3 um, 0.3, 1 ms
+READ_NOISE = 3.0
+
+
+class DiffractiveSH:
+    """HCIPy's diffractive Shack-Hartmann: OPD (m, on the pupil grid) -> slopes (rad), x then y."""
+
+    def __init__(self, pupil_grid, aperture, rng):
+        from hcipy import (CartesianGrid, Magnifier, MicroLensArray, SeparatedCoords,
+                           ShackHartmannWavefrontSensorEstimator,
+                           ShackHartmannWavefrontSensorOptics)
+        sh_diameter = 5e-3
+        magnification = sh_diameter / D
+        self.magnifier = Magnifier(magnification)
+        pixel = sh_diameter / N_PUPIL
+        f_number = 2 * pixel / WFS_WL  # Nyquist: lambda F = 2 detector pixels
+        # 16x16 lenslets on wtao's subaperture boundaries (HCIPy's SquareShackHartmann... helper
+        # centres a lenslet on the axis instead, 17 across).
+        lenslet = sh_diameter / N_SUB
+        x = (np.arange(N_SUB) - N_SUB / 2 + 0.5) * lenslet
+        mla_grid = CartesianGrid(SeparatedCoords((x, x)))
+        input_grid = pupil_grid.scaled(magnification)
+        mla = MicroLensArray(input_grid, mla_grid, f_number * lenslet)
+        self.optics = ShackHartmannWavefrontSensorOptics(input_grid, mla)
+        lit = np.asarray(aperture).reshape(N_PUPIL, N_PUPIL) > 0.5
+        s = N_PUPIL // N_SUB
+        fraction = lit.reshape(N_SUB, s, N_SUB, s).mean(axis=(1, 3)).ravel()
+        valid = fraction >= 0.5
+        self.estimator = ShackHartmannWavefrontSensorEstimator(
+            mla_grid, self.optics.micro_lens_array.mla_index, valid)
+        self.aperture = aperture
+        self.lit_points = float(lit.sum())
+        self.rng = rng
+        self.n_valid = int(valid.sum())
+        # Angle on the sky per metre of centroid on the detector: 1 / (F_lenslet * magnification).
+        self.scale = 1.0 / (f_number * sh_diameter / N_SUB) * magnification
+        self.ref = 0.0
+        self.ref = self.measure(np.zeros(pupil_grid.size), noise=False)
+
+    def measure(self, opd, noise=True):
+        wf = Wavefront(self.aperture * np.exp(2j * np.pi / WFS_WL * opd), WFS_WL)
+        wf.total_power = PHOTONS_PER_SUBAPERTURE * self.lit_points / (N_PUPIL // N_SUB) ** 2
+        image = self.optics(self.magnifier(wf)).power
+        if noise:
+            noisy = self.rng.poisson(np.asarray(image)) + READ_NOISE * self.rng.standard_normal(image.size)
+            image = hcipy.Field(noisy, image.grid)
+        c = np.asarray(self.estimator.estimate([image]))
+        return np.concatenate([c[0], c[1]]) * self.scale - self.ref
+
+    @property
+    def shape(self):
+        return (2 * self.n_valid, None)
+
+
+def interaction_matrix_diffractive(dm, sensor, amp=2e-8):
+    m = np.zeros((sensor.shape[0], dm.num_actuators))
+    for i in range(dm.num_actuators):
+        a = np.zeros(dm.num_actuators)
+        a[i] = amp
+        dm.actuators = a
+        plus = sensor.measure(-2 * np.asarray(dm.surface), noise=False)
+        dm.actuators = -a
+        minus = sensor.measure(-2 * np.asarray(dm.surface), noise=False)
+        m[:, i] = (plus - minus) / (2 * amp)
+    dm.flatten()
+    return m
+
+
+def build(seed, interpolation=True, diffractive=False):
     pupil_grid = make_pupil_grid(N_PUPIL, D)
     aperture = make_obstructed_circular_aperture(D, OBSTRUCTION)(pupil_grid)
     mask = np.asarray(aperture) > 0.5
@@ -168,10 +246,15 @@ def build(seed, interpolation=True):
     woofer = DeformableMirror(woofer_influence(pupil_grid))
 
     pixel = pupil_grid.delta[0]
-    sensor, n_valid = geometric_sh(np.asarray(aperture).reshape(N_PUPIL, N_PUPIL), N_SUB, pixel)
-
-    im_w = interaction_matrix(woofer, sensor)
-    im_t = interaction_matrix(tweeter, sensor)
+    if diffractive:
+        sensor = DiffractiveSH(pupil_grid, aperture, np.random.default_rng(seed))
+        n_valid = sensor.n_valid
+        im_w = interaction_matrix_diffractive(woofer, sensor)
+        im_t = interaction_matrix_diffractive(tweeter, sensor)
+    else:
+        sensor, n_valid = geometric_sh(np.asarray(aperture).reshape(N_PUPIL, N_PUPIL), N_SUB, pixel)
+        im_w = interaction_matrix(woofer, sensor)
+        im_t = interaction_matrix(tweeter, sensor)
     r_w = truncated_pinv(im_w, im_w.shape[1])  # 52 x 392
     r_t = truncated_pinv(im_t, N_MODES_TWEETER)  # 1024 x 392, 196 modes
     # Static split: the woofer takes its own slope space, the tweeter the rest.
@@ -186,9 +269,9 @@ def build(seed, interpolation=True):
                 focal_grid=focal_grid)
 
 
-def run(frames, seed, profile, interpolation=True):
+def run(frames, seed, profile, interpolation=True, diffractive=False):
     t_build = time.perf_counter()
-    b = build(seed, interpolation)
+    b = build(seed, interpolation, diffractive)
     t_build = time.perf_counter() - t_build
     layer, tweeter, woofer = b['layer'], b['tweeter'], b['woofer']
     sensor, r_w, r_t, prop, mask = b['sensor'], b['r_w'], b['r_t'], b['prop'], b['mask']
@@ -214,7 +297,7 @@ def run(frames, seed, profile, interpolation=True):
         res = atm - 2 * (tweeter.surface + woofer.surface)
         if profile:
             tc = tick(); stage[1] += tc - tb
-        s = sensor @ res
+        s = sensor.measure(-res) if diffractive else sensor @ res
         if profile:
             td = tick(); stage[2] += td - tc
         c_t = np.clip(GAMMA * c_t + GAIN * (r_t @ s), -TWEETER_STROKE, TWEETER_STROKE)
@@ -258,7 +341,9 @@ def run(frames, seed, profile, interpolation=True):
         'tweeter_actuators': int(tweeter.num_actuators),
         'woofer_actuators': int(woofer.num_actuators),
         'reconstructor_shapes': [[int(v) for v in r_t.shape], [int(v) for v in r_w.shape]],
-        'sensor_nnz': int(sensor.nnz),
+        'sensor': 'hcipy diffractive Shack-Hartmann (photon + 3 e- read noise)' if diffractive
+        else 'geometric (sparse gradient)',
+        'sensor_nnz': None if diffractive else int(sensor.nnz),
         'influence_nnz': {'tweeter': int(tweeter.influence_functions.transformation_matrix.nnz),
                           'woofer': int(woofer.influence_functions.transformation_matrix.nnz)},
         'screen_subpixel_interpolation': 'spline order 5 (HCIPy default)' if interpolation else 'none',
@@ -289,8 +374,11 @@ def main():
                     help='time each stage (adds a few timer calls per frame)')
     ap.add_argument('--no-interpolation', action='store_true',
                     help="HCIPy's use_interpolation=False: the screen moves by whole pixels only")
+    ap.add_argument('--diffractive', action='store_true',
+                    help="HCIPy's diffractive Shack-Hartmann with photon and read noise (wtao --magnitude 6)")
     args = ap.parse_args()
-    print(json.dumps(run(args.frames, args.seed, args.profile, not args.no_interpolation)))
+    print(json.dumps(run(args.frames, args.seed, args.profile, not args.no_interpolation,
+                         args.diffractive)))
 
 
 if __name__ == '__main__':

@@ -74,3 +74,182 @@ pub fn grid_indices(
         .collect::<Result<Vec<_>>>()?;
     Ok((step, lo, idx))
 }
+
+/// sin x and cos x of every element of `x` into `sin` and `cos` (equal lengths, checked by a
+/// panic), vectorized: AVX2 + FMA where the CPU has them ([`crate::rtc::kernel::Isa::detect`]),
+/// the same arithmetic on baseline x86-64 (SSE2) otherwise; see [`sin_cos_into_isa`].
+///
+/// The argument is reduced to r = x − j π/2, |r| ≤ π/4, by a three-part Cody–Waite reduction
+/// (fdlibm's 33 + 33 + 53-bit split of π/2, exact products for |j| < 2²⁰), and sin r, cos r are
+/// fdlibm's degree-13 and degree-14 minimax polynomials, the quadrant j mod 4 choosing and
+/// signing them. **Error:** at most 2.3e-16 absolute (sin and cos are ≤ 1, so about 1 ulp) against
+/// libm's `f64::sin_cos` for |x| ≤ 2¹⁹ π/2 ≈ 8.2e5 (measured in `sin_cos_into_matches_libm`);
+/// larger or non-finite arguments are passed to libm element by element (so they cost more but
+/// are as exact, NaN and ±∞ giving NaN).
+// Not called yet outside the tests (the diffractive sensor picks its instruction set with
+// `sin_cos_into_isa`); kept as the general entry point for the PSF.
+#[cfg_attr(not(test), allow(dead_code))]
+pub(crate) fn sin_cos_into(x: &[f64], sin: &mut [f64], cos: &mut [f64]) {
+    sin_cos_into_isa(crate::rtc::kernel::Isa::detect(), x, sin, cos);
+}
+
+/// Largest |x| that [`sin_cos_into`] reduces itself (|j| < 2¹⁹ keeps j·π/2's first two parts
+/// exact); beyond it, libm.
+const SIN_COS_LIMIT: f64 = 524_288.0 * std::f64::consts::FRAC_PI_2;
+
+/// [`sin_cos_into`] compiled for `isa` (the caller must have it from `Isa::detect` or a lower
+/// one; `Isa::Baseline` always works). AVX-512 runs the AVX2 code.
+pub(crate) fn sin_cos_into_isa(
+    isa: crate::rtc::kernel::Isa,
+    x: &[f64],
+    sin: &mut [f64],
+    cos: &mut [f64],
+) {
+    assert!(
+        sin.len() == x.len() && cos.len() == x.len(),
+        "sin_cos_into lengths"
+    );
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        crate::rtc::kernel::Isa::Avx2 | crate::rtc::kernel::Isa::Avx512 => {
+            // SAFETY: the variants above are only produced by `Isa::detect` (or a caller's copy
+            // of it) after `is_x86_feature_detected!` confirmed avx2 and fma.
+            unsafe { sin_cos_avx2(x, sin, cos) }
+        }
+        _ => sin_cos_kernel::<false>(x, sin, cos),
+    }
+    for ((&x, s), c) in x.iter().zip(sin.iter_mut()).zip(cos.iter_mut()) {
+        // `!(a <= b)` is also true for NaN.
+        if !(x.abs() <= SIN_COS_LIMIT) {
+            (*s, *c) = x.sin_cos();
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn sin_cos_avx2(x: &[f64], sin: &mut [f64], cos: &mut [f64]) {
+    sin_cos_kernel::<true>(x, sin, cos)
+}
+
+/// The branch-free body of [`sin_cos_into`]: a plain `a * b + c`, fused only where the caller was
+/// compiled with FMA (never the libm `fma` fallback).
+#[inline(always)]
+fn sin_cos_kernel<const FMA: bool>(x: &[f64], sin: &mut [f64], cos: &mut [f64]) {
+    #[inline(always)]
+    fn madd<const FMA: bool>(a: f64, b: f64, c: f64) -> f64 {
+        if FMA { a.mul_add(b, c) } else { a * b + c }
+    }
+    // fdlibm (e_rem_pio2.c): π/2 = PIO2_1 + PIO2_2 + PIO2_3, the first two with 33 bits.
+    const PIO2_1: f64 = 1.570_796_326_734_125_614_17e0;
+    const PIO2_2: f64 = 6.077_100_506_303_965_976_60e-11;
+    const PIO2_3: f64 = 2.022_266_248_711_166_455_80e-21;
+    // fdlibm (k_sin.c, k_cos.c): minimax on [−π/4, π/4].
+    const S: [f64; 6] = [
+        -1.666_666_666_666_663_243_48e-1,
+        8.333_333_333_322_489_461_24e-3,
+        -1.984_126_982_985_794_931_34e-4,
+        2.755_731_370_707_006_767_89e-6,
+        -2.505_076_025_340_686_341_95e-8,
+        1.589_690_995_211_550_102_21e-10,
+    ];
+    const C: [f64; 6] = [
+        4.166_666_666_666_660_190_37e-2,
+        -1.388_888_888_887_410_957_49e-3,
+        2.480_158_728_947_672_941_78e-5,
+        -2.755_731_435_139_066_330_35e-7,
+        2.087_572_321_298_174_827_90e-9,
+        -1.135_964_755_778_819_482_65e-11,
+    ];
+    // Adding 1.5·2⁵² rounds to an integer (to nearest) and leaves j mod 2³² in the low bits.
+    const MAGIC: f64 = 6_755_399_441_055_744.0;
+    for ((&x, s), c) in x.iter().zip(sin.iter_mut()).zip(cos.iter_mut()) {
+        let t = madd::<FMA>(x, std::f64::consts::FRAC_2_PI, MAGIC);
+        let q = t.to_bits();
+        let j = t - MAGIC;
+        let r = ((x - j * PIO2_1) - j * PIO2_2) - j * PIO2_3;
+        let z = r * r;
+        let ps = madd::<FMA>(
+            z,
+            madd::<FMA>(
+                z,
+                madd::<FMA>(z, madd::<FMA>(z, madd::<FMA>(z, S[5], S[4]), S[3]), S[2]),
+                S[1],
+            ),
+            S[0],
+        );
+        let sr = madd::<FMA>(r * z, ps, r);
+        let pc = madd::<FMA>(
+            z,
+            madd::<FMA>(
+                z,
+                madd::<FMA>(z, madd::<FMA>(z, madd::<FMA>(z, C[5], C[4]), C[3]), C[2]),
+                C[1],
+            ),
+            C[0],
+        );
+        let cr = madd::<FMA>(z * z, pc, madd::<FMA>(-0.5, z, 1.0));
+        // Quadrant j mod 4: (sin, cos) = (s, c), (c, −s), (−s, −c), (−c, s).
+        let swap = q & 1 == 1;
+        let (a, b) = if swap { (cr, sr) } else { (sr, cr) };
+        let sign_s = (q & 2) << 62;
+        let sign_c = ((q + 1) & 2) << 62;
+        *s = f64::from_bits(a.to_bits() ^ sign_s);
+        *c = f64::from_bits(b.to_bits() ^ sign_c);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rtc::kernel::Isa;
+
+    #[test]
+    fn sin_cos_into_matches_libm() {
+        // A dense sweep of [−8π, 8π], the quadrant boundaries and their neighbours, and large
+        // arguments up to the reduction's limit; then the libm fallback beyond it.
+        let mut x: Vec<f64> = (-400_000..=400_000).map(|i| i as f64 * 6.283e-5).collect();
+        for j in -40i64..=40 {
+            let b = j as f64 * std::f64::consts::FRAC_PI_4;
+            x.extend([b, b.next_up(), b.next_down(), b + 1e-9, b - 1e-9]);
+        }
+        let mut big = 1.234_567;
+        while big < SIN_COS_LIMIT {
+            x.extend([big, -big]);
+            big *= 1.37;
+        }
+        x.extend([SIN_COS_LIMIT, 1e7, -3e12, 1e300, 0.0, -0.0, 1e-300]);
+        let mut isas = vec![Isa::Baseline];
+        if Isa::detect() != Isa::Baseline {
+            isas.push(Isa::Avx2);
+        }
+        for isa in isas {
+            let (mut s, mut c) = (vec![0.0; x.len()], vec![0.0; x.len()]);
+            sin_cos_into_isa(isa, &x, &mut s, &mut c);
+            let (mut es, mut ec): (f64, f64) = (0.0, 0.0);
+            for ((&x, &s), &c) in x.iter().zip(&s).zip(&c) {
+                let (ls, lc) = x.sin_cos();
+                es = es.max((s - ls).abs());
+                ec = ec.max((c - lc).abs());
+            }
+            println!("{}: largest |error| sin {es:.2e}, cos {ec:.2e}", isa.name());
+            assert!(es <= 2.3e-16 && ec <= 2.3e-16, "{isa:?}: {es:e} {ec:e}");
+        }
+        let (mut s, mut c) = ([0.0; 3], [0.0; 3]);
+        sin_cos_into(
+            &[f64::NAN, f64::INFINITY, f64::NEG_INFINITY],
+            &mut s,
+            &mut c,
+        );
+        assert!(s.iter().chain(&c).all(|v| v.is_nan()));
+        // Every element, whatever the length (no remainder left out).
+        for n in 0..20 {
+            let x: Vec<f64> = (0..n).map(|i| 0.3 * i as f64).collect();
+            let (mut s, mut c) = (vec![9.0; n], vec![9.0; n]);
+            sin_cos_into(&x, &mut s, &mut c);
+            for i in 0..n {
+                assert!((s[i] - x[i].sin()).abs() < 1e-15 && (c[i] - x[i].cos()).abs() < 1e-15);
+            }
+        }
+    }
+}

@@ -25,6 +25,16 @@
 //! phase, so |E|² does not depend on where the subaperture sits: a flat wavefront puts the spot on
 //! the lenslet's axis, the centre of its pixel block.
 //!
+//! **Arithmetic.** The phase 2π OPD/λ is reduced and its sine and cosine taken in f64
+//! ([`crate::math`]'s vectorized `sin_cos_into`, within about 1 ulp of libm); the transform runs in
+//! f32, eight subapertures at a time, one per SIMD lane (AVX2 + FMA where the CPU has them,
+//! detected at run time as in [`crate::rtc::kernel::Isa`], else the same sums on baseline SSE2;
+//! [`DiffractiveShackHartmann::with_isa`] forces one). Because θ_{K−1−u} = −θ_u, the kernel's second
+//! half is the conjugate of its first, and each stage forms two outputs from one half-kernel
+//! product (half the multiply-adds). |E|² is summed into pixels in f64, so a centrosymmetric field
+//! gives a centrosymmetric image to f64 rounding. The images agree with a direct f64 transform
+//! within 2·10⁻⁶ of each subaperture's peak pixel (tested; f32 storage alone is 6·10⁻⁸).
+//!
 //! **Detector.** Each lenslet has an n × n block of detector pixels of angular size s
 //! ([`Lenslets::pixel_scale_rad`]), centred on its axis: pixel i spans
 //! θ ∈ [(i − n/2) s, (i + 1 − n/2) s). The pixel integral of |E|² is approximated by summing q × q
@@ -50,8 +60,13 @@
 //! I_i = Poisson(Ī_i) + σ_read · N(0, 1)        (photo-electrons; no bias, no quantisation),
 //! ```
 //!
-//! drawn in subaperture order, pixel row-major, Poisson then Gaussian, from the caller's RNG, so the
-//! same seed gives the same frames.
+//! drawn pixel row-major, Poisson then Gaussian, subaperture j from its own stream: each noisy frame
+//! takes one `u64` seed from the caller's RNG, and subaperture j reads ChaCha8 stream j of that
+//! seed (`ChaCha8Rng::seed_from_u64(seed)`, `set_stream(j)`), so the same seed gives the same
+//! frames whatever the number of threads. The Poisson variates are exact ([`poisson`](super)'s
+//! inversion below a mean of 10, Hörmann's PTRS above; one to a few uniforms each). (Before
+//! 2026-12-17 the variates came straight from the caller's RNG in subaperture order, by rand_distr's
+//! samplers: the same law, another sequence.)
 //!
 //! **Centroid.** With pixel coordinates x_i = i + 1/2 − n/2 (so the axis is at 0), the
 //! [`Centroid`] estimates are
@@ -86,7 +101,9 @@
 //!
 //! **Units and ordering** are those of [`ShackHartmann`]: slopes are angles of arrival in radians, all
 //! x slopes of the valid subapertures, then all y slopes, valid subapertures in row-major order, so the
-//! same reconstructor serves both sensors. [`DiffractiveShackHartmann::measure`] allocates nothing.
+//! same reconstructor serves both sensors. [`DiffractiveShackHartmann::measure`] allocates nothing;
+//! with [`DiffractiveShackHartmann::with_threads`] a frame's subapertures are split over the
+//! caller's rayon pool in contiguous runs, each thread with its own scratch.
 //!
 //! Not modelled: amplitude scintillation, lenslet cross-talk and field stops beyond the pixel block,
 //! detector bias, gain and quantisation, sky background, and spot elongation.
@@ -122,12 +139,14 @@
 
 use std::f64::consts::{LN_2, TAU};
 
-use rand::{Rng, RngExt};
-use rand_distr::{Poisson, StandardNormal};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
+use super::poisson::PoissonSampler;
 use super::shack_hartmann::{ShackHartmann, span};
 use crate::config::Check;
 use crate::optics::pupil::Pupil;
+use crate::rtc::kernel::Isa;
 use crate::{Error, Result};
 
 /// Largest detector block per lenslet, pixels per side.
@@ -394,49 +413,138 @@ pub fn photons_per_frame(
 pub struct DiffractiveShackHartmann {
     lenslets: Lenslets,
     n_points: usize,
+    /// Per valid subaperture: side lengths (mx, my).
+    sides: Vec<[usize; 2]>,
+    /// Per valid subaperture: the 2×2 matrix M_j (rad per pixel) with slopes = M_j · centroid.
+    calibration: Vec<[[f64; 2]; 2]>,
+    /// What every worker reads: geometry, kernel, batches, the Poisson sampler, the centroider.
+    optics: Optics,
+    /// One per thread, each with its own scratch and a contiguous run of batches.
+    workers: Vec<Worker>,
+    /// The last frame's images, n_valid × n × n, photo-electrons, slope order, row-major (y outer).
+    spots: Vec<f32>,
+    /// The last frame's centroids (pixels), per valid subaperture.
+    centroids: Vec<[f64; 2]>,
+}
+
+/// The read-only part of a frame, shared by the workers.
+#[derive(Debug, Clone)]
+struct Optics {
+    isa: Isa,
     /// Detector pixels per side (n) and sub-samples per pixel per side (q).
     n_pix: usize,
     q: usize,
-    /// Largest subaperture side in pupil points (the kernel's row count).
+    /// Largest subaperture side in pupil points (m): every batch is padded to m × m.
     m_max: usize,
-    /// Per valid subaperture: side lengths (mx, my) and the start of its mx·my local grid in
-    /// `points` (pupil point index, or `usize::MAX` where dark), row-major.
-    sides: Vec<[usize; 2]>,
-    starts: Vec<usize>,
-    points: Vec<usize>,
-    /// Per valid subaperture: mean photo-electrons per unit of |E|² in one sub-sample.
-    photon_scale: Vec<f64>,
-    /// Per valid subaperture: the 2×2 matrix M_j (rad per pixel) with slopes = M_j · centroid.
-    calibration: Vec<[[f64; 2]; 2]>,
-    /// W[k·K + u] = exp(−i 2π k p θ_u / λ) for pupil offset k < m_max and sub-sample u < K = n q.
-    kernel_re: Vec<f64>,
-    kernel_im: Vec<f64>,
+    /// 2π p h / λ: the kernel's phase is −`phase_step` · k · (u + ½ − K/2) for pupil offset k and
+    /// sub-sample u of K = n q. (Read again only by the tests' f64 reference.)
+    #[cfg_attr(not(test), allow(dead_code))]
+    phase_step: f64,
+    /// Half the kernel (θ_u < 0 and, for odd K, θ = 0), transposed: W[u·m + k] =
+    /// exp(−i 2π k p θ_u / λ) for u < ⌈K/2⌉, k < m, in f32. θ_{K−1−u} = −θ_u, so the other half is
+    /// its complex conjugate.
+    w_re: Vec<f32>,
+    w_im: Vec<f32>,
     /// 2π/λ.
     wavenumber: f64,
+    /// Groups of up to [`LANES`] consecutive valid subapertures, one per SIMD lane.
+    batches: Vec<Batch>,
+    read_noise: f64,
+    sampler: PoissonSampler,
     centroider: Centroider,
-    scratch: Scratch,
-    /// The last frame's images, n_valid × n × n, photo-electrons, slope order, row-major (y outer).
-    spots: Vec<f32>,
 }
 
-/// Per-frame work buffers, sized at construction.
+/// Up to [`LANES`] consecutive valid subapertures imaged together, one per lane.
 #[derive(Debug, Clone)]
-struct Scratch {
-    field_re: Vec<f64>,
-    field_im: Vec<f64>,
-    /// G = f · Wᵀ, m_max × K.
-    rows_re: Vec<f64>,
-    rows_im: Vec<f64>,
-    /// One row of E, K.
-    line_re: Vec<f64>,
-    line_im: Vec<f64>,
-    /// One subaperture's image, n × n.
-    image: Vec<f64>,
+struct Batch {
+    /// The first subaperture (slope order) and how many lanes are used.
+    first: usize,
+    lanes: usize,
+    /// [(b·m + a)·LANES + lane]: pupil point of local sample (a, b) of the lane's subaperture (0
+    /// where dark, outside a smaller subaperture, or in an unused lane), and whether it is lit
+    /// (1 or 0: the field's amplitude).
+    points: Vec<u32>,
+    lit: Vec<f32>,
+    /// Per lane: mean photo-electrons per unit of |E|² in one sub-sample (0 in unused lanes).
+    photon_scale: [f64; LANES],
+}
+
+/// One thread's share of a frame: its batches and its scratch, sized at construction.
+#[derive(Debug, Clone)]
+struct Worker {
+    batches: std::ops::Range<usize>,
+    /// m² × LANES phases and their sines and cosines, in `Batch::points` order.
+    phase: Vec<f64>,
+    sin: Vec<f64>,
+    cos: Vec<f64>,
+    /// The pupil field f[b·m + a], per lane.
+    field_re: Vec<V8>,
+    field_im: Vec<V8>,
+    /// G = f · Wᵀ, m × K, per lane.
+    g_re: Vec<V8>,
+    g_im: Vec<V8>,
+    /// Σ |E|² per detector pixel (n²), per lane, in f64 so that a centrosymmetric image stays so.
+    image: Vec<[f64; LANES]>,
+    /// One subaperture's image, n × n, photo-electrons, and the Poisson sampler's scratch.
+    pixels: Vec<f64>,
+    p0: Vec<f64>,
+}
+
+/// Subapertures per batch: the f32 lanes of one AVX2 register.
+const LANES: usize = 8;
+
+/// Eight f32 lanes, one per subaperture of a batch; the arithmetic is written lane by lane and
+/// compiled to one AVX2 (or two SSE2) instructions per operation.
+#[derive(Debug, Clone, Copy, Default)]
+#[repr(C, align(32))]
+struct V8([f32; LANES]);
+
+impl V8 {
+    /// self + w·x.
+    #[inline(always)]
+    fn madd<const FMA: bool>(self, w: f32, x: V8) -> V8 {
+        let mut o = self;
+        for l in 0..LANES {
+            o.0[l] = if FMA {
+                w.mul_add(x.0[l], self.0[l])
+            } else {
+                w * x.0[l] + self.0[l]
+            };
+        }
+        o
+    }
+
+    #[inline(always)]
+    fn add(self, x: V8) -> V8 {
+        let mut o = self;
+        for l in 0..LANES {
+            o.0[l] += x.0[l];
+        }
+        o
+    }
+
+    #[inline(always)]
+    fn sub(self, x: V8) -> V8 {
+        let mut o = self;
+        for l in 0..LANES {
+            o.0[l] -= x.0[l];
+        }
+        o
+    }
+
+    /// Adds re² + im² (in f32), widened, to `acc`.
+    #[inline(always)]
+    fn add_norm_to(re: V8, im: V8, acc: &mut [f64; LANES]) {
+        for l in 0..LANES {
+            acc[l] += (re.0[l] * re.0[l] + im.0[l] * im.0[l]) as f64;
+        }
+    }
 }
 
 impl DiffractiveShackHartmann {
     /// Builds the diffractive sensor on the subapertures of `geometric` (built on `pupil`) with the
-    /// detector and read-out of `lenslets`, and calibrates its slope gains.
+    /// detector and read-out of `lenslets`, and calibrates its slope gains. It runs on the calling
+    /// thread; see [`DiffractiveShackHartmann::with_threads`].
     ///
     /// Errors: any bad [`Lenslets`] field (see [`Lenslets::validate`]); a `geometric` sensor built on
     /// another pupil (its point count); a field of view n·s larger than the λ/p period of the sampled
@@ -453,6 +561,13 @@ impl DiffractiveShackHartmann {
                 "geometric sensor's pupil points against the pupil",
                 pupil.n_valid(),
                 geometric.n_points(),
+            ));
+        }
+        if pupil.n_valid() >= u32::MAX as usize {
+            return Err(Error::invalid(
+                "pupil points",
+                pupil.n_valid(),
+                "must be below 2³² − 1 for the diffractive sensor",
             ));
         }
         let n = pupil.grid_size();
@@ -497,51 +612,143 @@ impl DiffractiveShackHartmann {
             .max(1.0) as usize;
         let h = s / q as f64;
         let k_len = n_pix * q;
-        let mut kernel_re = vec![0.0; m_max * k_len];
-        let mut kernel_im = vec![0.0; m_max * k_len];
-        for k in 0..m_max {
-            for u in 0..k_len {
-                let theta = (u as f64 + 0.5 - k_len as f64 / 2.0) * h;
-                let arg = -TAU * k as f64 * p * theta / lambda;
-                kernel_re[k * k_len + u] = arg.cos();
-                kernel_im[k * k_len + u] = arg.sin();
+        let half = k_len.div_ceil(2);
+        let phase_step = TAU * p * h / lambda;
+        let mut w_re = vec![0.0; half * m_max];
+        let mut w_im = vec![0.0; half * m_max];
+        for u in 0..half {
+            for k in 0..m_max {
+                let arg = -phase_step * k as f64 * (u as f64 + 0.5 - k_len as f64 / 2.0);
+                w_re[u * m_max + k] = arg.cos() as f32;
+                w_im[u * m_max + k] = arg.sin() as f32;
             }
         }
         let scale = lenslets.photons_per_subaperture * (h * p / lambda).powi(2);
-        let photon_scale = sides
+        let photon_scale: Vec<f64> = sides
             .iter()
             .map(|&[mx, my]| scale / (mx * my) as f64)
             .collect();
-
         let n_valid = sides.len();
-        let mut wfs = DiffractiveShackHartmann {
-            lenslets,
-            n_points: pupil.n_valid(),
+        let batches = (0..n_valid.div_ceil(LANES))
+            .map(|i| {
+                let first = i * LANES;
+                let lanes = LANES.min(n_valid - first);
+                let mut pts = vec![0; m_max * m_max * LANES];
+                let mut lit = vec![0.0; m_max * m_max * LANES];
+                let mut ps = [0.0; LANES];
+                for l in 0..lanes {
+                    let j = first + l;
+                    let [mx, my] = sides[j];
+                    ps[l] = photon_scale[j];
+                    for b in 0..my {
+                        for a in 0..mx {
+                            let k = points[starts[j] + b * mx + a];
+                            if k != usize::MAX {
+                                pts[(b * m_max + a) * LANES + l] = k as u32;
+                                lit[(b * m_max + a) * LANES + l] = 1.0;
+                            }
+                        }
+                    }
+                }
+                Batch {
+                    first,
+                    lanes,
+                    points: pts,
+                    lit,
+                    photon_scale: ps,
+                }
+            })
+            .collect();
+
+        let optics = Optics {
+            isa: Isa::detect(),
             n_pix,
             q,
             m_max,
-            sides,
-            starts,
-            points,
-            photon_scale,
-            calibration: vec![[[s, 0.0], [0.0, s]]; n_valid],
-            kernel_re,
-            kernel_im,
+            phase_step,
+            w_re,
+            w_im,
             wavenumber: TAU / lambda,
+            batches,
+            read_noise: lenslets.read_noise_electrons,
+            sampler: PoissonSampler::new(),
             centroider: Centroider::new(n_pix, lenslets.centroid),
-            scratch: Scratch {
-                field_re: vec![0.0; m_max * m_max],
-                field_im: vec![0.0; m_max * m_max],
-                rows_re: vec![0.0; m_max * k_len],
-                rows_im: vec![0.0; m_max * k_len],
-                line_re: vec![0.0; k_len],
-                line_im: vec![0.0; k_len],
-                image: vec![0.0; n_pix * n_pix],
-            },
-            spots: vec![0.0; n_valid * n_pix * n_pix],
         };
+        let mut wfs = DiffractiveShackHartmann {
+            lenslets,
+            n_points: pupil.n_valid(),
+            sides,
+            calibration: vec![[[s, 0.0], [0.0, s]]; n_valid],
+            workers: Vec::new(),
+            optics,
+            spots: vec![0.0; n_valid * n_pix * n_pix],
+            centroids: vec![[0.0; 2]; n_valid],
+        };
+        wfs.set_workers(1);
         wfs.calibrate(pupil, geometric)?;
         Ok(wfs)
+    }
+
+    /// The sensor forming its images on up to `threads` threads of the caller's rayon pool (0 or 1:
+    /// the calling thread), in contiguous runs of subapertures. The frames, noise included, are
+    /// the same bit for bit for any thread count.
+    pub fn with_threads(mut self, threads: usize) -> DiffractiveShackHartmann {
+        self.set_workers(threads.max(1));
+        self
+    }
+
+    /// The sensor with its image kernel and sines compiled for `isa` instead of the best this CPU
+    /// has ([`Isa::detect`]); an error if the CPU lacks it. `Isa::Baseline` (SSE2, no fused
+    /// multiply-add) always works; AVX-512 runs the AVX2 code. The images of two instruction sets
+    /// differ by f32 rounding (a few 1e-7 of the peak).
+    pub fn with_isa(mut self, isa: Isa) -> Result<DiffractiveShackHartmann> {
+        let ok = match isa {
+            Isa::Baseline => true,
+            Isa::Avx2 => Isa::detect() != Isa::Baseline,
+            Isa::Avx512 => Isa::detect() == Isa::Avx512,
+        };
+        if !ok {
+            return Err(Error::invalid(
+                "diffractive sensor instruction set",
+                isa.name(),
+                format!("this CPU supports at most {}", Isa::detect().name()),
+            ));
+        }
+        self.optics.isa = isa;
+        Ok(self)
+    }
+
+    /// The instruction set the images are formed with.
+    pub fn isa(&self) -> Isa {
+        self.optics.isa
+    }
+
+    /// Threads a frame is split over (1: the calling thread).
+    pub fn threads(&self) -> usize {
+        self.workers.len()
+    }
+
+    fn set_workers(&mut self, threads: usize) {
+        let o = &self.optics;
+        let n_batches = o.batches.len();
+        let groups = threads.min(n_batches).max(1);
+        let per = n_batches.div_ceil(groups);
+        let (m, k_len) = (o.m_max, o.n_pix * o.q);
+        self.workers = (0..n_batches.div_ceil(per))
+            .map(|g| Worker {
+                batches: g * per..((g + 1) * per).min(n_batches),
+                phase: vec![0.0; m * m * LANES],
+                sin: vec![0.0; m * m * LANES],
+                cos: vec![0.0; m * m * LANES],
+                field_re: vec![V8::default(); m * m],
+                field_im: vec![V8::default(); m * m],
+                g_re: vec![V8::default(); m * k_len],
+                g_im: vec![V8::default(); m * k_len],
+                image: vec![[0.0; LANES]; o.n_pix * o.n_pix],
+                pixels: vec![0.0; o.n_pix * o.n_pix],
+                p0: vec![0.0; o.n_pix * o.n_pix],
+            })
+            .collect();
     }
 
     /// Sets each subaperture's 2×2 calibration M_j by least squares over noise-free tilts: for tilt
@@ -562,7 +769,7 @@ impl DiffractiveShackHartmann {
                 for a in [a, -a] {
                     let tilt: Vec<f64> =
                         pupil.positions().iter().map(|r| a * s * r[axis]).collect();
-                    self.run(&tilt, None::<&mut rand_chacha::ChaCha8Rng>, &mut c);
+                    self.run(&tilt, None, &mut c);
                     for j in 0..n {
                         let cj = [c[j], c[n + j]];
                         for r in 0..2 {
@@ -631,7 +838,7 @@ impl DiffractiveShackHartmann {
 
     /// Sub-samples q per detector pixel per side used to integrate the intensity over a pixel.
     pub fn oversampling(&self) -> usize {
-        self.q
+        self.optics.q
     }
 
     /// The calibration of each valid subaperture, in slope order: the 2×2 matrix M_j in radians
@@ -648,9 +855,10 @@ impl DiffractiveShackHartmann {
         &self.spots
     }
 
-    /// Forms, reads out (photon and read noise from `rng`) and centroids one frame of `opd_m`
-    /// (metres of optical path on the valid pupil points, as for [`ShackHartmann::measure`]), writing
-    /// slopes in radians into `slopes`, without allocating. Errors if a length is wrong.
+    /// Forms, reads out (photon and read noise) and centroids one frame of `opd_m` (metres of
+    /// optical path on the valid pupil points, as for [`ShackHartmann::measure`]), writing slopes in
+    /// radians into `slopes`, without allocating. The noise takes one `u64` from `rng` per frame
+    /// (see the [module documentation](self)). Errors if a length is wrong.
     pub fn measure<R: Rng + ?Sized>(
         &mut self,
         opd_m: &[f64],
@@ -658,14 +866,15 @@ impl DiffractiveShackHartmann {
         slopes: &mut [f64],
     ) -> Result<()> {
         self.check(opd_m, slopes)?;
-        self.run(opd_m, Some(rng), slopes);
+        let seed = rng.next_u64();
+        self.run(opd_m, Some(seed), slopes);
         Ok(())
     }
 
     /// As [`DiffractiveShackHartmann::measure`] with neither photon nor read noise: the mean images.
     pub fn measure_noiseless(&mut self, opd_m: &[f64], slopes: &mut [f64]) -> Result<()> {
         self.check(opd_m, slopes)?;
-        self.run(opd_m, None::<&mut rand_chacha::ChaCha8Rng>, slopes);
+        self.run(opd_m, None, slopes);
         Ok(())
     }
 
@@ -687,105 +896,347 @@ impl DiffractiveShackHartmann {
         Ok(())
     }
 
-    /// The frame: per subaperture, image, optional noise, centroid, gain. Lengths are checked.
-    fn run<R: Rng + ?Sized>(&mut self, opd: &[f64], mut rng: Option<&mut R>, slopes: &mut [f64]) {
+    /// The frame: per batch of subapertures, images, optional noise (from the frame's `seed`),
+    /// centroids; then the calibration. Lengths are checked.
+    fn run(&mut self, opd: &[f64], seed: Option<u64>, slopes: &mut [f64]) {
         let n_valid = self.n_valid();
-        let np2 = self.n_pix * self.n_pix;
-        let read_noise = self.lenslets.read_noise_electrons;
-        for j in 0..n_valid {
-            self.form_image(j, opd);
-            let image = &mut self.scratch.image;
-            if let Some(rng) = rng.as_deref_mut() {
-                for v in image.iter_mut() {
-                    let mut e = match Poisson::new(*v) {
-                        Ok(d) => rng.sample(d),
-                        Err(_) => 0.0, // a mean of 0 (or rounding below it): no photons
-                    };
-                    if read_noise > 0.0 {
-                        let z: f64 = rng.sample(StandardNormal);
-                        e += read_noise * z;
-                    }
-                    *v = e;
-                }
+        let optics = &self.optics;
+        let np2 = optics.n_pix * optics.n_pix;
+        match self.workers.as_mut_slice() {
+            [w] => w.run(optics, opd, seed, &mut self.spots, &mut self.centroids),
+            workers => {
+                use rayon::prelude::*;
+                // Every worker but the last has the same number of full batches.
+                let per = (workers[0].batches.len() * LANES).max(1);
+                workers
+                    .par_iter_mut()
+                    .zip(self.spots.par_chunks_mut(per * np2))
+                    .zip(self.centroids.par_chunks_mut(per))
+                    .for_each(|((w, spots), centroids)| w.run(optics, opd, seed, spots, centroids));
             }
-            for (o, &v) in self.spots[j * np2..(j + 1) * np2]
-                .iter_mut()
-                .zip(image.iter())
-            {
-                *o = v as f32;
-            }
-            let [cx, cy] = self.centroider.centroid(image).unwrap_or([0.0, 0.0]);
-            let m = &self.calibration[j];
+        }
+        for (j, (&[cx, cy], m)) in self.centroids.iter().zip(&self.calibration).enumerate() {
             slopes[j] = m[0][0] * cx + m[0][1] * cy;
             slopes[n_valid + j] = m[1][0] * cx + m[1][1] * cy;
         }
     }
+}
 
-    /// The mean image (photo-electrons per pixel) of subaperture `j` into `scratch.image`.
-    fn form_image(&mut self, j: usize, opd: &[f64]) {
-        let [mx, my] = self.sides[j];
-        let k_len = self.n_pix * self.q;
-        let Scratch {
-            field_re,
-            field_im,
-            rows_re,
-            rows_im,
-            line_re,
-            line_im,
-            image,
-        } = &mut self.scratch;
-        let grid = &self.points[self.starts[j]..self.starts[j] + mx * my];
-        for (i, &k) in grid.iter().enumerate() {
-            if k == usize::MAX {
-                field_re[i] = 0.0;
-                field_im[i] = 0.0;
-            } else {
-                let (sin, cos) = (self.wavenumber * opd[k]).sin_cos();
-                field_re[i] = cos;
-                field_im[i] = sin;
-            }
-        }
-        // G[b][u] = Σ_a f[b][a] W[a][u].
-        let (kr, ki) = (&self.kernel_re, &self.kernel_im);
-        for b in 0..my {
-            let (gr, gi) = (
-                &mut rows_re[b * k_len..(b + 1) * k_len],
-                &mut rows_im[b * k_len..(b + 1) * k_len],
-            );
-            gr.fill(0.0);
-            gi.fill(0.0);
-            for a in 0..mx {
-                if grid[b * mx + a] == usize::MAX {
-                    continue;
+impl Worker {
+    /// This worker's batches: images into `spots` and centroids into `centroids`, both starting
+    /// at its first subaperture.
+    fn run(
+        &mut self,
+        o: &Optics,
+        opd: &[f64],
+        seed: Option<u64>,
+        spots: &mut [f32],
+        centroids: &mut [[f64; 2]],
+    ) {
+        let np2 = o.n_pix * o.n_pix;
+        let first = self.batches.start * LANES;
+        for batch in &o.batches[self.batches.clone()] {
+            self.form_images(o, batch, opd);
+            for l in 0..batch.lanes {
+                let j = batch.first + l;
+                let scale = batch.photon_scale[l];
+                for (v, acc) in self.pixels.iter_mut().zip(&self.image) {
+                    *v = scale * acc[l];
                 }
-                let row = a * k_len..(a + 1) * k_len;
-                complex_axpy(
-                    (gr, gi),
-                    (field_re[b * mx + a], field_im[b * mx + a]),
-                    (&kr[row.clone()], &ki[row]),
-                );
+                if let Some(seed) = seed {
+                    // Subaperture j's own stream: the same noise whatever the thread split.
+                    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                    rng.set_stream(j as u64);
+                    o.sampler
+                        .read_out(&mut self.pixels, &mut self.p0, o.read_noise, &mut rng);
+                }
+                let k = j - first;
+                for (s, &v) in spots[k * np2..(k + 1) * np2].iter_mut().zip(&self.pixels) {
+                    *s = v as f32;
+                }
+                centroids[k] = o.centroider.centroid(&self.pixels).unwrap_or([0.0, 0.0]);
             }
         }
-        // E[v][u] = Σ_b W[b][v] G[b][u]; |E|² summed into pixel (v/q, u/q).
-        image.fill(0.0);
-        let scale = self.photon_scale[j];
-        for v in 0..k_len {
-            line_re.fill(0.0);
-            line_im.fill(0.0);
-            for b in 0..my {
-                let row = b * k_len..(b + 1) * k_len;
-                complex_axpy(
-                    (&mut *line_re, &mut *line_im),
-                    (kr[b * k_len + v], ki[b * k_len + v]),
-                    (&rows_re[row.clone()], &rows_im[row]),
-                );
-            }
-            let row = &mut image[(v / self.q) * self.n_pix..(v / self.q + 1) * self.n_pix];
-            for (u, (r, i)) in line_re.iter().zip(line_im.iter()).enumerate() {
-                row[u / self.q] += scale * (r * r + i * i);
+    }
+
+    /// The field of `batch` from `opd`, then its images Σ|E|² per pixel (not yet scaled to
+    /// photo-electrons) into `self.image`.
+    fn form_images(&mut self, o: &Optics, batch: &Batch, opd: &[f64]) {
+        for (ph, &k) in self.phase.iter_mut().zip(&batch.points) {
+            *ph = o.wavenumber * opd[k as usize];
+        }
+        crate::math::sin_cos_into_isa(o.isa, &self.phase, &mut self.sin, &mut self.cos);
+        for (i, (fr, fi)) in self
+            .field_re
+            .iter_mut()
+            .zip(self.field_im.iter_mut())
+            .enumerate()
+        {
+            let r = i * LANES..(i + 1) * LANES;
+            for (((r, im), &c), (&s, &lit)) in
+                fr.0.iter_mut()
+                    .zip(fi.0.iter_mut())
+                    .zip(&self.cos[r.clone()])
+                    .zip(self.sin[r.clone()].iter().zip(&batch.lit[r]))
+            {
+                *r = c as f32 * lit;
+                *im = s as f32 * lit;
             }
         }
-        debug_assert!(self.m_max >= mx.max(my));
+        let k = Kernel {
+            m: o.m_max,
+            k_len: o.n_pix * o.q,
+            n_pix: o.n_pix,
+            q: o.q,
+            w_re: &o.w_re,
+            w_im: &o.w_im,
+        };
+        let s = &mut *self;
+        match o.isa {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Isa::Avx2` and `Isa::Avx512` are only set after `is_x86_feature_detected!`
+            // confirmed avx2 and fma on this CPU (`Isa::detect`, `with_isa`).
+            Isa::Avx2 | Isa::Avx512 => unsafe {
+                mft_avx2(
+                    &k,
+                    &s.field_re,
+                    &s.field_im,
+                    &mut s.g_re,
+                    &mut s.g_im,
+                    &mut s.image,
+                )
+            },
+            _ => mft::<false>(
+                &k,
+                &s.field_re,
+                &s.field_im,
+                &mut s.g_re,
+                &mut s.g_im,
+                &mut s.image,
+            ),
+        }
+    }
+}
+
+/// The matrix Fourier transform's sizes and half kernel (see [`Optics::w_re`]).
+struct Kernel<'a> {
+    m: usize,
+    k_len: usize,
+    n_pix: usize,
+    q: usize,
+    w_re: &'a [f32],
+    w_im: &'a [f32],
+}
+
+/// Sub-samples per block of the transform's inner loops (8 independent accumulators).
+const UB: usize = 2;
+
+/// A batch's lenslet images, lane by lane: E = W_y · f · W_xᵀ in two stages, each using
+/// W_{K−1−u} = conj(W_u) to form two outputs from one half-kernel product, then Σ|E|² per pixel.
+///
+/// Stage 1, G[b][u] = Σ_a f[b][a] W[u][a]: with P = Σ fr wr, Q = Σ fi wi, R = Σ fr wi,
+/// S = Σ fi wr, G[b][u] = (P − Q, R + S) and G[b][K−1−u] = (P + Q, S − R).
+/// Stage 2, E[v][u] = Σ_b W[v][b] G[b][u]: with A = Σ wr Gr, B = Σ wi Gi, C = Σ wr Gi,
+/// D = Σ wi Gr, E[v][u] = (A − B, C + D) and E[K−1−v][u] = (A + B, C − D).
+#[inline(always)]
+fn mft<const FMA: bool>(
+    k: &Kernel<'_>,
+    field_re: &[V8],
+    field_im: &[V8],
+    g_re: &mut [V8],
+    g_im: &mut [V8],
+    image: &mut [[f64; LANES]],
+) {
+    let (m, kl, q, n) = (k.m, k.k_len, k.q, k.n_pix);
+    let half = kl.div_ceil(2);
+    let z = V8::default();
+    for b in 0..m {
+        let (fr, fi) = (&field_re[b * m..(b + 1) * m], &field_im[b * m..(b + 1) * m]);
+        let mut u0 = 0;
+        while u0 < half {
+            let nb = UB.min(half - u0);
+            let (mut p, mut qq, mut r, mut s) = ([z; UB], [z; UB], [z; UB], [z; UB]);
+            for a in 0..m {
+                for i in 0..UB {
+                    let u = (u0 + i).min(half - 1);
+                    let (wr, wi) = (k.w_re[u * m + a], k.w_im[u * m + a]);
+                    p[i] = p[i].madd::<FMA>(wr, fr[a]);
+                    qq[i] = qq[i].madd::<FMA>(wi, fi[a]);
+                    r[i] = r[i].madd::<FMA>(wi, fr[a]);
+                    s[i] = s[i].madd::<FMA>(wr, fi[a]);
+                }
+            }
+            for i in 0..nb {
+                let u = u0 + i;
+                g_re[b * kl + u] = p[i].sub(qq[i]);
+                g_im[b * kl + u] = r[i].add(s[i]);
+                let u2 = kl - 1 - u;
+                if u2 != u {
+                    g_re[b * kl + u2] = p[i].add(qq[i]);
+                    g_im[b * kl + u2] = s[i].sub(r[i]);
+                }
+            }
+            u0 += UB;
+        }
+    }
+    image.fill([0.0; LANES]);
+    for v in 0..half {
+        let v2 = kl - 1 - v;
+        let (row1, row2) = ((v / q) * n, (v2 / q) * n);
+        let (wv_re, wv_im) = (&k.w_re[v * m..(v + 1) * m], &k.w_im[v * m..(v + 1) * m]);
+        let mut u0 = 0;
+        while u0 < kl {
+            let nb = UB.min(kl - u0);
+            let (mut a_, mut b_, mut c_, mut d_) = ([z; UB], [z; UB], [z; UB], [z; UB]);
+            for b in 0..m {
+                let (wr, wi) = (wv_re[b], wv_im[b]);
+                for i in 0..UB {
+                    let u = (u0 + i).min(kl - 1);
+                    let (gr, gi) = (g_re[b * kl + u], g_im[b * kl + u]);
+                    a_[i] = a_[i].madd::<FMA>(wr, gr);
+                    b_[i] = b_[i].madd::<FMA>(wi, gi);
+                    c_[i] = c_[i].madd::<FMA>(wr, gi);
+                    d_[i] = d_[i].madd::<FMA>(wi, gr);
+                }
+            }
+            for i in 0..nb {
+                let col = (u0 + i) / q;
+                V8::add_norm_to(a_[i].sub(b_[i]), c_[i].add(d_[i]), &mut image[row1 + col]);
+                if v2 != v {
+                    V8::add_norm_to(a_[i].add(b_[i]), c_[i].sub(d_[i]), &mut image[row2 + col]);
+                }
+            }
+            u0 += UB;
+        }
+    }
+}
+
+/// The AVX2 + FMA form of [`mft`]: the same sums in the same order, one `__m256` per [`V8`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn mft_avx2(
+    k: &Kernel<'_>,
+    field_re: &[V8],
+    field_im: &[V8],
+    g_re: &mut [V8],
+    g_im: &mut [V8],
+    image: &mut [[f64; LANES]],
+) {
+    use std::arch::x86_64::*;
+    let (m, kl, q, n) = (k.m, k.k_len, k.q, k.n_pix);
+    let half = kl.div_ceil(2);
+    assert!(
+        field_re.len() >= m * m
+            && field_im.len() >= m * m
+            && g_re.len() >= m * kl
+            && g_im.len() >= m * kl
+            && k.w_re.len() >= half * m
+            && k.w_im.len() >= half * m
+            && image.len() >= n * n
+            && (kl - 1) / q < n
+    );
+    // SAFETY (every pointer below): the indices stay within the lengths asserted above; V8 is
+    // 32-byte aligned; `[f64; 8]` is read and written unaligned.
+    unsafe {
+        let ld = |v: *const V8| _mm256_load_ps(v as *const f32);
+        let st = |v: *mut V8, x: __m256| _mm256_store_ps(v as *mut f32, x);
+        let (fr, fi, gr, gi) = (
+            field_re.as_ptr(),
+            field_im.as_ptr(),
+            g_re.as_mut_ptr(),
+            g_im.as_mut_ptr(),
+        );
+        let (wr, wi) = (k.w_re.as_ptr(), k.w_im.as_ptr());
+        for b in 0..m {
+            let mut u0 = 0;
+            while u0 < half {
+                let u1 = (u0 + 1).min(half - 1);
+                let z = _mm256_setzero_ps();
+                let (mut p0, mut q0, mut r0, mut s0) = (z, z, z, z);
+                let (mut p1, mut q1, mut r1, mut s1) = (z, z, z, z);
+                for a in 0..m {
+                    let (xr, xi) = (ld(fr.add(b * m + a)), ld(fi.add(b * m + a)));
+                    let (wr0, wi0) = (
+                        _mm256_broadcast_ss(&*wr.add(u0 * m + a)),
+                        _mm256_broadcast_ss(&*wi.add(u0 * m + a)),
+                    );
+                    let (wr1, wi1) = (
+                        _mm256_broadcast_ss(&*wr.add(u1 * m + a)),
+                        _mm256_broadcast_ss(&*wi.add(u1 * m + a)),
+                    );
+                    p0 = _mm256_fmadd_ps(wr0, xr, p0);
+                    q0 = _mm256_fmadd_ps(wi0, xi, q0);
+                    r0 = _mm256_fmadd_ps(wi0, xr, r0);
+                    s0 = _mm256_fmadd_ps(wr0, xi, s0);
+                    p1 = _mm256_fmadd_ps(wr1, xr, p1);
+                    q1 = _mm256_fmadd_ps(wi1, xi, q1);
+                    r1 = _mm256_fmadd_ps(wi1, xr, r1);
+                    s1 = _mm256_fmadd_ps(wr1, xi, s1);
+                }
+                for (i, (p, qq, r, s)) in [(p0, q0, r0, s0), (p1, q1, r1, s1)]
+                    .into_iter()
+                    .enumerate()
+                    .take(2.min(half - u0))
+                {
+                    let u = u0 + i;
+                    st(gr.add(b * kl + u), _mm256_sub_ps(p, qq));
+                    st(gi.add(b * kl + u), _mm256_add_ps(r, s));
+                    let u2 = kl - 1 - u;
+                    if u2 != u {
+                        st(gr.add(b * kl + u2), _mm256_add_ps(p, qq));
+                        st(gi.add(b * kl + u2), _mm256_sub_ps(s, r));
+                    }
+                }
+                u0 += 2;
+            }
+        }
+        image.fill([0.0; LANES]);
+        let img = image.as_mut_ptr() as *mut f64;
+        let add_norm = |pix: usize, re: __m256, im: __m256| {
+            let e = _mm256_fmadd_ps(re, re, _mm256_mul_ps(im, im));
+            let lo = _mm256_cvtps_pd(_mm256_castps256_ps128(e));
+            let hi = _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(e));
+            let p = img.add(pix * LANES);
+            _mm256_storeu_pd(p, _mm256_add_pd(_mm256_loadu_pd(p), lo));
+            _mm256_storeu_pd(p.add(4), _mm256_add_pd(_mm256_loadu_pd(p.add(4)), hi));
+        };
+        for v in 0..half {
+            let v2 = kl - 1 - v;
+            let (row1, row2) = ((v / q) * n, (v2 / q) * n);
+            let mut u0 = 0;
+            while u0 < kl {
+                let u1 = (u0 + 1).min(kl - 1);
+                let z = _mm256_setzero_ps();
+                let (mut a0, mut b0, mut c0, mut d0) = (z, z, z, z);
+                let (mut a1, mut b1, mut c1, mut d1) = (z, z, z, z);
+                for b in 0..m {
+                    let wvr = _mm256_broadcast_ss(&*wr.add(v * m + b));
+                    let wvi = _mm256_broadcast_ss(&*wi.add(v * m + b));
+                    let (xr0, xi0) = (ld(gr.add(b * kl + u0)), ld(gi.add(b * kl + u0)));
+                    let (xr1, xi1) = (ld(gr.add(b * kl + u1)), ld(gi.add(b * kl + u1)));
+                    a0 = _mm256_fmadd_ps(wvr, xr0, a0);
+                    b0 = _mm256_fmadd_ps(wvi, xi0, b0);
+                    c0 = _mm256_fmadd_ps(wvr, xi0, c0);
+                    d0 = _mm256_fmadd_ps(wvi, xr0, d0);
+                    a1 = _mm256_fmadd_ps(wvr, xr1, a1);
+                    b1 = _mm256_fmadd_ps(wvi, xi1, b1);
+                    c1 = _mm256_fmadd_ps(wvr, xi1, c1);
+                    d1 = _mm256_fmadd_ps(wvi, xr1, d1);
+                }
+                for (i, (a, bb, c, d)) in [(a0, b0, c0, d0), (a1, b1, c1, d1)]
+                    .into_iter()
+                    .enumerate()
+                    .take(2.min(kl - u0))
+                {
+                    let col = (u0 + i) / q;
+                    add_norm(row1 + col, _mm256_sub_ps(a, bb), _mm256_add_ps(c, d));
+                    if v2 != v {
+                        add_norm(row2 + col, _mm256_add_ps(a, bb), _mm256_sub_ps(c, d));
+                    }
+                }
+                u0 += 2;
+            }
+        }
     }
 }
 
@@ -857,20 +1308,6 @@ impl Centroider {
             }
         }
         (sum > 0.0 && sum.is_finite()).then(|| [sx / sum, sy / sum])
-    }
-}
-
-/// acc += a·x for a complex scalar a and complex vectors acc, x held as (re, im) slices: the
-/// inner step of both stages of the lenslet's matrix Fourier transform.
-#[inline]
-fn complex_axpy(
-    (acc_re, acc_im): (&mut [f64], &mut [f64]),
-    (ar, ai): (f64, f64),
-    (xr, xi): (&[f64], &[f64]),
-) {
-    for (((cr, ci), &r), &i) in acc_re.iter_mut().zip(acc_im.iter_mut()).zip(xr).zip(xi) {
-        *cr += ar * r - ai * i;
-        *ci += ar * i + ai * r;
     }
 }
 
@@ -1207,6 +1644,164 @@ mod tests {
             .iter()
             .map(|q| tx * q[0] + ty * q[1])
             .collect()
+    }
+
+    /// The mean image of subaperture `j` by the two-stage f64 matrix Fourier transform of the
+    /// sensor before it was batched in f32 (libm's sin_cos, the full kernel, no symmetry used):
+    /// the reference the fast images are checked against.
+    fn reference_image(wfs: &DiffractiveShackHartmann, j: usize, opd: &[f64]) -> Vec<f64> {
+        let o = &wfs.optics;
+        let [mx, my] = wfs.sides[j];
+        let (n_pix, q) = (o.n_pix, o.q);
+        let k_len = n_pix * q;
+        let kernel = |k: usize, u: usize| {
+            let arg = -o.phase_step * k as f64 * (u as f64 + 0.5 - k_len as f64 / 2.0);
+            (arg.cos(), arg.sin())
+        };
+        // The subaperture's pupil points, as the batch holds them (None where dark).
+        let batch = &o.batches[j / LANES];
+        let m = o.m_max;
+        let grid: Vec<Option<u32>> = (0..my)
+            .flat_map(|b| (0..mx).map(move |a| (b * m + a) * LANES + j % LANES))
+            .map(|i| (batch.lit[i] == 1.0).then_some(batch.points[i]))
+            .collect();
+        let field: Vec<(f64, f64)> = grid
+            .iter()
+            .map(|&k| {
+                if let Some(k) = k {
+                    let (s, c) = (o.wavenumber * opd[k as usize]).sin_cos();
+                    (c, s)
+                } else {
+                    (0.0, 0.0)
+                }
+            })
+            .collect();
+        let scale = o.batches[j / LANES].photon_scale[j % LANES];
+        let mut image = vec![0.0; n_pix * n_pix];
+        for v in 0..k_len {
+            for u in 0..k_len {
+                let (mut er, mut ei) = (0.0, 0.0);
+                for b in 0..my {
+                    for a in 0..mx {
+                        let (fr, fi) = field[b * mx + a];
+                        let (xr, xi) = kernel(a, u);
+                        let (yr, yi) = kernel(b, v);
+                        // f · W_x · W_y
+                        let (tr, ti) = (fr * xr - fi * xi, fr * xi + fi * xr);
+                        er += tr * yr - ti * yi;
+                        ei += tr * yi + ti * yr;
+                    }
+                }
+                image[(v / q) * n_pix + u / q] += scale * (er * er + ei * ei);
+            }
+        }
+        image
+    }
+
+    /// A smooth aberration of a few radians across the pupil, with a piston of many waves (the
+    /// phase wraps), to exercise the sines' reduction.
+    fn aberration(pupil: &Pupil) -> Vec<f64> {
+        pupil
+            .positions()
+            .iter()
+            .map(|q| {
+                3e-5 + 2e-7
+                    * ((1.3 * q[0]).sin() + (2.1 * q[1]).cos() + 0.3 * (5.0 * q[0] * q[1]).sin())
+            })
+            .collect()
+    }
+
+    #[test]
+    fn fast_images_equal_the_f64_matrix_fourier_transform() {
+        // Partial subapertures of several sizes (a 60-point pupil on 7 subapertures: sides 8 and
+        // 9), odd and even sub-sample counts, both instruction sets.
+        for (n, n_sub, n_pix, pixels_per_lod) in [(64, 8, 8, 2.0), (60, 7, 5, 1.5), (32, 4, 6, 1.0)]
+        {
+            let pupil = Pupil::new(n, 3.0, 0.2, None).unwrap();
+            let geo = ShackHartmann::new(&pupil, n_sub, 0.3).unwrap();
+            let d = geo.subaperture_size();
+            let l = Lenslets {
+                pixel_scale_rad: LAMBDA / (pixels_per_lod * d),
+                ..nyquist(n_pix, 1e4, 0.0, Centroid::CenterOfGravity)(d)
+            };
+            let opd = aberration(&pupil);
+            let mut isas = vec![Isa::Baseline];
+            if Isa::detect() != Isa::Baseline {
+                isas.push(Isa::Avx2);
+            }
+            for isa in isas {
+                let mut wfs = DiffractiveShackHartmann::new(&geo, &pupil, l)
+                    .unwrap()
+                    .with_isa(isa)
+                    .unwrap();
+                let mut s = vec![0.0; wfs.n_slopes()];
+                wfs.measure_noiseless(&opd, &mut s).unwrap();
+                let np2 = n_pix * n_pix;
+                let mut worst: f64 = 0.0;
+                for j in 0..wfs.n_valid() {
+                    let reference = reference_image(&wfs, j, &opd);
+                    let peak = reference.iter().fold(0.0f64, |a, &b| a.max(b));
+                    let fast = &wfs.spots()[j * np2..(j + 1) * np2];
+                    for (a, &b) in fast.iter().zip(&reference) {
+                        worst = worst.max((*a as f64 - b).abs() / peak);
+                    }
+                }
+                println!(
+                    "{n} points, {n_sub}×{n_sub}, {n_pix} pixels of λ/({pixels_per_lod} d), q = {}, {}: \
+                     largest |fast − f64 reference| = {worst:.2e} of the subaperture's peak pixel",
+                    wfs.oversampling(),
+                    isa.name()
+                );
+                // f32 spots (2⁻²⁴ relative) and an f32 transform of ≤ 81 points.
+                assert!(worst < 2e-6, "{isa:?}: {worst}");
+            }
+        }
+    }
+
+    #[test]
+    fn frames_are_the_same_for_any_thread_count() {
+        let (pupil, geo, wfs) = sensor(
+            64,
+            8,
+            0.2,
+            0.5,
+            nyquist(8, 500.0, 3.0, Centroid::CenterOfGravity),
+        );
+        let opd = aberration(&pupil);
+        let _ = geo;
+        let frames = |threads: usize| {
+            let mut wfs = wfs.clone().with_threads(threads);
+            assert_eq!(wfs.threads(), threads.min(wfs.n_valid().div_ceil(LANES)));
+            let mut rng = ChaCha8Rng::seed_from_u64(3);
+            let mut s = vec![0.0; wfs.n_slopes()];
+            let mut all = Vec::new();
+            for _ in 0..3 {
+                wfs.measure(&opd, &mut rng, &mut s).unwrap();
+                all.extend_from_slice(&s);
+                all.extend(wfs.spots().iter().map(|&v| v as f64));
+            }
+            all
+        };
+        let one = frames(1);
+        for threads in [2, 3, 5, 100] {
+            assert!(one == frames(threads), "{threads} threads");
+        }
+    }
+
+    #[test]
+    fn an_unsupported_instruction_set_is_an_error() {
+        let (_, _, wfs) = sensor(
+            32,
+            4,
+            0.0,
+            0.5,
+            nyquist(6, 100.0, 0.0, Centroid::CenterOfGravity),
+        );
+        assert_eq!(wfs.isa(), Isa::detect());
+        if Isa::detect() != Isa::Avx512 {
+            let e = wfs.with_isa(Isa::Avx512).unwrap_err().to_string();
+            assert!(e.contains("supports at most"), "{e}");
+        }
     }
 
     #[test]

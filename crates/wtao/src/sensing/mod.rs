@@ -7,5 +7,6 @@
 
 pub mod calibration;
 pub mod diffractive;
+mod poisson;
 pub mod reconstructor;
 pub mod shack_hartmann;

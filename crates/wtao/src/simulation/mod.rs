@@ -618,7 +618,10 @@ impl<'d> Simulation<'d> {
         let woofer_pinv = design.woofer_modes.a_pinv()?.to_owned();
         let diffractive = options
             .lenslets
-            .map(|l| DiffractiveShackHartmann::new(&design.sensor, pupil, l))
+            .map(|l| {
+                DiffractiveShackHartmann::new(&design.sensor, pupil, l)
+                    .map(|w| w.with_threads(options.threads))
+            })
             .transpose()?;
         let n = pupil.n_valid();
         let settled = options.frames - options.settle_frames;
