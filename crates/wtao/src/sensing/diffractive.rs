@@ -33,7 +33,8 @@
 //! half is the conjugate of its first, and each stage forms two outputs from one half-kernel
 //! product (half the multiply-adds). |E|² is summed into pixels in f64, so a centrosymmetric field
 //! gives a centrosymmetric image to f64 rounding. The images agree with a direct f64 transform
-//! within 2·10⁻⁶ of each subaperture's peak pixel (tested; f32 storage alone is 6·10⁻⁸).
+//! (libm phases) within 1.1–1.7·10⁻⁷ of each subaperture's peak pixel, both instruction sets
+//! (tested to 2·10⁻⁶; the f32 spot storage alone rounds at 6·10⁻⁸).
 //!
 //! **Detector.** Each lenslet has an n × n block of detector pixels of angular size s
 //! ([`Lenslets::pixel_scale_rad`]), centred on its axis: pixel i spans
@@ -419,8 +420,10 @@ pub struct DiffractiveShackHartmann {
     calibration: Vec<[[f64; 2]; 2]>,
     /// What every worker reads: geometry, kernel, batches, the Poisson sampler, the centroider.
     optics: Optics,
-    /// One per thread, each with its own scratch and a contiguous run of batches.
+    /// With several threads four per thread (one alone), each with its own scratch and a
+    /// contiguous run of batches.
     workers: Vec<Worker>,
+    threads: usize,
     /// The last frame's images, n_valid × n × n, photo-electrons, slope order, row-major (y outer).
     spots: Vec<f32>,
     /// The last frame's centroids (pixels), per valid subaperture.
@@ -680,6 +683,7 @@ impl DiffractiveShackHartmann {
             sides,
             calibration: vec![[[s, 0.0], [0.0, s]]; n_valid],
             workers: Vec::new(),
+            threads: 1,
             optics,
             spots: vec![0.0; n_valid * n_pix * n_pix],
             centroids: vec![[0.0; 2]; n_valid],
@@ -723,15 +727,20 @@ impl DiffractiveShackHartmann {
         self.optics.isa
     }
 
-    /// Threads a frame is split over (1: the calling thread).
+    /// Threads a frame is split over (1: the calling thread), as given to
+    /// [`DiffractiveShackHartmann::with_threads`].
     pub fn threads(&self) -> usize {
-        self.workers.len()
+        self.threads
     }
 
     fn set_workers(&mut self, threads: usize) {
         let o = &self.optics;
         let n_batches = o.batches.len();
-        let groups = threads.min(n_batches).max(1);
+        // With several threads, four runs of batches per thread, so that a thread that wakes late
+        // (rayon's sleeping workers, a loaded machine) still finds work to steal.
+        self.threads = threads;
+        let groups = if threads > 1 { 4 * threads } else { 1 };
+        let groups = groups.min(n_batches).max(1);
         let per = n_batches.div_ceil(groups);
         let (m, k_len) = (o.m_max, o.n_pix * o.q);
         self.workers = (0..n_batches.div_ceil(per))
@@ -1771,7 +1780,7 @@ mod tests {
         let _ = geo;
         let frames = |threads: usize| {
             let mut wfs = wfs.clone().with_threads(threads);
-            assert_eq!(wfs.threads(), threads.min(wfs.n_valid().div_ceil(LANES)));
+            assert_eq!(wfs.threads(), threads);
             let mut rng = ChaCha8Rng::seed_from_u64(3);
             let mut s = vec![0.0; wfs.n_slopes()];
             let mut all = Vec::new();
