@@ -119,8 +119,7 @@ pub(crate) fn sin_cos_into_isa(
         _ => sin_cos_kernel::<false>(x, sin, cos),
     }
     for ((&x, s), c) in x.iter().zip(sin.iter_mut()).zip(cos.iter_mut()) {
-        // `!(a <= b)` is also true for NaN.
-        if !(x.abs() <= SIN_COS_LIMIT) {
+        if x.abs() > SIN_COS_LIMIT || x.is_nan() {
             (*s, *c) = x.sin_cos();
         }
     }
@@ -135,6 +134,7 @@ unsafe fn sin_cos_avx2(x: &[f64], sin: &mut [f64], cos: &mut [f64]) {
 /// The branch-free body of [`sin_cos_into`]: a plain `a * b + c`, fused only where the caller was
 /// compiled with FMA (never the libm `fma` fallback).
 #[inline(always)]
+#[allow(clippy::excessive_precision)] // fdlibm's constants, digit for digit as published
 fn sin_cos_kernel<const FMA: bool>(x: &[f64], sin: &mut [f64], cos: &mut [f64]) {
     #[inline(always)]
     fn madd<const FMA: bool>(a: f64, b: f64, c: f64) -> f64 {

@@ -538,8 +538,8 @@ impl V8 {
     /// Adds re² + im² (in f32), widened, to `acc`.
     #[inline(always)]
     fn add_norm_to(re: V8, im: V8, acc: &mut [f64; LANES]) {
-        for l in 0..LANES {
-            acc[l] += (re.0[l] * re.0[l] + im.0[l] * im.0[l]) as f64;
+        for ((a, &r), &i) in acc.iter_mut().zip(&re.0).zip(&im.0) {
+            *a += (r * r + i * i) as f64;
         }
     }
 }

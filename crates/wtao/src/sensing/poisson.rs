@@ -102,7 +102,7 @@ impl PoissonSampler {
     /// One Poisson(λ) variate; `p0` is e^−λ where λ < 10 (unused above).
     #[inline]
     fn sample_with<R: Rng + ?Sized>(&self, lambda: f64, p0: f64, rng: &mut R) -> f64 {
-        if !(lambda > 0.0) {
+        if lambda.is_nan() || lambda <= 0.0 {
             0.0
         } else if lambda < PTRS_FROM {
             self.inversion(lambda, p0, rng)
@@ -167,6 +167,8 @@ impl PoissonSampler {
 /// whole image in one branch-free loop. 2^n e^r with n = round(x / ln 2), r = x − n ln 2
 /// (|r| ≤ ln 2 / 2, a two-part ln 2) and e^r by its Taylor series to r¹³ (remainder < 5e-18):
 /// within 3e-16 relative of libm's `exp` (tested).
+#[allow(clippy::excessive_precision)] // fdlibm's split of ln 2, digit for digit
+#[allow(clippy::manual_clamp)] // max then min, not clamp: a NaN mean maps to 0, not NaN
 fn exp_neg_into(lambda: &[f64], out: &mut [f64]) {
     /// 1/k!, k = 0 … 13.
     const INV_FACTORIAL: [f64; 14] = {
