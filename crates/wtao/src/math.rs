@@ -86,9 +86,6 @@ pub fn grid_indices(
 /// libm's `f64::sin_cos` for |x| ≤ 2¹⁹ π/2 ≈ 8.2e5 (measured in `sin_cos_into_matches_libm`);
 /// larger or non-finite arguments are passed to libm element by element (so they cost more but
 /// are as exact, NaN and ±∞ giving NaN).
-// Not called yet outside the tests (the diffractive sensor picks its instruction set with
-// `sin_cos_into_isa`); kept as the general entry point for the PSF.
-#[cfg_attr(not(test), allow(dead_code))]
 pub(crate) fn sin_cos_into(x: &[f64], sin: &mut [f64], cos: &mut [f64]) {
     sin_cos_into_isa(crate::rtc::kernel::Isa::detect(), x, sin, cos);
 }

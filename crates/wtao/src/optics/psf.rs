@@ -29,6 +29,7 @@ use std::sync::Arc;
 use rustfft::num_complex::Complex64;
 use rustfft::{Fft, FftPlanner};
 
+use crate::math::sin_cos_into;
 use crate::optics::pupil::Pupil;
 use crate::{Error, Result};
 
@@ -48,6 +49,10 @@ pub struct Imager {
     /// The field transformed along x, transposed: M rows of M (y fastest).
     columns: Vec<Complex64>,
     scratch: Vec<Complex64>,
+    /// Per valid point: the phase k e, then its sine and cosine.
+    phase: Vec<f64>,
+    sin: Vec<f64>,
+    cos: Vec<f64>,
     /// Σ |FFT|² of the frames, transposed (y fastest), unnormalised.
     sum: Vec<f64>,
     frames: usize,
@@ -97,6 +102,9 @@ impl Imager {
             field: vec![Complex64::ZERO; n * m],
             columns: vec![Complex64::ZERO; m * m],
             scratch,
+            phase: vec![0.0; pupil.n_valid()],
+            sin: vec![0.0; pupil.n_valid()],
+            cos: vec![0.0; pupil.n_valid()],
             sum: vec![0.0; m * m],
             frames: 0,
             peak: (pupil.n_valid() as f64).powi(2),
@@ -136,9 +144,12 @@ impl Imager {
         let (n, m) = (self.n, self.m);
         self.field.fill(Complex64::ZERO);
         let k = 2.0 * std::f64::consts::PI / self.wavelength;
-        for (&g, &e) in self.valid.iter().zip(opd) {
+        for (p, &e) in self.phase.iter_mut().zip(opd) {
+            *p = k * e;
+        }
+        sin_cos_into(&self.phase, &mut self.sin, &mut self.cos);
+        for ((&g, &s), &c) in self.valid.iter().zip(&self.sin).zip(&self.cos) {
             let (iy, ix) = (g / n, g % n);
-            let (s, c) = (k * e).sin_cos();
             self.field[iy * m + ix] = Complex64::new(c, s);
         }
         // Rows: only the first n hold the pupil; the others transform to zero.
@@ -175,6 +186,9 @@ impl Imager {
             field: vec![Complex64::ZERO; self.n * self.m],
             columns: vec![Complex64::ZERO; self.m * self.m],
             scratch: self.scratch.clone(),
+            phase: self.phase.clone(),
+            sin: self.sin.clone(),
+            cos: self.cos.clone(),
             sum: vec![0.0; self.m * self.m],
             frames: 0,
             valid: self.valid.clone(),
