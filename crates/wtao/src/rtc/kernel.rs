@@ -101,6 +101,23 @@ impl Isa {
         Isa::Baseline
     }
 
+    /// `self` if this CPU has it (`Isa::Baseline` always), else an error naming `what`.
+    pub fn supported(self, what: &str) -> Result<Isa> {
+        let ok = match self {
+            Isa::Baseline => true,
+            Isa::Avx2 => Isa::detect() != Isa::Baseline,
+            Isa::Avx512 => Isa::detect() == Isa::Avx512,
+        };
+        if !ok {
+            return Err(Error::invalid(
+                what,
+                self.name(),
+                format!("this CPU supports at most {}", Isa::detect().name()),
+            ));
+        }
+        Ok(self)
+    }
+
     /// The name used in reports.
     pub fn name(self) -> &'static str {
         match self {
@@ -215,19 +232,7 @@ impl PackedMatrix {
 
     /// Forces an instruction set (for tests and benchmarks); refused if the CPU lacks it.
     pub fn with_isa(mut self, isa: Isa) -> Result<Self> {
-        let ok = match isa {
-            Isa::Baseline => true,
-            Isa::Avx2 => Isa::detect() != Isa::Baseline,
-            Isa::Avx512 => Isa::detect() == Isa::Avx512,
-        };
-        if !ok {
-            return Err(Error::invalid(
-                "instruction set",
-                isa.name(),
-                format!("this CPU supports at most {}", Isa::detect().name()),
-            ));
-        }
-        self.isa = isa;
+        self.isa = isa.supported("instruction set")?;
         Ok(self)
     }
 

@@ -706,19 +706,7 @@ impl DiffractiveShackHartmann {
     /// multiply-add) always works; AVX-512 runs the AVX2 code. The images of two instruction sets
     /// differ by f32 rounding (a few 1e-7 of the peak).
     pub fn with_isa(mut self, isa: Isa) -> Result<DiffractiveShackHartmann> {
-        let ok = match isa {
-            Isa::Baseline => true,
-            Isa::Avx2 => Isa::detect() != Isa::Baseline,
-            Isa::Avx512 => Isa::detect() == Isa::Avx512,
-        };
-        if !ok {
-            return Err(Error::invalid(
-                "diffractive sensor instruction set",
-                isa.name(),
-                format!("this CPU supports at most {}", Isa::detect().name()),
-            ));
-        }
-        self.optics.isa = isa;
+        self.optics.isa = isa.supported("diffractive sensor instruction set")?;
         Ok(self)
     }
 
