@@ -143,16 +143,16 @@ def geometric_sh(aperture_2d, n_sub, pixel):
     return g, nv
 
 
-def interaction_matrix(dm, sensor, amp=1e-7):
-    """Push-pull pokes of each actuator: slopes of the mirror's OPD (2x surface) per metre."""
-    m = np.zeros((sensor.shape[0], dm.num_actuators))
+def interaction_matrix(dm, n_slopes, measure, amp):
+    """Push-pull pokes of each actuator: `measure(opd)` of the mirror's OPD (2x surface) per metre."""
+    m = np.zeros((n_slopes, dm.num_actuators))
     for i in range(dm.num_actuators):
         a = np.zeros(dm.num_actuators)
         a[i] = amp
         dm.actuators = a
-        plus = sensor @ (2 * np.asarray(dm.surface))
+        plus = measure(2 * np.asarray(dm.surface))
         dm.actuators = -a
-        minus = sensor @ (2 * np.asarray(dm.surface))
+        minus = measure(2 * np.asarray(dm.surface))
         m[:, i] = (plus - minus) / (2 * amp)
     dm.flatten()
     return m
@@ -219,20 +219,6 @@ class DiffractiveSH:
         return (2 * self.n_valid, None)
 
 
-def interaction_matrix_diffractive(dm, sensor, amp=2e-8):
-    m = np.zeros((sensor.shape[0], dm.num_actuators))
-    for i in range(dm.num_actuators):
-        a = np.zeros(dm.num_actuators)
-        a[i] = amp
-        dm.actuators = a
-        plus = sensor.measure(-2 * np.asarray(dm.surface), noise=False)
-        dm.actuators = -a
-        minus = sensor.measure(-2 * np.asarray(dm.surface), noise=False)
-        m[:, i] = (plus - minus) / (2 * amp)
-    dm.flatten()
-    return m
-
-
 def build(seed, interpolation=True, diffractive=False):
     pupil_grid = make_pupil_grid(N_PUPIL, D)
     aperture = make_obstructed_circular_aperture(D, OBSTRUCTION)(pupil_grid)
@@ -249,12 +235,14 @@ def build(seed, interpolation=True, diffractive=False):
     if diffractive:
         sensor = DiffractiveSH(pupil_grid, aperture, np.random.default_rng(seed))
         n_valid = sensor.n_valid
-        im_w = interaction_matrix_diffractive(woofer, sensor)
-        im_t = interaction_matrix_diffractive(tweeter, sensor)
+        # The diffractive sensor's sign convention takes the negated OPD.
+        measure = lambda opd: sensor.measure(-opd, noise=False)  # noqa: E731
+        im_w = interaction_matrix(woofer, sensor.shape[0], measure, 2e-8)
+        im_t = interaction_matrix(tweeter, sensor.shape[0], measure, 2e-8)
     else:
         sensor, n_valid = geometric_sh(np.asarray(aperture).reshape(N_PUPIL, N_PUPIL), N_SUB, pixel)
-        im_w = interaction_matrix(woofer, sensor)
-        im_t = interaction_matrix(tweeter, sensor)
+        im_w = interaction_matrix(woofer, sensor.shape[0], lambda opd: sensor @ opd, 1e-7)
+        im_t = interaction_matrix(tweeter, sensor.shape[0], lambda opd: sensor @ opd, 1e-7)
     r_w = truncated_pinv(im_w, im_w.shape[1])  # 52 x 392
     r_t = truncated_pinv(im_t, N_MODES_TWEETER)  # 1024 x 392, 196 modes
     # Static split: the woofer takes its own slope space, the tweeter the rest.
