@@ -506,7 +506,8 @@ pub struct Simulation<'d> {
     woofer: Vec<f64>,
     /// The crossover state v_k, in f64 (for the fighting amplitude).
     filter: Vec<f64>,
-    /// The commands' shared-mode coefficients (for the fighting amplitude).
+    /// The commands' shared-mode coefficients (the fighting amplitude, and the modal plant's
+    /// input).
     cmd_w: Vec<f64>,
     cmd_t: Vec<f64>,
     /// The plant again, on the commands' shared-mode coefficients: the plant is the same linear
@@ -829,12 +830,11 @@ impl<'d> Simulation<'d> {
         ) {
             return 0.0; // one mirror or none: nothing to fight
         }
-        let (cmd_w, cmd_t) = (&self.cmd_w, &self.cmd_t);
         let g = self.controller.gains();
         let (alpha, gamma) = (g.alpha, g.gamma_tweeter);
         let v = &self.filter;
         let f = |j: usize| -> f64 {
-            let (t, w) = (cmd_t[j], cmd_w[j]);
+            let (t, w) = (self.cmd_t[j], self.cmd_w[j]);
             match self.options.strategy {
                 Strategy::WooferTweeter => {
                     ((alpha - gamma) * t + (gamma - 1.0) * w + v[j]) / (2.0 * gamma - alpha - 1.0)
@@ -844,7 +844,10 @@ impl<'d> Simulation<'d> {
                 Strategy::TweeterOnly | Strategy::OpenLoop => 0.0,
             }
         };
-        (0..cmd_w.len()).map(|j| f(j).powi(2)).sum::<f64>().sqrt()
+        (0..self.cmd_w.len())
+            .map(|j| f(j).powi(2))
+            .sum::<f64>()
+            .sqrt()
     }
 
     /// Runs every frame, calling `each` after each one (for telemetry and progress; it may stop
