@@ -271,6 +271,21 @@ fn mul_par(a: MatRef<'_, f64>, b: MatRef<'_, f64>, threshold: f64) -> Mat<f64> {
     out
 }
 
+/// `A B` for an `A` with zero rows (a mode space's unlit actuators): only the others are
+/// multiplied.
+fn mul_lit_rows(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
+    let rows = nonzero_rows(a);
+    let a_lit = Mat::<f64>::from_fn(rows.len(), a.ncols(), |r, j| a[(rows[r], j)]);
+    let p = mul(a_lit.as_ref(), b);
+    let mut out = Mat::<f64>::zeros(a.nrows(), b.ncols());
+    for (r, &i) in rows.iter().enumerate() {
+        for j in 0..b.ncols() {
+            out[(i, j)] = p[(r, j)];
+        }
+    }
+    out
+}
+
 /// `S X` for a sparse `S`.
 fn sparse_mul(s: SparseColMatRef<'_, usize, f64>, x: MatRef<'_, f64>) -> Mat<f64> {
     let mut out = Mat::zeros(s.nrows(), x.ncols());
@@ -327,19 +342,24 @@ fn nonzero_rows(a: MatRef<'_, f64>) -> Vec<usize> {
 
 /// `Aᵀ G A` for a symmetric sparse `G` (actuators²): the lower triangle by one product (half
 /// the multiply-adds of the full one), mirrored.
+/// Only the rows where `A` is not zero (the lit actuators) enter the product.
 fn influence_gram(a: MatRef<'_, f64>, g: SparseColMatRef<'_, usize, f64>) -> Mat<f64> {
     use faer::linalg::matmul::triangular::{self, BlockStructure};
     let ga = sparse_mul(g, a);
+    let rows = nonzero_rows(a);
     let n = a.ncols();
+    let a_lit = Mat::<f64>::from_fn(rows.len(), n, |r, j| a[(rows[r], j)]);
+    let ga_lit = Mat::<f64>::from_fn(rows.len(), n, |r, j| ga[(rows[r], j)]);
+    drop(ga);
     let mut out = Mat::<f64>::zeros(n, n);
-    let work = a.nrows() as f64 * n as f64 * n as f64 / 2.0;
+    let work = rows.len() as f64 * n as f64 * n as f64 / 2.0;
     triangular::matmul(
         out.as_mut(),
         BlockStructure::TriangularLower,
         Accum::Replace,
-        a.transpose(),
+        a_lit.transpose(),
         BlockStructure::Rectangular,
-        ga.as_ref(),
+        ga_lit.as_ref(),
         BlockStructure::Rectangular,
         1.0,
         par_for(work),
@@ -671,7 +691,7 @@ fn fit_into(
             if t > 0.0 { e / t } else { 0.0 }
         })
         .collect();
-    let a = mul(space.a.as_ref(), c.as_ref());
+    let a = mul_lit_rows(space.a.as_ref(), c.as_ref());
     ModeBasis::build(kind, a, targets, w.clone(), values, fit_errors, false)
 }
 
@@ -909,8 +929,10 @@ pub struct SharedModes {
 ///   without their piston-like one (see [`ModeBasis::subset`]).
 ///
 /// Cost: the Gram–Schmidt runs in the tweeter space's coordinates (vectors of its `n_s`
-/// modes, where the pupil inner product is the dot product), `O(n_s n_t²)` in blocked matrix
-/// products, followed by one Cholesky-QR pass that restores exact orthonormality. With a
+/// modes, where the pupil inner product is the dot product): the woofer's fits and the
+/// excluded functions by blocked CGS2, the natural modes by a Cholesky factorisation of their
+/// Gram matrix (`O(n_t³)` in matrix products, see `natural_by_cholesky`), followed by one
+/// Cholesky-QR pass that restores exact orthonormality. With a
 /// tweeter space built from a sparse influence matrix (the design's case) every pupil inner
 /// product runs in actuator space with `Rᵀ W R`, `O(m n_t²)` for `m` actuators, and the pupil
 /// maps `R A` are formed only for the woofer's `n_w` modes; no points × `n_t` product is made.
@@ -950,6 +972,29 @@ pub fn shared_modes_excluding(
     n_tweeter: usize,
     exclude: Option<MatRef<'_, f64>>,
     exclude_own: Option<MatRef<'_, f64>>,
+) -> Result<SharedModes> {
+    shared_modes_with(
+        woofer_modes,
+        woofer_space,
+        tweeter_space,
+        n_tweeter,
+        exclude,
+        exclude_own,
+        true,
+    )
+}
+
+/// [`shared_modes_excluding`], its natural-mode candidates orthogonalised by
+/// [`natural_by_cholesky`] (`by_cholesky`) or, like the others, by the blocked CGS2 loop (the
+/// reference the tests compare it with).
+fn shared_modes_with(
+    woofer_modes: &ModeBasis,
+    woofer_space: &ModeBasis,
+    tweeter_space: &ModeBasis,
+    n_tweeter: usize,
+    exclude: Option<MatRef<'_, f64>>,
+    exclude_own: Option<MatRef<'_, f64>>,
+    by_cholesky: bool,
 ) -> Result<SharedModes> {
     same_pupil(woofer_modes, tweeter_space)?;
     same_pupil(woofer_space, tweeter_space)?;
@@ -1033,9 +1078,10 @@ pub fn shared_modes_excluding(
             0.0
         }
     };
+    let loop_end = if by_cholesky { nat0 } else { n_cand };
     let mut start = 0;
-    'blocks: while start < n_cand && n_kept < n_tweeter {
-        let b = GS_BLOCK.min(n_cand - start);
+    'blocks: while start < loop_end && n_kept < n_tweeter {
+        let b = GS_BLOCK.min(loop_end - start);
         let mut v = Mat::from_fn(n_s, b, |i, j| candidate(start + j, i));
         if k > 0 {
             for _ in 0..2 {
@@ -1093,6 +1139,16 @@ pub fn shared_modes_excluding(
         }
         start += b;
     }
+    if by_cholesky && n_kept < n_tweeter {
+        let (picked, xn) = natural_by_cholesky(x.subcols(0, k), n_tweeter - n_kept);
+        for (a, &j) in picked.iter().enumerate() {
+            x.col_mut(k).copy_from(xn.col(a));
+            kept.push(true);
+            origin.push((n_w + j) as f64);
+            n_kept += 1;
+            k += 1;
+        }
+    }
     if n_kept < n_tweeter {
         return Err(Error::invalid(
             "n_tweeter",
@@ -1103,7 +1159,7 @@ pub fn shared_modes_excluding(
     let columns: Vec<usize> = (0..k).filter(|&j| kept[j]).collect();
     let xk = Mat::from_fn(n_s, n_tweeter, |i, j| x[(i, columns[j])]);
     let xk = xk.as_ref();
-    let qa = mul(tweeter_space.a.as_ref(), xk);
+    let qa = mul_lit_rows(tweeter_space.a.as_ref(), xk);
     let samples = match &tweeter_space.samples {
         Samples::Dense(m) => Samples::Dense(mul(m.as_ref(), xk)),
         Samples::Influence { r, gram, .. } => Samples::influence(r, gram),
@@ -1158,6 +1214,132 @@ pub fn shared_modes_excluding(
         as_built,
         tweeter_fit_errors,
     })
+}
+
+/// The Gram–Schmidt of the natural-mode candidates, the unit vectors `e_j` of the space's
+/// coordinates, after the orthonormal vectors `Q` (`n_s × k₀`) already accepted: at most
+/// `want` orthonormal vectors and the candidates `j` they came from, in order.
+///
+/// The candidates' parts outside `Q` are `P e_j` with `P = I − QQᵀ`, and their Gram matrix is
+/// `G = I − Q_m Q_mᵀ` (`Q_m` the first `m` rows of `Q`): its Cholesky factor, dropping each
+/// candidate whose pivot (squared residual norm) is at most `GS_DROP²`, is the Gram–Schmidt's
+/// triangle, and the vectors are `(E_K − Q Q_Kᵀ) L_K⁻ᵀ` over the kept candidates `K`. This is
+/// about `2m³/3` multiply-adds in matrix products, against the CGS2 loop's `4 n_s m²`
+/// (elt-like: 27 s of the design). `L` is conditioned to `1/GS_DROP`: the vectors are
+/// orthonormal to `ε/GS_DROP²` before the Cholesky-QR pass that follows them.
+fn natural_by_cholesky(q: MatRef<'_, f64>, want: usize) -> (Vec<usize>, Mat<f64>) {
+    use faer::linalg::matmul::triangular::{self, BlockStructure};
+    let (n_s, k0) = q.shape();
+    // Enough candidates for `want` unless more than `k₀ + GS_BLOCK` are dropped; else all.
+    let mut m = n_s.min(want + k0 + GS_BLOCK);
+    let (picked, g) = loop {
+        let qm = q.subrows(0, m);
+        let mut g = Mat::<f64>::identity(m, m);
+        triangular::matmul(
+            g.as_mut(),
+            BlockStructure::TriangularLower,
+            Accum::Add,
+            qm,
+            BlockStructure::Rectangular,
+            qm.transpose(),
+            BlockStructure::Rectangular,
+            -1.0,
+            par_for(m as f64 * m as f64 * k0 as f64 / 2.0),
+        );
+        let picked = dropping_cholesky(&mut g, GS_DROP * GS_DROP, want);
+        if picked.len() == want || m == n_s {
+            break (picked, g);
+        }
+        m = n_s;
+    };
+    let kk = picked.len();
+    let lk = Mat::<f64>::from_fn(kk, kk, |a, b| {
+        if a >= b {
+            g[(picked[a], picked[b])]
+        } else {
+            0.0
+        }
+    });
+    drop(g);
+    let mut linv = Mat::<f64>::zeros(kk, kk);
+    let work = kk as f64 * kk as f64 * kk as f64 / 6.0;
+    faer::linalg::triangular_inverse::invert_lower_triangular(
+        linv.as_mut(),
+        lk.as_ref(),
+        par_for(work),
+    );
+    drop(lk);
+    // X = E_K L⁻ᵀ − Q (Q_Kᵀ L⁻ᵀ)
+    let q_k = Mat::<f64>::from_fn(kk, k0, |a, c| q[(picked[a], c)]);
+    let t = mul(q_k.transpose(), linv.transpose());
+    let mut x = mul(q, t.as_ref());
+    x *= faer::Scale(-1.0);
+    for (a, &j) in picked.iter().enumerate() {
+        for c in a..kk {
+            x[(j, c)] += linv[(c, a)];
+        }
+    }
+    (picked, x)
+}
+
+/// The Cholesky factor of `g`'s lower triangle in place (column `j` of `L` in column `j`),
+/// skipping each column whose pivot is at most `drop2` (left zero) and stopping once `want`
+/// are kept: the Gram–Schmidt triangle of vectors whose Gram matrix is `g`, less those already
+/// spanned. Blocked: the columns of a block are factored one by one (left-looking inside the
+/// block), then the rest of the matrix is updated by one triangular product. Returns the kept
+/// columns.
+fn dropping_cholesky(g: &mut Mat<f64>, drop2: f64, want: usize) -> Vec<usize> {
+    use faer::linalg::matmul::triangular::{self, BlockStructure};
+    let m = g.nrows();
+    let mut kept = Vec::with_capacity(want);
+    let mut s = 0;
+    while s < m && kept.len() < want {
+        let e = (s + GS_BLOCK).min(m);
+        for j in s..e {
+            let (left, mut right) = g.as_mut().split_at_col_mut(j);
+            let mut col = right.as_mut().col_mut(0).subrows_mut(j, m - j);
+            if j > s {
+                let p = left.as_ref().subcols(s, j - s);
+                let pj = p.row(j).transpose().to_owned();
+                matmul(
+                    col.as_mut().as_mat_mut(),
+                    Accum::Add,
+                    p.subrows(j, m - j),
+                    pj.as_mat(),
+                    -1.0,
+                    Par::Seq,
+                );
+            }
+            let d = col[0];
+            if d.is_nan() || d <= drop2 {
+                col.fill(0.0);
+                continue;
+            }
+            col *= faer::Scale(1.0 / d.sqrt());
+            kept.push(j);
+            if kept.len() == want {
+                return kept;
+            }
+        }
+        if e < m {
+            let (left, right) = g.as_mut().split_at_col_mut(e);
+            let l21 = left.as_ref().submatrix(e, s, m - e, e - s);
+            let work = (m - e) as f64 * (m - e) as f64 * (e - s) as f64 / 2.0;
+            triangular::matmul(
+                right.submatrix_mut(e, 0, m - e, m - e),
+                BlockStructure::TriangularLower,
+                Accum::Add,
+                l21,
+                BlockStructure::Rectangular,
+                l21.transpose(),
+                BlockStructure::Rectangular,
+                -1.0,
+                par_for(work),
+            );
+        }
+        s = e;
+    }
+    kept
 }
 
 /// `m <- m L⁻ᵀ` for a lower-triangular `L`.
@@ -1370,8 +1552,26 @@ pub(crate) fn left_inverse(a: MatRef<'_, f64>) -> Result<Mat<f64>> {
     Ok(x)
 }
 
-/// `G⁻¹` from the Cholesky factor (`L⁻ᵀ L⁻¹`, a third of the work of solving against `I`).
+/// `G` within this (Frobenius norm) of `I` is inverted as `2I − G`: the rest of the series
+/// `I − E + E² − …` is below `1e-16` (the Gram–Schmidt's orthonormal modes, `‖E‖ ~ 1e-13`).
+const NEAR_IDENTITY: f64 = 1e-8;
+
+/// `G⁻¹` from the Cholesky factor (`L⁻ᵀ L⁻¹`, a third of the work of solving against `I`), or
+/// `2I − G` when `G` is within [`NEAR_IDENTITY`] of `I`.
 fn spd_inverse(g: Mat<f64>, which: &str) -> Result<Mat<f64>> {
+    let n = g.nrows();
+    let off = (0..n)
+        .flat_map(|j| (0..n).map(move |i| (i, j)))
+        .map(|(i, j)| (g[(i, j)] - if i == j { 1.0 } else { 0.0 }).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    if off <= NEAR_IDENTITY {
+        let mut inv = g * faer::Scale(-1.0);
+        for i in 0..n {
+            inv[(i, i)] += 2.0;
+        }
+        return Ok(symmetrise(inv));
+    }
     let llt = g.llt(Side::Lower).map_err(|_| {
         Error::Numerical(format!(
             "the {which} modes' Gram matrix is singular (modes linearly dependent)"
@@ -2089,6 +2289,50 @@ pub(crate) mod tests {
         let phi = s.tweeter.modes() * &ct;
         let cw = s.woofer.coefficients(phi.as_ref()).unwrap();
         assert!(max_abs((&cw - ct.subrows(0, 12)).as_ref()) < 1e-10);
+    }
+
+    /// The natural modes' Gram–Schmidt by the dropping Cholesky gives the CGS2 loop's modes, from
+    /// the same candidates, including where candidates are dropped and over several blocks.
+    #[test]
+    fn natural_modes_by_cholesky_equal_the_cgs2_loop() {
+        let p = pair(5, 13);
+        let woofer = p.woofer_space.subset(1, 12).unwrap();
+        let piston = Mat::<f64>::from_fn(p.pts.len(), 1, |_, _| 1.0);
+        let n_s = p.tweeter_space.n_modes();
+        assert!(n_s > 2 * GS_BLOCK, "{n_s} modes: one block only");
+        // Natural modes 2 and 70 (in the second block) are excluded, so spanned: dropped.
+        let modes = p.tweeter_space.modes();
+        let own = Mat::<f64>::from_fn(p.pts.len(), 2, |i, k| modes[(i, [2, 70][k])]);
+        for n_t in [60, n_s - 13] {
+            let [fast, loop_] = [true, false].map(|by_cholesky| {
+                let s = shared_modes_with(
+                    &woofer,
+                    &p.woofer_space,
+                    &p.tweeter_space,
+                    n_t,
+                    Some(piston.as_ref()),
+                    Some(own.as_ref()),
+                    by_cholesky,
+                )
+                .unwrap();
+                (
+                    s.tweeter.values().to_vec(),
+                    s.tweeter.a().to_owned(),
+                    s.cross.m_t,
+                )
+            });
+            // The same candidates kept, in order: at least one natural mode dropped.
+            assert_eq!(fast.0, loop_.0);
+            let natural: Vec<f64> = fast.0[12..].iter().map(|o| o - 12.0).collect();
+            assert!(
+                natural.iter().enumerate().any(|(i, &o)| o != i as f64),
+                "no candidate dropped: {natural:?}"
+            );
+            let scale = max_abs(loop_.1.as_ref());
+            let d = max_abs((&fast.1 - &loop_.1).as_ref()) / scale;
+            assert!(d < 1e-9, "n_t = {n_t}: commands differ by {d:e}");
+            assert!(identity_error(fast.2.as_ref()) < 1e-10);
+        }
     }
 
     #[test]
