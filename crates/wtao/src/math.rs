@@ -196,10 +196,103 @@ fn sin_cos_kernel<const FMA: bool>(x: &[f64], sin: &mut [f64], cos: &mut [f64]) 
     }
 }
 
+/// The largest eigenvalue of a symmetric positive semi-definite operator on `n`-vectors
+/// (`op(x, y)` sets `y = A x`), by Lanczos with full reorthogonalisation from a fixed start,
+/// stopped when the Ritz value's residual bound `β_k |s_k|` is at most `tol` times it (its
+/// error is at most that, and at most its square over the gap). Costs one `op` per step.
+pub fn largest_eigenvalue(n: usize, tol: f64, mut op: impl FnMut(&[f64], &mut [f64])) -> f64 {
+    use faer::{Mat, Side};
+    if n == 0 {
+        return 0.0;
+    }
+    let max_steps = n.min(400);
+    // A fixed start with every component non-zero (no eigenvector is missed by symmetry).
+    let mut v: Vec<f64> = (0..n)
+        .map(|i| 1.0 + 0.5 * ((i as f64 + 1.0) * 0.754_877_666).fract())
+        .collect();
+    let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+    v.iter_mut().for_each(|x| *x /= norm);
+    let mut basis: Vec<Vec<f64>> = vec![];
+    let (mut alpha, mut beta) = (Vec::<f64>::new(), Vec::<f64>::new());
+    let mut w = vec![0.0; n];
+    let mut theta = 0.0;
+    for k in 0..max_steps {
+        op(&v, &mut w);
+        let a: f64 = v.iter().zip(&w).map(|(x, y)| x * y).sum();
+        alpha.push(a);
+        basis.push(std::mem::take(&mut v));
+        // Full reorthogonalisation against the whole basis, twice.
+        for _ in 0..2 {
+            for q in &basis {
+                let h: f64 = q.iter().zip(&w).map(|(x, y)| x * y).sum();
+                w.iter_mut().zip(q).for_each(|(y, x)| *y -= h * x);
+            }
+        }
+        let b = w.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let steps = k + 1;
+        let t = Mat::<f64>::from_fn(steps, steps, |i, j| {
+            if i == j {
+                alpha[i]
+            } else if i == j + 1 {
+                beta[j]
+            } else if j == i + 1 {
+                beta[i]
+            } else {
+                0.0
+            }
+        });
+        let Ok(evd) = t.self_adjoint_eigen(Side::Lower) else {
+            return f64::NAN;
+        };
+        theta = evd.S().column_vector()[steps - 1];
+        let s_last = evd.U()[(steps - 1, steps - 1)];
+        if b * s_last.abs() <= tol * theta.abs() || b <= f64::EPSILON * theta.abs() {
+            return theta;
+        }
+        beta.push(b);
+        v = w.iter().map(|x| x / b).collect();
+    }
+    theta
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::rtc::kernel::Isa;
+
+    /// Lanczos' largest eigenvalue equals the dense solver's, for a random symmetric positive
+    /// definite matrix whose top eigenvalues are clustered (1 + 1e-6 apart) and for a small one.
+    #[test]
+    fn largest_eigenvalue_equals_the_dense_one() {
+        use faer::{Mat, Side};
+        for n in [3usize, 300] {
+            let g = Mat::<f64>::from_fn(n, n, |i, j| ((i * 37 + j * 11) as f64 * 0.61).sin());
+            let (q, _) = (g.qr().compute_thin_Q(), ());
+            let d: Vec<f64> = (0..n)
+                .map(|i| {
+                    if i < 2 {
+                        50.0 * (1.0 + 1e-6 * i as f64)
+                    } else {
+                        1.0 + (i % 17) as f64
+                    }
+                })
+                .collect();
+            let a = Mat::<f64>::from_fn(n, n, |i, j| {
+                (0..n).map(|k| q[(i, k)] * d[k] * q[(j, k)]).sum()
+            });
+            let dense = a.self_adjoint_eigenvalues(Side::Lower).unwrap()[n - 1];
+            let mut steps = 0;
+            let l = largest_eigenvalue(n, 1e-12, |x, y| {
+                steps += 1;
+                mat_vec(y, a.as_ref(), x, 1.0, false)
+            });
+            assert!(
+                (l - dense).abs() <= 1e-11 * dense,
+                "n = {n}: {l} against {dense}"
+            );
+            assert!(steps <= n.min(400), "{steps} steps");
+        }
+    }
 
     #[test]
     fn sin_cos_into_matches_libm() {

@@ -22,7 +22,8 @@
 //! `H† = S (I + Sᵀ Hᵀ P H S)⁻¹ Sᵀ Hᵀ P`, algebraically the same matrix, whose system matrix has
 //! every eigenvalue ≥ 1. A mode with zero prior variance (Noll's piston) is never estimated.
 //!
-//! No ill-conditioned matrix is ever inverted explicitly; the diagnostics kept with the result
+//! No ill-conditioned matrix is ever inverted explicitly (the normal equations invert `HᵀH`
+//! only when its condition is at most [`NORMAL_EQUATIONS_MAX_CONDITION`]²); the diagnostics kept with the result
 //! report the condition number of `H` and of the system actually solved, the noise propagation
 //! `trace(H† H†ᵀ)` (the coefficient error variance per unit slope noise variance, for white
 //! noise), and the number of modes kept.
@@ -81,7 +82,9 @@ pub struct Diagnostics {
     pub noise_propagation: f64,
     /// Modes kept (TSVD: singular values above threshold; otherwise all).
     pub modes_kept: usize,
-    /// Singular values of `H`, decreasing.
+    /// Singular values of `H`, decreasing: all of them from an SVD; the largest and the
+    /// smallest only where the normal equations replaced it (least squares and Tikhonov with
+    /// `cond(H) ≤` [`NORMAL_EQUATIONS_MAX_CONDITION`]).
     pub singular_values: Vec<f64>,
 }
 
@@ -329,16 +332,19 @@ fn build_inner(
 pub const NORMAL_EQUATIONS_MAX_CONDITION: f64 = 600.0;
 
 /// Least squares (`lambda` = 0) or Tikhonov without penalties by the normal equations:
-/// `N = HᵀH` (its lower triangle, one parallel product), the eigenvalues of `N` (the squared
-/// singular values of `H`, for the diagnostics) and `H† = (N + λI)⁻¹ Hᵀ` by Cholesky: the
-/// same `V diag(σ / (σ² + λ)) Uᵀ` as the SVD filter, to rounding, without `U` and `V`. For an
-/// ELT-size `H` (8800 × 4400) this is about a third of the SVD's multiply-adds, most of them in
-/// matrix products. `None` (the caller uses the SVD) when `H` has more modes than slopes, is
-/// rank deficient or has `cond(H) >` [`NORMAL_EQUATIONS_MAX_CONDITION`].
+/// `N = HᵀH` (its lower triangle, one parallel product), its largest and smallest eigenvalues
+/// (the squared extreme singular values of `H`, for the gate and the diagnostics) by Lanczos
+/// on `N` and on `N⁻¹` (through its Cholesky factor), then `H† = (N + λI)⁻¹ Hᵀ` as one product
+/// with the inverse from the Cholesky factor: the same `V diag(σ / (σ² + λ)) Uᵀ` as the SVD
+/// filter, to rounding (`N`'s condition is at most [`NORMAL_EQUATIONS_MAX_CONDITION`]²), without
+/// `U` and `V`. For an ELT-size `H` (8800 × 4400) this is about a fifth of the SVD's
+/// multiply-adds, all in matrix products. `None` (the caller uses the SVD) when `H` has more
+/// modes than slopes, is rank deficient or has `cond(H) >` [`NORMAL_EQUATIONS_MAX_CONDITION`].
 fn normal_equations(h: MatRef<'_, f64>, lambda: f64) -> Result<Option<Reconstructor>> {
     use faer::linalg::matmul::triangular::{self, BlockStructure};
+    use faer::linalg::solvers::{DenseSolveCore, SolveCore};
     let (ns, nm) = h.shape();
-    if nm > ns {
+    if nm > ns || nm == 0 {
         return Ok(None);
     }
     let par = crate::math::par_above(ns as f64 * nm as f64 * nm as f64 / 2.0, 2e9);
@@ -354,32 +360,56 @@ fn normal_equations(h: MatRef<'_, f64>, lambda: f64) -> Result<Option<Reconstruc
         1.0,
         par,
     );
-    // Increasing; only the lower triangle is read.
-    let eig = n
-        .self_adjoint_eigenvalues(Side::Lower)
-        .map_err(|e| Error::Numerical(format!("eigenvalues of HᵀH failed: {e:?}")))?;
-    let (lo, hi) = (eig[0], eig[nm - 1]);
+    for j in 0..nm {
+        for i in 0..j {
+            n[(i, j)] = n[(j, i)];
+        }
+    }
+    let Ok(llt) = n.llt(Side::Lower) else {
+        return Ok(None);
+    };
+    let hi = crate::math::largest_eigenvalue(nm, EIGENVALUE_TOLERANCE, |x, y| {
+        crate::math::mat_vec(y, n.as_ref(), x, 1.0, false)
+    });
+    let inv_lo = crate::math::largest_eigenvalue(nm, EIGENVALUE_TOLERANCE, |x, y| {
+        y.copy_from_slice(x);
+        let y = faer::ColMut::from_slice_mut(y);
+        llt.solve_in_place_with_conj(faer::Conj::No, y.as_mat_mut());
+    });
+    let lo = 1.0 / inv_lo;
     let max_ratio = NORMAL_EQUATIONS_MAX_CONDITION * NORMAL_EQUATIONS_MAX_CONDITION;
-    if lo.is_nan() || lo <= 0.0 || hi > max_ratio * lo {
+    if !(lo > 0.0 && hi.is_finite()) || hi > max_ratio * lo {
         return Ok(None);
     }
-    let sv: Vec<f64> = eig.iter().rev().map(|&l| l.sqrt()).collect();
-    let (smax, smin) = (sv[0], sv[nm - 1]);
+    let (smax, smin) = (hi.sqrt(), lo.sqrt());
     let condition_h = smax / smin;
     let condition_system = if lambda == 0.0 {
         condition_h
     } else {
         (smax * smax + lambda) / (smin * smin + lambda)
     };
-    for i in 0..nm {
-        n[(i, i)] += lambda;
-    }
-    let Ok(llt) = n.llt(Side::Lower) else {
-        return Ok(None);
+    let inverse = if lambda == 0.0 {
+        llt.inverse()
+    } else {
+        drop(llt);
+        for i in 0..nm {
+            n[(i, i)] += lambda;
+        }
+        let Ok(llt) = n.llt(Side::Lower) else {
+            return Ok(None);
+        };
+        llt.inverse()
     };
     drop(n);
-    let mut matrix = h.transpose().to_owned();
-    llt.solve_in_place(matrix.as_mut());
+    let mut matrix = Mat::<f64>::zeros(nm, ns);
+    faer::linalg::matmul::matmul(
+        matrix.as_mut(),
+        faer::Accum::Replace,
+        inverse.as_ref(),
+        h.transpose(),
+        1.0,
+        crate::math::par_above(ns as f64 * nm as f64 * nm as f64, 2e9),
+    );
     let noise_propagation = matrix.squared_norm_l2();
     Ok(Some(Reconstructor {
         matrix,
@@ -388,10 +418,14 @@ fn normal_equations(h: MatRef<'_, f64>, lambda: f64) -> Result<Option<Reconstruc
             condition_system,
             noise_propagation,
             modes_kept: nm,
-            singular_values: sv,
+            singular_values: vec![smax, smin],
         },
     }))
 }
+
+/// The relative residual to which [`normal_equations`] finds `HᵀH`'s extreme eigenvalues: their
+/// square roots, `H`'s extreme singular values, are then good to half of it or better.
+const EIGENVALUE_TOLERANCE: f64 = 1e-12;
 
 /// Thin SVD `H = U diag(s) Vᵀ` (singular values decreasing), on faer's parallel path for
 /// ELT-size matrices (8800 × 4400: 10¹¹ multiply-adds), sequential below.
@@ -935,9 +969,11 @@ mod tests {
             assert!(close(a.condition_system, b.condition_system));
             assert!(close(a.noise_propagation, b.noise_propagation));
             assert_eq!(a.modes_kept, b.modes_kept);
-            assert_eq!(a.singular_values.len(), b.singular_values.len());
-            for (x, y) in a.singular_values.iter().zip(&b.singular_values) {
-                assert!((x - y).abs() <= 1e-10 * b.singular_values[0], "{x} {y}");
+            // The normal equations keep the extreme singular values only.
+            let (sa, sb) = (&a.singular_values, &b.singular_values);
+            assert_eq!(sa.len(), 2);
+            for (x, y) in [(sa[0], sb[0]), (sa[1], sb[sb.len() - 1])] {
+                assert!((x - y).abs() <= 1e-10 * y, "{x} {y}");
             }
         }
         // An ill-conditioned H (one column nearly a copy of another) keeps the SVD.
