@@ -271,19 +271,24 @@ fn mul_par(a: MatRef<'_, f64>, b: MatRef<'_, f64>, threshold: f64) -> Mat<f64> {
     out
 }
 
-/// `A B` for an `A` with zero rows (a mode space's unlit actuators): only the others are
-/// multiplied.
-fn mul_lit_rows(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
+/// `f(A)` row by row for an `A` with zero rows (a mode space's unlit actuators), `f` a product
+/// on the left: `f` is given only the others, and its result's rows for them are zero.
+fn on_lit_rows(a: MatRef<'_, f64>, f: impl FnOnce(MatRef<'_, f64>) -> Mat<f64>) -> Mat<f64> {
     let rows = nonzero_rows(a);
     let a_lit = Mat::<f64>::from_fn(rows.len(), a.ncols(), |r, j| a[(rows[r], j)]);
-    let p = mul(a_lit.as_ref(), b);
-    let mut out = Mat::<f64>::zeros(a.nrows(), b.ncols());
+    let p = f(a_lit.as_ref());
+    let mut out = Mat::<f64>::zeros(a.nrows(), p.ncols());
     for (r, &i) in rows.iter().enumerate() {
-        for j in 0..b.ncols() {
+        for j in 0..p.ncols() {
             out[(i, j)] = p[(r, j)];
         }
     }
     out
+}
+
+/// `A B` for an `A` with zero rows: only the others are multiplied.
+fn mul_lit_rows(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
+    on_lit_rows(a, |a_lit| mul(a_lit, b))
 }
 
 /// `S X` for a sparse `S`.
@@ -1054,7 +1059,10 @@ fn shared_modes_with(
     };
     let (n_ex, n_eo) = (cx.ncols(), co.ncols());
     let n_s = tweeter_space.n_modes();
-    let cap = n_tweeter + n_ex + n_eo;
+    let own0 = n_ex + n_w;
+    let nat0 = own0 + n_eo;
+    // The loop accepts at most its candidates: all of them, or those before the natural modes.
+    let cap = (n_tweeter + n_ex + n_eo).min(if by_cholesky { nat0 } else { usize::MAX });
     let mut x = Mat::<f64>::zeros(n_s, cap);
     // Per accepted vector: kept as a mode, or an excluded function's.
     let mut kept = Vec::with_capacity(cap);
@@ -1062,8 +1070,6 @@ fn shared_modes_with(
     let mut k = 0;
     let mut n_kept = 0;
     // Candidates: [excluded, woofer fits, excluded from the own modes, natural modes].
-    let own0 = n_ex + n_w;
-    let nat0 = own0 + n_eo;
     let n_cand = nat0 + n_s;
     let candidate = |cand: usize, i: usize| -> f64 {
         if cand < n_ex {
@@ -1139,15 +1145,11 @@ fn shared_modes_with(
         }
         start += b;
     }
-    if by_cholesky && n_kept < n_tweeter {
-        let (picked, xn) = natural_by_cholesky(x.subcols(0, k), n_tweeter - n_kept);
-        for (a, &j) in picked.iter().enumerate() {
-            x.col_mut(k).copy_from(xn.col(a));
-            kept.push(true);
-            origin.push((n_w + j) as f64);
-            n_kept += 1;
-            k += 1;
-        }
+    let natural = (by_cholesky && n_kept < n_tweeter)
+        .then(|| natural_by_cholesky(x.subcols(0, k), n_tweeter - n_kept));
+    for &j in natural.iter().flat_map(|g| &g.picked) {
+        origin.push((n_w + j) as f64);
+        n_kept += 1;
     }
     if n_kept < n_tweeter {
         return Err(Error::invalid(
@@ -1157,11 +1159,26 @@ fn shared_modes_with(
         ));
     }
     let columns: Vec<usize> = (0..k).filter(|&j| kept[j]).collect();
-    let xk = Mat::from_fn(n_s, n_tweeter, |i, j| x[(i, columns[j])]);
-    let xk = xk.as_ref();
-    let qa = mul_lit_rows(tweeter_space.a.as_ref(), xk);
+    // B X for the kept vectors X: the loop's by one product, the natural ones without forming
+    // them (see `NaturalModes::times`).
+    let times_modes = |b: MatRef<'_, f64>| -> Mat<f64> {
+        let bx = mul(b, x.subcols(0, k));
+        let mut out = Mat::<f64>::zeros(b.nrows(), n_tweeter);
+        for (c, &j) in columns.iter().enumerate() {
+            out.col_mut(c).copy_from(bx.col(j));
+        }
+        if let Some(g) = &natural {
+            g.times_into(
+                b,
+                bx.as_ref(),
+                out.subcols_mut(columns.len(), g.picked.len()),
+            );
+        }
+        out
+    };
+    let qa = on_lit_rows(tweeter_space.a.as_ref(), times_modes);
     let samples = match &tweeter_space.samples {
-        Samples::Dense(m) => Samples::Dense(mul(m.as_ref(), xk)),
+        Samples::Dense(m) => Samples::Dense(times_modes(m.as_ref())),
         Samples::Influence { r, gram, .. } => Samples::influence(r, gram),
     };
     drop(x);
@@ -1216,9 +1233,50 @@ fn shared_modes_with(
     })
 }
 
+/// The natural modes' Gram–Schmidt vectors, `X = (E_K − Q Q_Kᵀ) L_K⁻ᵀ` (see
+/// [`natural_by_cholesky`]), kept as its factors.
+struct NaturalModes {
+    /// The candidates kept, `K`, in order.
+    picked: Vec<usize>,
+    /// `L_K⁻¹` (lower triangular).
+    linv: Mat<f64>,
+    /// `Q_Kᵀ L_K⁻ᵀ` (`k₀ × |K|`).
+    t: Mat<f64>,
+}
+
+impl NaturalModes {
+    /// `y = B X` from `B` (`r × n_s`) and `B Q` (its first `k₀` columns are used): `B_K L_K⁻ᵀ`,
+    /// a triangular product, less `(B Q) T`. Half the multiply-adds of `B X` with `X` formed.
+    fn times_into(&self, b: MatRef<'_, f64>, bq: MatRef<'_, f64>, mut y: faer::MatMut<'_, f64>) {
+        use faer::linalg::matmul::triangular::{self, BlockStructure};
+        let (r, kk, k0) = (b.nrows(), self.picked.len(), self.t.nrows());
+        let b_k = Mat::<f64>::from_fn(r, kk, |i, a| b[(i, self.picked[a])]);
+        triangular::matmul(
+            y.as_mut(),
+            BlockStructure::Rectangular,
+            Accum::Replace,
+            b_k.as_ref(),
+            BlockStructure::Rectangular,
+            self.linv.transpose(),
+            BlockStructure::TriangularUpper,
+            1.0,
+            par_for(r as f64 * kk as f64 * kk as f64 / 2.0),
+        );
+        drop(b_k);
+        matmul(
+            y,
+            Accum::Add,
+            bq.subcols(0, k0),
+            self.t.as_ref(),
+            -1.0,
+            par_for(r as f64 * k0 as f64 * kk as f64),
+        );
+    }
+}
+
 /// The Gram–Schmidt of the natural-mode candidates, the unit vectors `e_j` of the space's
 /// coordinates, after the orthonormal vectors `Q` (`n_s × k₀`) already accepted: at most
-/// `want` orthonormal vectors and the candidates `j` they came from, in order.
+/// `want` orthonormal vectors, in candidate order.
 ///
 /// The candidates' parts outside `Q` are `P e_j` with `P = I − QQᵀ`, and their Gram matrix is
 /// `G = I − Q_m Q_mᵀ` (`Q_m` the first `m` rows of `Q`): its Cholesky factor, dropping each
@@ -1227,7 +1285,7 @@ fn shared_modes_with(
 /// about `2m³/3` multiply-adds in matrix products, against the CGS2 loop's `4 n_s m²`
 /// (elt-like: 27 s of the design). `L` is conditioned to `1/GS_DROP`: the vectors are
 /// orthonormal to `ε/GS_DROP²` before the Cholesky-QR pass that follows them.
-fn natural_by_cholesky(q: MatRef<'_, f64>, want: usize) -> (Vec<usize>, Mat<f64>) {
+fn natural_by_cholesky(q: MatRef<'_, f64>, want: usize) -> NaturalModes {
     use faer::linalg::matmul::triangular::{self, BlockStructure};
     let (n_s, k0) = q.shape();
     // Enough candidates for `want` unless more than `k₀ + GS_BLOCK` are dropped; else all.
@@ -1269,17 +1327,9 @@ fn natural_by_cholesky(q: MatRef<'_, f64>, want: usize) -> (Vec<usize>, Mat<f64>
         par_for(work),
     );
     drop(lk);
-    // X = E_K L⁻ᵀ − Q (Q_Kᵀ L⁻ᵀ)
     let q_k = Mat::<f64>::from_fn(kk, k0, |a, c| q[(picked[a], c)]);
     let t = mul(q_k.transpose(), linv.transpose());
-    let mut x = mul(q, t.as_ref());
-    x *= faer::Scale(-1.0);
-    for (a, &j) in picked.iter().enumerate() {
-        for c in a..kk {
-            x[(j, c)] += linv[(c, a)];
-        }
-    }
-    (picked, x)
+    NaturalModes { picked, linv, t }
 }
 
 /// The Cholesky factor of `g`'s lower triangle in place (column `j` of `L` in column `j`),
