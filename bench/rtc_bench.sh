@@ -29,6 +29,8 @@ case_ shaneao_bf16 rtc --preset shaneao --frames "$FRAMES" --precision bf16
 case_ shaneao_f32_2t rtc --preset shaneao --frames "$FRAMES" --threads 2
 case_ shaneao_f16 rtc --preset shaneao --frames "$FRAMES" --precision f16
 case_ shaneao_f16_2t rtc --preset shaneao --frames "$FRAMES" --precision f16 --threads 2
+case_ shaneao_i16 rtc --preset shaneao --frames "$FRAMES" --precision i16
+case_ shaneao_i16_2t rtc --preset shaneao --frames "$FRAMES" --precision i16 --threads 2
 case_ numpy_1128x340_b np --rows 1128 --cols 340 --frames "$FRAMES"
 case_ shaneao_f32_b rtc --preset shaneao --frames "$FRAMES"
 case_ shaneao_f16_b rtc --preset shaneao --frames "$FRAMES" --precision f16

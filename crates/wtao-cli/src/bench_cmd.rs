@@ -66,8 +66,9 @@ pub struct RtcArgs {
     /// Threads of the step's product (and of the bandwidth read), 1 to 64.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=64))]
     threads: u8,
-    /// Storage of the stacked matrix: f32, f16 (half the bytes, 11 bits, widened by F16C) or
-    /// bf16 (half the bytes, 8 bits); f32 accumulation.
+    /// Storage of the stacked matrix: f32, f16 (half the bytes, 11 bits, widened by F16C), i16
+    /// (half the bytes, 16-bit fixed point per row, integer products) or bf16 (half the bytes,
+    /// 8 bits); f32 accumulation.
     #[arg(long, default_value = "f32", value_parser = precision)]
     precision: Precision,
     /// Record every frame to this file from a writer thread: .fits (a FITS binary table) or
@@ -94,7 +95,7 @@ fn bench_frames(s: &str) -> Result<usize, String> {
 
 pub(crate) fn precision(s: &str) -> Result<Precision, String> {
     s.parse::<Precision>()
-        .map_err(|_| "must be f32, f16 or bf16".to_string())
+        .map_err(|_| "must be f32, f16, i16 or bf16".to_string())
 }
 
 /// Runs one benchmark subcommand.

@@ -95,8 +95,8 @@ pub struct RunArgs {
     /// Threads of the controller's product (rows split; the others spin between frames), 1 to 64.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=64))]
     threads: u8,
-    /// Storage of the controller's stacked matrix: f32, f16 or bf16 (f16 and bf16: half the bytes
-    /// a step reads, 11 and 8 significant bits; accumulation stays f32).
+    /// Storage of the controller's stacked matrix: f32, f16, i16 or bf16 (half the bytes a step
+    /// reads: 11 significant bits, 16-bit fixed point per row, 8 bits; accumulation stays f32).
     #[arg(long, default_value = "f32", value_parser = crate::bench_cmd::precision)]
     precision: Precision,
     /// Print the summary as one JSON object.

@@ -56,9 +56,9 @@ pub struct SimulateArgs {
     /// says how many frames the loop took to recover and what clipped ("burst").
     #[arg(long, value_name = "R0:START:DURATION")]
     burst: Option<String>,
-    /// Storage of the real-time controller's matrix: f32, f16 or bf16 (f32 accumulation), as
+    /// Storage of the real-time controller's matrix: f32, f16, i16 or bf16 (f32 accumulation), as
     /// `wtao run --precision` would deploy it.
-    #[arg(long, value_name = "f32|f16|bf16")]
+    #[arg(long, value_name = "f32|f16|i16|bf16")]
     precision: Option<String>,
     /// Report folder (PNG plots, telemetry FITS, frames CSV, summary JSON).
     #[arg(long, value_name = "DIR", default_value = "wtao-report")]

@@ -488,7 +488,7 @@ fn bench_rtc_bad_flags_are_refused_naming_flag_value_and_range() {
     let cases: &[(&[&str], &[&str])] = &[
         (
             &["--precision", "f64"],
-            &["--precision", "f64", "f32, f16 or bf16"],
+            &["--precision", "f64", "f32, f16, i16 or bf16"],
         ),
         (&["--threads", "0"], &["--threads", "0", "1..=64"]),
         (&["--threads", "65"], &["--threads", "65"]),

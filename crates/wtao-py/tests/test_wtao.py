@@ -195,7 +195,7 @@ def test_simulate_refuses_bad_input_with_the_cli_s_messages(small, cli, tmp_path
         ({"aot": tmp_path / "no" / "a.fits"}, "aot"),
         ({"strategy": "all", "aot": tmp_path / "a.fits"}, "one strategy"),
         ({"threads": 0}, "threads"),
-        ({"precision": "f64"}, "precision = f64 is not allowed: must be f32, f16 or bf16"),
+        ({"precision": "f64"}, "precision = f64 is not allowed: must be f32, f16, i16 or bf16"),
     ]:
         with pytest.raises(wtao.WtaoError, match=needle):
             wtao.simulate(**{"config": small, "frames": 20, **kwargs})

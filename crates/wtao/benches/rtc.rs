@@ -112,6 +112,16 @@ mod shaneao {
         bench_kernel(b, Shape::shaneao(), Precision::F16);
     }
 
+    #[divan::bench(consts = [1, 2])]
+    fn step_i16<const T: usize>(b: Bencher) {
+        bench_step(b, Shape::shaneao(), T, Precision::I16);
+    }
+
+    #[divan::bench]
+    fn kernel_i16(b: Bencher) {
+        bench_kernel(b, Shape::shaneao(), Precision::I16);
+    }
+
     #[divan::bench]
     fn kernel_f32(b: Bencher) {
         bench_kernel(b, Shape::shaneao(), Precision::F32);

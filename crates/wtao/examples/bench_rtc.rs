@@ -1,6 +1,6 @@
 //! Runs the real-time step benchmark and prints the report as JSON (what `wtao bench rtc` wraps).
 //!
-//! `cargo run --release -p wtao --example bench_rtc -- [shaneao|elt-like] [frames] [threads] [f32|f16|bf16] [telemetry-file]`
+//! `cargo run --release -p wtao --example bench_rtc -- [shaneao|elt-like] [frames] [threads] [f32|f16|i16|bf16] [telemetry-file]`
 //! (a telemetry file ending in `.fits` is a FITS binary table, any other a wtao binary file)
 
 use std::path::Path;

@@ -333,7 +333,8 @@ impl RtController {
         stability: Stability,
     ) -> Result<RtController> {
         let shape = Shape::of(law.dims());
-        let matrix = PackedMatrix::from_mat(law.stacked(), options.precision)?;
+        let stacked = law.stacked();
+        let matrix = pack_stacked(&shape, options.precision, |i, j| stacked[(i, j)])?;
         Self::from_packed(shape, matrix, law.gains(), strokes, options, stability)
     }
 
@@ -356,21 +357,20 @@ impl RtController {
             shape.woofer_actuators,
             shape.slopes,
         );
-        let matrix =
-            PackedMatrix::from_fn(shape.rows(), shape.cols(), options.precision, |i, j| {
-                if j >= ns && i >= nat {
-                    0.0 // only the tweeter rows see v_k-1
+        let matrix = pack_stacked(&shape, options.precision, |i, j| {
+            if j >= ns && i >= nat {
+                0.0 // only the tweeter rows see v_k-1
+            } else {
+                let g = if i < nat {
+                    gains.gain_tweeter
+                } else if i < nat + naw {
+                    gains.gain_woofer
                 } else {
-                    let g = if i < nat {
-                        gains.gain_tweeter
-                    } else if i < nat + naw {
-                        gains.gain_woofer
-                    } else {
-                        (1.0 - gains.alpha) * gains.gain_tweeter
-                    };
-                    g * scale * rng.uniform()
-                }
-            })?;
+                    (1.0 - gains.alpha) * gains.gain_tweeter
+                };
+                g * scale * rng.uniform()
+            }
+        })?;
         Self::from_packed(shape, matrix, gains, strokes, options, Stability::Unchecked)
     }
 
@@ -462,9 +462,10 @@ impl RtController {
         }
         self.counters.frames += 1;
         let v = &self.state[nat + naw..];
+        let v_start = self.matrix.cols() - v.len();
         let finite = match &mut self.exec {
-            Exec::Single { x } => load(x, slopes, v),
-            Exec::Threads { pool, .. } => load(&mut pool.input_mut(), slopes, v),
+            Exec::Single { x } => load(x, slopes, v, v_start),
+            Exec::Threads { pool, .. } => load(&mut pool.input_mut(), slopes, v, v_start),
         };
         if finite {
             match &mut self.exec {
@@ -811,15 +812,41 @@ pub const MAX_SLOPE: f32 = 1e3;
 
 /// x = [s; v; 0…] and whether every slope is usable (not NaN, within ±[`MAX_SLOPE`], which
 /// also excludes ±inf), in one pass.
-fn load(x: &mut [f32], s: &[f32], v: &[f32]) -> bool {
-    let (xs, rest) = x.split_at_mut(s.len());
+/// x = [s, 0…, v] with v from column `v_start` (the gap stays zero); whether s is finite.
+fn load(x: &mut [f32], s: &[f32], v: &[f32], v_start: usize) -> bool {
     let mut bad = 0u32;
-    for (xi, &si) in xs.iter_mut().zip(s) {
+    for (xi, &si) in x[..s.len()].iter_mut().zip(s) {
         *xi = si;
         bad |= u32::from(si.is_nan() | (si.abs() > MAX_SLOPE));
     }
-    rest[..v.len()].copy_from_slice(v);
+    x[v_start..v_start + v.len()].copy_from_slice(v);
     bad == 0
+}
+
+/// The stacked matrix packed for the kernel, `f(i, j)` over `shape`'s columns [slopes, v]. With
+/// i16 storage v starts on a fresh [`kernel::LINE`] of x, after zero columns: x is quantized per
+/// line, and the slopes and the woofer-mode state, of different magnitudes, never share one.
+fn pack_stacked(
+    shape: &Shape,
+    precision: Precision,
+    mut f: impl FnMut(usize, usize) -> f64,
+) -> Result<PackedMatrix> {
+    let ns = shape.slopes;
+    let v_start = if precision == Precision::I16 {
+        ns.next_multiple_of(kernel::LINE)
+    } else {
+        ns
+    };
+    let cols = v_start + shape.cols() - ns;
+    PackedMatrix::from_fn(shape.rows(), cols, precision, |i, j| {
+        if j < ns {
+            f(i, j)
+        } else if j < v_start {
+            0.0
+        } else {
+            f(i, j - v_start + ns)
+        }
+    })
 }
 
 #[cfg(test)]

@@ -128,6 +128,7 @@ fn rtc_step_and_telemetry_record_do_not_allocate() {
         (1, Precision::F32),
         (2, Precision::F32),
         (1, Precision::Bf16),
+        (2, Precision::I16),
     ] {
         let mut o = RtOptions::new(0.82, 0);
         o.threads = threads;

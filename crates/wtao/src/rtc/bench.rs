@@ -134,7 +134,7 @@ pub struct BenchReport {
     pub frames: usize,
     /// Threads of the product and of the bandwidth read.
     pub threads: usize,
-    /// Matrix storage: "f32" or "bf16".
+    /// Matrix storage: "f32", "f16", "i16" or "bf16".
     pub precision: &'static str,
     /// Instruction set of the kernel.
     pub isa: &'static str,

@@ -16,7 +16,14 @@
 //! by the F16C instruction `vcvtph2ps` where the CPU has it, by the `half` crate's conversion
 //! elsewhere). f16's range is ±65504, so an f16 matrix is stored as A / s with s a power of two
 //! that puts max |A_ij| / s in (2¹⁴, 2¹⁵]; the product is multiplied by s (exact). Accumulation is
-//! always f32.
+//! f32.
+//!
+//! Or as 16-bit fixed point (i16): each line of 32 entries of a row as integers q_ij,
+//! |q_ij| ≤ 16383, times the line's scale s = max |A_ij| / 16383 over it (error ≤ 2⁻¹⁵ of the
+//! line's largest entry; one f32 scale per 64 bytes). At each product x is quantized the same
+//! way, per line, and each line's 32 products per row are summed exactly in integers (AVX2's `vpmaddwd`, 16 multiply-adds per instruction, no
+//! widening), then scaled and accumulated in f32. On this kind of CPU F16C's `vcvtph2ps`
+//! (8 entries per cycle) bounds the f16 product; i16 needs no conversion per entry.
 
 use half::{bf16, f16};
 
@@ -36,6 +43,10 @@ pub enum Precision {
     /// IEEE half (11 significant bits, scaled into its range): 2 bytes per entry, relative
     /// error ≤ 2⁻¹²; F16C widens it in one instruction on AVX2 and AVX-512 CPUs.
     F16,
+    /// 16-bit fixed point per line of 32 entries, x quantized the same way (see the [module
+    /// documentation](self)): 2 bytes per entry (and a scale per 32), error ≤ 2⁻¹⁵ of the line's
+    /// largest entry; integer products on AVX2 and AVX-512 CPUs.
+    I16,
 }
 
 impl Precision {
@@ -43,16 +54,17 @@ impl Precision {
     pub fn bytes(self) -> usize {
         match self {
             Precision::F32 => 4,
-            Precision::Bf16 | Precision::F16 => 2,
+            Precision::Bf16 | Precision::F16 | Precision::I16 => 2,
         }
     }
 
-    /// The name used on the command line and in reports (`f32`, `bf16`, `f16`).
+    /// The name used on the command line and in reports (`f32`, `bf16`, `f16`, `i16`).
     pub fn name(self) -> &'static str {
         match self {
             Precision::F32 => "f32",
             Precision::Bf16 => "bf16",
             Precision::F16 => "f16",
+            Precision::I16 => "i16",
         }
     }
 }
@@ -64,7 +76,12 @@ impl std::str::FromStr for Precision {
             "f32" => Ok(Precision::F32),
             "bf16" => Ok(Precision::Bf16),
             "f16" => Ok(Precision::F16),
-            _ => Err(Error::invalid("precision", s, "must be f32, f16 or bf16")),
+            "i16" => Ok(Precision::I16),
+            _ => Err(Error::invalid(
+                "precision",
+                s,
+                "must be f32, f16, i16 or bf16",
+            )),
         }
     }
 }
@@ -200,6 +217,11 @@ enum Storage {
         lines: Vec<Line<f16>>,
         scale: f32,
     },
+    /// Entries A_ij / scale, rounded to integers in ±[`I16_MAX`]; one scale per line.
+    I16 {
+        lines: Vec<Line<i16>>,
+        scale: Vec<f32>,
+    },
 }
 
 impl PackedMatrix {
@@ -215,6 +237,7 @@ impl PackedMatrix {
             Precision::F32 => Storage::F32(pack(rows, cols, f)?),
             Precision::Bf16 => Storage::Bf16(pack(rows, cols, f)?),
             Precision::F16 => pack_f16(pack(rows, cols, f)?),
+            Precision::I16 => pack_i16(pack(rows, cols, f)?),
         };
         Ok(PackedMatrix {
             rows,
@@ -266,6 +289,7 @@ impl PackedMatrix {
             Storage::F32(_) => Precision::F32,
             Storage::Bf16(_) => Precision::Bf16,
             Storage::F16 { .. } => Precision::F16,
+            Storage::I16 { .. } => Precision::I16,
         }
     }
 
@@ -289,6 +313,7 @@ impl PackedMatrix {
             Storage::F32(v) => v[at].0[j % LINE],
             Storage::Bf16(v) => v[at].0[j % LINE].widen(),
             Storage::F16 { lines, scale } => lines[at].0[j % LINE].widen() * scale,
+            Storage::I16 { lines, scale } => f32::from(lines[at].0[j % LINE]) * scale[at],
         }
     }
 
@@ -341,6 +366,19 @@ impl PackedMatrix {
                     }
                 }
             }
+            Storage::I16 { lines, scale } => {
+                let (a, scale) = (
+                    &lines[start * lpr..end * lpr],
+                    &scale[start * lpr..end * lpr],
+                );
+                match self.isa {
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: `Isa::Avx2` and `Isa::Avx512` are only set where AVX2 and FMA
+                    // were detected (`Isa::detect`, `PackedMatrix::with_isa`).
+                    Isa::Avx2 | Isa::Avx512 => unsafe { mv_i16_avx2(a, lpr, x, scale, y) },
+                    _ => mv_i16_generic(a, lpr, x, scale, y),
+                }
+            }
         }
         Ok(())
     }
@@ -390,6 +428,129 @@ fn pack_f16(staged: Vec<Line<f32>>) -> Storage {
         .map(|l| Line(l.0.map(|v| f16::from_f32(v / scale))))
         .collect();
     Storage::F16 { lines, scale }
+}
+
+/// The largest |integer| of the i16 storage and of x's quantization: four products of two of
+/// them, one `vpmaddwd` lane's share of a line, stay below 2³⁰ (no i32 overflow).
+pub const I16_MAX: i16 = 16383;
+
+/// `v / s` rounded into ±[`I16_MAX`], with `s` = max |v| / [`I16_MAX`] (0 for an all-zero `v`).
+fn quantize(v: &[f32], q: &mut [i16]) -> f32 {
+    let max = v.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+    if max == 0.0 {
+        q.fill(0);
+        return 0.0;
+    }
+    let inv = f32::from(I16_MAX) / max;
+    // Adding and subtracting 1.5·2²³ rounds to the nearest integer, ties to even, below 2²²:
+    // plain arithmetic, which vectorises and gives the same bits on every instruction set.
+    const ROUND: f32 = 12_582_912.0;
+    for (q, &x) in q.iter_mut().zip(v) {
+        // |x · inv| ≤ I16_MAX up to rounding, which the clamp absorbs.
+        let r = (x * inv).clamp(-f32::from(I16_MAX), f32::from(I16_MAX));
+        *q = ((r + ROUND) - ROUND) as i16;
+    }
+    max / f32::from(I16_MAX)
+}
+
+/// f32 entries as i16 times one scale per line ([`quantize`] on each).
+fn pack_i16(staged: Vec<Line<f32>>) -> Storage {
+    let mut lines = vec![Line([0i16; LINE]); staged.len()];
+    let scale = staged
+        .iter()
+        .zip(lines.iter_mut())
+        .map(|(v, q)| quantize(&v.0, &mut q.0))
+        .collect();
+    Storage::I16 { lines, scale }
+}
+
+/// Lines of x quantized at a time, on the stack: 4 KiB of integers.
+const I16_CHUNK: usize = 64;
+
+/// x's lines `first..first + n` quantized into `q`, one scale per line into `s`.
+#[inline(always)]
+fn quantize_lines(x: &[f32], first: usize, q: &mut [[i16; LINE]], s: &mut [f32]) {
+    for (c, (q, s)) in q.iter_mut().zip(s.iter_mut()).enumerate() {
+        let l = first + c;
+        *s = quantize(&x[l * LINE..(l + 1) * LINE], q);
+    }
+}
+
+/// The i16 product, portable: per row and line, the 32 integer products summed exactly, then
+/// scaled by the line's and x's line's scales and accumulated in f32.
+fn mv_i16_generic(a: &[Line<i16>], lpr: usize, x: &[f32], scale: &[f32], y: &mut [f32]) {
+    y.fill(0.0);
+    let (mut q, mut s) = ([[0i16; LINE]; I16_CHUNK], [0.0f32; I16_CHUNK]);
+    for first in (0..lpr).step_by(I16_CHUNK) {
+        let n = I16_CHUNK.min(lpr - first);
+        let (q, s) = (&mut q[..n], &mut s[..n]);
+        quantize_lines(x, first, q, s);
+        for (i, yi) in y.iter_mut().enumerate() {
+            let mut acc = 0.0f32;
+            for c in 0..n {
+                let at = i * lpr + first + c;
+                let dot: i32 = a[at]
+                    .0
+                    .iter()
+                    .zip(&q[c])
+                    .map(|(&a, &b)| i32::from(a) * i32::from(b))
+                    .sum();
+                acc += dot as f32 * (scale[at] * s[c]);
+            }
+            *yi += acc;
+        }
+    }
+}
+
+/// The i16 product with AVX2: four rows at a time, each line's 32 entries by two `vpmaddwd`
+/// against x's quantized line (eight i32 lanes of four exact products each), converted to f32
+/// and fused-multiply-added with the product of the two lines' scales into the row's
+/// accumulator.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn mv_i16_avx2(a: &[Line<i16>], lpr: usize, x: &[f32], scale: &[f32], y: &mut [f32]) {
+    use std::arch::x86_64::*;
+    y.fill(0.0);
+    let (mut q, mut s) = ([[0i16; LINE]; I16_CHUNK], [0.0f32; I16_CHUNK]);
+    for first in (0..lpr).step_by(I16_CHUNK) {
+        let n = I16_CHUNK.min(lpr - first);
+        let (q, s) = (&mut q[..n], &mut s[..n]);
+        quantize_lines(x, first, q, s);
+        for ((rows, out), sa) in a
+            .chunks_exact(4 * lpr)
+            .zip(y.chunks_exact_mut(4))
+            .zip(scale.chunks_exact(4 * lpr))
+        {
+            let mut acc = [_mm256_setzero_ps(); 4];
+            for c in 0..n {
+                let xp = q[c].as_ptr().cast::<__m256i>();
+                // SAFETY: a quantized line is 32 i16 = two 32-byte loads (unaligned allowed).
+                let (x0, x1) = unsafe { (_mm256_loadu_si256(xp), _mm256_loadu_si256(xp.add(1))) };
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    let at = r * lpr + first + c;
+                    let p = rows[at].0.as_ptr().cast::<__m256i>();
+                    // SAFETY: a line is 32 i16, 64-byte aligned: two aligned 32-byte loads.
+                    let (a0, a1) = unsafe { (_mm256_load_si256(p), _mm256_load_si256(p.add(1))) };
+                    let d = _mm256_add_epi32(_mm256_madd_epi16(a0, x0), _mm256_madd_epi16(a1, x1));
+                    let sc = _mm256_set1_ps(sa[at] * s[c]);
+                    *acc = _mm256_fmadd_ps(_mm256_cvtepi32_ps(d), sc, *acc);
+                }
+            }
+            // Three horizontal adds transpose and sum the four rows' eight lanes.
+            let t = _mm256_hadd_ps(
+                _mm256_hadd_ps(acc[0], acc[1]),
+                _mm256_hadd_ps(acc[2], acc[3]),
+            );
+            let sums = _mm_add_ps(_mm256_castps256_ps128(t), _mm256_extractf128_ps::<1>(t));
+            // SAFETY: out holds 4 f32.
+            unsafe {
+                _mm_storeu_ps(
+                    out.as_mut_ptr(),
+                    _mm_add_ps(_mm_loadu_ps(out.as_ptr()), sums),
+                );
+            }
+        }
+    }
 }
 
 /// Whether the CPU widens f16 in hardware (F16C) with AVX2 and FMA.
@@ -755,13 +916,26 @@ mod tests {
         let mut y_ref = vec![0.0f32; a.padded_rows()];
         a.mul_vec(&x, &mut y).unwrap();
         mul_vec_reference(&a, &x, &mut y_ref);
+        // i16 quantizes x per line: each x_j moves by at most half its line's step.
+        let step: Vec<f64> = (0..a.stride())
+            .map(|j| {
+                let line = &x[j / LINE * LINE..(j / LINE + 1) * LINE];
+                let max = line.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                if precision == Precision::I16 {
+                    0.5 * f64::from(max) / f64::from(I16_MAX)
+                } else {
+                    0.0
+                }
+            })
+            .collect();
         for i in 0..a.padded_rows() {
             // f32 accumulation of `cols` products of magnitude ≤ 1/4: error ≤ cols·ε·Σ|a x|.
             let bound: f64 = (0..cols)
-                .map(|j| (f64::from(a.get(i, j)) * f64::from(x[j])).abs())
+                .map(|j| {
+                    let aij = f64::from(a.get(i, j)).abs();
+                    aij * f64::from(x[j]).abs() * f64::from(f32::EPSILON) * 4.0 + aij * step[j]
+                })
                 .sum::<f64>()
-                * f64::from(f32::EPSILON)
-                * 4.0
                 + 1e-30;
             let err = (f64::from(y[i]) - f64::from(y_ref[i])).abs();
             assert!(
@@ -783,7 +957,12 @@ mod tests {
             isas.push(Isa::Avx512);
         }
         for &isa in &isas {
-            for precision in [Precision::F32, Precision::Bf16, Precision::F16] {
+            for precision in [
+                Precision::F32,
+                Precision::Bf16,
+                Precision::F16,
+                Precision::I16,
+            ] {
                 for (rows, cols) in [
                     (0, 0),
                     (0, 7),
@@ -870,6 +1049,47 @@ mod tests {
                 "{precision:?}: worst relative error {worst:e}"
             );
         }
+        // i16: each entry moves by at most half a step of its line's largest (and x_j of x's
+        // line's): |Δy_i| ≤ 2⁻¹⁵ Σ_j (max_line |A_i·| |x_j| + |A_ij| max_line |x|).
+        let a16 =
+            PackedMatrix::from_fn(rows, cols, Precision::I16, |i, j| vals[i * cols + j]).unwrap();
+        assert_eq!(a16.bytes() * 2, a32.bytes());
+        let mut y16 = vec![0.0; a16.padded_rows()];
+        a16.mul_vec(&x, &mut y16).unwrap();
+        let x_line_max = |j: usize| {
+            x[j / LINE * LINE..(j / LINE + 1) * LINE]
+                .iter()
+                .fold(0.0f32, |m, v| m.max(v.abs()))
+        };
+        let mut worst_f16 = 0.0f64;
+        let mut worst_i16 = 0.0f64;
+        let f16 =
+            PackedMatrix::from_fn(rows, cols, Precision::F16, |i, j| vals[i * cols + j]).unwrap();
+        let mut yf = vec![0.0; f16.padded_rows()];
+        f16.mul_vec(&x, &mut yf).unwrap();
+        for i in 0..rows {
+            let a_line_max = |j: usize| {
+                (j / LINE * LINE..(j / LINE + 1) * LINE)
+                    .fold(0.0f64, |m, k| m.max(f64::from(a32.get(i, k)).abs()))
+            };
+            let bound: f64 = (0..cols)
+                .map(|j| {
+                    a_line_max(j) * f64::from(x[j]).abs()
+                        + f64::from(a32.get(i, j)).abs() * f64::from(x_line_max(j))
+                })
+                .sum::<f64>()
+                * 2f64.powi(-15)
+                * 1.01;
+            let err = f64::from(y16[i] - y32[i]).abs();
+            assert!(err <= bound, "i16 row {i}: {err:e} > {bound:e}");
+            worst_i16 = worst_i16.max(err);
+            worst_f16 = worst_f16.max(f64::from(yf[i] - y32[i]).abs());
+        }
+        // Sixteen bits against f16's eleven: less error than f16 on this matrix.
+        assert!(
+            worst_i16 < worst_f16,
+            "i16 {worst_i16:e} against f16 {worst_f16:e}"
+        );
     }
 
     #[test]

@@ -198,6 +198,14 @@ fn rtc_two_threads_and_half_precisions_match_the_f64_law() {
         t16 < 2e-3 && w16 < 2e-3 && t16 < t && w16 < w,
         "f16: tweeter {t16:e}, woofer {w16:e} (bf16 {t:e}, {w:e})"
     );
+    // i16: 2⁻¹⁵ of each line's largest entry, of the matrix and of x: below f16, on two threads.
+    let (ti, wi, rt) = compare(gains, 1000, Precision::I16, 2);
+    eprintln!("i16 vs f64: tweeter {ti:.2e}, woofer {wi:.2e}");
+    assert_eq!(rt.threads(), 2);
+    assert!(
+        ti < t16 && wi < w16,
+        "i16: tweeter {ti:e}, woofer {wi:e} (f16 {t16:e}, {w16:e})"
+    );
 }
 
 fn small() -> (Matrices, Gains) {

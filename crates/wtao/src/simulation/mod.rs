@@ -1141,7 +1141,7 @@ wind_speed_mps = 10.0
         assert!(a.summary.strehl.psf > 0.0);
     }
 
-    /// The controller's matrix stored in f16 or bf16 gives the residual and Strehl of f32
+    /// The controller's matrix stored in f16, bf16 or i16 gives the residual and Strehl of f32
     /// within 1 % (speed must not change the physics).
     #[test]
     fn half_precision_storage_keeps_the_residual_and_strehl() {
@@ -1159,7 +1159,7 @@ wind_speed_mps = 10.0
                 .summary
         };
         let f32_run = run(Precision::F32);
-        for p in [Precision::F16, Precision::Bf16] {
+        for p in [Precision::F16, Precision::Bf16, Precision::I16] {
             let s = run(p);
             let rel = |a: f64, b: f64| (a / b - 1.0).abs();
             assert!(
