@@ -64,7 +64,8 @@ fn mode_space(
     pupil: &Pupil,
     needed: usize,
 ) -> Result<ModeBasis> {
-    let full = modes::natural_modes(r, pupil.weights(), Truncation::All)?;
+    let points: Vec<(f64, f64)> = pupil.positions().iter().map(|p| (p[0], p[1])).collect();
+    let full = modes::natural_modes_symmetric(r, pupil.weights(), &points, Truncation::All)?;
     let lambda = full.values();
     let above = lambda
         .iter()

@@ -52,6 +52,7 @@
 //! stationary covariance kernel `B(r)` by FFT on a grid padded to at least `2N - 1` (exact, no
 //! wrap-around), see [`modal_covariance`].
 
+mod symmetry;
 pub mod zernike;
 
 use crate::atmosphere::{VonKarman, phase_to_opd};
@@ -594,12 +595,39 @@ pub fn natural_modes(
     weights: &[f64],
     truncation: Truncation,
 ) -> Result<ModeBasis> {
+    natural_modes_on(r, weights, None, truncation)
+}
+
+/// [`natural_modes`], faster on a pupil and mirror symmetric under x → −x and/or y → −y:
+/// `points` are the pupil points (x, y) relative to its centre, from which the symmetry is
+/// detected and then verified on `M` (module `symmetry`); the eigendecomposition then runs on
+/// the symmetry classes' blocks. Without such a symmetry it is [`natural_modes`]. Inside a
+/// degenerate eigenvalue the modes may be another orthonormal basis of the same space.
+pub fn natural_modes_symmetric(
+    r: &impl Influence,
+    weights: &[f64],
+    points: &[(f64, f64)],
+    truncation: Truncation,
+) -> Result<ModeBasis> {
+    natural_modes_on(r, weights, Some(points), truncation)
+}
+
+fn natural_modes_on(
+    r: &impl Influence,
+    weights: &[f64],
+    points: Option<&[(f64, f64)]>,
+    truncation: Truncation,
+) -> Result<ModeBasis> {
     check_influence(r, weights.len(), None)?;
     let w = normalised_weights(weights, r.n_points())?;
     let m = r.weighted_gram(&w);
     let lit: Vec<usize> = (0..m.nrows()).filter(|&i| m[(i, i)] > 0.0).collect();
-    let m_lit = Mat::from_fn(lit.len(), lit.len(), |i, j| m[(lit[i], lit[j])]);
-    let (vals, vecs) = eigen_descending(m_lit.as_ref())?;
+    let (vals, vecs) = match points.and_then(|p| symmetry::detect(r, &w, p, m.as_ref(), &lit)) {
+        Some(reflections) => reflections.eigen_descending(m.as_ref(), &lit)?,
+        None => eigen_descending(
+            Mat::from_fn(lit.len(), lit.len(), |i, j| m[(lit[i], lit[j])]).as_ref(),
+        )?,
+    };
     if vals.is_empty() || vals[0].is_nan() || vals[0] <= 0.0 {
         return Err(Error::Numerical(
             "the influence functions have no support on the pupil (M = 0)".into(),
@@ -617,7 +645,6 @@ pub fn natural_modes(
             a[(i, k)] = vecs[(ii, k)] / s;
         }
     }
-    drop(m_lit);
     drop(vecs);
     let samples = match r.to_sparse() {
         Some(rs) => Samples::influence(&Arc::new(rs), &Arc::new(sparsify(&m)?)),
@@ -1326,7 +1353,14 @@ fn eigen_descending(m: MatRef<'_, f64>) -> Result<(Vec<f64>, Mat<f64>)> {
     let u = evd.U();
     let vals: Vec<f64> = (0..n).rev().map(|i| s[i]).collect();
     let mut vecs = Mat::from_fn(n, n, |i, k| u[(i, n - 1 - k)]);
-    for k in 0..n {
+    largest_entry_positive(&mut vecs);
+    Ok((vals, vecs))
+}
+
+/// Flips each column whose (first) largest-magnitude entry is negative.
+fn largest_entry_positive(vecs: &mut Mat<f64>) {
+    let n = vecs.nrows();
+    for k in 0..vecs.ncols() {
         let (mut big, mut sign) = (0.0f64, 1.0);
         for i in 0..n {
             if vecs[(i, k)].abs() > big {
@@ -1340,7 +1374,6 @@ fn eigen_descending(m: MatRef<'_, f64>) -> Result<(Vec<f64>, Mat<f64>)> {
             }
         }
     }
-    Ok((vals, vecs))
 }
 
 /// `(AᵀA)⁻¹Aᵀ` as `R⁻¹Qᵀ` from a thin QR of `A`; rank deficiency is an error.
