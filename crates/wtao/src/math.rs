@@ -115,9 +115,14 @@ pub(crate) fn sin_cos_into_isa(
         }
         _ => sin_cos_kernel::<false>(x, sin, cos),
     }
-    for ((&x, s), c) in x.iter().zip(sin.iter_mut()).zip(cos.iter_mut()) {
-        if x.abs() > SIN_COS_LIMIT || x.is_nan() {
-            (*s, *c) = x.sin_cos();
+    // One vectorized pass to see whether any argument needs libm (rarely), then the fix-up.
+    if x.iter()
+        .fold(false, |a, &x| a | (x.abs() > SIN_COS_LIMIT) | x.is_nan())
+    {
+        for ((&x, s), c) in x.iter().zip(sin.iter_mut()).zip(cos.iter_mut()) {
+            if x.abs() > SIN_COS_LIMIT || x.is_nan() {
+                (*s, *c) = x.sin_cos();
+            }
         }
     }
 }
@@ -196,6 +201,84 @@ fn sin_cos_kernel<const FMA: bool>(x: &[f64], sin: &mut [f64], cos: &mut [f64]) 
     }
 }
 
+/// ln x of every element of `x` into `out` (equal lengths, checked by a panic), vectorized like
+/// [`sin_cos_into_isa`] (AVX2 + FMA code for `Isa::Avx2` and `Isa::Avx512`, baseline SSE2
+/// otherwise; the caller must have `isa` from `Isa::detect` or a lower one).
+///
+/// fdlibm's `e_log.c` without its branches: x = 2ᵏ (1 + f) with √2/2 ≤ 1 + f < √2, s = f/(2 + f),
+/// ln(1 + f) = f − s (f − R(s²)) (or its ½f² form where fdlibm uses it, chosen by a blend), R
+/// fdlibm's degree-14 minimax polynomial, and k ln 2 in two parts. The multiply-adds are never
+/// fused, so every instruction set gives the same bits. **Error:** below 1 ulp against libm's
+/// `f64::ln` over positive normal x (measured in `ln_into_matches_libm`); zero, negative,
+/// subnormal, infinite and NaN arguments are passed to libm element by element.
+pub(crate) fn ln_into_isa(isa: crate::rtc::kernel::Isa, x: &[f64], out: &mut [f64]) {
+    assert!(out.len() == x.len(), "ln_into lengths");
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        crate::rtc::kernel::Isa::Avx2 | crate::rtc::kernel::Isa::Avx512 => {
+            // SAFETY: these variants are only produced by `Isa::detect` (or a caller's copy of
+            // it) after `is_x86_feature_detected!` confirmed avx2 and fma.
+            unsafe { ln_avx2(x, out) }
+        }
+        _ => ln_kernel(x, out),
+    }
+    let normal = |x: f64| (f64::MIN_POSITIVE..f64::INFINITY).contains(&x);
+    if x.iter().fold(false, |a, &x| a | !normal(x)) {
+        for (&x, o) in x.iter().zip(out.iter_mut()) {
+            if !normal(x) {
+                *o = x.ln();
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn ln_avx2(x: &[f64], out: &mut [f64]) {
+    ln_kernel(x, out)
+}
+
+/// The branch-free body of [`ln_into_isa`] (positive normal arguments; others are fixed after).
+#[inline(always)]
+#[allow(clippy::excessive_precision)] // fdlibm's constants, digit for digit as published
+fn ln_kernel(x: &[f64], out: &mut [f64]) {
+    const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+    const LG: [f64; 7] = [
+        6.666_666_666_666_735_130e-1,
+        3.999_999_999_940_941_908e-1,
+        2.857_142_874_366_239_149e-1,
+        2.222_219_843_214_978_396e-1,
+        1.818_357_216_161_805_012e-1,
+        1.531_383_769_920_937_332e-1,
+        1.479_819_860_511_658_591e-1,
+    ];
+    for (&x, o) in x.iter().zip(out.iter_mut()) {
+        let bits = x.to_bits();
+        let hx = (bits >> 32) as i64;
+        // fdlibm: k from the exponent, one more where the mantissa is beyond √2 (i = 0x100000),
+        // and the mantissa rescaled into [√2/2, √2).
+        let m = hx & 0x000f_ffff;
+        let i = (m + 0x9_5f64) & 0x10_0000;
+        let k = ((hx >> 20) - 1023) + (i >> 20);
+        let y = f64::from_bits((((m | (i ^ 0x3ff0_0000)) as u64) << 32) | (bits & 0xffff_ffff));
+        let f = y - 1.0;
+        let dk = k as f64;
+        let s = f / (2.0 + f);
+        let z = s * s;
+        let w = z * z;
+        let t1 = w * (LG[1] + w * (LG[3] + w * LG[5]));
+        let t2 = z * (LG[0] + w * (LG[2] + w * (LG[4] + w * LG[6])));
+        let r = t2 + t1;
+        let hfsq = 0.5 * f * f;
+        // fdlibm's choice between its two forms, on the mantissa's high bits.
+        let wide = ((m - 0x6_147a) | (0x6_b851 - m)) > 0;
+        let a = hfsq - (s * (hfsq + r) + dk * LN2_LO);
+        let b = s * (f - r) - dk * LN2_LO;
+        *o = dk * LN2_HI - ((if wide { a } else { b }) - f);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -247,6 +330,51 @@ mod tests {
             for i in 0..n {
                 assert!((s[i] - x[i].sin()).abs() < 1e-15 && (c[i] - x[i].cos()).abs() < 1e-15);
             }
+        }
+    }
+
+    #[test]
+    fn ln_into_matches_libm() {
+        // (0, 1] densely (Box–Muller's range), the smallest normals, [1, 1e6], around 1 and
+        // the mantissa boundaries of fdlibm's two forms, then libm's fallbacks.
+        let mut x: Vec<f64> = (1..=400_000).map(|i| i as f64 / 400_000.0).collect();
+        x.extend((0..2000).map(|i| f64::MIN_POSITIVE * (1.0 + i as f64 * 0.37)));
+        x.extend((0..200_000).map(|i| 1.0 + i as f64 * 5.0));
+        x.extend((0..2000).map(|i| 1.0 + (i as f64 - 1000.0) * 1e-12));
+        x.extend((1..60).map(|e| (2f64).powi(-e)));
+        x.extend([
+            1.0f64.next_up(),
+            1.0f64.next_down(),
+            f64::MAX,
+            1e-300,
+            1e300,
+        ]);
+        for isa in [Isa::Baseline, Isa::detect()] {
+            let mut out = vec![0.0; x.len()];
+            ln_into_isa(isa, &x, &mut out);
+            let worst = x
+                .iter()
+                .zip(&out)
+                .map(|(&x, &o)| {
+                    let l = x.ln();
+                    let ulp = (l.abs().next_up() - l.abs()).max(f64::MIN_POSITIVE);
+                    (o - l).abs() / ulp
+                })
+                .fold(0.0f64, f64::max);
+            println!("{}: ln largest error {worst:.2} ulp", isa.name());
+            assert!(worst <= 1.0, "{isa:?}: {worst} ulp");
+            if isa != Isa::Baseline {
+                let mut base = vec![0.0; x.len()];
+                ln_into_isa(Isa::Baseline, &x, &mut base);
+                assert!(base == out, "instruction sets differ");
+            }
+        }
+        let special = [0.0, -0.0, -1.0, f64::INFINITY, f64::NAN, 1e-310, 4.9e-324];
+        let mut out = [9.0; 7];
+        ln_into_isa(Isa::detect(), &special, &mut out);
+        for (&x, &o) in special.iter().zip(&out) {
+            let l = x.ln();
+            assert!(o == l || (o.is_nan() && l.is_nan()), "ln {x}: {o} vs {l}");
         }
     }
 }

@@ -61,13 +61,16 @@
 //! I_i = Poisson(Ī_i) + σ_read · N(0, 1)        (photo-electrons; no bias, no quantisation),
 //! ```
 //!
-//! drawn pixel row-major, Poisson then Gaussian, subaperture j from its own stream: each noisy frame
-//! takes one `u64` seed from the caller's RNG, and subaperture j reads ChaCha8 stream j of that
-//! seed (`ChaCha8Rng::seed_from_u64(seed)`, `set_stream(j)`), so the same seed gives the same
-//! frames whatever the number of threads. The Poisson variates are exact ([`poisson`](super)'s
-//! inversion below a mean of 10, Hörmann's PTRS above; one to a few uniforms each). (Before
-//! 2026-12-17 the variates came straight from the caller's RNG in subaperture order, by rand_distr's
-//! samplers: the same law, another sequence.)
+//! subaperture j from its own stream: each noisy frame takes one `u64` seed from the caller's RNG,
+//! and subaperture j reads ChaCha8 stream j of that seed (`ChaCha8Rng::seed_from_u64(seed)`,
+//! `set_stream(j)`), so the same seed gives the same frames whatever the number of threads. The
+//! subaperture's image is read out at once (`poisson`'s `PoissonSampler::read_out`): its uniforms
+//! in one fill of the stream, exact Poisson variates by an inversion run eight pixels together
+//! below a mean of 32 and Hörmann's PTRS above, and the read noise's normals by Box–Muller.
+//! (Before 2026-12-17 the variates came straight from the caller's RNG in subaperture order, by
+//! rand_distr's samplers; on 2026-12-17 pixel by pixel from each subaperture's stream, inversion
+//! below 10 and ziggurat normals; since 2026-12-18 as above: the same law, each time another
+//! sequence.)
 //!
 //! **Centroid.** With pixel coordinates x_i = i + 1/2 − n/2 (so the axis is at 0), the
 //! [`Centroid`] estimates are
@@ -143,7 +146,7 @@ use std::f64::consts::{LN_2, TAU};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::poisson::PoissonSampler;
+use super::poisson::{PoissonSampler, Readout};
 use super::shack_hartmann::{ShackHartmann, span};
 use crate::config::Check;
 use crate::optics::pupil::Pupil;
@@ -488,9 +491,9 @@ struct Worker {
     g_im: Vec<V8>,
     /// Σ |E|² per detector pixel (n²), per lane, in f64 so that a centrosymmetric image stays so.
     image: Vec<[f64; LANES]>,
-    /// One subaperture's image, n × n, photo-electrons, and the Poisson sampler's scratch.
+    /// One subaperture's image, n × n, photo-electrons, and the read-out's scratch.
     pixels: Vec<f64>,
-    p0: Vec<f64>,
+    readout: Readout,
 }
 
 /// Subapertures per batch: the f32 lanes of one AVX2 register.
@@ -743,7 +746,7 @@ impl DiffractiveShackHartmann {
                 g_im: vec![V8::default(); m * k_len],
                 image: vec![[0.0; LANES]; o.n_pix * o.n_pix],
                 pixels: vec![0.0; o.n_pix * o.n_pix],
-                p0: vec![0.0; o.n_pix * o.n_pix],
+                readout: Readout::default(),
             })
             .collect();
     }
@@ -944,8 +947,13 @@ impl Worker {
                     // Subaperture j's own stream: the same noise whatever the thread split.
                     let mut rng = ChaCha8Rng::seed_from_u64(seed);
                     rng.set_stream(j as u64);
-                    o.sampler
-                        .read_out(&mut self.pixels, &mut self.p0, o.read_noise, &mut rng);
+                    o.sampler.read_out(
+                        o.isa,
+                        &mut self.pixels,
+                        &mut self.readout,
+                        o.read_noise,
+                        &mut rng,
+                    );
                 }
                 let k = j - first;
                 for (s, &v) in spots[k * np2..(k + 1) * np2].iter_mut().zip(&self.pixels) {
@@ -2099,6 +2107,54 @@ mod tests {
             );
         }
         assert_eq!(wfs.spots().len(), wfs.n_valid() * 64);
+    }
+
+    /// In-process timing of the read-out on a shaneao-like sensor (128-point pupil, 16×16
+    /// subapertures, 8×8 Nyquist pixels, 913 photo-electrons, 3 e⁻): min over alternated calls
+    /// of a noisy and a noise-free frame, one thread. `cargo test --release -- --ignored
+    /// read_out_cost --nocapture`.
+    #[test]
+    #[ignore = "timing, not a test"]
+    fn read_out_cost() {
+        let (pupil, _, wfs) = sensor(
+            128,
+            16,
+            0.15,
+            0.5,
+            nyquist(8, 913.0, 3.0, Centroid::CenterOfGravity),
+        );
+        let mut wfs = wfs.with_threads(1);
+        let opd = aberration(&pupil);
+        let mut s = vec![0.0; wfs.n_slopes()];
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        if let Ok(b) = std::env::var("WTAO_INVERSION_BELOW") {
+            wfs.optics.sampler.inversion_below = b.parse().unwrap();
+        }
+        let (mut noisy, mut clean) = (f64::INFINITY, f64::INFINITY);
+        for _ in 0..1000 {
+            let t = std::time::Instant::now();
+            wfs.measure(&opd, &mut rng, &mut s).unwrap();
+            noisy = noisy.min(t.elapsed().as_secs_f64());
+            let t = std::time::Instant::now();
+            wfs.measure_noiseless(&opd, &mut s).unwrap();
+            clean = clean.min(t.elapsed().as_secs_f64());
+        }
+        let mut hist = [0usize; 6];
+        for &v in wfs.spots() {
+            let b = [0.1f32, 1.0, 3.0, 10.0, 30.0]
+                .iter()
+                .filter(|&&e| v >= e)
+                .count();
+            hist[b] += 1;
+        }
+        println!("means < 0.1, < 1, < 3, < 10, < 30, ≥ 30: {hist:?}");
+        println!(
+            "{} subapertures: noisy frame {:.1} µs, noise-free {:.1} µs, read-out {:.1} µs",
+            wfs.n_valid(),
+            noisy * 1e6,
+            clean * 1e6,
+            (noisy - clean) * 1e6
+        );
     }
 
     #[test]
