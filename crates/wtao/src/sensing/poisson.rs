@@ -588,6 +588,30 @@ mod tests {
     /// standard errors (the standard error of the sample variance of a Poisson is
     /// sqrt((λ + 2λ²)/n), of the third moment about sqrt((λ + 18λ² + 6λ³)/n)), and (λ ≤ 1000) the
     /// frequencies of k against the pmf by a χ² test on the cells with expected count ≥ 20.
+    /// Pearson's χ² over cells of (observed, expected) counts, those expected below 20 pooled
+    /// into one, below 5 standard deviations above its mean (d cells: mean d − 1, sd
+    /// sqrt(2(d − 1))).
+    fn assert_chi2(cells: impl Iterator<Item = (f64, f64)>, what: &str) {
+        let (mut chi2, mut dof) = (0.0, 0usize);
+        let (mut pooled_e, mut pooled_o) = (0.0, 0.0);
+        for (o, e) in cells {
+            if e >= 20.0 {
+                chi2 += (o - e).powi(2) / e;
+                dof += 1;
+            } else {
+                pooled_e += e;
+                pooled_o += o;
+            }
+        }
+        if pooled_e >= 20.0 {
+            chi2 += (pooled_o - pooled_e).powi(2) / pooled_e;
+            dof += 1;
+        }
+        let bound = dof as f64 + 5.0 * (2.0 * dof as f64).sqrt() + 5.0;
+        println!("    χ² = {chi2:.1} on {dof} cells (bound {bound:.1})");
+        assert!(chi2 < bound, "{what}: χ² {chi2} on {dof} cells");
+    }
+
     fn check_poisson_law(xs: &[f64], lambda: f64, what: &str) {
         assert!(
             xs.iter().all(|&x| x >= 0.0 && x.fract() == 0.0),
@@ -623,33 +647,13 @@ mod tests {
             let lo = (lambda - 8.0 * lambda.sqrt() - 5.0).max(0.0) as u64;
             let hi = (lambda + 8.0 * lambda.sqrt() + 10.0) as u64;
             let pmf = |k: u64| (-lambda + k as f64 * lambda.ln() - ln_fact(k)).exp();
-            let (mut chi2, mut dof) = (0.0, 0usize);
-            let (mut pooled_e, mut pooled_o) = (0.0, 0.0);
             let mut counts = std::collections::HashMap::new();
             for &x in xs {
                 *counts.entry(x as u64).or_insert(0usize) += 1;
             }
-            for k in lo..=hi {
-                let e = pmf(k) * nf;
-                let o = *counts.get(&k).unwrap_or(&0) as f64;
-                if e >= 20.0 {
-                    chi2 += (o - e).powi(2) / e;
-                    dof += 1;
-                } else {
-                    pooled_e += e;
-                    pooled_o += o;
-                }
-            }
-            if pooled_e >= 20.0 {
-                chi2 += (pooled_o - pooled_e).powi(2) / pooled_e;
-                dof += 1;
-            }
-            // χ² with d cells: mean d − 1, sd sqrt(2(d − 1)); 5 sd above the mean.
-            let bound = dof as f64 + 5.0 * (2.0 * dof as f64).sqrt() + 5.0;
-            println!("    χ² = {chi2:.1} on {dof} cells (bound {bound:.1})");
-            assert!(
-                chi2 < bound,
-                "{what} λ = {lambda}: χ² {chi2} on {dof} cells"
+            assert_chi2(
+                (lo..=hi).map(|k| (*counts.get(&k).unwrap_or(&0) as f64, pmf(k) * nf)),
+                &format!("{what} λ = {lambda}"),
             );
         }
     }
@@ -815,33 +819,20 @@ mod tests {
             let mut edges: Vec<f64> = (0..=40).map(|i| -5.0 + 0.25 * i as f64).collect();
             edges.insert(0, f64::NEG_INFINITY);
             edges.push(f64::INFINITY);
-            let (mut chi2, mut cells) = (0.0, 0usize);
-            let (mut pooled_e, mut pooled_o) = (0.0, 0.0);
             let inner: f64 = (0..40).map(|i| simpson(edges[i + 1], edges[i + 2])).sum();
-            for w in edges.windows(2) {
-                let p = if w[0].is_infinite() || w[1].is_infinite() {
-                    (1.0 - inner) / 2.0
-                } else {
-                    simpson(w[0], w[1])
-                };
-                let o = z.iter().filter(|&&x| x >= w[0] && x < w[1]).count() as f64;
-                let e = p * nf;
-                if e >= 20.0 {
-                    chi2 += (o - e).powi(2) / e;
-                    cells += 1;
-                } else {
-                    pooled_e += e;
-                    pooled_o += o;
-                }
-            }
-            // The cells of the tails (beyond about ±3.9σ here), pooled.
-            if pooled_e >= 20.0 {
-                chi2 += (pooled_o - pooled_e).powi(2) / pooled_e;
-                cells += 1;
-            }
-            let bound = cells as f64 + 5.0 * (2.0 * cells as f64).sqrt() + 5.0;
-            println!("    χ² = {chi2:.1} on {cells} cells (bound {bound:.1})");
-            assert!(chi2 < bound, "χ² {chi2} on {cells} cells");
+            // The cells of the tails (beyond about ±3.9σ here) are pooled.
+            assert_chi2(
+                edges.windows(2).map(|w| {
+                    let p = if w[0].is_infinite() || w[1].is_infinite() {
+                        (1.0 - inner) / 2.0
+                    } else {
+                        simpson(w[0], w[1])
+                    };
+                    let o = z.iter().filter(|&&x| x >= w[0] && x < w[1]).count() as f64;
+                    (o, p * nf)
+                }),
+                "read noise",
+            );
         }
     }
 
