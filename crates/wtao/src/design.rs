@@ -895,16 +895,14 @@ pub const DECOUPLED_TOL: f64 = 1e-9;
 /// The spectrum of the modal closed loop, and whether the isolated tweeter modes were split
 /// off (see [`Design::spectrum`]).
 fn modal_spectrum(m: &Matrices, p: &LoopParams, split: bool) -> Result<(Spectrum, bool)> {
-    let ss = modal_state_space(m, p)?;
     let d = m.dims()?;
-    let (nt, nw, ns) = (d.tweeter_modes, d.woofer_modes, d.slopes);
+    let (nt, nw) = (d.tweeter_modes, d.woofer_modes);
     if split {
-        let idx: Vec<usize> = (0..nw).chain(nt..nt + 3 * nw).collect();
-        let n1 = idx.len();
-        let g1 = Mat::from_fn(n1, ns, |i, j| ss.g[(idx[i], j)]);
-        let c1 = Mat::from_fn(ns, n1, |i, j| ss.c[(i, idx[j])]);
-        let t11 = Mat::from_fn(n1, n1, |i, j| ss.f[(idx[i], idx[j])]) + &g1 * &c1;
-        let mut s = Spectrum::analyse(t11.as_ref(), g1.as_ref())?;
+        // The shared block: the states of the first n_w tweeter modes and the woofer's, built
+        // alone (the whole modal F, G and C are about 1 GB at ELT size).
+        let ss = modal_state_space(m, p, nw)?;
+        let t11 = &ss.f + &ss.g * &ss.c;
+        let mut s = Spectrum::analyse(t11.as_ref(), ss.g.as_ref())?;
         let lambda = faer::c64::new(p.gains.gamma_tweeter - p.gains.gain_tweeter, 0.0);
         if s.eigenvalues
             .iter()
@@ -920,7 +918,7 @@ fn modal_spectrum(m: &Matrices, p: &LoopParams, split: bool) -> Result<(Spectrum
             return Ok((s, true));
         }
     }
-    Ok((ss.spectrum()?, false))
+    Ok((modal_state_space(m, p, nt)?.spectrum()?, false))
 }
 
 /// Whether [`Design::spectrum`] splits the isolated tweeter modes off: no extra delay, more
@@ -957,17 +955,20 @@ fn isolated_modes_decouple(m: &Matrices, nw: usize) -> Result<bool> {
 }
 
 /// The closed loop over [c_t, c_w, v, c̄_w (, delay)]: [`StateSpace::new`] with A_t = I and
-/// A_w = I, built without forming those identities' products and pseudo-inverses.
-fn modal_state_space(m: &Matrices, p: &LoopParams) -> Result<StateSpace> {
+/// A_w = I, built without forming those identities' products and pseudo-inverses; with only
+/// the first `tweeter` tweeter modes' states (all of them: the whole loop; n_w: the shared
+/// block of [`Design::spectrum`]'s split, whose rows and columns are those of the whole loop).
+fn modal_state_space(m: &Matrices, p: &LoopParams, tweeter: usize) -> Result<StateSpace> {
     p.validate()?;
     let d = m.dims()?;
     let g = p.gains;
-    let (nt, nw, ns) = (d.tweeter_modes, d.woofer_modes, d.slopes);
+    let (nt, nw, ns) = (tweeter.min(d.tweeter_modes), d.woofer_modes, d.slopes);
     let layout = crate::control::stability::StateLayout::new(nt, nw, nw, p.delay, ns);
     let n = layout.delay.end;
     let (t, w, v, wb) = (0, nt, nt + nw, nt + 2 * nw);
     let proj = &m.m_w * &m.c_wt * &m.recon; // M_w C_wt H_t†
-    let k = &m.m_t * m.c_wt.transpose(); // M_t C_wtᵀ
+    let k = m.m_t.subrows(0, nt) * m.c_wt.transpose(); // M_t C_wtᵀ
+    let (recon, h_t) = (m.recon.subrows(0, nt), m.h_t.subcols(0, nt));
     let mut f = Mat::<f64>::zeros(n, n);
     for i in 0..nt {
         f[(t + i, t + i)] = g.gamma_tweeter;
@@ -981,18 +982,18 @@ fn modal_state_space(m: &Matrices, p: &LoopParams) -> Result<StateSpace> {
     f.submatrix_mut(t, v, nt, nw).copy_from(-&k);
     let mut gm = Mat::<f64>::zeros(n, ns);
     gm.submatrix_mut(t, 0, nt, ns)
-        .copy_from(-g.gain_tweeter * &m.recon);
+        .copy_from(-g.gain_tweeter * recon);
     gm.submatrix_mut(w, 0, nw, ns)
         .copy_from(-g.gain_woofer * &proj);
     gm.submatrix_mut(v, 0, nw, ns)
         .copy_from(-((1.0 - g.alpha) * g.gain_tweeter) * &proj);
     let mut c = Mat::<f64>::zeros(ns, n);
     if p.delay == 0 {
-        c.submatrix_mut(0, t, ns, nt).copy_from(&m.h_t);
+        c.submatrix_mut(0, t, ns, nt).copy_from(h_t);
         c.submatrix_mut(0, wb, ns, nw).copy_from(&m.h_w);
     } else {
         let p0 = layout.delay.start;
-        f.submatrix_mut(p0, t, ns, nt).copy_from(&m.h_t);
+        f.submatrix_mut(p0, t, ns, nt).copy_from(h_t);
         f.submatrix_mut(p0, wb, ns, nw).copy_from(&m.h_w);
         for j in 1..p.delay {
             for i in 0..ns {
@@ -1560,7 +1561,7 @@ mod tests {
             ..m.clone()
         };
         let want = StateSpace::new(&eye, &d.params).unwrap();
-        let got = modal_state_space(m, &d.params).unwrap();
+        let got = modal_state_space(m, &d.params, dims.tweeter_modes).unwrap();
         assert_eq!(got.layout, want.layout);
         for (a, b) in [(&got.f, &want.f), (&got.g, &want.g), (&got.c, &want.c)] {
             assert!((a - b).norm_max() < 1e-12 * b.norm_max().max(1.0));
