@@ -58,14 +58,14 @@ pub const MAX_INFLUENCE_CUBE: usize = 1 << 25;
 pub const MODE_SPACE_THRESHOLD: f64 = 1e-2;
 
 /// The natural modes of influence matrix `r` above [`MODE_SPACE_THRESHOLD`], at least `needed` of
-/// them (when the mirror has that many).
+/// them (when the mirror has that many); `points` are the pupil's, for the symmetry search.
 fn mode_space(
     r: &SparseColMatRef<'_, usize, f64>,
     pupil: &Pupil,
+    points: &[(f64, f64)],
     needed: usize,
 ) -> Result<ModeBasis> {
-    let points: Vec<(f64, f64)> = pupil.positions().iter().map(|p| (p[0], p[1])).collect();
-    let full = modes::natural_modes_symmetric(r, pupil.weights(), &points, Truncation::All)?;
+    let full = modes::natural_modes_symmetric(r, pupil.weights(), points, Truncation::All)?;
     let lambda = full.values();
     let above = lambda
         .iter()
@@ -305,13 +305,13 @@ impl Design {
             _ => cfg.default_tweeter_modes(sensor.n_slopes()),
         }
         .max(r_w.ncols());
-        let t_space = mode_space(&r_t, &pupil, needed_t)?;
+        let t_space = mode_space(&r_t, &pupil, &points, needed_t)?;
         stages.mark("tweeter natural modes");
         let needed_w = match cfg.modes.woofer.truncation() {
             Some(Truncation::Count(n)) => n + 1, // piston is dropped afterwards
             _ => 0,
         };
-        let w_space = mode_space(&r_w, &pupil, needed_w)?;
+        let w_space = mode_space(&r_w, &pupil, &points, needed_w)?;
         let n_t_default = cfg
             .default_tweeter_modes(sensor.n_slopes())
             .min(t_space.n_modes());

@@ -810,9 +810,8 @@ fn split(rows: usize, parts: usize, b: usize) -> usize {
 /// 1e30) and is rejected like a NaN.
 pub const MAX_SLOPE: f32 = 1e3;
 
-/// x = [s; v; 0…] and whether every slope is usable (not NaN, within ±[`MAX_SLOPE`], which
-/// also excludes ±inf), in one pass.
-/// x = [s, 0…, v] with v from column `v_start` (the gap stays zero); whether s is finite.
+/// x = [s, 0…, v, 0…] with v from column `v_start` (the gap stays zero), and whether every
+/// slope is usable (not NaN, within ±[`MAX_SLOPE`], which also excludes ±inf), in one pass.
 fn load(x: &mut [f32], s: &[f32], v: &[f32], v_start: usize) -> bool {
     let mut bad = 0u32;
     for (xi, &si) in x[..s.len()].iter_mut().zip(s) {

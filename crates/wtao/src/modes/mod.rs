@@ -276,8 +276,7 @@ fn mul_par(a: MatRef<'_, f64>, b: MatRef<'_, f64>, threshold: f64) -> Mat<f64> {
 /// on the left: `f` is given only the others, and its result's rows for them are zero.
 fn on_lit_rows(a: MatRef<'_, f64>, f: impl FnOnce(MatRef<'_, f64>) -> Mat<f64>) -> Mat<f64> {
     let rows = nonzero_rows(a);
-    let a_lit = Mat::<f64>::from_fn(rows.len(), a.ncols(), |r, j| a[(rows[r], j)]);
-    let p = f(a_lit.as_ref());
+    let p = f(rows_of(a, &rows).as_ref());
     let mut out = Mat::<f64>::zeros(a.nrows(), p.ncols());
     for (r, &i) in rows.iter().enumerate() {
         for j in 0..p.ncols() {
@@ -285,6 +284,11 @@ fn on_lit_rows(a: MatRef<'_, f64>, f: impl FnOnce(MatRef<'_, f64>) -> Mat<f64>) 
         }
     }
     out
+}
+
+/// The rows `rows` of `a`, in that order.
+fn rows_of(a: MatRef<'_, f64>, rows: &[usize]) -> Mat<f64> {
+    Mat::from_fn(rows.len(), a.ncols(), |r, j| a[(rows[r], j)])
 }
 
 /// `A B` for an `A` with zero rows: only the others are multiplied.
@@ -354,8 +358,7 @@ fn influence_gram(a: MatRef<'_, f64>, g: SparseColMatRef<'_, usize, f64>) -> Mat
     let ga = sparse_mul(g, a);
     let rows = nonzero_rows(a);
     let n = a.ncols();
-    let a_lit = Mat::<f64>::from_fn(rows.len(), n, |r, j| a[(rows[r], j)]);
-    let ga_lit = Mat::<f64>::from_fn(rows.len(), n, |r, j| ga[(rows[r], j)]);
+    let (a_lit, ga_lit) = (rows_of(a, &rows), rows_of(ga.as_ref(), &rows));
     drop(ga);
     let mut out = Mat::<f64>::zeros(n, n);
     let work = rows.len() as f64 * n as f64 * n as f64 / 2.0;
@@ -1088,8 +1091,12 @@ fn shared_modes_with(
     let n_s = tweeter_space.n_modes();
     let own0 = n_ex + n_w;
     let nat0 = own0 + n_eo;
-    // The loop accepts at most its candidates: all of them, or those before the natural modes.
-    let cap = (n_tweeter + n_ex + n_eo).min(if by_cholesky { nat0 } else { usize::MAX });
+    // The loop accepts at most its candidates: those before the natural modes, or all of them.
+    let cap = if by_cholesky {
+        nat0.min(n_tweeter + n_ex + n_eo)
+    } else {
+        n_tweeter + n_ex + n_eo
+    };
     let mut x = Mat::<f64>::zeros(n_s, cap);
     // Per accepted vector: kept as a mode, or an excluded function's.
     let mut kept = Vec::with_capacity(cap);

@@ -23,8 +23,8 @@
 //! every eigenvalue ≥ 1. A mode with zero prior variance (Noll's piston) is never estimated.
 //!
 //! No ill-conditioned matrix is ever inverted explicitly (the normal equations invert `HᵀH`
-//! only when its condition is at most [`NORMAL_EQUATIONS_MAX_CONDITION`]²); the diagnostics kept with the result
-//! report the condition number of `H` and of the system actually solved, the noise propagation
+//! only when its condition is at most [`NORMAL_EQUATIONS_MAX_CONDITION`]²); the diagnostics
+//! kept with the result report the condition number of `H` and of the system actually solved, the noise propagation
 //! `trace(H† H†ᵀ)` (the coefficient error variance per unit slope noise variance, for white
 //! noise), and the number of modes kept.
 
