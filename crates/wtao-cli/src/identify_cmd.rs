@@ -6,9 +6,8 @@ use std::path::PathBuf;
 use wtao::control::stability::LoopParams;
 use wtao::design::Design;
 use wtao::identify::{self, Identification, Options};
-use wtao::io::fits::{self, Hdu, Key};
 use wtao::io::output::check_writable;
-use wtao::rtc::{RtController, RtDesign, RtOptions, Shape, Strokes};
+use wtao::rtc::RtDesign;
 
 use crate::{Failure, SystemArgs};
 
@@ -217,95 +216,28 @@ fn print_report(id: &Identification, label: &str) {
     );
 }
 
-/// Checks the suggested gains with the design's own stability check (the full closed loop of
-/// its matrices, its β and delay, as `wtao run` and `wtao ctl gain` do) and writes the design
-/// again with them; refused (exit 2) if unstable.
+/// `--apply`: [`identify::apply`], and what it wrote in words.
 fn apply_gains(
     apply: &std::path::Path,
     out: &std::path::Path,
     id: &Identification,
 ) -> Result<String, Failure> {
-    let d = RtDesign::read(apply)?;
-    let gains = identify::scaled_gains(d.gains, id.gains.suggested[0]);
-    let dims = d.matrices.dims()?;
-    // The check does not depend on the strokes.
-    let strokes = d
-        .strokes
-        .clone()
-        .unwrap_or_else(|| Strokes::uniform(Shape::of(dims), 1.0, 1.0));
-    let checked = RtController::new(&d.matrices, gains, strokes, RtOptions::new(d.beta, d.delay))
-        .map_err(|e| {
-        Failure::Usage(format!(
-            "--apply {}: the suggested gains {:.3} / {:.3} are refused by the design's \
-                 stability check: {e}",
-            apply.display(),
-            gains.gain_tweeter,
-            gains.gain_woofer
-        ))
-    })?;
-    let radius = match checked.stability() {
-        wtao::rtc::Stability::Stable { radius } => radius,
-        _ => f64::NAN,
+    let a = identify::apply(apply, out, id, true)?;
+    let what = match (&a.modal_gains, &a.modal_refused) {
+        (Some(g), _) => format!(
+            "and per-mode gains {:.3} to {:.3} (GAIN_MODES_T, GAIN_MODES_W: the law runs them)",
+            g.tweeter.iter().copied().fold(f64::INFINITY, f64::min),
+            g.tweeter.iter().copied().fold(0.0, f64::max)
+        ),
+        (None, Some(why)) => format!("only: the per-mode gains were refused ({why})"),
+        (None, None) => "only".to_string(),
     };
-    let contents = fits::read(apply)?;
-    let mut keys: Vec<Key> = contents
-        .primary
-        .iter()
-        .filter(|k| !matches!(k.name.as_str(), "ORIGIN" | "GAIN" | "GAIN_W"))
-        .cloned()
-        .collect();
-    keys.extend([
-        Key::float(
-            "GAIN",
-            gains.gain_tweeter,
-            "tweeter loop gain g (wtao identify)",
-        ),
-        Key::float(
-            "GAIN_W",
-            gains.gain_woofer,
-            "woofer loop gain (wtao identify)",
-        ),
-        Key::float(
-            "ID_BETA",
-            id.plant.beta,
-            "woofer lag identified from telemetry",
-        ),
-        Key::float(
-            "ID_DELAY",
-            id.plant.delay_frames,
-            "pure delay identified, frames",
-        ),
-        Key::float(
-            "ID_G0",
-            id.gains.current[0],
-            "tweeter gain before wtao identify",
-        ),
-    ]);
-    let modal: Vec<f64> = id.modes.iter().map(|m| m.optimal_gain).collect();
-    let mut hdus: Vec<Hdu<'_>> = contents
-        .images
-        .iter()
-        .filter(|i| !i.name.eq_ignore_ascii_case("MODAL_GAINS"))
-        .map(|i| {
-            let mut h = Hdu::array(&i.name, &i.shape, &i.data, i.unit.as_deref().unwrap_or(""))?;
-            for k in &i.keys {
-                h = h.key(k.clone());
-            }
-            Ok(h)
-        })
-        .collect::<wtao::Result<_>>()?;
-    hdus.push(
-        Hdu::array("MODAL_GAINS", &[modal.len()], &modal, "")?.comment(
-            "Gendron-Lena optimal tweeter gain per mode (shared modes first, then the tweeter's \
-             own), from wtao identify; for reference: the controller runs GAIN and GAIN_W",
-        ),
-    );
-    fits::write(out, &keys, &hdus)?;
     Ok(format!(
-        "  wrote {} with gains {:.3} / {:.3} (tweeter / woofer): stable, controllable spectral radius {radius:.6}; \
-         per-mode gains in its MODAL_GAINS HDU (the controller runs one gain per mirror)",
+        "  wrote {} with gains {:.3} / {:.3} (tweeter / woofer) {what}: stable, controllable \
+         spectral radius {:.6}",
         out.display(),
-        gains.gain_tweeter,
-        gains.gain_woofer
+        a.gains.gain_tweeter,
+        a.gains.gain_woofer,
+        a.radius
     ))
 }

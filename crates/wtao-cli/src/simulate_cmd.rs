@@ -56,6 +56,10 @@ pub struct SimulateArgs {
     /// says how many frames the loop took to recover and what clipped ("burst").
     #[arg(long, value_name = "R0:START:DURATION")]
     burst: Option<String>,
+    /// Per-mode gains: a FITS file with GAIN_MODES_T and GAIN_MODES_W (one gain per tweeter and
+    /// per woofer mode; `wtao identify --apply` writes them), run in place of the common gains.
+    #[arg(long, value_name = "FILE.fits")]
+    modal_gains: Option<PathBuf>,
     /// Storage of the real-time controller's matrix: f32, f16, i16 or bf16 (f32 accumulation), as
     /// `wtao run --precision` would deploy it.
     #[arg(long, value_name = "f32|f16|i16|bf16")]
@@ -150,6 +154,7 @@ impl SimulateArgs {
             gamma: self.gamma,
             burst: self.burst.clone(),
             precision: self.precision.clone(),
+            modal_gains: self.modal_gains.clone(),
         }
     }
 }
@@ -356,6 +361,17 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         p.delay,
         crossover.map_or("–".into(), |f| format!("{f:.1} Hz"))
     );
+    if let Some(g) = &design.modal_gains {
+        let range = |v: &[f64]| {
+            let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+            format!("{lo:.3} to {:.3}", v.iter().copied().fold(0.0, f64::max))
+        };
+        println!(
+            "  per-mode gains (in place of the common gains): tweeter {}, woofer {}",
+            range(&g.tweeter),
+            range(&g.woofer)
+        );
+    }
     print_table(&summaries);
     for s in &summaries {
         let t = &s.stage_us_per_frame;

@@ -214,8 +214,20 @@ fn apply_writes_the_tuned_design_and_refuses_an_unstable_one() {
     assert!((read.gains.gain_woofer - g).abs() < 1e-12);
     let before = wtao::rtc::RtDesign::read(&design).unwrap();
     assert_eq!(read.matrices.recon, before.matrices.recon);
-    let modal = wtao::io::fits::read_image(&tuned, "MODAL_GAINS").unwrap();
-    assert_eq!(modal.data.len(), v["modes"].as_array().unwrap().len());
+    // The per-mode optima are applied: the law of the tuned file runs them.
+    let modal = read.modal_gains.as_ref().expect("per-mode gains applied");
+    assert_eq!(
+        modal.tweeter.len(),
+        read.matrices.dims().unwrap().tweeter_modes
+    );
+    for m in v["modes"].as_array().unwrap() {
+        let i = m["index"].as_u64().unwrap() as usize;
+        assert_eq!(
+            modal.tweeter[i],
+            m["optimal_gain"].as_f64().unwrap(),
+            "mode {i}"
+        );
+    }
     // The same gain on a design with four extra frames of delay is unstable: refused, exit 2,
     // nothing written.
     let slow = system(

@@ -409,7 +409,7 @@ impl Run {
 #[pyfunction]
 #[pyo3(signature = (preset = None, config = None, *, frames = None, strategy = None, r0 = None,
     wind = None, seed = None, gain = None, gamma = None, magnitude = None, burst = None,
-    precision = None, out = None, aot = None, threads = None))]
+    precision = None, out = None, aot = None, threads = None, modal_gains = None))]
 #[allow(clippy::too_many_arguments)]
 fn simulate<'py>(
     py: Python<'py>,
@@ -428,6 +428,7 @@ fn simulate<'py>(
     out: Option<PathBuf>,
     aot: Option<PathBuf>,
     threads: Option<usize>,
+    modal_gains: Option<PathBuf>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let (cfg, label) = load(preset, config)?;
     let overrides = Overrides {
@@ -441,6 +442,7 @@ fn simulate<'py>(
         gamma,
         burst,
         precision,
+        modal_gains,
     };
     let plan = Plan::new(cfg, &overrides, "simulate()").map_err(err)?;
     let staged = out

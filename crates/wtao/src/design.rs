@@ -22,10 +22,11 @@ use crate::config::SystemConfig;
 use crate::control::krylov::{
     ClosedLoop, KrylovOptions, KrylovSpectrum, LoopOperator, SpectrumMethod,
 };
-use crate::control::law::{FoldedLaw, Matrices, Strategy};
+use crate::control::law::{FoldedLaw, InputBlocks, Matrices, ModalGains, Strategy};
 use crate::control::stability::{
     Eigenvalue, LoopParams, ModalStability, ParametersReport, Spectrum, StabilityReport, StateSpace,
 };
+use crate::io::design_file::{self, DesignParts, MirrorPart};
 use crate::io::fits;
 use crate::modes::{self, CrossFit, ModeBasis, Truncation};
 use crate::modes::{Basis, BasisConfig};
@@ -35,7 +36,6 @@ use crate::optics::pupil::{Pupil, Spiders};
 use crate::rtc::{RtController, RtOptions, Strokes};
 use crate::sensing::calibration::{self, PushPull};
 use crate::sensing::calibration::{CalibrationConfig, Poke};
-use crate::sensing::diffractive::Centroid;
 use crate::sensing::reconstructor::ReconstructorKind;
 use crate::sensing::reconstructor::{self, ActuatorPenalty, Diagnostics, Method};
 use crate::sensing::shack_hartmann::ShackHartmann;
@@ -119,6 +119,8 @@ pub struct Design {
     pub matrices: Matrices,
     /// The loop parameters (gains, β, delay, rate).
     pub params: LoopParams,
+    /// Per-mode gains in place of `params`' scalar gains (`[control] modal_gains`), if any.
+    pub modal_gains: Option<ModalGains>,
     /// Diagnostics of what was built.
     pub report: Report,
 }
@@ -447,6 +449,12 @@ impl Design {
         matrices.dims()?;
         let params = cfg.control_params();
         params.validate()?;
+        let modal_gains = cfg
+            .control
+            .modal_gains
+            .as_deref()
+            .map(|path| read_modal_gains(path, matrices.dims()?))
+            .transpose()?;
         let report = Report {
             valid_subapertures: sensor.valid_subapertures().len(),
             slopes: sensor.n_slopes(),
@@ -477,6 +485,7 @@ impl Design {
             woofer_modes,
             matrices,
             params,
+            modal_gains,
             report,
         })
     }
@@ -551,13 +560,22 @@ impl Design {
     /// ELT-size design affordable (a 1200-state instead of a 5532-state eigenproblem and
     /// staircase). Otherwise the modal closed loop is analysed whole.
     pub fn spectrum(&self) -> Result<Spectrum> {
-        self.spectrum_split(isolated_modes_split(&self.matrices, &self.params)?)
+        self.spectrum_split(isolated_modes_split(
+            &self.matrices,
+            &self.params,
+            self.modal_gains.as_ref(),
+        )?)
     }
 
     /// [`Design::spectrum`] with the isolated modes split off or not.
     fn spectrum_split(&self, split: bool) -> Result<Spectrum> {
         let d = self.matrices.dims()?;
-        let (mut spectrum, _) = modal_spectrum(&self.matrices, &self.params, split)?;
+        let (mut spectrum, _) = modal_spectrum(
+            &self.matrices,
+            &self.params,
+            self.modal_gains.as_ref(),
+            split,
+        )?;
         let g = &self.params.gains;
         let null = |value: f64, count: usize| {
             std::iter::repeat_n(
@@ -586,7 +604,8 @@ impl Design {
     /// The same spectrum as [`Design::spectrum`], computed directly on the full actuator-space
     /// T (dense, (n_at + 2 n_aw + n_w + d n_s)² entries: affordable only for small systems).
     pub fn actuator_space_spectrum(&self) -> Result<Spectrum> {
-        StateSpace::new(&self.matrices, &self.params)?.spectrum()
+        StateSpace::with_modal_gains(&self.matrices, &self.params, self.modal_gains.as_ref())?
+            .spectrum()
     }
 
     /// States of the full closed-loop T over [a_t, a_w, v, ā_w (, delay)]: n_at + 2 n_aw + n_w + d n_s.
@@ -601,7 +620,8 @@ impl Design {
     /// The largest controllable eigenvalues of the full T by block Arnoldi on the modal closed
     /// loop's action ([`LoopOperator::modal`]; the actuator null spaces are uncontrollable).
     pub fn krylov_spectrum(&self, opts: &KrylovOptions) -> Result<KrylovSpectrum> {
-        LoopOperator::modal(&self.matrices, &self.params)?.spectrum(opts)
+        LoopOperator::modal_with(&self.matrices, &self.params, self.modal_gains.as_ref())?
+            .spectrum(opts)
     }
 
     /// The full T analysed by `method`: [`SpectrumMethod::Auto`] is dense when the dense eigenproblem
@@ -619,7 +639,8 @@ impl Design {
             SpectrumMethod::Krylov => false,
             SpectrumMethod::Auto if !method.uses_krylov(modal) => true,
             SpectrumMethod::Auto => {
-                let s = isolated_modes_split(&self.matrices, &self.params)?;
+                let s =
+                    isolated_modes_split(&self.matrices, &self.params, self.modal_gains.as_ref())?;
                 split = Some(s);
                 s && !method.uses_krylov(4 * nw)
             }
@@ -629,7 +650,7 @@ impl Design {
         }
         let split = match split {
             Some(s) => s,
-            None => isolated_modes_split(&self.matrices, &self.params)?,
+            None => isolated_modes_split(&self.matrices, &self.params, self.modal_gains.as_ref())?,
         };
         Ok(ClosedLoop::Dense(self.spectrum_split(split)?))
     }
@@ -730,7 +751,13 @@ impl Design {
         precision: crate::rtc::kernel::Precision,
     ) -> Result<RtController> {
         let p = &self.params;
-        let law = FoldedLaw::new(&self.matrices, p.gains, strategy, par)?;
+        let law = FoldedLaw::with_modal_gains(
+            &self.matrices,
+            p.gains,
+            self.modal_gains.as_ref(),
+            strategy,
+            par,
+        )?;
         let strokes = Strokes {
             tweeter: self.tweeter.stroke().to_vec(),
             woofer: self.woofer.stroke().to_vec(),
@@ -744,34 +771,18 @@ impl Design {
     /// cubes (surface per unit command, when no larger than [`MAX_INFLUENCE_CUBE`] values) and the
     /// loop parameters as header keys. Returns the names of HDUs left out, with why.
     pub fn write_fits(&self, path: &Path) -> Result<Vec<String>> {
-        let m = &self.matrices;
-        let n = self.pupil.grid_size();
-        let mask: Vec<f64> = self
-            .pupil
-            .mask()
-            .iter()
-            .map(|&b| if b { 1.0 } else { 0.0 })
-            .collect();
         let mut skipped = vec![];
         let infl_t = influence_cube(&self.tweeter, &self.pupil, "INFL_T", &mut skipped)?;
         let infl_w = influence_cube(&self.woofer, &self.pupil, "INFL_W", &mut skipped)?;
-        let maps: Vec<(&str, usize, Vec<f64>)> =
-            [("ACTMAP_T", &self.tweeter), ("ACTMAP_W", &self.woofer)]
-                .into_iter()
-                .map(|(name, mirror)| {
-                    let g = ActuatorGrid::of(mirror);
-                    (
-                        name,
-                        g.side,
-                        g.sites.iter().map(|&k| f64::from(k)).collect(),
-                    )
-                })
-                .collect();
+        let grids = [
+            ActuatorGrid::of(&self.tweeter),
+            ActuatorGrid::of(&self.woofer),
+        ];
         // The sensor's camera: what a live loop needs to turn camera frames into slopes. A
         // camera the TOML asks for must fit; the default one (no [sensor.lenslets]) is left out
         // of the file, with why, where it does not fit the pupil's sampling (elt-like).
         let camera = match crate::live::pixels::Camera::of(self) {
-            Ok(c) => Some(c),
+            Ok(c) => Some(c.tables()),
             Err(e) if self.config.sensor.lenslets.is_none() => {
                 skipped.push(format!(
                     "WFS_SUBAPS, WFS_CALIB: the default camera does not fit this system ({e}); \
@@ -781,106 +792,29 @@ impl Design {
             }
             Err(e) => return Err(e),
         };
-        let tables = camera.as_ref().map(|c| c.tables());
-        let mut hdus = vec![
-            fits::Hdu::matrix("H_T", m.h_t.as_ref(), "rad/m").comment(
-                "slopes x tweeter modes: slope (rad) per unit mode coefficient (m RMS OPD)",
-            ),
-            fits::Hdu::matrix("H_W", m.h_w.as_ref(), "rad/m").comment("slopes x woofer modes"),
-            fits::Hdu::matrix("A_T", m.a_t.as_ref(), "m/m")
-                .comment("tweeter actuators x modes: surface command per unit mode coefficient"),
-            fits::Hdu::matrix("A_W", m.a_w.as_ref(), "m/m").comment("woofer actuators x modes"),
-            fits::Hdu::matrix("M_T", m.m_t.as_ref(), "")
-                .comment("[int b_ti b_tj]^-1 over the pupil (eq. M)"),
-            fits::Hdu::matrix("M_W", m.m_w.as_ref(), "").comment("[int b_wi b_wj]^-1 (eq. M)"),
-            fits::Hdu::matrix("C_WT", m.c_wt.as_ref(), "")
-                .comment("woofer modes x tweeter modes, [int b_wi b_tj] (eq. C)"),
-            fits::Hdu::matrix("RECON", m.recon.as_ref(), "m/rad")
-                .comment("H_t dagger: tweeter modes x slopes (eq. H)"),
-            fits::Hdu::array("PUPIL", &[n, n], &mask, "")?.comment("pupil mask, 1 = illuminated"),
-        ];
-        if let (Some(camera), Some((n_sub, subaps, calib))) = (&camera, &tables) {
-            let n_sub = *n_sub;
-            hdus.extend([
-                fits::Hdu::array("WFS_SUBAPS", &[n_sub, n_sub], subaps, "")?
-                    .comment("valid subaperture index at each lenslet (y, x), -1 where none")
-                    .key(fits::Key::int(
-                        "NPIXSUB",
-                        camera.pixels() as i64,
-                        "camera pixels per subaperture side",
-                    ))
-                    .key(fits::Key::str(
-                        "CENTROID",
-                        centroid_name(camera.method()),
-                        "cog, thresholded or weighted",
-                    ))
-                    .key(fits::Key::float(
-                        "CENTPAR",
-                        centroid_parameter(camera.method()),
-                        "threshold fraction or weight FWHM (pixels)",
-                    )),
-                fits::Hdu::array("WFS_CALIB", &[calib.len() / 4, 2, 2], calib, "rad/pixel")?
-                    .comment("per valid subaperture: slopes (x, y) = M (centroid x, y in pixels)"),
-            ]);
-        }
-        for (name, side, sites) in &maps {
-            hdus.push(fits::Hdu::array(name, &[*side, *side], sites, "")?.comment(
-                "actuator at each lattice site (y, x), -1 where none: the 2-D command map",
-            ));
-        }
-        for (name, cube, n_act) in [
-            ("INFL_T", &infl_t, self.tweeter.n_actuators()),
-            ("INFL_W", &infl_w, self.woofer.n_actuators()),
-        ] {
-            if let Some(data) = cube {
-                hdus.push(
-                    fits::Hdu::array(name, &[n_act, n, n], data, "m/m")?
-                        .comment("surface per unit command (actuator, y, x)"),
-                );
-            }
-        }
-        let extra = [
-            fits::Key::float(
-                "DIAMETER",
-                self.config.telescope.diameter_m,
-                "telescope diameter (m)",
-            ),
-            fits::Key::int(
-                "NSLOPES",
-                m.recon.ncols() as i64,
-                "number of slopes (x then y)",
-            ),
-            // The real-time controller clips each mirror to one stroke: the smallest of its
-            // actuators' (they are all equal unless the TOML gives them one by one).
-            fits::Key::float(
-                "STROKE_T",
-                min_stroke(self.tweeter.stroke()),
-                "[m] tweeter stroke, surface, +/- (smallest actuator's)",
-            ),
-            fits::Key::float(
-                "STROKE_W",
-                min_stroke(self.woofer.stroke()),
-                "[m] woofer stroke, surface, +/- (smallest actuator's)",
-            ),
-        ];
-        fits::write_design(path, &self.params, &extra, &hdus)?;
+        // The real-time controller clips each mirror to one stroke: the smallest of its
+        // actuators' (they are all equal unless the TOML gives them one by one).
+        let part = |grid, mirror: &Mirror, influence| MirrorPart {
+            grid,
+            stroke_m: min_stroke(mirror.stroke()),
+            influence,
+        };
+        let mask = self.pupil.mask();
+        design_file::write(
+            path,
+            &DesignParts {
+                params: &self.params,
+                matrices: &self.matrices,
+                grid: self.pupil.grid_size(),
+                pupil: &mask,
+                diameter_m: self.config.telescope.diameter_m,
+                tweeter: part(&grids[0], &self.tweeter, infl_t.as_deref()),
+                woofer: part(&grids[1], &self.woofer, infl_w.as_deref()),
+                camera: camera.as_ref(),
+                modal_gains: self.modal_gains.as_ref(),
+            },
+        )?;
         Ok(skipped)
-    }
-}
-
-fn centroid_name(c: Centroid) -> &'static str {
-    match c {
-        Centroid::CenterOfGravity => "cog",
-        Centroid::Thresholded { .. } => "thresholded",
-        Centroid::Weighted { .. } => "weighted",
-    }
-}
-
-fn centroid_parameter(c: Centroid) -> f64 {
-    match c {
-        Centroid::CenterOfGravity => 0.0,
-        Centroid::Thresholded { fraction } => fraction,
-        Centroid::Weighted { fwhm_pixels } => fwhm_pixels,
     }
 }
 
@@ -894,13 +828,18 @@ pub const DECOUPLED_TOL: f64 = 1e-9;
 
 /// The spectrum of the modal closed loop, and whether the isolated tweeter modes were split
 /// off (see [`Design::spectrum`]).
-fn modal_spectrum(m: &Matrices, p: &LoopParams, split: bool) -> Result<(Spectrum, bool)> {
+fn modal_spectrum(
+    m: &Matrices,
+    p: &LoopParams,
+    modal: Option<&ModalGains>,
+    split: bool,
+) -> Result<(Spectrum, bool)> {
     let d = m.dims()?;
     let (nt, nw) = (d.tweeter_modes, d.woofer_modes);
     if split {
         // The shared block: the states of the first n_w tweeter modes and the woofer's, built
         // alone (the whole modal F, G and C are about 1 GB at ELT size).
-        let ss = modal_state_space(m, p, nw)?;
+        let ss = modal_state_space(m, p, modal, nw)?;
         let t11 = &ss.f + &ss.g * &ss.c;
         let mut s = Spectrum::analyse(t11.as_ref(), ss.g.as_ref())?;
         let lambda = faer::c64::new(p.gains.gamma_tweeter - p.gains.gain_tweeter, 0.0);
@@ -918,14 +857,16 @@ fn modal_spectrum(m: &Matrices, p: &LoopParams, split: bool) -> Result<(Spectrum
             return Ok((s, true));
         }
     }
-    Ok((modal_state_space(m, p, nt)?.spectrum()?, false))
+    Ok((modal_state_space(m, p, modal, nt)?.spectrum()?, false))
 }
 
 /// Whether [`Design::spectrum`] splits the isolated tweeter modes off: no extra delay, more
 /// tweeter modes than woofer modes, and [`isolated_modes_decouple`].
-fn isolated_modes_split(m: &Matrices, p: &LoopParams) -> Result<bool> {
+fn isolated_modes_split(m: &Matrices, p: &LoopParams, modal: Option<&ModalGains>) -> Result<bool> {
     let d = m.dims()?;
-    Ok(p.delay == 0
+    // The isolated modes' eigenvalue γ_t − g_t is one scalar gain's.
+    Ok(modal.is_none()
+        && p.delay == 0
         && d.tweeter_modes > d.woofer_modes
         && isolated_modes_decouple(m, d.woofer_modes)?)
 }
@@ -958,7 +899,12 @@ fn isolated_modes_decouple(m: &Matrices, nw: usize) -> Result<bool> {
 /// A_w = I, built without forming those identities' products and pseudo-inverses; with only
 /// the first `tweeter` tweeter modes' states (all of them: the whole loop; n_w: the shared
 /// block of [`Design::spectrum`]'s split, whose rows and columns are those of the whole loop).
-fn modal_state_space(m: &Matrices, p: &LoopParams, tweeter: usize) -> Result<StateSpace> {
+fn modal_state_space(
+    m: &Matrices,
+    p: &LoopParams,
+    modal: Option<&ModalGains>,
+    tweeter: usize,
+) -> Result<StateSpace> {
     p.validate()?;
     let d = m.dims()?;
     let g = p.gains;
@@ -966,9 +912,9 @@ fn modal_state_space(m: &Matrices, p: &LoopParams, tweeter: usize) -> Result<Sta
     let layout = crate::control::stability::StateLayout::new(nt, nw, nw, p.delay, ns);
     let n = layout.delay.end;
     let (t, w, v, wb) = (0, nt, nt + nw, nt + 2 * nw);
-    let proj = &m.m_w * &m.c_wt * &m.recon; // M_w C_wt H_t†
+    let input = InputBlocks::new(m, &g, modal)?;
     let k = m.m_t.subrows(0, nt) * m.c_wt.transpose(); // M_t C_wtᵀ
-    let (recon, h_t) = (m.recon.subrows(0, nt), m.h_t.subcols(0, nt));
+    let (recon, h_t) = (input.recon.subrows(0, nt), m.h_t.subcols(0, nt));
     let mut f = Mat::<f64>::zeros(n, n);
     for i in 0..nt {
         f[(t + i, t + i)] = g.gamma_tweeter;
@@ -982,11 +928,11 @@ fn modal_state_space(m: &Matrices, p: &LoopParams, tweeter: usize) -> Result<Sta
     f.submatrix_mut(t, v, nt, nw).copy_from(-&k);
     let mut gm = Mat::<f64>::zeros(n, ns);
     gm.submatrix_mut(t, 0, nt, ns)
-        .copy_from(-g.gain_tweeter * recon);
+        .copy_from(-input.recon_scale * recon);
     gm.submatrix_mut(w, 0, nw, ns)
-        .copy_from(-g.gain_woofer * &proj);
+        .copy_from(-input.woofer_scale * &input.woofer);
     gm.submatrix_mut(v, 0, nw, ns)
-        .copy_from(-((1.0 - g.alpha) * g.gain_tweeter) * &proj);
+        .copy_from(-((1.0 - g.alpha) * input.filter_scale) * &input.filter);
     let mut c = Mat::<f64>::zeros(ns, n);
     if p.delay == 0 {
         c.submatrix_mut(0, t, ns, nt).copy_from(h_t);
@@ -1094,6 +1040,28 @@ pub fn write_modes(path: &Path, pupil: &Pupil, basis: &ModeBasis) -> Result<()> 
         "number of modes",
     )];
     fits::write_mode_cube(path, cube.as_ref(), n, "m", &keys)
+}
+
+/// The per-mode gains of `[control] modal_gains` for a system of `dims`; an error names the key.
+fn read_modal_gains(path: &Path, dims: crate::control::law::Dims) -> Result<ModalGains> {
+    let key = |e: Error| {
+        Error::invalid(
+            "control.modal_gains",
+            path.display(),
+            format!("must be a FITS file of per-mode gains for this system: {e}"),
+        )
+    };
+    let gains = design_file::read_modal_gains(path)
+        .map_err(key)?
+        .ok_or_else(|| {
+            key(Error::invalid(
+                "file",
+                path.display(),
+                "has no GAIN_MODES_T and GAIN_MODES_W",
+            ))
+        })?;
+    gains.validate(dims).map_err(key)?;
+    Ok(gains)
 }
 
 fn turbulence(cfg: &SystemConfig) -> Result<Option<VonKarman>> {
@@ -1543,12 +1511,12 @@ mod tests {
         cfg.control.delay_frames = 1;
         cfg.validate("test").unwrap();
         let d = Design::build(&cfg).unwrap();
-        assert!(!isolated_modes_split(&d.matrices, &d.params).unwrap());
+        assert!(!isolated_modes_split(&d.matrices, &d.params, None).unwrap());
         check_spectra_agree(&d);
         // Without the extra delay the isolated tweeter modes split off; still the full T's.
         let mut d0 = d;
         d0.params.delay = 0;
-        assert!(isolated_modes_split(&d0.matrices, &d0.params).unwrap());
+        assert!(isolated_modes_split(&d0.matrices, &d0.params, None).unwrap());
         check_spectra_agree(&d0);
         assert_eq!(d0.report.stage_seconds.len(), 6);
         // The modal builder is StateSpace::new with A_t = I, A_w = I.
@@ -1561,7 +1529,7 @@ mod tests {
             ..m.clone()
         };
         let want = StateSpace::new(&eye, &d.params).unwrap();
-        let got = modal_state_space(m, &d.params, dims.tweeter_modes).unwrap();
+        let got = modal_state_space(m, &d.params, None, dims.tweeter_modes).unwrap();
         assert_eq!(got.layout, want.layout);
         for (a, b) in [(&got.f, &want.f), (&got.g, &want.g), (&got.c, &want.c)] {
             assert!((a - b).norm_max() < 1e-12 * b.norm_max().max(1.0));
@@ -1679,7 +1647,7 @@ mod tests {
             "{skipped:?}"
         );
         // The loop's matrices are there; the camera is refused by name.
-        assert!(fits::read_design(&path, &fits::DESIGN_HDUS).is_ok());
+        assert!(design_file::read(&path, &design_file::DESIGN_HDUS).is_ok());
         let e = crate::live::pixels::Camera::from_design_file(&path).unwrap_err();
         assert!(e.to_string().contains("WFS_SUBAPS"), "{e}");
     }
@@ -1692,7 +1660,7 @@ mod tests {
         let path = dir.join("design.fits");
         let skipped = d.write_fits(&path).unwrap();
         assert!(skipped.is_empty(), "{skipped:?}");
-        let c = fits::read_design(&path, &fits::DESIGN_HDUS).unwrap();
+        let c = design_file::read(&path, &design_file::DESIGN_HDUS).unwrap();
         let m = &d.matrices;
         for (name, want) in [
             ("H_T", &m.h_t),

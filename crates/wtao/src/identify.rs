@@ -76,13 +76,17 @@
 
 use faer::{Mat, c64};
 
-use crate::control::law::{Gains, Matrices};
+use std::path::Path;
+
+use crate::control::law::{Dims, Gains, Matrices, ModalGains};
 use crate::control::ranges::{GAIN, MAX_DELAY};
 use crate::control::response::{
     FrequencyPoint, crossover_hz, rejection_bandwidth_hz, shared_mode_frequency_response,
 };
 use crate::control::stability::{LoopParams, ModalStability};
+use crate::io::design_file::{self, Retune};
 use crate::io::telemetry::{self, Record};
+use crate::rtc::{RtController, RtDesign, RtOptions, Shape, Stability, Strokes};
 use crate::spectrum::Welch;
 use crate::{Error, Result};
 
@@ -272,6 +276,104 @@ impl Identification {
     pub fn to_json(&self) -> String {
         serde_json::to_string_pretty(self).expect("identification serialises")
     }
+
+    /// The per-mode gains of the Gendron–Léna optima for a system of `dims` whose loop runs
+    /// `gains`: each identified mode at its [`ModeTuning::optimal_gain`] (a shared mode's woofer
+    /// gain at the suggested woofer-to-tweeter ratio, as the common gain scales it), the modes
+    /// not identified at the suggested common gains.
+    pub fn modal_gains(&self, gains: Gains, dims: Dims) -> ModalGains {
+        let suggested = scaled_gains(gains, self.gains.suggested[0]);
+        let ratio = if suggested.gain_tweeter > 0.0 {
+            suggested.gain_woofer / suggested.gain_tweeter
+        } else {
+            1.0
+        };
+        let mut g = ModalGains {
+            tweeter: vec![suggested.gain_tweeter; dims.tweeter_modes],
+            woofer: vec![suggested.gain_woofer; dims.woofer_modes],
+        };
+        for m in &self.modes {
+            if let Some(t) = g.tweeter.get_mut(m.index) {
+                *t = m.optimal_gain;
+            }
+            if m.shared
+                && let Some(w) = g.woofer.get_mut(m.index)
+            {
+                *w = (m.optimal_gain * ratio).min(4.0);
+            }
+        }
+        g
+    }
+}
+
+/// What [`apply`] wrote.
+#[derive(Clone, Debug)]
+pub struct Applied {
+    /// The common gains written (`GAIN`, `GAIN_W`).
+    pub gains: Gains,
+    /// The per-mode gains written, if they passed the stability check.
+    pub modal_gains: Option<ModalGains>,
+    /// The controllable spectral radius of the closed loop written.
+    pub radius: f64,
+    /// Why the per-mode gains were not written, when they were not: their check's refusal.
+    pub modal_refused: Option<String>,
+}
+
+/// `wtao identify --apply`: the design file `design` written again to `out` with the
+/// identification's gains, each checked first by the design's own closed-loop stability check
+/// (its matrices, β and delay, as `wtao run` makes it): the per-mode gains
+/// ([`Identification::modal_gains`]) when `modal` and they are stable, else the suggested common
+/// gains alone; refused (nothing written) when those are unstable too.
+pub fn apply(design: &Path, out: &Path, id: &Identification, modal: bool) -> Result<Applied> {
+    let d = RtDesign::read(design)?;
+    let gains = scaled_gains(d.gains, id.gains.suggested[0]);
+    let dims = d.matrices.dims()?;
+    let check = |modal: Option<&ModalGains>| -> Result<f64> {
+        // The check does not depend on the strokes.
+        let strokes = Strokes::uniform(Shape::of(dims), 1.0, 1.0);
+        let options = RtOptions::new(d.beta, d.delay);
+        let rt = RtController::with_modal_gains(&d.matrices, gains, modal, strokes, options)?;
+        Ok(match rt.stability() {
+            Stability::Stable { radius } => radius,
+            _ => f64::NAN,
+        })
+    };
+    let per_mode = id.modal_gains(gains, dims);
+    let (modal_gains, radius, modal_refused) = match modal.then(|| check(Some(&per_mode))) {
+        Some(Ok(radius)) => (Some(per_mode), radius, None),
+        other => {
+            let refused = other.map(|e| e.expect_err("not Ok").to_string());
+            let radius = check(None).map_err(|e| {
+                Error::invalid(
+                    "--apply",
+                    design.display(),
+                    format!(
+                        "the suggested gains {:.3} / {:.3} are refused by the design's stability \
+                         check: {e}",
+                        gains.gain_tweeter, gains.gain_woofer
+                    ),
+                )
+            })?;
+            (None, radius, refused)
+        }
+    };
+    design_file::write_retuned(
+        design,
+        out,
+        &Retune {
+            gains,
+            identified_beta: id.plant.beta,
+            identified_delay: id.plant.delay_frames,
+            gain_before: id.gains.current[0],
+            modal_gains: modal_gains.as_ref(),
+        },
+    )?;
+    Ok(Applied {
+        gains,
+        modal_gains,
+        radius,
+        modal_refused,
+    })
 }
 
 /// Modal series of a telemetry file: y, t, w per mode (mode-major), see the module docs.

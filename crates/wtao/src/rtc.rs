@@ -51,7 +51,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
-use crate::control::law::{FoldedLaw, Gains, Matrices, Strategy};
+use crate::control::law::{FoldedLaw, Gains, Matrices, ModalGains, Strategy};
 use crate::control::stability::{LoopParams, StateSpace, is_stable_radius};
 use crate::optics::mirror::ActuatorGrid;
 use crate::{Error, Result};
@@ -275,8 +275,23 @@ impl RtController {
         strokes: Strokes,
         options: RtOptions,
     ) -> Result<RtController> {
+        Self::with_modal_gains(m, gains, None, strokes, options)
+    }
+
+    /// [`RtController::new`] with per-mode gains in place of the scalar ones where given
+    /// ([`ModalGains`]: the fold and the stability check both run them).
+    pub fn with_modal_gains(
+        m: &Matrices,
+        gains: Gains,
+        modal: Option<&ModalGains>,
+        strokes: Strokes,
+        options: RtOptions,
+    ) -> Result<RtController> {
         gains.validate()?;
-        m.dims()?;
+        let dims = m.dims()?;
+        if let Some(g) = modal {
+            g.validate(dims)?;
+        }
         check_options(&strokes, &options)?;
         let stability = match options.stability {
             StabilityCheck::Skip => Stability::Unchecked,
@@ -288,7 +303,7 @@ impl RtController {
                     // Stability of the sampled loop does not depend on the frame rate.
                     rate_hz: 1.0,
                 };
-                let radius = StateSpace::new(m, &params)?
+                let radius = StateSpace::with_modal_gains(m, &params, modal)?
                     .spectrum()?
                     .controllable_spectral_radius();
                 if is_stable_radius(radius) {
@@ -309,9 +324,10 @@ impl RtController {
             }
         };
         // The fold (A_t H_t†: tens of seconds at ELT size) on the caller's threads (crate::set_threads).
-        let law = FoldedLaw::new(
+        let law = FoldedLaw::with_modal_gains(
             m,
             gains,
+            modal,
             Strategy::WooferTweeter,
             faer::get_global_parallelism(),
         )?;
@@ -592,13 +608,9 @@ impl RtController {
     }
 }
 
-/// The HDUs of a design file the real-time controller needs (its influence cubes are not read).
-pub const RT_DESIGN_HDUS: [&str; 8] = ["A_T", "A_W", "H_T", "H_W", "RECON", "M_T", "M_W", "C_WT"];
-
-/// A design file (`wtao design --out`, [`crate::io::fits::write_design`]) read for the real-time
-/// controller: the matrices of [`RT_DESIGN_HDUS`], the gains and the plant's β and delay from the
-/// primary header (`ALPHA`, `GAMMA`, `GAIN`, `GAMMA_W`, `GAIN_W`, `BETA`, `DELAY`), and the
-/// strokes where the header has them (`STROKE_T`, `STROKE_W`, surface metres).
+/// A design file (`wtao design --out`) read for the real-time controller
+/// ([`crate::io::design_file::read_control`]): its matrices, the gains and the plant's β and delay,
+/// and the strokes and actuator maps where the file has them.
 ///
 /// ```no_run
 /// use wtao::rtc::{RtController, RtDesign};
@@ -629,6 +641,8 @@ pub struct RtDesign {
     pub strokes: Option<Strokes>,
     /// The mirrors' actuator lattices (`ACTMAP_T`, `ACTMAP_W`), if the file has them.
     pub grids: Option<[ActuatorGrid; 2]>,
+    /// Per-mode gains in place of `gains`' g_t and g_w, if the file has them.
+    pub modal_gains: Option<ModalGains>,
 }
 
 impl RtDesign {
@@ -636,110 +650,20 @@ impl RtDesign {
     /// (naming the HDU that is cut and its shape), a missing HDU or header key (named), matrices
     /// whose shapes disagree (naming both HDUs and their shapes), and gains out of range.
     pub fn read(path: &Path) -> Result<RtDesign> {
-        let c = crate::io::fits::read_design_hdus(path, &RT_DESIGN_HDUS)?;
-        let m = |name: &str| c.matrix(name);
-        let matrices = Matrices {
-            a_t: m("A_T")?,
-            a_w: m("A_W")?,
-            h_t: m("H_T")?,
-            h_w: m("H_W")?,
-            recon: m("RECON")?,
-            m_t: m("M_T")?,
-            m_w: m("M_W")?,
-            c_wt: m("C_WT")?,
-        };
-        // read_design_hdus has checked every HDU's shape against the others (naming both);
-        // the law's own check cannot fail after it, but costs nothing.
-        matrices.dims()?;
-        let key = |name: &str| c.key_f64(name);
-        let gains = Gains {
-            alpha: key("ALPHA")?,
-            gamma_tweeter: key("GAMMA")?,
-            gamma_woofer: key("GAMMA_W")?,
-            gain_tweeter: key("GAIN")?,
-            gain_woofer: key("GAIN_W")?,
-        };
-        let header = |e: Error| Error::Fits {
-            path: path.to_path_buf(),
-            hdu: "PRIMARY".into(),
-            problem: e.to_string(),
-        };
-        gains.validate().map_err(header)?;
-        let beta = key("BETA")?;
-        crate::control::ranges::BETA
-            .check("BETA", beta)
-            .map_err(header)?;
-        let delay = c.key_i64("DELAY")?;
-        if delay < 0 {
-            return Err(header(Error::invalid(
-                "DELAY",
-                delay,
-                "must be an integer in [0, 64]",
-            )));
-        }
-        crate::control::ranges::check_delay("DELAY", delay as usize).map_err(header)?;
-        let rate_hz = c.key_f64("RATE").ok();
-        let shape = Shape::of(matrices.dims()?);
-        // Absent keys leave the strokes to the caller; present ones must be strokes.
-        let stroke = |k: &str| -> Result<Option<f64>> {
-            if c.primary
-                .iter()
-                .all(|key| !key.name.eq_ignore_ascii_case(k))
-            {
-                return Ok(None);
-            }
-            let x = c.key_f64(k)?;
-            if x > 0.0 && (x as f32).is_finite() {
-                Ok(Some(x))
-            } else {
-                Err(header(Error::invalid(
-                    k,
-                    x,
-                    "must be a stroke > 0 (surface m, ±)",
-                )))
-            }
-        };
-        let strokes = match (stroke("STROKE_T")?, stroke("STROKE_W")?) {
-            (Some(tweeter), Some(woofer)) => Some(Strokes::uniform(shape, tweeter, woofer)),
-            (None, None) => None,
-            (t, _) => {
-                return Err(header(Error::invalid(
-                    if t.is_some() { "STROKE_W" } else { "STROKE_T" },
-                    "(absent)",
-                    "the file gives one mirror's stroke: give both STROKE_T and STROKE_W",
-                )));
-            }
-        };
-        let grids = match crate::io::fits::read_design_hdus(path, &["ACTMAP_T", "ACTMAP_W"]) {
-            Ok(maps) => {
-                let grid = |name: &str, actuators: usize| -> Result<ActuatorGrid> {
-                    let image = maps.image(name)?;
-                    let side = image.shape.first().copied().unwrap_or(0);
-                    let sites = image.data.iter().map(|&v| v as i32).collect();
-                    ActuatorGrid::from_sites(side, sites, actuators, name).map_err(|e| {
-                        Error::Fits {
-                            path: path.to_path_buf(),
-                            hdu: name.into(),
-                            problem: e.to_string(),
-                        }
-                    })
-                };
-                Some([
-                    grid("ACTMAP_T", shape.tweeter_actuators)?,
-                    grid("ACTMAP_W", shape.woofer_actuators)?,
-                ])
-            }
-            Err(_) => None,
-        };
+        let part = crate::io::design_file::read_control(path)?;
+        let shape = Shape::of(part.matrices.dims()?);
         Ok(RtDesign {
             path: path.to_path_buf(),
-            matrices,
-            gains,
-            beta,
-            delay: delay as usize,
-            rate_hz,
-            strokes,
-            grids,
+            strokes: part
+                .strokes_m
+                .map(|[tweeter, woofer]| Strokes::uniform(shape, tweeter, woofer)),
+            matrices: part.matrices,
+            gains: part.gains,
+            beta: part.beta,
+            delay: part.delay,
+            rate_hz: part.rate_hz,
+            grids: part.grids,
+            modal_gains: part.modal_gains,
         })
     }
 
@@ -757,7 +681,13 @@ impl RtController {
         strokes: Strokes,
         options: RtOptions,
     ) -> Result<RtController> {
-        RtController::new(&design.matrices, design.gains, strokes, options)
+        RtController::with_modal_gains(
+            &design.matrices,
+            design.gains,
+            design.modal_gains.as_ref(),
+            strokes,
+            options,
+        )
     }
 
     /// Reads a design file and builds its controller: single-threaded f32, stability required

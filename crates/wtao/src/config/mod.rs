@@ -220,6 +220,9 @@ impl SystemConfig {
         if let CalibrationConfig::Measured { file } = &mut self.sensor.calibration {
             rebase(file);
         }
+        if let Some(file) = &mut self.control.modal_gains {
+            rebase(file);
+        }
     }
 
     /// Checks every key and every size relation; `file` names the source in errors. Called by the loaders.

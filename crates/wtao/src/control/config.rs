@@ -35,6 +35,11 @@ pub struct ControlConfig {
     pub delay_frames: u32,
     /// Frame rate 1/T, Hz (> 0).
     pub rate_hz: f64,
+    /// A FITS file with per-mode gains (`GAIN_MODES_T`, `GAIN_MODES_W`: a design file written by
+    /// `wtao identify --apply`, say) that the law runs in place of `gain` and `gain_woofer`
+    /// ([`crate::control::law::ModalGains`]). Relative to the TOML file's folder.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub modal_gains: Option<std::path::PathBuf>,
 }
 
 /// Loop parameters given on top of a `[control]` table (command-line flags, keyword arguments);

@@ -46,7 +46,7 @@ use faer::linalg::matmul::matmul;
 use faer::reborrow::ReborrowMut;
 use faer::{Accum, Mat, MatMut, MatRef, c64};
 
-use crate::control::law::{Gains, Matrices};
+use crate::control::law::{Gains, InputBlocks, Matrices, ModalGains};
 use crate::control::stability::{
     CONTROLLABILITY_TOL, LoopParams, Spectrum, StateLayout, is_stable_radius, left_inverse,
     response_time, unit,
@@ -160,12 +160,15 @@ pub struct LoopOperator<'a> {
     z_t: Cow<'a, Mat<f64>>,
     /// Z_w = H_w A_w† (slopes × woofer states).
     z_w: Cow<'a, Mat<f64>>,
-    /// R_t = A_t H_t† (tweeter states × slopes).
+    /// R_t = A_t H_t† (tweeter states × slopes; A_t G_t H_t† with per-mode gains).
     r_t: Cow<'a, Mat<f64>>,
-    /// R_w = A_w M_w C_wt H_t† (woofer states × slopes).
+    /// R_w = A_w M_w C_wt H_t† (woofer states × slopes; A_w G_w M_w C_wt H_t†).
     r_w: Mat<f64>,
-    /// P = M_w C_wt H_t† (woofer modes × slopes).
+    /// P = M_w C_wt H_t† (woofer modes × slopes; M_w C_wt G_t H_t†).
     p: Mat<f64>,
+    /// The gains R_t, R_w and P are scaled by: g_t, g_w, g_t (1 with per-mode gains: see
+    /// [`InputBlocks`]).
+    scales: [f64; 3],
     /// K = A_t M_t C_wtᵀ (tweeter states × woofer modes).
     k: Mat<f64>,
     /// Known left-uncontrollable directions (n × k, physical units): the fighting modes' left
@@ -188,14 +191,27 @@ impl<'a> LoopOperator<'a> {
     ///
     /// [`StateSpace::new`]: crate::control::stability::StateSpace::new
     pub fn actuator_space(m: &'a Matrices, p: &LoopParams) -> Result<Self> {
+        Self::actuator_space_with(m, p, None)
+    }
+
+    /// [`LoopOperator::actuator_space`] with per-mode gains where given.
+    pub fn actuator_space_with(
+        m: &'a Matrices,
+        p: &LoopParams,
+        modal: Option<&ModalGains>,
+    ) -> Result<Self> {
         p.validate()?;
         let d = m.dims()?;
-        let proj = &m.m_w * &m.c_wt * &m.recon;
+        let input = InputBlocks::new(m, &p.gains, modal)?;
         let pinv_t = left_inverse(m.a_t.as_ref(), "A_t")?;
         let pinv_w = left_inverse(m.a_w.as_ref(), "A_w")?;
         let z_t = &m.h_t * &pinv_t;
         let z_w = &m.h_w * &pinv_w;
-        let fighting = fighting_left_vectors(m, p, Some((pinv_t.as_ref(), pinv_w.as_ref())))?;
+        // The fighting modes' left vectors are derived for scalar gains.
+        let fighting = match modal {
+            None => fighting_left_vectors(m, p, Some((pinv_t.as_ref(), pinv_w.as_ref())))?,
+            Some(_) => None,
+        };
         // The actuator null spaces (patterns outside A's range: decay at γ_t, γ_w and β):
         // [M, 0, 0, 0], [0, N, 0, 0] and [0, 0, 0, N] with M, N spanning null(A_tᵀ), null(A_wᵀ)
         // are left-invariant and orthogonal to G.
@@ -219,6 +235,7 @@ impl<'a> LoopOperator<'a> {
             .submatrix_mut(nat + naw + nw, kf + kt + kw, naw, kw)
             .copy_from(&null_w);
         let fighting = (known.ncols() > 0).then_some(known);
+        let scales = [input.recon_scale, input.woofer_scale, input.filter_scale];
         Ok(Self::from_blocks(
             p,
             fighting,
@@ -227,10 +244,9 @@ impl<'a> LoopOperator<'a> {
             [
                 Cow::Owned(z_t),
                 Cow::Owned(z_w),
-                Cow::Owned(&m.a_t * &m.recon),
+                Cow::Owned(&m.a_t * input.recon.as_ref()),
             ],
-            &m.a_w * &proj,
-            proj,
+            (&m.a_w * &input.woofer, input.filter, scales),
             &m.a_t * &m.m_t * m.c_wt.transpose(),
         ))
     }
@@ -238,22 +254,26 @@ impl<'a> LoopOperator<'a> {
     /// T over x = [c_t, c_w, v, c̄_w, p_1 … p_d] in mode space (A_t = A_w = I), which holds the
     /// input's range and so the whole controllable part of the actuator-space T.
     pub fn modal(m: &'a Matrices, p: &LoopParams) -> Result<Self> {
+        Self::modal_with(m, p, None)
+    }
+
+    /// [`LoopOperator::modal`] with per-mode gains where given.
+    pub fn modal_with(m: &'a Matrices, p: &LoopParams, modal: Option<&ModalGains>) -> Result<Self> {
         p.validate()?;
         let d = m.dims()?;
-        let proj = &m.m_w * &m.c_wt * &m.recon;
-        let fighting = fighting_left_vectors(m, p, None)?;
+        let input = InputBlocks::new(m, &p.gains, modal)?;
+        let fighting = match modal {
+            None => fighting_left_vectors(m, p, None)?,
+            Some(_) => None,
+        };
+        let scales = [input.recon_scale, input.woofer_scale, input.filter_scale];
         Ok(Self::from_blocks(
             p,
             fighting,
             d.slopes,
             (d.tweeter_modes, d.woofer_modes, d.woofer_modes),
-            [
-                Cow::Borrowed(&m.h_t),
-                Cow::Borrowed(&m.h_w),
-                Cow::Borrowed(&m.recon),
-            ],
-            proj.clone(),
-            proj,
+            [Cow::Borrowed(&m.h_t), Cow::Borrowed(&m.h_w), input.recon],
+            (input.woofer, input.filter, scales),
             &m.m_t * m.c_wt.transpose(),
         ))
     }
@@ -265,8 +285,7 @@ impl<'a> LoopOperator<'a> {
         slopes: usize,
         (nat, naw, nw): (usize, usize, usize),
         [z_t, z_w, r_t]: [Cow<'a, Mat<f64>>; 3],
-        r_w: Mat<f64>,
-        proj: Mat<f64>,
+        (r_w, proj, scales): (Mat<f64>, Mat<f64>, [f64; 3]),
         k: Mat<f64>,
     ) -> Self {
         let layout = StateLayout::new(nat, naw, nw, p.delay, slopes);
@@ -284,6 +303,7 @@ impl<'a> LoopOperator<'a> {
             r_t,
             r_w,
             p: proj,
+            scales,
             k,
             fighting: fighting.map(|w| {
                 let mut full = Mat::<f64>::zeros(layout.delay.end, w.ncols());
@@ -358,13 +378,13 @@ impl<'a> LoopOperator<'a> {
             yt.copy_from(xt);
             yt *= faer::Scale(g.gamma_tweeter);
             mm(yt.rb_mut(), Accum::Add, self.k.as_ref(), xv, -1.0);
-            mm(yt, Accum::Add, (*self.r_t).as_ref(), s, -g.gain_tweeter);
+            mm(yt, Accum::Add, (*self.r_t).as_ref(), s, -self.scales[0]);
         }
         {
             let mut yw = y.rb_mut().subrows_mut(l.woofer.start, l.woofer.len());
             yw.copy_from(xw);
             yw *= faer::Scale(g.gamma_woofer);
-            mm(yw, Accum::Add, self.r_w.as_ref(), s, -g.gain_woofer);
+            mm(yw, Accum::Add, self.r_w.as_ref(), s, -self.scales[1]);
         }
         {
             let mut yv = y.rb_mut().subrows_mut(l.filter.start, l.filter.len());
@@ -375,7 +395,7 @@ impl<'a> LoopOperator<'a> {
                 Accum::Add,
                 self.p.as_ref(),
                 s,
-                -(1.0 - g.alpha) * g.gain_tweeter,
+                -(1.0 - g.alpha) * self.scales[2],
             );
         }
         {
@@ -428,21 +448,21 @@ impl<'a> LoopOperator<'a> {
             Accum::Replace,
             (*self.r_t).as_ref(),
             s,
-            -g.gain_tweeter * u,
+            -self.scales[0] * u,
         );
         mm(
             y.rb_mut().subrows_mut(l.woofer.start, l.woofer.len()),
             Accum::Replace,
             self.r_w.as_ref(),
             s,
-            -g.gain_woofer * u,
+            -self.scales[1] * u,
         );
         mm(
             y.rb_mut().subrows_mut(l.filter.start, l.filter.len()),
             Accum::Replace,
             self.p.as_ref(),
             s,
-            -(1.0 - g.alpha) * g.gain_tweeter * u / self.unit_v,
+            -(1.0 - g.alpha) * self.scales[2] * u / self.unit_v,
         );
         y
     }
@@ -451,9 +471,10 @@ impl<'a> LoopOperator<'a> {
     fn input_norm(&self) -> f64 {
         let g = &self.gains;
         let u = self.unit_s;
-        let t = g.gain_tweeter * u * self.r_t.norm_l2();
-        let w = g.gain_woofer * u * self.r_w.norm_l2();
-        let v = (1.0 - g.alpha) * g.gain_tweeter * u / self.unit_v * self.p.norm_l2();
+        let [st, sw, sv] = self.scales;
+        let t = st * u * self.r_t.norm_l2();
+        let w = sw * u * self.r_w.norm_l2();
+        let v = (1.0 - g.alpha) * sv * u / self.unit_v * self.p.norm_l2();
         (t * t + w * w + v * v).sqrt()
     }
 
@@ -822,6 +843,42 @@ mod tests {
             op.apply(x.as_ref(), y.as_mut());
             let err = (&y - &t * &x).norm_max();
             assert!(err < 1e-12, "delay {delay}: {err:e}");
+        }
+    }
+
+    #[test]
+    fn per_mode_gains_give_the_same_loop_in_every_form() {
+        let m = nested_system(14, 5, 2, 7, 4);
+        let modal = ModalGains {
+            tweeter: vec![0.6, 0.2, 0.45, 0.05, 0.3],
+            woofer: vec![0.35, 0.15],
+        };
+        for delay in 0..=1 {
+            let mut p = params(0.7, 0.97, 0.6, delay);
+            p.gains.gamma_woofer = 0.9;
+            let dense = StateSpace::with_modal_gains(&m, &p, Some(&modal)).unwrap();
+            let t = dense.closed_loop();
+            let op = LoopOperator::actuator_space_with(&m, &p, Some(&modal)).unwrap();
+            let x = random(op.states(), 3, 7);
+            let mut y = Mat::<f64>::zeros(op.states(), 3);
+            op.apply(x.as_ref(), y.as_mut());
+            assert!((&y - &t * &x).norm_max() < 1e-12, "delay {delay}");
+            // The per-mode loop differs from the scalar one, and Krylov in actuator and mode
+            // space finds the dense radius.
+            let spectrum = dense.spectrum().unwrap();
+            let scalar = StateSpace::new(&m, &p).unwrap().spectrum().unwrap();
+            let (r, r0) = (
+                spectrum.controllable_spectral_radius(),
+                scalar.controllable_spectral_radius(),
+            );
+            assert!((r - r0).abs() > 1e-6, "delay {delay}: {r} vs scalar {r0}");
+            let opts = KrylovOptions::default();
+            for op in [
+                LoopOperator::actuator_space_with(&m, &p, Some(&modal)).unwrap(),
+                LoopOperator::modal_with(&m, &p, Some(&modal)).unwrap(),
+            ] {
+                assert_agrees(&spectrum, &op.spectrum(&opts).unwrap(), "per-mode gains");
+            }
         }
     }
 

@@ -79,6 +79,118 @@ impl Gains {
     }
 }
 
+/// Per-mode gains: the diagonals G_t (one gain per tweeter mode) and G_w (one per woofer mode)
+/// that take the place of the scalar gains g_t and g_w in the law (Gendron & Léna 1994's modal
+/// gains, as SPHERE's SAXO runs them):
+///
+/// ```text
+/// a_t,k = γ_t a_t,k-1 − A_t G_t c_k − A_t M_t C_wtᵀ v_k-1
+/// a_w,k = γ_w a_w,k-1 − A_w G_w u_k
+/// v_k   = α v_k-1 − (1−α) M_w C_wt G_t c_k
+/// ```
+///
+/// With G_t = g_t I and G_w = g_w I this is the law of the [module documentation](self); the
+/// crossover's input is the woofer-mode projection of the tweeter's gain-weighted update, so a
+/// shared mode still bleeds off the tweeter completely at steady state. `None` where a law takes
+/// `Option<&ModalGains>` is the scalar law.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModalGains {
+    /// G_t: one gain per tweeter mode (n_t), each in [0, 4].
+    pub tweeter: Vec<f64>,
+    /// G_w: one gain per woofer mode (n_w), each in [0, 4].
+    pub woofer: Vec<f64>,
+}
+
+impl ModalGains {
+    /// Checks the lengths against `d` (n_t and n_w) and every gain's range; the error names the
+    /// mode.
+    pub fn validate(&self, d: Dims) -> Result<()> {
+        for (what, gains, n) in [
+            ("tweeter", &self.tweeter, d.tweeter_modes),
+            ("woofer", &self.woofer, d.woofer_modes),
+        ] {
+            if gains.len() != n {
+                return Err(Error::shape(
+                    format!("per-mode gains of the {what}"),
+                    format!("{n} gains (one per {what} mode)"),
+                    gains.len(),
+                ));
+            }
+            for (i, &g) in gains.iter().enumerate() {
+                GAIN.check(&format!("{what} mode {i}'s gain"), g)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The tweeter's gains times `tweeter` and the woofer's times `woofer` (a common gain change
+    /// that keeps the modal shape, as `wtao ctl gain` makes one).
+    pub fn scaled(&self, tweeter: f64, woofer: f64) -> ModalGains {
+        ModalGains {
+            tweeter: self.tweeter.iter().map(|g| g * tweeter).collect(),
+            woofer: self.woofer.iter().map(|g| g * woofer).collect(),
+        }
+    }
+}
+
+/// The law's three input blocks with the gains applied, as every consumer of the law (the
+/// folded product, the closed-loop state spaces, the Krylov operator) builds them: each block
+/// times its scale is G_t H_t† (tweeter modes × slopes), G_w M_w C_wt H_t† and M_w C_wt G_t H_t†
+/// (woofer modes × slopes). For the scalar law the blocks are H_t† (borrowed: the largest matrix
+/// of a design is not copied) and M_w C_wt H_t†, and the scales g_t, g_w and g_t, so that the
+/// products are those, operation for operation, of the law before per-mode gains.
+pub(crate) struct InputBlocks<'a> {
+    /// H_t† or G_t H_t†.
+    pub recon: std::borrow::Cow<'a, Mat<f64>>,
+    /// g_t, or 1 for G_t H_t†.
+    pub recon_scale: f64,
+    /// M_w C_wt H_t† or G_w M_w C_wt H_t†.
+    pub woofer: Mat<f64>,
+    /// g_w, or 1.
+    pub woofer_scale: f64,
+    /// M_w C_wt H_t† or M_w C_wt G_t H_t†.
+    pub filter: Mat<f64>,
+    /// g_t, or 1.
+    pub filter_scale: f64,
+}
+
+impl<'a> InputBlocks<'a> {
+    /// The blocks of `m` with the scalar `gains` or, when given (and checked against `m`'s
+    /// sizes), the per-mode gains `modal`.
+    pub fn new(m: &'a Matrices, gains: &Gains, modal: Option<&ModalGains>) -> Result<Self> {
+        use std::borrow::Cow;
+        let Some(modal) = modal else {
+            let proj = &m.m_w * &m.c_wt * &m.recon; // M_w C_wt H_t†
+            return Ok(InputBlocks {
+                recon: Cow::Borrowed(&m.recon),
+                recon_scale: gains.gain_tweeter,
+                woofer: proj.clone(),
+                woofer_scale: gains.gain_woofer,
+                filter: proj,
+                filter_scale: gains.gain_tweeter,
+            });
+        };
+        modal.validate(m.dims()?)?;
+        let psi = &m.m_w * &m.c_wt;
+        let mut recon = m.recon.clone();
+        for (i, &g) in modal.tweeter.iter().enumerate() {
+            recon.row_mut(i).iter_mut().for_each(|x| *x *= g);
+        }
+        let mut woofer = &psi * &m.recon;
+        for (j, &g) in modal.woofer.iter().enumerate() {
+            woofer.row_mut(j).iter_mut().for_each(|x| *x *= g);
+        }
+        Ok(InputBlocks {
+            filter: &psi * &recon,
+            filter_scale: 1.0,
+            recon: Cow::Owned(recon),
+            recon_scale: 1.0,
+            woofer,
+            woofer_scale: 1.0,
+        })
+    }
+}
+
 /// The matrices of a designed woofer-tweeter system, with the paper's shapes.
 ///
 /// n_s slopes, n_t tweeter modes, n_w woofer modes, n_at tweeter and n_aw woofer actuators.
@@ -329,13 +441,15 @@ impl std::fmt::Display for Strategy {
 ///
 /// with the blocks of the [`Strategy`] switched off: tweeter-only zeroes every woofer row and
 /// the hand-back A_t M_t C_wtᵀ; naive-split zeroes the hand-back; static-split zeroes it and
-/// replaces A_t H_t† by A_t (I − M_t C_wtᵀ M_w C_wt) H_t†; open loop zeroes S. This is the one
+/// replaces A_t H_t† by A_t (I − M_t C_wtᵀ M_w C_wt) H_t†; open loop zeroes S. Per-mode gains
+/// ([`ModalGains`]) replace g_t H_t† by G_t H_t† and g_w M_w C_wt H_t† by G_w M_w C_wt H_t†. This is the one
 /// place the law is written: the f64 [`Controller`] and the f32 [`crate::rtc::RtController`]
 /// (what simulation and real time run) both apply it.
 #[derive(Clone, Debug)]
 pub struct FoldedLaw {
     dims: Dims,
     gains: Gains,
+    modal: Option<ModalGains>,
     strategy: Strategy,
     stacked: Mat<f64>,
     leak: Vec<f64>,
@@ -345,6 +459,18 @@ impl FoldedLaw {
     /// Folds `m` for `strategy` with `gains`; the products run on `par` (faer's parallelism:
     /// the caller decides; A_t H_t† is the large one). Shapes and gains are checked here, once.
     pub fn new(m: &Matrices, gains: Gains, strategy: Strategy, par: Par) -> Result<FoldedLaw> {
+        Self::with_modal_gains(m, gains, None, strategy, par)
+    }
+
+    /// [`FoldedLaw::new`] with per-mode gains ([`ModalGains`]) in place of g_t and g_w where
+    /// given: S's blocks become A_t G_t H_t†, A_w G_w M_w C_wt H_t† and (1−α) M_w C_wt G_t H_t†.
+    pub fn with_modal_gains(
+        m: &Matrices,
+        gains: Gains,
+        modal: Option<&ModalGains>,
+        strategy: Strategy,
+        par: Par,
+    ) -> Result<FoldedLaw> {
         gains.validate()?;
         let d = m.dims()?;
         let (nat, naw, nw, ns) = (
@@ -353,21 +479,17 @@ impl FoldedLaw {
             d.woofer_modes,
             d.slopes,
         );
+        let input = InputBlocks::new(m, &gains, modal)?;
         let mut stacked = Mat::zeros(nat + naw + nw, ns + nw);
-        let Gains {
-            alpha,
-            gain_tweeter: gt,
-            gain_woofer: gw,
-            ..
-        } = gains;
+        let alpha = gains.alpha;
         if strategy != Strategy::OpenLoop {
-            // g_t A_t H_t†
+            // A_t G_t H_t†
             matmul(
                 stacked.as_mut().submatrix_mut(0, 0, nat, ns),
                 Accum::Replace,
                 m.a_t.as_ref(),
-                m.recon.as_ref(),
-                gt,
+                input.recon.as_ref().as_ref(),
+                input.recon_scale,
                 par,
             );
         }
@@ -375,23 +497,29 @@ impl FoldedLaw {
             strategy,
             Strategy::WooferTweeter | Strategy::NaiveSplit | Strategy::StaticSplit
         ) {
-            let p = &m.m_w * &m.c_wt * &m.recon; // M_w C_wt H_t†
             let k = &m.a_t * &m.m_t * m.c_wt.transpose(); // A_t M_t C_wtᵀ
             let rows = stacked.as_mut().submatrix_mut(nat, 0, naw + nw, ns);
             let (woofer, mut filter) = rows.split_at_row_mut(naw);
-            matmul(woofer, Accum::Replace, m.a_w.as_ref(), p.as_ref(), gw, par);
-            filter.copy_from(&p * ((1.0 - alpha) * gt));
+            matmul(
+                woofer,
+                Accum::Replace,
+                m.a_w.as_ref(),
+                input.woofer.as_ref(),
+                input.woofer_scale,
+                par,
+            );
+            filter.copy_from(&input.filter * ((1.0 - alpha) * input.filter_scale));
             match strategy {
                 Strategy::WooferTweeter => {
                     stacked.as_mut().submatrix_mut(0, ns, nat, nw).copy_from(&k)
                 }
-                // g_t A_t (I − M_t C_wtᵀ M_w C_wt) H_t† = g_t (A_t H_t† − K P)
+                // A_t (I − M_t C_wtᵀ M_w C_wt) G_t H_t† = A_t G_t H_t† − K M_w C_wt G_t H_t†
                 Strategy::StaticSplit => matmul(
                     stacked.as_mut().submatrix_mut(0, 0, nat, ns),
                     Accum::Add,
                     k.as_ref(),
-                    p.as_ref(),
-                    -gt,
+                    input.filter.as_ref(),
+                    -input.filter_scale,
                     par,
                 ),
                 _ => {}
@@ -404,6 +532,7 @@ impl FoldedLaw {
         Ok(FoldedLaw {
             dims: d,
             gains,
+            modal: modal.cloned(),
             strategy,
             stacked,
             leak,
@@ -429,6 +558,11 @@ impl FoldedLaw {
     /// The gains folded in.
     pub fn gains(&self) -> Gains {
         self.gains
+    }
+
+    /// The per-mode gains folded in, if any (else the scalar gains of [`Self::gains`]).
+    pub fn modal_gains(&self) -> Option<&ModalGains> {
+        self.modal.as_ref()
     }
 
     /// The strategy folded in.
@@ -691,6 +825,117 @@ mod tests {
                     .all(|&x| x == 0.0)
             );
         }
+    }
+
+    /// The per-mode law of [`ModalGains`]' documentation with plain loops (woofer-tweeter).
+    fn reference_step_modal(
+        m: &Matrices,
+        g: Gains,
+        modal: &ModalGains,
+        [at, aw, v]: [&mut [f64]; 3],
+        s: &[f64],
+    ) {
+        let mv = |a: &Mat<f64>, x: &[f64]| -> Vec<f64> {
+            (0..a.nrows())
+                .map(|i| (0..a.ncols()).map(|j| a[(i, j)] * x[j]).sum())
+                .collect()
+        };
+        let c = mv(&m.recon, s);
+        let gc: Vec<f64> = c.iter().zip(&modal.tweeter).map(|(c, g)| c * g).collect();
+        let u = mv(&m.m_w, &mv(&m.c_wt, &c));
+        let gu: Vec<f64> = u.iter().zip(&modal.woofer).map(|(u, g)| u * g).collect();
+        let filter_in = mv(&m.m_w, &mv(&m.c_wt, &gc));
+        let back = mv(&m.a_t, &mv(&m.m_t, &mv(&m.c_wt.transpose().to_owned(), v)));
+        let at_c = mv(&m.a_t, &gc);
+        for i in 0..at.len() {
+            at[i] = g.gamma_tweeter * at[i] - at_c[i] - back[i];
+        }
+        let aw_u = mv(&m.a_w, &gu);
+        for i in 0..aw.len() {
+            aw[i] = g.gamma_woofer * aw[i] - aw_u[i];
+        }
+        for i in 0..v.len() {
+            v[i] = g.alpha * v[i] - (1.0 - g.alpha) * filter_in[i];
+        }
+    }
+
+    #[test]
+    fn per_mode_gains_fold_into_the_equations_and_uniform_ones_are_the_scalar_law() {
+        let m = system(12, 6, 3, 9, 5);
+        let gains = Gains {
+            alpha: 0.8,
+            gamma_tweeter: 0.97,
+            gamma_woofer: 0.995,
+            gain_tweeter: 0.4,
+            gain_woofer: 0.3,
+        };
+        let modal = ModalGains {
+            tweeter: vec![0.5, 0.1, 0.4, 0.0, 0.9, 0.25],
+            woofer: vec![0.2, 0.35, 0.05],
+        };
+        let law =
+            FoldedLaw::with_modal_gains(&m, gains, Some(&modal), Strategy::WooferTweeter, Par::Seq)
+                .unwrap();
+        assert_eq!(law.modal_gains(), Some(&modal));
+        let mut c = Controller::from_law(law);
+        let (mut at, mut aw, mut v) = (vec![0.0; 9], vec![0.0; 5], vec![0.0; 3]);
+        for k in 0..50 {
+            let s: Vec<f64> = random(12, 1, 300 + k).col(0).iter().copied().collect();
+            let out = c.step(&s).unwrap();
+            let (t, w) = (out.tweeter.to_vec(), out.woofer.to_vec());
+            reference_step_modal(&m, gains, &modal, [&mut at, &mut aw, &mut v], &s);
+            for (x, y) in t
+                .iter()
+                .zip(&at)
+                .chain(w.iter().zip(&aw))
+                .chain(c.filter().iter().zip(&v))
+            {
+                assert!(
+                    (x - y).abs() < 1e-12 * (1.0 + y.abs()),
+                    "frame {k}: {x} vs {y}"
+                );
+            }
+        }
+        // G_t = g_t I, G_w = g_w I: the scalar law's matrix, for every strategy.
+        let uniform = ModalGains {
+            tweeter: vec![gains.gain_tweeter; 6],
+            woofer: vec![gains.gain_woofer; 3],
+        };
+        for strategy in Strategy::ALL {
+            let a = FoldedLaw::new(&m, gains, strategy, Par::Seq).unwrap();
+            let b =
+                FoldedLaw::with_modal_gains(&m, gains, Some(&uniform), strategy, Par::Seq).unwrap();
+            let d = (a.stacked() - b.stacked()).norm_max();
+            assert!(
+                d < 1e-14 * (1.0 + a.stacked().norm_max()),
+                "{strategy}: {d}"
+            );
+        }
+    }
+
+    #[test]
+    fn per_mode_gains_of_the_wrong_length_or_range_are_named() {
+        let m = system(12, 6, 3, 9, 5);
+        let g = Gains::paper(0.8, 1.0, 0.5);
+        let short = ModalGains {
+            tweeter: vec![0.5; 5],
+            woofer: vec![0.5; 3],
+        };
+        let e = FoldedLaw::with_modal_gains(&m, g, Some(&short), Strategy::WooferTweeter, Par::Seq)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("tweeter") && e.contains("6 gains") && e.contains('5'),
+            "{e}"
+        );
+        let wild = ModalGains {
+            tweeter: vec![0.5; 6],
+            woofer: vec![0.5, f64::NAN, 0.5],
+        };
+        let e = FoldedLaw::with_modal_gains(&m, g, Some(&wild), Strategy::WooferTweeter, Par::Seq)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("woofer mode 1"), "{e}");
     }
 
     #[test]

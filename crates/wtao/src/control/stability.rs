@@ -36,7 +36,7 @@
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par, c64};
 
-use crate::control::law::{Gains, Matrices};
+use crate::control::law::{Gains, InputBlocks, Matrices, ModalGains};
 use crate::control::ranges::{BETA, RATE_HZ, check_delay};
 use crate::{Error, Result};
 
@@ -137,14 +137,23 @@ impl StateSpace {
     /// Builds F, G and C from a designed system's matrices (actuator-space form of the paper).
     /// A_t† and A_w† are the least-squares left inverses (AᵀA)⁻¹Aᵀ, computed by SVD.
     pub fn new(m: &Matrices, p: &LoopParams) -> Result<Self> {
+        Self::with_modal_gains(m, p, None)
+    }
+
+    /// [`StateSpace::new`] with per-mode gains in place of the scalar ones where given (the
+    /// input G's blocks of [`InputBlocks`]).
+    pub fn with_modal_gains(
+        m: &Matrices,
+        p: &LoopParams,
+        modal: Option<&ModalGains>,
+    ) -> Result<Self> {
         p.validate()?;
         let d = m.dims()?;
         let Gains {
             alpha,
             gamma_tweeter,
             gamma_woofer,
-            gain_tweeter,
-            gain_woofer,
+            ..
         } = p.gains;
         let (nat, naw, nw, ns) = (
             d.tweeter_actuators,
@@ -161,10 +170,10 @@ impl StateSpace {
             layout.woofer_actual.start,
         );
 
-        let proj = &m.m_w * &m.c_wt * &m.recon; // M_w C_wt H_t†
-        let r_t = &m.a_t * &m.recon; // A_t H_t†
+        let input = InputBlocks::new(m, &p.gains, modal)?;
+        let r_t = &m.a_t * input.recon.as_ref(); // A_t H_t† or A_t G_t H_t†
         let k = &m.a_t * &m.m_t * m.c_wt.transpose(); // A_t M_t C_wtᵀ
-        let a_w_proj = &m.a_w * &proj; // A_w M_w C_wt H_t†
+        let a_w_proj = &m.a_w * &input.woofer; // A_w M_w C_wt H_t† or A_w G_w M_w C_wt H_t†
         // Slopes produced by the actuator state: Z = [H_t A_t†, 0, 0, H_w A_w†].
         let z_t = &m.h_t * left_inverse(m.a_t.as_ref(), "A_t")?;
         let z_w = &m.h_w * left_inverse(m.a_w.as_ref(), "A_w")?;
@@ -185,11 +194,11 @@ impl StateSpace {
 
         let mut g = Mat::<f64>::zeros(n, ns);
         g.submatrix_mut(t, 0, nat, ns)
-            .copy_from(-gain_tweeter * &r_t);
+            .copy_from(-input.recon_scale * &r_t);
         g.submatrix_mut(w, 0, naw, ns)
-            .copy_from(-gain_woofer * &a_w_proj);
+            .copy_from(-input.woofer_scale * &a_w_proj);
         g.submatrix_mut(v, 0, nw, ns)
-            .copy_from(-((1.0 - alpha) * gain_tweeter) * &proj);
+            .copy_from(-((1.0 - alpha) * input.filter_scale) * &input.filter);
 
         let mut c = Mat::<f64>::zeros(ns, n);
         if p.delay == 0 {

@@ -1,4 +1,5 @@
-//! FITS files: the design file, measured influence cubes and interaction matrices, mode cubes.
+//! FITS files: named f64 image HDUs and header keys; measured influence cubes and interaction
+//! matrices, mode cubes.
 //!
 //! A written file is an empty primary HDU (with `EXTEND`, `NEXTEND` and any header keys) followed by one
 //! named f64 image HDU per array (`EXTNAME`, `BUNIT` and a `COMMENT` saying what it is). Arrays are in
@@ -7,24 +8,7 @@
 //! `NAXIS1 = x`, `NAXIS2 = y`, `NAXIS3 = k`. Every write goes through [`crate::io::output::write_atomic`]: a
 //! temporary file renamed into place, so an interrupted write never leaves a file that looks whole.
 //!
-//! The design file's HDUs, with the paper's shapes (n_s slopes, n_t / n_w tweeter / woofer modes,
-//! n_at / n_aw actuators, N pupil grid) and the units the design builder should give them:
-//!
-//! | HDU | shape | what | unit |
-//! | --- | --- | --- | --- |
-//! | `H_T`, `H_W` | n_s × n_t, n_s × n_w | interaction matrices (slopes per unit mode coefficient) | rad/m |
-//! | `A_T`, `A_W` | n_at × n_t, n_aw × n_w | mode-to-actuator matrices (eq. A) | m/m |
-//! | `M_T`, `M_W` | n_t × n_t, n_w × n_w | inverse mode Gram matrices (eq. M) | 1/m² |
-//! | `C_WT` | n_w × n_t | woofer-tweeter mode cross products (eq. C) | m² |
-//! | `RECON` | n_t × n_s | the reconstructor H_t† (eq. H) | m/rad |
-//! | `INFL_T`, `INFL_W` | n_at × N × N, n_aw × N × N | influence functions on the pupil grid | m/m |
-//! | `PUPIL` | N × N | pupil weights (1 inside, 0 outside) | 1 |
-//!
-//! The primary header carries the controller parameters `ALPHA`, `BETA`, `GAMMA`, `GAIN`, `GAMMA_W`,
-//! `GAIN_W`, `DELAY`, `RATE` ([`control_keys`]). [`read_design`] loads the file back and refuses a
-//! missing file, a truncated one, a missing HDU, or HDUs whose shapes disagree, naming the HDUs and shapes;
-//! [`read_design_hdus`] does the same for named HDUs only (the real-time controller's,
-//! [`crate::rtc::RtDesign`]), leaving the influence cubes unread.
+//! The design file's HDUs and keys are [`crate::io::design_file`]'s; this module knows FITS only.
 //!
 //! ```
 //! use faer::Mat;
@@ -50,7 +34,6 @@ use fitsio_pure::header::Card;
 use fitsio_pure::image_writer::ImageWriter;
 use fitsio_pure::value::Value;
 
-use crate::control::stability::LoopParams;
 use crate::{Error, Result};
 
 /// The value of a header key.
@@ -155,30 +138,6 @@ const RESERVED: [&str; 12] = [
     "BUNIT", "BSCALE", "BZERO",
 ];
 
-/// The controller parameters as primary-header keys: `ALPHA`, `BETA`, `GAMMA`, `GAIN`, `GAMMA_W`,
-/// `GAIN_W`, `DELAY`, `RATE`.
-pub fn control_keys(p: &LoopParams) -> Vec<Key> {
-    let g = &p.gains;
-    vec![
-        Key::float(
-            "ALPHA",
-            g.alpha,
-            "crossover low-pass pole alpha (filterState2)",
-        ),
-        Key::float("BETA", p.beta, "woofer lag beta = exp(-T/tau) (wooferLag)"),
-        Key::float("GAMMA", g.gamma_tweeter, "tweeter integrator leak gamma"),
-        Key::float("GAIN", g.gain_tweeter, "tweeter loop gain g"),
-        Key::float("GAMMA_W", g.gamma_woofer, "woofer integrator leak"),
-        Key::float("GAIN_W", g.gain_woofer, "woofer loop gain"),
-        Key::int(
-            "DELAY",
-            p.delay as i64,
-            "frames of delay beyond the paper's one",
-        ),
-        Key::float("RATE", p.rate_hz, "frame rate [Hz]"),
-    ]
-}
-
 /// An array to write as one image HDU: a matrix or an n-dimensional array in numpy (row-major) order.
 #[derive(Debug, Clone)]
 pub struct Hdu<'a> {
@@ -228,6 +187,18 @@ impl<'a> Hdu<'a> {
             comment: String::new(),
             keys: Vec::new(),
         })
+    }
+
+    /// An image read back ([`read`]), to write again as it was: name, shape, data, unit and keys.
+    pub fn from_image(image: &'a Image) -> Result<Hdu<'a>> {
+        let mut h = Hdu::array(
+            &image.name,
+            &image.shape,
+            &image.data,
+            image.unit.as_deref().unwrap_or(""),
+        )?;
+        h.keys.clone_from(&image.keys);
+        Ok(h)
     }
 
     /// Adds a `COMMENT` saying what the array is (and its units, in words).
@@ -407,19 +378,6 @@ pub fn write(path: &Path, primary_keys: &[Key], hdus: &[Hdu<'_>]) -> Result<()> 
     })
 }
 
-/// Writes the design file: the controller parameters of `params` (and `extra_keys`) in the primary
-/// header, then `hdus` (named as in the module table).
-pub fn write_design(
-    path: &Path,
-    params: &LoopParams,
-    extra_keys: &[Key],
-    hdus: &[Hdu<'_>],
-) -> Result<()> {
-    let mut keys = control_keys(params);
-    keys.extend_from_slice(extra_keys);
-    write(path, &keys, hdus)
-}
-
 /// Writes a cube of modes (mode, y, x) for `wtao modes --out`: column m of `modes` (N² × n_modes) is mode
 /// m sampled on the N × N grid row by row (index y·N + x). astropy sees `shape == (n_modes, N, N)`.
 pub fn write_mode_cube(
@@ -472,7 +430,7 @@ impl Image {
     }
 }
 
-fn shape_str(shape: &[usize]) -> String {
+pub(crate) fn shape_str(shape: &[usize]) -> String {
     if shape.is_empty() {
         return "no data".into();
     }
@@ -900,84 +858,10 @@ fn listing(idx: &[(String, Vec<usize>, bool)]) -> String {
         .join(", ")
 }
 
-/// The design file's HDU names.
-pub const DESIGN_HDUS: [&str; 11] = [
-    "H_T", "H_W", "A_T", "A_W", "M_T", "M_W", "C_WT", "RECON", "INFL_T", "INFL_W", "PUPIL",
-];
-
-/// The paper's shape of each design HDU, as dimension symbols.
-const DESIGN_SHAPES: [(&str, &[&str]); 11] = [
-    ("H_T", &["n_s", "n_t"]),
-    ("H_W", &["n_s", "n_w"]),
-    ("A_T", &["n_at", "n_t"]),
-    ("A_W", &["n_aw", "n_w"]),
-    ("M_T", &["n_t", "n_t"]),
-    ("M_W", &["n_w", "n_w"]),
-    ("C_WT", &["n_w", "n_t"]),
-    ("RECON", &["n_t", "n_s"]),
-    ("INFL_T", &["n_at", "N", "N"]),
-    ("INFL_W", &["n_aw", "N", "N"]),
-    ("PUPIL", &["N", "N"]),
-];
-
-/// Checks that the design HDUs present have the paper's shapes and agree with one another (e.g. `C_WT`
-/// is n_w × n_t where `H_W` gives n_w and `H_T` gives n_t); the error names both HDUs and their shapes.
-pub fn check_design_shapes(c: &Contents) -> Result<()> {
-    let mut dims: HashMap<&str, (usize, &Image)> = HashMap::new();
-    for (name, symbols) in DESIGN_SHAPES {
-        let Some(img) = c.images.iter().find(|i| i.name.eq_ignore_ascii_case(name)) else {
-            continue;
-        };
-        if img.shape.len() != symbols.len() {
-            return Err(Error::shape(
-                format!("{}: HDU {name}", c.path.display()),
-                format!("{} axes ({})", symbols.len(), symbols.join(" × ")),
-                shape_str(&img.shape),
-            ));
-        }
-        for (axis, (&sym, &n)) in symbols.iter().zip(&img.shape).enumerate() {
-            match dims.get(sym) {
-                Some(&(m, other)) if m != n => {
-                    return Err(Error::shape(
-                        format!(
-                            "{}: HDU {name} axis {axis} ({sym}), against HDU {}",
-                            c.path.display(),
-                            other.name
-                        ),
-                        format!(
-                            "{sym} = {m} as {} is {}",
-                            other.name,
-                            shape_str(&other.shape)
-                        ),
-                        format!("{n} ({name} is {})", shape_str(&img.shape)),
-                    ));
-                }
-                Some(_) => {}
-                None => {
-                    dims.insert(sym, (n, img));
-                }
-            }
-        }
-    }
-    Ok(())
-}
-
-/// Reads a design file, requires the HDUs in `required` (e.g. [`DESIGN_HDUS`]) and checks that all
-/// design HDUs present have consistent shapes.
-pub fn read_design(path: &Path, required: &[&str]) -> Result<Contents> {
-    let c = read(path)?;
-    for name in required {
-        c.image(name)?;
-    }
-    check_design_shapes(&c)?;
-    Ok(c)
-}
-
 /// Reads only the image HDUs in `names` (case-insensitive) and the primary keys, opening the file
 /// once (a design file's influence cubes, by far its largest HDUs, are not loaded unless named).
-/// Refuses a missing, truncated or unreadable file, a name the file lacks (listing what it has),
-/// and design HDUs whose shapes disagree ([`check_design_shapes`]).
-pub fn read_design_hdus(path: &Path, names: &[&str]) -> Result<Contents> {
+/// Refuses a missing, truncated or unreadable file and a name the file lacks (listing what it has).
+pub fn read_hdus(path: &Path, names: &[&str]) -> Result<Contents> {
     let f = open(path)?;
     let idx = index(path, &f)?;
     let mut images = Vec::with_capacity(names.len());
@@ -997,13 +881,11 @@ pub fn read_design_hdus(path: &Path, names: &[&str]) -> Result<Contents> {
     let parsed = f
         .parsed()
         .map_err(|e| fits_err(path, "file", describe(&e)))?;
-    let c = Contents {
+    Ok(Contents {
         path: path.to_path_buf(),
         primary: parsed.hdus[0].cards.iter().filter_map(key_of).collect(),
         images,
-    };
-    check_design_shapes(&c)?;
-    Ok(c)
+    })
 }
 
 /// Reads a measured influence-function cube (n_act × N × N, numpy order: `data[k, y, x]` is actuator k's
@@ -1089,22 +971,7 @@ pub fn read_interaction_matrix(
 mod tests {
     use super::*;
 
-    fn params() -> LoopParams {
-        LoopParams {
-            gains: crate::control::law::Gains {
-                alpha: 0.82,
-                gamma_tweeter: 0.99,
-                gamma_woofer: 0.995,
-                gain_tweeter: 0.4,
-                gain_woofer: 0.3,
-            },
-            beta: (-0.2f64).exp(),
-            delay: 1,
-            rate_hz: 1000.0,
-        }
-    }
-
-    /// A small but complete design: n_s = 6, n_t = 4, n_w = 2, n_at = 5, n_aw = 3, N = 4.
+    /// A small but complete set of design-shaped arrays: n_s = 6, n_t = 4, n_w = 2, n_at = 5, n_aw = 3, N = 4.
     struct Design {
         mats: Vec<(&'static str, Mat<f64>)>,
         infl_t: Vec<f64>,
@@ -1141,52 +1008,6 @@ mod tests {
         v.push(Hdu::array("INFL_W", &[3, 4, 4], &d.infl_w, "m/m").unwrap());
         v.push(Hdu::array("PUPIL", &[4, 4], &d.pupil, "1").unwrap());
         v
-    }
-
-    #[test]
-    fn design_round_trips_with_shapes_values_and_keys() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("design.fits");
-        let d = design();
-        write_design(
-            &path,
-            &params(),
-            &[Key::str("PRESET", "shaneao", "system")],
-            &hdus(&d),
-        )
-        .unwrap();
-        let c = read_design(&path, &DESIGN_HDUS).unwrap();
-        for (name, m) in &d.mats {
-            assert_eq!(&c.matrix(name).unwrap(), m, "{name}");
-            assert_eq!(c.image(name).unwrap().unit.as_deref(), Some("rad/m"));
-        }
-        let infl = c.image("INFL_T").unwrap();
-        assert_eq!(infl.shape, [5, 4, 4]);
-        assert_eq!(infl.data, d.infl_t);
-        assert_eq!(
-            c.image("pupil").unwrap().data,
-            d.pupil,
-            "names are case-insensitive"
-        );
-        let p = params();
-        assert_eq!(c.key_f64("ALPHA").unwrap(), p.gains.alpha);
-        assert_eq!(
-            c.key_f64("BETA").unwrap(),
-            p.beta,
-            "floats round-trip exactly"
-        );
-        assert_eq!(c.key_f64("GAMMA").unwrap(), 0.99);
-        assert_eq!(c.key_f64("GAIN").unwrap(), 0.4);
-        assert_eq!(c.key_f64("GAIN_W").unwrap(), 0.3);
-        assert_eq!(c.key_i64("DELAY").unwrap(), 1);
-        assert_eq!(c.key_f64("RATE").unwrap(), 1000.0);
-        assert_eq!(c.key_str("PRESET").unwrap(), "shaneao");
-        assert_eq!(c.key_str("ORIGIN").unwrap(), "wtao");
-        assert_eq!(
-            std::fs::read_dir(dir.path()).unwrap().count(),
-            1,
-            "no temporary file left"
-        );
     }
 
     #[test]
@@ -1231,7 +1052,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("design.fits");
         let d = design();
-        write_design(&path, &params(), &[], &hdus(&d)).unwrap();
+        write(&path, &[], &hdus(&d)).unwrap();
         let bytes = std::fs::read(&path).unwrap();
         let cut = dir.path().join("cut.fits");
         // Cut inside a data unit, at an HDU boundary, and inside the first block.
@@ -1255,53 +1076,11 @@ mod tests {
     }
 
     #[test]
-    fn missing_hdu_is_named_with_what_the_file_has() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("design.fits");
-        let d = design();
-        let mut h = hdus(&d);
-        h.retain(|h| h.name != "RECON");
-        write_design(&path, &params(), &[], &h).unwrap();
-        let e = read_design(&path, &DESIGN_HDUS).unwrap_err().to_string();
-        assert!(
-            e.contains("RECON: no such HDU") && e.contains("H_T (6 × 4)"),
-            "{e}"
-        );
-        let e = read_image(&path, "RECON").unwrap_err().to_string();
-        assert!(e.contains("RECON") && e.contains("C_WT (2 × 4)"), "{e}");
-    }
-
-    #[test]
-    fn inconsistent_shapes_are_refused_naming_both_hdus() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("design.fits");
-        let mut d = design();
-        // C_WT with 3 woofer modes where H_W has 2.
-        d.mats[6].1 = Mat::zeros(3, 4);
-        write_design(&path, &params(), &[], &hdus(&d)).unwrap();
-        let e = read_design(&path, &DESIGN_HDUS).unwrap_err().to_string();
-        assert!(
-            e.contains("C_WT") && e.contains("H_W") && e.contains("6 × 2") && e.contains("3 × 4"),
-            "{e}"
-        );
-        // A 2-D influence matrix where a cube is expected.
-        let d = design();
-        let mut h = hdus(&d);
-        h[8] = Hdu::array("INFL_T", &[5, 16], &d.infl_t, "m/m").unwrap();
-        write_design(&path, &params(), &[], &h).unwrap();
-        let e = read_design(&path, &[]).unwrap_err().to_string();
-        assert!(
-            e.contains("INFL_T") && e.contains("3 axes") && e.contains("5 × 16"),
-            "{e}"
-        );
-    }
-
-    #[test]
     fn measured_inputs_are_read_and_checked() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("bench.fits");
         let d = design();
-        write_design(&path, &params(), &[], &hdus(&d)).unwrap();
+        write(&path, &[], &hdus(&d)).unwrap();
         let cube = read_influence_cube(&path, None, 5, 4).unwrap();
         assert_eq!((cube.name.as_str(), cube.data.len()), ("INFL_T", 80));
         let w = read_influence_cube(&path, Some("INFL_W"), 3, 4).unwrap();
@@ -1391,89 +1170,12 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("big.fits");
         let m = Mat::from_fn(1000, 700, |i, j| (i * 700 + j) as f64 * 0.5);
-        let t = std::time::Instant::now();
         write(&path, &[], &[Hdu::matrix("H_T", m.as_ref(), "rad/m")]).unwrap();
-        let t_write = t.elapsed();
-        let img = read_image(&path, "H_T").unwrap();
-        let t_read = t.elapsed() - t_write;
-        let back = img.to_mat().unwrap();
-        assert!(t.elapsed().as_secs_f64() < 5.0, "{:?}", t.elapsed());
-        eprintln!(
-            "1000 x 700 f64: write {t_write:?}, read {t_read:?}, to Mat {:?}",
-            t.elapsed() - t_write - t_read
-        );
+        let back = read_image(&path, "H_T").unwrap().to_mat().unwrap();
         assert_eq!(back, m);
         assert_eq!(
             image_shapes(&path).unwrap(),
             [("H_T".to_string(), vec![1000, 700])]
         );
-    }
-
-    /// The sample design file and mode cube of the astropy check
-    /// (`crates/wtao/tests/ref/check_fits.py`) read back with this module's reader as that script
-    /// expects astropy to read them: every matrix `M[i, j] = s + 100 i + j` with its offset `s`,
-    /// the cube `data[mode, y, x] = 100 mode + 10 y + x`. The files go to a temporary folder, or
-    /// to `$WTAO_FITS_SAMPLE` for the astropy run: `WTAO_FITS_SAMPLE=/tmp/x cargo test -p wtao
-    /// --lib sample_for_astropy` leaves `/tmp/x/design.fits` and `/tmp/x/modes.fits`.
-    #[test]
-    fn sample_for_astropy_reads_back_as_the_script_expects() {
-        let tmp = tempfile::tempdir().unwrap();
-        let dir = std::env::var_os("WTAO_FITS_SAMPLE")
-            .map_or_else(|| tmp.path().to_path_buf(), PathBuf::from);
-        let d = design();
-        let design_path = dir.join("design.fits");
-        write_design(
-            &design_path,
-            &params(),
-            &[Key::str("PRESET", "test", "system")],
-            &hdus(&d),
-        )
-        .unwrap();
-        let grid = 3;
-        let modes = Mat::from_fn(grid * grid, 2, |p, m| {
-            (100 * m + 10 * (p / grid) + p % grid) as f64
-        });
-        let modes_path = dir.join("modes.fits");
-        write_mode_cube(&modes_path, modes.as_ref(), grid, "m", &[]).unwrap();
-
-        // The offsets of check_fits.py's SAMPLE_OFFSETS.
-        let offsets = [
-            ("H_T", 0.5),
-            ("H_W", 0.25),
-            ("A_T", 0.0),
-            ("A_W", 0.0),
-            ("M_T", 1.0),
-            ("M_W", 1.0),
-            ("C_WT", -1.0),
-            ("RECON", 0.125),
-        ];
-        let c = read_design(&design_path, &DESIGN_HDUS).unwrap();
-        assert_eq!(c.key_str("PRESET").unwrap(), "test");
-        for (name, s) in offsets {
-            let img = c.image(name).unwrap();
-            let [r, cols] = img.shape[..] else {
-                panic!("{name}: shape {:?}", img.shape);
-            };
-            for i in 0..r {
-                for j in 0..cols {
-                    let want = s + (100 * i + j) as f64;
-                    assert_eq!(img.data[i * cols + j], want, "{name}[{i}, {j}]");
-                }
-            }
-        }
-        let cube = read_image(&modes_path, "MODES").unwrap();
-        assert_eq!(cube.shape, [2, grid, grid]);
-        for m in 0..2 {
-            for y in 0..grid {
-                for x in 0..grid {
-                    let want = (100 * m + 10 * y + x) as f64;
-                    assert_eq!(
-                        cube.data[(m * grid + y) * grid + x],
-                        want,
-                        "MODES[{m}, {y}, {x}]"
-                    );
-                }
-            }
-        }
     }
 }

@@ -151,17 +151,10 @@ impl DisplayDesign {
             actuators: s.len(),
             stroke_um: s.iter().fold(0.0f64, |a, &b| a.max(b)) * f64::from(UM_PER_M),
         };
-        let (lenslets, subaps, _) = camera.tables();
-        let mut valid: Vec<(usize, usize)> = subaps
-            .iter()
-            .enumerate()
-            .filter(|(_, v)| **v >= 0.0)
-            .map(|(k, v)| (*v as usize, k))
-            .collect();
-        valid.sort_unstable();
+        let tables = camera.tables();
         let geometry = Geometry {
-            lenslets,
-            valid: valid.into_iter().map(|(_, k)| k).collect(),
+            lenslets: tables.lenslets,
+            valid: tables.valid,
             camera_width: camera.width(),
             tweeter: mirror(&grid_t, &strokes.tweeter),
             woofer: mirror(&grid_w, &strokes.woofer),

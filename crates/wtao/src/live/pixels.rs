@@ -15,6 +15,7 @@
 use std::path::Path;
 
 use crate::design::Design;
+use crate::io::design_file::{self, CameraTables};
 use crate::io::fits;
 use crate::sensing::diffractive::{Centroid, Centroider, DiffractiveShackHartmann};
 use crate::{Error, Result};
@@ -75,21 +76,15 @@ impl Camera {
         }
     }
 
-    /// The design file's tables: lenslets across, `WFS_SUBAPS` (the valid index at each lenslet,
-    /// −1 elsewhere) and `WFS_CALIB` (n_valid × 2 × 2, row-major).
-    pub fn tables(&self) -> (usize, Vec<f64>, Vec<f64>) {
-        let mut subaps = vec![-1.0; self.n_sub * self.n_sub];
-        for (j, &k) in self.valid.iter().enumerate() {
-            subaps[k] = j as f64;
+    /// The camera's tables, as the design file holds them.
+    pub fn tables(&self) -> CameraTables {
+        CameraTables {
+            lenslets: self.n_sub,
+            pixels: self.n_pix,
+            centroid: self.method,
+            valid: self.valid.clone(),
+            calibration: self.calibration.clone(),
         }
-        let calib = self
-            .calibration
-            .iter()
-            .flatten()
-            .flatten()
-            .copied()
-            .collect();
-        (self.n_sub, subaps, calib)
     }
 
     /// Pixels per lenslet side.
@@ -102,86 +97,16 @@ impl Camera {
         self.method
     }
 
-    /// The camera of a design file (`WFS_SUBAPS` with its keys `NPIXSUB`, `CENTROID`, `CENTPAR`,
-    /// and `WFS_CALIB`); refused, naming the HDU, if the file lacks them.
+    /// The camera of a design file ([`design_file::read_camera`]: `WFS_SUBAPS` and `WFS_CALIB`);
+    /// refused, naming the HDU, if the file lacks them.
     pub fn from_design_file(path: &Path) -> Result<Camera> {
-        let c = fits::read_design_hdus(path, &["WFS_SUBAPS", "WFS_CALIB"])?;
-        let bad = |hdu: &str, problem: String| Error::Fits {
-            path: path.to_path_buf(),
-            hdu: hdu.into(),
-            problem,
-        };
-        let subaps = c.image("WFS_SUBAPS")?;
-        let key = |name: &str| {
-            subaps
-                .keys
-                .iter()
-                .find(|k| k.name == name)
-                .map(|k| k.value.clone())
-                .ok_or_else(|| bad("WFS_SUBAPS", format!("no key {name}")))
-        };
-        let number = |name: &str| -> Result<f64> {
-            match key(name)? {
-                fits::KeyValue::Float(v) => Ok(v),
-                fits::KeyValue::Int(v) => Ok(v as f64),
-                other => Err(bad(
-                    "WFS_SUBAPS",
-                    format!("{name} = {other:?} is not a number"),
-                )),
-            }
-        };
-        let n_pix = number("NPIXSUB")? as usize;
-        let parameter = number("CENTPAR")?;
-        let method = match key("CENTROID")? {
-            fits::KeyValue::Str(s) if s == "cog" => Centroid::CenterOfGravity,
-            fits::KeyValue::Str(s) if s == "thresholded" => Centroid::Thresholded {
-                fraction: parameter,
-            },
-            fits::KeyValue::Str(s) if s == "weighted" => Centroid::Weighted {
-                fwhm_pixels: parameter,
-            },
-            other => {
-                return Err(bad(
-                    "WFS_SUBAPS",
-                    format!("CENTROID = {other:?}: must be cog, thresholded or weighted"),
-                ));
-            }
-        };
-        let n_sub = subaps.shape.first().copied().unwrap_or(0);
-        let mut valid: Vec<(usize, usize)> = subaps
-            .data
-            .iter()
-            .enumerate()
-            .filter(|(_, v)| **v >= 0.0)
-            .map(|(k, &v)| (v as usize, k))
-            .collect();
-        valid.sort();
-        let calib = c.image("WFS_CALIB")?;
-        if subaps.shape != [n_sub, n_sub]
-            || !(1..=crate::sensing::diffractive::MAX_PIXELS_PER_SUBAPERTURE).contains(&n_pix)
-            || valid.iter().enumerate().any(|(j, &(v, _))| v != j)
-            || calib.shape != [valid.len(), 2, 2]
-        {
-            return Err(bad(
-                "WFS_CALIB",
-                format!(
-                    "WFS_SUBAPS {:?} (NPIXSUB {n_pix}) and WFS_CALIB {:?} do not describe one \
-                     camera: each valid subaperture numbered once, one 2x2 matrix each",
-                    subaps.shape, calib.shape
-                ),
-            ));
-        }
-        let calibration = calib
-            .data
-            .chunks_exact(4)
-            .map(|m| [[m[0], m[1]], [m[2], m[3]]])
-            .collect();
+        let t = design_file::read_camera(path)?;
         Ok(Self::build(
-            n_sub,
-            n_pix,
-            valid.into_iter().map(|(_, k)| k).collect(),
-            calibration,
-            method,
+            t.lenslets,
+            t.pixels,
+            t.valid,
+            t.calibration,
+            t.centroid,
         ))
     }
 

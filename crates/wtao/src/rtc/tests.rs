@@ -381,7 +381,7 @@ fn rtc_synthetic_controller_steps_on_several_threads() {
 mod design_file {
     use super::*;
     use crate::control::stability::LoopParams;
-    use crate::io::fits::{self, Hdu, Key};
+    use crate::io::fits::{Hdu, Key};
 
     fn params(gains: Gains) -> LoopParams {
         LoopParams {
@@ -411,7 +411,7 @@ mod design_file {
             Hdu::matrix("C_WT", c_wt.unwrap_or(&m.c_wt).as_ref(), ""),
             Hdu::matrix("RECON", m.recon.as_ref(), "m/rad"),
         ];
-        fits::write_design(path, &params(gains), keys, &hdus).unwrap();
+        crate::io::design_file::write_hdus(path, &params(gains), keys, &hdus).unwrap();
     }
 
     #[test]
@@ -445,6 +445,51 @@ mod design_file {
         // Strokes given by the caller win over the header's.
         let big_strokes = RtController::from_design_file(&path, Some(big(&m))).unwrap();
         assert_eq!(big_strokes.strokes(), &big(&m));
+    }
+
+    #[test]
+    fn rtc_design_file_per_mode_gains_run_in_the_controller() {
+        let dir = tempfile::tempdir().unwrap();
+        let (path, tuned) = (
+            dir.path().join("design.fits"),
+            dir.path().join("tuned.fits"),
+        );
+        let (m, _) = small();
+        let gains = Gains::paper(0.8, 0.99, 0.4);
+        write(&path, &m, gains, &stroke_keys(), None);
+        let d = m.dims().unwrap();
+        let modal = ModalGains {
+            tweeter: (0..d.tweeter_modes)
+                .map(|i| 0.1 + 0.05 * (i % 7) as f64)
+                .collect(),
+            woofer: (0..d.woofer_modes).map(|j| 0.3 - 0.02 * j as f64).collect(),
+        };
+        let retune = crate::io::design_file::Retune {
+            gains,
+            identified_beta: 0.82,
+            identified_delay: 1.0,
+            gain_before: 0.4,
+            modal_gains: Some(&modal),
+        };
+        crate::io::design_file::write_retuned(&path, &tuned, &retune).unwrap();
+        let read = RtDesign::read(&tuned).unwrap();
+        assert_eq!(read.modal_gains.as_ref(), Some(&modal));
+        let strokes = uniform(&m, 1.75e-6, 1e-5);
+        let options = RtOptions::new(0.82, 0);
+        let mut from_file = RtController::from_design_file(&tuned, None).unwrap();
+        let mut direct =
+            RtController::with_modal_gains(&m, gains, Some(&modal), strokes.clone(), options)
+                .unwrap();
+        let mut scalar = RtController::new(&m, gains, strokes, RtOptions::new(0.82, 0)).unwrap();
+        let mut differs = false;
+        for k in 0..100 {
+            let s: Vec<f32> = (0..40).map(|i| ((i * 3 + k) as f32 * 0.1).sin()).collect();
+            let a = from_file.step(&s).unwrap();
+            let (a0, a1) = (a.0.to_vec(), a.1.to_vec());
+            assert_eq!((&a0[..], &a1[..]), direct.step(&s).unwrap(), "frame {k}");
+            differs |= scalar.step(&s).unwrap().0 != &a0[..];
+        }
+        assert!(differs, "the per-mode law is not the scalar one");
     }
 
     #[test]
@@ -517,7 +562,7 @@ mod design_file {
         // A gain out of range in the header.
         let mut p = params(gains);
         p.gains.gain_tweeter = 7.0;
-        fits::write_design(
+        crate::io::design_file::write_hdus(
             &path,
             &p,
             &[],

@@ -54,6 +54,8 @@ pub struct Overrides {
     pub burst: Option<String>,
     /// Storage of the real-time controller's matrix: `f32` (default), `f16` or `bf16`.
     pub precision: Option<String>,
+    /// A FITS file of per-mode gains (`[control].modal_gains`): `GAIN_MODES_T`, `GAIN_MODES_W`.
+    pub modal_gains: Option<std::path::PathBuf>,
 }
 
 impl Overrides {
@@ -130,6 +132,16 @@ impl Plan {
             gamma: o.gamma,
             ..Default::default()
         });
+        if let Some(path) = &o.modal_gains {
+            crate::io::design_file::read_modal_gains(path)
+                .and_then(|g| {
+                    g.map(|_| ()).ok_or_else(|| {
+                        Error::invalid("file", path.display(), "has no GAIN_MODES_T, GAIN_MODES_W")
+                    })
+                })
+                .map_err(|e| Error::invalid("modal-gains", path.display(), e.to_string()))?;
+            config.control.modal_gains = Some(path.clone());
+        }
         if let Some(m) = o.magnitude {
             config
                 .sensor
