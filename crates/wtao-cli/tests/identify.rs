@@ -222,10 +222,52 @@ fn apply_writes_the_tuned_design_and_refuses_an_unstable_one() {
     );
     for m in v["modes"].as_array().unwrap() {
         let i = m["index"].as_u64().unwrap() as usize;
-        assert_eq!(
-            modal.tweeter[i],
-            m["optimal_gain"].as_f64().unwrap(),
-            "mode {i}"
+        // (JSON's text round trip is within an ulp.)
+        let want = m["optimal_gain"].as_f64().unwrap();
+        assert!((modal.tweeter[i] - want).abs() < 1e-12, "mode {i}");
+    }
+    // simulate runs them and says so.
+    let (t, c) = (tuned.to_str().unwrap(), cfg.to_str().unwrap());
+    let out = dir.path().join("modal");
+    let per_mode = [
+        "simulate",
+        "--config",
+        c,
+        "--frames",
+        "300",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let o = wtao(&[&per_mode[..], &["--modal-gains", t]].concat());
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success() && text.contains("per-mode gains"),
+        "{text}"
+    );
+    // A file without them, and one for another system's modes: refused by name, exit 2.
+    let other = system(
+        dir.path(),
+        "other.toml",
+        &[("subapertures_across", "subapertures_across = 6")],
+    );
+    let no_gains = [&per_mode[..], &["--modal-gains", design.to_str().unwrap()]].concat();
+    let other_modes = [
+        "simulate",
+        "--config",
+        other.to_str().unwrap(),
+        "--modal-gains",
+        t,
+    ];
+    for (args, needle) in [
+        (&no_gains[..], "modal-gains"),
+        (&other_modes[..], "control.modal_gains"),
+    ] {
+        let o = wtao(args);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {e}");
+        assert!(
+            e.contains(needle) && !e.contains("panicked"),
+            "{args:?}: {e}"
         );
     }
     // The same gain on a design with four extra frames of delay is unstable: refused, exit 2,

@@ -220,9 +220,19 @@ impl Server {
         let Some(gains) = retune else {
             return self.ask(Action::Request(req), to_loop, self.patience);
         };
-        let built = RtController::new(
+        // A design's per-mode gains keep their shape: scaled by the common gains' change.
+        let ratio = |new: f64, old: f64| if old > 0.0 { new / old } else { 1.0 };
+        let d = self.design.gains;
+        let modal = self.design.modal_gains.as_ref().map(|m| {
+            m.scaled(
+                ratio(gains.gain_tweeter, d.gain_tweeter),
+                ratio(gains.gain_woofer, d.gain_woofer),
+            )
+        });
+        let built = RtController::with_modal_gains(
             &self.design.matrices,
             gains,
+            modal.as_ref(),
             self.strokes.clone(),
             self.options,
         );
@@ -236,9 +246,14 @@ impl Server {
                 let reply = self.ask(Action::Swap(Box::new(c)), to_loop, self.patience);
                 if reply.ok {
                     self.gains = gains;
+                    let per_mode = if modal.is_some() {
+                        " (the design's per-mode gains scaled with them)"
+                    } else {
+                        ""
+                    };
                     Reply {
                         message: format!(
-                            "gain {}, woofer {}; leak {}, woofer {} (closed-loop spectral radius {radius})",
+                            "gain {}, woofer {}{per_mode}; leak {}, woofer {} (closed-loop spectral radius {radius})",
                             gains.gain_tweeter,
                             gains.gain_woofer,
                             gains.gamma_tweeter,
