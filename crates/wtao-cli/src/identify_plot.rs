@@ -120,13 +120,18 @@ fn pol_psd(path: &Path, id: &Identification) -> Result<(), Failure> {
             .x_label_area_size(48)
             .y_label_area_size(84)
             .build_cartesian_2d(
-                (f[0]..*f.last().unwrap_or(&1.0)).log_scale(),
-                (lo..hi).log_scale(),
+                (f[0]..*f.last().unwrap_or(&1.0))
+                    .log_scale()
+                    .with_key_points(crate::plot::ticks_125(f[0], *f.last().unwrap_or(&1.0))),
+                (lo..hi)
+                    .log_scale()
+                    .with_key_points(crate::plot::ticks_decades(lo, hi)),
             )?;
         chart
             .configure_mesh()
             .x_desc("frequency (Hz)")
             .y_desc("PSD (m² per Hz)")
+            .x_label_formatter(&crate::plot::tick_label)
             .y_label_formatter(&|v| format!("{v:.0e}"))
             .label_style(("sans-serif", 16))
             .axis_desc_style(("sans-serif", 18))
@@ -180,6 +185,8 @@ fn gains(path: &Path, id: &Identification) -> Result<(), Failure> {
             .build_cartesian_2d(0.0..gmax, (rlo * 0.95)..rhi)?;
         chart
             .configure_mesh()
+            .x_label_formatter(&crate::plot::tick_label)
+            .y_label_formatter(&crate::plot::tick_label)
             .x_desc("common tweeter gain g")
             .y_desc("residual (nm RMS)")
             .label_style(("sans-serif", 16))
@@ -223,6 +230,8 @@ fn gains(path: &Path, id: &Identification) -> Result<(), Failure> {
             .build_cartesian_2d(0.0..n as f64, 0.0..top)?;
         chart
             .configure_mesh()
+            .x_label_formatter(&crate::plot::tick_label)
+            .y_label_formatter(&crate::plot::tick_label)
             .x_desc("mode (shared modes first)")
             .y_desc("tweeter gain")
             .label_style(("sans-serif", 16))
@@ -294,6 +303,8 @@ fn plant(path: &Path, id: &Identification) -> Result<(), Failure> {
                 .build_cartesian_2d(x0..x1, (lo - pad)..(hi + pad))?;
             chart
                 .configure_mesh()
+                .x_label_formatter(&crate::plot::tick_label)
+                .y_label_formatter(&crate::plot::tick_label)
                 .x_desc(x_desc)
                 .y_desc("criterion (Σ_j ln variance)")
                 .label_style(("sans-serif", 16))

@@ -83,7 +83,10 @@ pub(crate) const SHARE_CURVES: [ShareCurve; 3] = [
 pub(crate) type DbChart<'a> = ChartContext<
     'a,
     BitMapBackend<'a>,
-    Cartesian2d<LogCoord<f64>, plotters::coord::types::RangedCoordf64>,
+    Cartesian2d<
+        plotters::coord::combinators::WithKeyPoints<LogCoord<f64>>,
+        plotters::coord::types::RangedCoordf64,
+    >,
 >;
 
 /// A chart of magnitude (dB, `lo..hi`) against log frequency (Hz, `f0..f1`) with its caption
@@ -100,11 +103,16 @@ pub(crate) fn db_chart<'a>(
         .margin(16)
         .x_label_area_size(48)
         .y_label_area_size(64)
-        .build_cartesian_2d((f0..f1).log_scale(), lo..hi)?;
+        .build_cartesian_2d(
+            (f0..f1).log_scale().with_key_points(ticks_125(f0, f1)),
+            lo..hi,
+        )?;
     chart
         .configure_mesh()
         .x_desc("frequency (Hz)")
         .y_desc("magnitude (dB)")
+        .x_label_formatter(&tick_label)
+        .y_label_formatter(&tick_label)
         .label_style(("sans-serif", 16))
         .axis_desc_style(("sans-serif", 18))
         .draw()?;
@@ -193,7 +201,8 @@ pub fn figure3(
                 .configure_mesh()
                 .x_desc("time (ms)")
                 .y_desc("mode coefficient")
-                .y_label_formatter(&|v| format!("{:.1}", if v.abs() < 1e-9 { 0.0 } else { *v }))
+                .x_label_formatter(&tick_label)
+                .y_label_formatter(&tick_label)
                 .label_style(("sans-serif", 16))
                 .axis_desc_style(("sans-serif", 18))
                 .draw()?;
@@ -320,6 +329,8 @@ pub fn stability_map(path: &Path, base: &LoopParams, map: &StabilityMap) -> Resu
             .disable_mesh()
             .x_desc(x.param.name())
             .y_desc(y.param.name())
+            .x_label_formatter(&tick_label)
+            .y_label_formatter(&tick_label)
             .label_style(("sans-serif", 16))
             .axis_desc_style(("sans-serif", 18))
             .draw()?;
@@ -427,8 +438,51 @@ pub fn mode_maps(
     )
 }
 
+/// An axis label as a reader writes the number: `500`, `1000`, `0.25`, `2.5e-7` (no trailing
+/// `.0`, no `-0`): up to three decimals from 0.001 to a million, else one in scientific notation.
+pub(crate) fn tick_label(v: &f64) -> String {
+    let a = v.abs();
+    if !v.is_finite() || a < 1e-12 {
+        return if v.is_finite() {
+            "0".into()
+        } else {
+            v.to_string()
+        };
+    }
+    let text = if (1e-3..1e6).contains(&a) {
+        format!("{v:.3}")
+    } else {
+        format!("{v:.1e}")
+    };
+    let (mantissa, exponent) = text.split_once('e').unwrap_or((&text, ""));
+    let mantissa = if mantissa.contains('.') {
+        mantissa.trim_end_matches('0').trim_end_matches('.')
+    } else {
+        mantissa
+    };
+    if exponent.is_empty() {
+        mantissa.to_string()
+    } else {
+        format!("{mantissa}e{exponent}")
+    }
+}
+
+/// The powers of ten within [lo, hi] (every other one past eight decades), for labels on a log
+/// axis spanning decades; the 1-2-5 sequence where fewer than two powers fit.
+pub(crate) fn ticks_decades(lo: f64, hi: f64) -> Vec<f64> {
+    if !(lo > 0.0 && hi > lo && hi.is_finite()) {
+        return vec![];
+    }
+    let (a, b) = (lo.log10().ceil() as i32, hi.log10().floor() as i32);
+    if b - a < 1 {
+        return ticks_125(lo, hi);
+    }
+    let step = if b - a > 8 { 2 } else { 1 };
+    (a..=b).step_by(step).map(|k| 10f64.powi(k)).collect()
+}
+
 /// The 1-2-5 sequence (…, 10, 20, 50, 100, …) within [lo, hi], for labels on a log axis.
-fn ticks_125(lo: f64, hi: f64) -> Vec<f64> {
+pub(crate) fn ticks_125(lo: f64, hi: f64) -> Vec<f64> {
     let mut out = vec![];
     if !(lo > 0.0 && hi > lo && hi.is_finite()) {
         return out;
@@ -547,5 +601,35 @@ mod tests {
     fn colours_separate_stable_from_unstable() {
         assert_ne!(radius_color(0.99), radius_color(1.01));
         assert_eq!(radius_color(1.0).0, 250);
+    }
+
+    #[test]
+    fn axis_labels_read_as_numbers_are_written() {
+        let cases = [
+            (500.0, "500"),
+            (1000.0, "1000"),
+            (0.25, "0.25"),
+            (2.5e-7, "2.5e-7"),
+            (1e-6, "1e-6"),
+            (-0.0, "0"),
+            (3e-17, "0"),
+            (-20.0, "-20"),
+            (1.5e6, "1.5e6"),
+        ];
+        for (v, want) in cases {
+            assert_eq!(tick_label(&v), want, "{v}");
+        }
+        assert_eq!(
+            ticks_125(80.0, 2500.0),
+            [100.0, 200.0, 500.0, 1000.0, 2000.0]
+        );
+        let decades = ticks_decades(3e-19, 2e-14);
+        let want = [1e-18, 1e-17, 1e-16, 1e-15, 1e-14];
+        assert_eq!(decades.len(), want.len());
+        for (got, want) in decades.iter().zip(want) {
+            assert!((got / want - 1.0).abs() < 1e-12, "{got} vs {want}");
+        }
+        // Within one decade: the 1-2-5 sequence instead.
+        assert_eq!(ticks_decades(30.0, 900.0), [50.0, 100.0, 200.0, 500.0]);
     }
 }

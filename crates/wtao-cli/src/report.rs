@@ -174,8 +174,10 @@ fn time_series(
         };
         if log_y {
             let (lo, top) = (lo_pos * 0.8, hi * 1.5);
-            let mut chart =
-                base(root, title).build_cartesian_2d(0.0..t_end, (lo..top).log_scale())?;
+            let y = (lo..top)
+                .log_scale()
+                .with_key_points(crate::plot::ticks_125(lo, top));
+            let mut chart = base(root, title).build_cartesian_2d(0.0..t_end, y)?;
             mesh(&mut chart, y_desc)?;
             view.draw(&mut chart, lo, top)?;
         } else {
@@ -249,6 +251,8 @@ where
         .configure_mesh()
         .x_desc("time (ms)")
         .y_desc(y)
+        .x_label_formatter(&crate::plot::tick_label)
+        .y_label_formatter(&crate::plot::tick_label)
         .label_style(("sans-serif", 16))
         .axis_desc_style(("sans-serif", 18))
         .draw()?;
@@ -286,11 +290,19 @@ fn shared_psd(path: &Path, out: &Outcome, crossover: Option<f64>) -> Result<(), 
             .margin(16)
             .x_label_area_size(48)
             .y_label_area_size(80)
-            .build_cartesian_2d((f0..f1).log_scale(), (lo..hi).log_scale())?;
+            .build_cartesian_2d(
+                (f0..f1)
+                    .log_scale()
+                    .with_key_points(crate::plot::ticks_125(f0, f1)),
+                (lo..hi)
+                    .log_scale()
+                    .with_key_points(crate::plot::ticks_decades(lo, hi)),
+            )?;
         chart
             .configure_mesh()
             .x_desc("frequency (Hz)")
             .y_desc("PSD (nm² / Hz)")
+            .x_label_formatter(&crate::plot::tick_label)
             .y_label_formatter(&|v| format!("{v:.0e}"))
             .label_style(("sans-serif", 16))
             .axis_desc_style(("sans-serif", 18))
@@ -351,11 +363,17 @@ fn psf(path: &Path, design: &Design, out: &Outcome) -> Result<(), Failure> {
             .margin(16)
             .x_label_area_size(48)
             .y_label_area_size(72)
-            .build_cartesian_2d(0.0..r_max, (lo..1.5).log_scale())?;
+            .build_cartesian_2d(
+                0.0..r_max,
+                (lo..1.5)
+                    .log_scale()
+                    .with_key_points(crate::plot::ticks_decades(lo, 1.5)),
+            )?;
         chart
             .configure_mesh()
             .x_desc("radius (λ/D)")
             .y_desc("azimuthal mean (diffraction peak = 1)")
+            .x_label_formatter(&crate::plot::tick_label)
             .y_label_formatter(&|v| format!("{v:.0e}"))
             .label_style(("sans-serif", 16))
             .axis_desc_style(("sans-serif", 18))
