@@ -18,6 +18,10 @@
 //! - [`config`]: the TOML system description, validated on load, and the built-in presets;
 //! - [`io`]: FITS files, telemetry, atomic output, shared-memory streams;
 //! - [`math`]: the small linear-algebra helpers the others share.
+//!
+//! Every `unsafe` block says why it is sound (`// SAFETY:`), which clippy enforces here.
+
+#![deny(clippy::undocumented_unsafe_blocks)]
 
 pub mod atmosphere;
 pub mod config;

@@ -685,7 +685,9 @@ fn mv<E: Elem, const L: usize, const FMA: bool, const X512: bool>(
             // SAFETY: L == 16, so `acc` is exactly a [[f32; 16]; 4]; X512 is only set by
             // `mv_avx512`, which runs only where AVX-512F was detected (see `dispatch`).
             let acc16 = unsafe { &*(&acc as *const [[f32; L]; 4] as *const [[f32; 16]; 4]) };
-            out.copy_from_slice(&unsafe { hsum4_avx512(acc16) });
+            // SAFETY: AVX-512F is present (X512 above), which is all hsum4_avx512 needs.
+            let sums = unsafe { hsum4_avx512(acc16) };
+            out.copy_from_slice(&sums);
             continue;
         }
         out.copy_from_slice(&reduce4(&acc));

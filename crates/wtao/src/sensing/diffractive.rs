@@ -1140,7 +1140,7 @@ unsafe fn mft_avx2(
             && image.len() >= n * n
             && (kl - 1) / q < n
     );
-    // SAFETY (every pointer below): the indices stay within the lengths asserted above; V8 is
+    // SAFETY: (every pointer below) the indices stay within the lengths asserted above; V8 is
     // 32-byte aligned; `[f64; 8]` is read and written unaligned.
     unsafe {
         let ld = |v: *const V8| _mm256_load_ps(v as *const f32);
