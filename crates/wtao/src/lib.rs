@@ -17,7 +17,8 @@
 //! - [`simulation`]: the closed loop through turbulence, its metrics and its report;
 //! - [`config`]: the TOML system description, validated on load, and the built-in presets;
 //! - [`io`]: FITS files, telemetry, atomic output, shared-memory streams;
-//! - [`math`]: the small linear-algebra helpers the others share.
+//! - [`math`]: the small linear-algebra helpers the others share;
+//! - [`simd`]: the instruction sets of the vectorised paths, a token only detection creates.
 //!
 //! Every `unsafe` block says why it is sound (`// SAFETY:`), which clippy enforces here.
 
@@ -36,6 +37,7 @@ pub mod modes;
 pub mod optics;
 pub mod rtc;
 pub mod sensing;
+pub mod simd;
 pub mod simulation;
 mod spectrum;
 

@@ -3,6 +3,7 @@
 use faer::linalg::matmul::matmul;
 use faer::{Accum, ColMut, ColRef, MatRef, Par};
 
+use crate::simd::{Isa, IsaKind};
 use crate::{Error, Result};
 
 /// The parallelism for a dense product or decomposition of `work` multiply-adds: the caller's
@@ -76,7 +77,7 @@ pub fn grid_indices(
 }
 
 /// sin x and cos x of every element of `x` into `sin` and `cos` (equal lengths, checked by a
-/// panic), vectorized: AVX2 + FMA where the CPU has them ([`crate::rtc::kernel::Isa::detect`]),
+/// panic), vectorized: AVX2 + FMA where the CPU has them ([`Isa::detect`]),
 /// the same arithmetic on baseline x86-64 (SSE2) otherwise; see [`sin_cos_into_isa`].
 ///
 /// The argument is reduced to r = x − j π/2, |r| ≤ π/4, by a three-part Cody–Waite reduction
@@ -87,7 +88,7 @@ pub fn grid_indices(
 /// larger or non-finite arguments are passed to libm element by element (so they cost more but
 /// are as exact, NaN and ±∞ giving NaN).
 pub(crate) fn sin_cos_into(x: &[f64], sin: &mut [f64], cos: &mut [f64]) {
-    sin_cos_into_isa(crate::rtc::kernel::Isa::detect(), x, sin, cos);
+    sin_cos_into_isa(Isa::detect(), x, sin, cos);
 }
 
 /// Largest |x| that [`sin_cos_into`] reduces itself (|j| < 2¹⁹ keeps j·π/2's first two parts
@@ -95,22 +96,17 @@ pub(crate) fn sin_cos_into(x: &[f64], sin: &mut [f64], cos: &mut [f64]) {
 const SIN_COS_LIMIT: f64 = 524_288.0 * std::f64::consts::FRAC_PI_2;
 
 /// [`sin_cos_into`] compiled for `isa` (the caller must have it from `Isa::detect` or a lower
-/// one; `Isa::Baseline` always works). AVX-512 runs the AVX2 code.
-pub(crate) fn sin_cos_into_isa(
-    isa: crate::rtc::kernel::Isa,
-    x: &[f64],
-    sin: &mut [f64],
-    cos: &mut [f64],
-) {
+/// one; `Isa::BASELINE` always works). AVX-512 runs the AVX2 code.
+pub(crate) fn sin_cos_into_isa(isa: Isa, x: &[f64], sin: &mut [f64], cos: &mut [f64]) {
     assert!(
         sin.len() == x.len() && cos.len() == x.len(),
         "sin_cos_into lengths"
     );
-    match isa {
+    match isa.kind() {
         #[cfg(target_arch = "x86_64")]
-        crate::rtc::kernel::Isa::Avx2 | crate::rtc::kernel::Isa::Avx512 => {
-            // SAFETY: the variants above are only produced by `Isa::detect` (or a caller's copy
-            // of it) after `is_x86_feature_detected!` confirmed avx2 and fma.
+        IsaKind::Avx2 | IsaKind::Avx512 => {
+            // SAFETY: an `Isa` of this kind exists only where detection found AVX2
+            // and FMA (`crate::simd`).
             unsafe { sin_cos_avx2(x, sin, cos) }
         }
         _ => sin_cos_kernel::<false>(x, sin, cos),
@@ -270,13 +266,13 @@ pub fn largest_eigenvalue(n: usize, tol: f64, mut op: impl FnMut(&[f64], &mut [f
 /// fused, so every instruction set gives the same bits. **Error:** below 1 ulp against libm's
 /// `f64::ln` over positive normal x (measured in `ln_into_matches_libm`); zero, negative,
 /// subnormal, infinite and NaN arguments are passed to libm element by element.
-pub(crate) fn ln_into_isa(isa: crate::rtc::kernel::Isa, x: &[f64], out: &mut [f64]) {
+pub(crate) fn ln_into_isa(isa: Isa, x: &[f64], out: &mut [f64]) {
     assert!(out.len() == x.len(), "ln_into lengths");
-    match isa {
+    match isa.kind() {
         #[cfg(target_arch = "x86_64")]
-        crate::rtc::kernel::Isa::Avx2 | crate::rtc::kernel::Isa::Avx512 => {
-            // SAFETY: these variants are only produced by `Isa::detect` (or a caller's copy of
-            // it) after `is_x86_feature_detected!` confirmed avx2 and fma.
+        IsaKind::Avx2 | IsaKind::Avx512 => {
+            // SAFETY: an `Isa` of this kind exists only where detection found AVX2
+            // and FMA (`crate::simd`).
             unsafe { ln_avx2(x, out) }
         }
         _ => ln_kernel(x, out),
@@ -341,7 +337,7 @@ fn ln_kernel(x: &[f64], out: &mut [f64]) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rtc::kernel::Isa;
+    use crate::simd::Isa;
 
     /// Lanczos' largest eigenvalue equals the dense solver's, for a random symmetric positive
     /// definite matrix whose top eigenvalues are clustered (1 + 1e-6 apart) and for a small one.
@@ -392,10 +388,7 @@ mod tests {
             big *= 1.37;
         }
         x.extend([SIN_COS_LIMIT, 1e7, -3e12, 1e300, 0.0, -0.0, 1e-300]);
-        let mut isas = vec![Isa::Baseline];
-        if Isa::detect() != Isa::Baseline {
-            isas.push(Isa::Avx2);
-        }
+        let isas = Isa::available();
         for isa in isas {
             let (mut s, mut c) = (vec![0.0; x.len()], vec![0.0; x.len()]);
             sin_cos_into_isa(isa, &x, &mut s, &mut c);
@@ -442,7 +435,7 @@ mod tests {
             1e-300,
             1e300,
         ]);
-        for isa in [Isa::Baseline, Isa::detect()] {
+        for isa in [Isa::BASELINE, Isa::detect()] {
             let mut out = vec![0.0; x.len()];
             ln_into_isa(isa, &x, &mut out);
             let worst = x
@@ -456,9 +449,9 @@ mod tests {
                 .fold(0.0f64, f64::max);
             println!("{}: ln largest error {worst:.2} ulp", isa.name());
             assert!(worst <= 1.0, "{isa:?}: {worst} ulp");
-            if isa != Isa::Baseline {
+            if isa != Isa::BASELINE {
                 let mut base = vec![0.0; x.len()];
-                ln_into_isa(Isa::Baseline, &x, &mut base);
+                ln_into_isa(Isa::BASELINE, &x, &mut base);
                 assert!(base == out, "instruction sets differ");
             }
         }

@@ -52,7 +52,7 @@ use faer::sparse::{SparseColMat, SymbolicSparseColMat};
 
 use crate::config::{Check, shape_text};
 use crate::optics::pupil::Pupil;
-use crate::rtc::kernel::Isa;
+use crate::simd::{Isa, IsaKind};
 use crate::{Error, Result};
 
 /// Optical path added per metre of surface displacement on reflection (normal incidence). Applied
@@ -298,11 +298,11 @@ impl Rows {
     /// out_k ← α Σ_j R_kj a_j, added to out_k when `add`.
     fn apply(&self, a: &[f64], alpha: f64, add: bool, out: &mut [f64]) {
         assert!(a.len() == self.n_cols && out.len() == self.row.len());
-        match self.isa {
+        match self.isa.kind() {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `Isa::Avx2` and `Isa::Avx512` are only set after `Isa::detect` found AVX2
-            // and FMA on this CPU; n_cols ≥ 4 is what makes every chunk's columns exist.
-            Isa::Avx2 | Isa::Avx512 if self.n_cols >= CHUNK => unsafe {
+            // SAFETY: an `Isa` of this kind exists only where detection found AVX2
+            // and FMA (`crate::simd`); n_cols ≥ 4 is what makes every chunk's columns exist.
+            IsaKind::Avx2 | IsaKind::Avx512 if self.n_cols >= CHUNK => unsafe {
                 apply_avx2(self, a, alpha, add, out)
             },
             _ => apply_chunks(self, a, alpha, add, out),
@@ -1342,7 +1342,7 @@ mod tests {
             );
             let scale = reference.iter().fold(0.0f64, |a, v| a.max(v.abs()));
             assert!(scale > 0.0);
-            for isa in [Isa::detect(), Isa::Baseline] {
+            for isa in [Isa::detect(), Isa::BASELINE] {
                 let mut rows = m.rows.clone();
                 rows.isa = isa;
                 let mut out = vec![1.0; pupil.n_valid()];

@@ -86,64 +86,7 @@ impl std::str::FromStr for Precision {
     }
 }
 
-/// The instruction set the kernel was compiled for, detected at run time.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Isa {
-    /// AVX-512F with FMA: 4 rows × 16 accumulators in zmm registers (measured here faster than
-    /// 4 × 32, than 8 rows × 16, and than the same arithmetic on AVX2's ymm registers).
-    Avx512,
-    /// AVX2 with FMA: 4 rows × 16 accumulators.
-    Avx2,
-    /// Whatever the crate was compiled for (SSE2 on baseline x86-64): 4 rows × 8 accumulators.
-    Baseline,
-}
-
-impl Isa {
-    /// The best instruction set this CPU supports.
-    pub fn detect() -> Isa {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f")
-                && std::arch::is_x86_feature_detected!("avx512bw")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                return Isa::Avx512;
-            }
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                return Isa::Avx2;
-            }
-        }
-        Isa::Baseline
-    }
-
-    /// `self` if this CPU has it (`Isa::Baseline` always), else an error naming `what`.
-    pub fn supported(self, what: &str) -> Result<Isa> {
-        let ok = match self {
-            Isa::Baseline => true,
-            Isa::Avx2 => Isa::detect() != Isa::Baseline,
-            Isa::Avx512 => Isa::detect() == Isa::Avx512,
-        };
-        if !ok {
-            return Err(Error::invalid(
-                what,
-                self.name(),
-                format!("this CPU supports at most {}", Isa::detect().name()),
-            ));
-        }
-        Ok(self)
-    }
-
-    /// The name used in reports.
-    pub fn name(self) -> &'static str {
-        match self {
-            Isa::Avx512 => "avx512",
-            Isa::Avx2 => "avx2",
-            Isa::Baseline => "baseline",
-        }
-    }
-}
+pub use crate::simd::{Isa, IsaKind};
 
 /// One 64-byte-aligned run of [`LINE`] elements.
 #[derive(Clone, Copy, Debug)]
@@ -255,7 +198,7 @@ impl PackedMatrix {
 
     /// Forces an instruction set (for tests and benchmarks); refused if the CPU lacks it.
     pub fn with_isa(mut self, isa: Isa) -> Result<Self> {
-        self.isa = isa.supported("instruction set")?;
+        self.isa = isa;
         Ok(self)
     }
 
@@ -354,10 +297,10 @@ impl PackedMatrix {
             Storage::Bf16(v) => dispatch(self.isa, &v[start * lpr..end * lpr], lpr, x, y),
             Storage::F16 { lines, scale } => {
                 let a = &lines[start * lpr..end * lpr];
-                match self.isa {
+                match self.isa.kind() {
                     #[cfg(target_arch = "x86_64")]
                     // SAFETY: F16C, AVX2 and FMA were detected when the matrix was built.
-                    Isa::Avx2 | Isa::Avx512 if self.f16c => unsafe {
+                    IsaKind::Avx2 | IsaKind::Avx512 if self.f16c => unsafe {
                         mv_f16c(a, lpr, x, *scale, y)
                     },
                     _ => {
@@ -371,11 +314,11 @@ impl PackedMatrix {
                     &lines[start * lpr..end * lpr],
                     &scale[start * lpr..end * lpr],
                 );
-                match self.isa {
+                match self.isa.kind() {
                     #[cfg(target_arch = "x86_64")]
-                    // SAFETY: `Isa::Avx2` and `Isa::Avx512` are only set where AVX2 and FMA
-                    // were detected (`Isa::detect`, `PackedMatrix::with_isa`).
-                    Isa::Avx2 | Isa::Avx512 => unsafe { mv_i16_avx2(a, lpr, x, scale, y) },
+                    // SAFETY: an `Isa` of this kind exists only where detection found AVX2
+                    // and FMA (`crate::simd`).
+                    IsaKind::Avx2 | IsaKind::Avx512 => unsafe { mv_i16_avx2(a, lpr, x, scale, y) },
                     _ => mv_i16_generic(a, lpr, x, scale, y),
                 }
             }
@@ -619,14 +562,14 @@ pub fn mul_vec_reference(a: &PackedMatrix, x: &[f32], y: &mut [f32]) {
 }
 
 fn dispatch<E: Elem>(isa: Isa, a: &[Line<E>], lpr: usize, x: &[f32], y: &mut [f32]) {
-    match isa {
+    match isa.kind() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: `Isa::Avx512` is only ever set after `is_x86_feature_detected!` confirmed
-        // avx512f, avx512bw and fma on this CPU (`Isa::detect`, `PackedMatrix::with_isa`).
-        Isa::Avx512 => unsafe { mv_avx512(a, lpr, x, y) },
+        // SAFETY: an `Isa` of this kind exists only where detection found AVX-512F, BW and
+        // FMA (`crate::simd`).
+        IsaKind::Avx512 => unsafe { mv_avx512(a, lpr, x, y) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above, for avx2 and fma.
-        Isa::Avx2 => unsafe { mv_avx2(a, lpr, x, y) },
+        IsaKind::Avx2 => unsafe { mv_avx2(a, lpr, x, y) },
         _ => mv::<E, 8, false, false>(a, lpr, x, y),
     }
 }
@@ -760,26 +703,26 @@ fn reduce<const L: usize>(acc: &[f32; L]) -> f32 {
 /// The element-wise pass of the law after the product: y_i ← λ_i z_i − y_i; returns false if any
 /// result is NaN or infinite. Compiled for the detected instruction set like the kernel.
 pub(crate) fn leak_pass(isa: Isa, y: &mut [f32], z: &[f32], leak: &[f32]) -> bool {
-    match isa {
+    match isa.kind() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `isa` comes from `PackedMatrix::isa`, set only after detection (see `dispatch`).
-        Isa::Avx512 => unsafe { leak_avx512(y, z, leak) },
+        IsaKind::Avx512 => unsafe { leak_avx512(y, z, leak) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above.
-        Isa::Avx2 => unsafe { leak_avx2(y, z, leak) },
+        IsaKind::Avx2 => unsafe { leak_avx2(y, z, leak) },
         _ => leak_generic(y, z, leak),
     }
 }
 
 /// z_i ← y_i clipped to ±lim_i; returns how many were clipped. Compiled like [`leak_pass`].
 pub(crate) fn clip_pass(isa: Isa, z: &mut [f32], y: &[f32], lim: &[f32]) -> u32 {
-    match isa {
+    match isa.kind() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as in `leak_pass`.
-        Isa::Avx512 => unsafe { clip_avx512(z, y, lim) },
+        IsaKind::Avx512 => unsafe { clip_avx512(z, y, lim) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as in `leak_pass`.
-        Isa::Avx2 => unsafe { clip_avx2(z, y, lim) },
+        IsaKind::Avx2 => unsafe { clip_avx2(z, y, lim) },
         _ => clip_generic(z, y, lim),
     }
 }
@@ -841,13 +784,13 @@ fn clip_generic(z: &mut [f32], y: &[f32], lim: &[f32]) -> u32 {
 /// read cannot be optimised away. The measure of the memory bandwidth a product of the same bytes
 /// can reach.
 pub fn read_sum(lines: &[Line<f32>]) -> f32 {
-    match Isa::detect() {
+    match Isa::detect().kind() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: detected just above.
-        Isa::Avx512 => unsafe { sum_avx512(lines) },
+        IsaKind::Avx512 => unsafe { sum_avx512(lines) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: detected just above.
-        Isa::Avx2 => unsafe { sum_avx2(lines) },
+        IsaKind::Avx2 => unsafe { sum_avx2(lines) },
         _ => sum::<8>(lines),
     }
 }
@@ -951,13 +894,7 @@ mod tests {
 
     #[test]
     fn rtc_kernel_matches_reference_on_odd_shapes() {
-        let mut isas = vec![Isa::Baseline];
-        if Isa::detect() != Isa::Baseline {
-            isas.push(Isa::Avx2);
-        }
-        if Isa::detect() == Isa::Avx512 {
-            isas.push(Isa::Avx512);
-        }
+        let isas = Isa::available();
         for &isa in &isas {
             for precision in [
                 Precision::F32,

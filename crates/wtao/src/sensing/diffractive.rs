@@ -28,7 +28,7 @@
 //! **Arithmetic.** The phase 2π OPD/λ is reduced and its sine and cosine taken in f64
 //! ([`crate::math`]'s vectorized `sin_cos_into`, within about 1 ulp of libm); the transform runs in
 //! f32, eight subapertures at a time, one per SIMD lane (AVX2 + FMA where the CPU has them,
-//! detected at run time as in [`crate::rtc::kernel::Isa`], else the same sums on baseline SSE2;
+//! detected at run time as in [`crate::simd::Isa`], else the same sums on baseline SSE2;
 //! [`DiffractiveShackHartmann::with_isa`] forces one). Because θ_{K−1−u} = −θ_u, the kernel's second
 //! half is the conjugate of its first, and each stage forms two outputs from one half-kernel
 //! product (half the multiply-adds). |E|² is summed into pixels in f64, so a centrosymmetric field
@@ -150,7 +150,7 @@ use super::poisson::{PoissonSampler, Readout};
 use super::shack_hartmann::{ShackHartmann, span};
 use crate::config::Check;
 use crate::optics::pupil::Pupil;
-use crate::rtc::kernel::Isa;
+use crate::simd::{Isa, IsaKind};
 use crate::{Error, Result};
 
 /// Largest detector block per lenslet, pixels per side.
@@ -705,11 +705,11 @@ impl DiffractiveShackHartmann {
     }
 
     /// The sensor with its image kernel and sines compiled for `isa` instead of the best this CPU
-    /// has ([`Isa::detect`]); an error if the CPU lacks it. `Isa::Baseline` (SSE2, no fused
+    /// has ([`Isa::detect`]); an error if the CPU lacks it. `Isa::BASELINE` (SSE2, no fused
     /// multiply-add) always works; AVX-512 runs the AVX2 code. The images of two instruction sets
     /// differ by f32 rounding (a few 1e-7 of the peak).
     pub fn with_isa(mut self, isa: Isa) -> Result<DiffractiveShackHartmann> {
-        self.optics.isa = isa.supported("diffractive sensor instruction set")?;
+        self.optics.isa = isa;
         Ok(self)
     }
 
@@ -997,11 +997,11 @@ impl Worker {
             w_im: &o.w_im,
         };
         let s = &mut *self;
-        match o.isa {
+        match o.isa.kind() {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `Isa::Avx2` and `Isa::Avx512` are only set after `is_x86_feature_detected!`
-            // confirmed avx2 and fma on this CPU (`Isa::detect`, `with_isa`).
-            Isa::Avx2 | Isa::Avx512 => unsafe {
+            // SAFETY: an `Isa` of this kind exists only where detection found AVX2
+            // and FMA (`crate::simd`).
+            IsaKind::Avx2 | IsaKind::Avx512 => unsafe {
                 mft_avx2(
                     &k,
                     &s.field_re,
@@ -1730,10 +1730,7 @@ mod tests {
                 ..nyquist(n_pix, 1e4, 0.0, Centroid::CenterOfGravity)(d)
             };
             let opd = aberration(&pupil);
-            let mut isas = vec![Isa::Baseline];
-            if Isa::detect() != Isa::Baseline {
-                isas.push(Isa::Avx2);
-            }
+            let isas = Isa::available();
             for isa in isas {
                 let mut wfs = DiffractiveShackHartmann::new(&geo, &pupil, l)
                     .unwrap()
@@ -1803,9 +1800,9 @@ mod tests {
             nyquist(6, 100.0, 0.0, Centroid::CenterOfGravity),
         );
         assert_eq!(wfs.isa(), Isa::detect());
-        if Isa::detect() != Isa::Avx512 {
-            let e = wfs.with_isa(Isa::Avx512).unwrap_err().to_string();
-            assert!(e.contains("supports at most"), "{e}");
+        if Isa::detect().kind() != IsaKind::Avx512 {
+            let e = Isa::supported(IsaKind::Avx512, "instruction set").unwrap_err();
+            assert!(e.to_string().contains("supports at most"), "{e}");
         }
     }
 

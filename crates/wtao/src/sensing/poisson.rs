@@ -22,7 +22,7 @@
 
 use rand::Rng;
 
-use crate::rtc::kernel::Isa;
+use crate::simd::{Isa, IsaKind};
 
 /// Below this mean, inversion; at and above it, PTRS (Hörmann's method needs λ ≥ 10): one
 /// variate at a time ([`PoissonSampler::sample`], the tests' reference).
@@ -127,11 +127,11 @@ impl PoissonSampler {
             *w = u64::from_le(*w);
         }
         let (wp, wn) = s.words.split_at(n);
-        match isa {
+        match isa.kind() {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: these variants are only produced by `Isa::detect` (or a caller's copy of
-            // it) after `is_x86_feature_detected!` confirmed avx2 and fma.
-            Isa::Avx2 | Isa::Avx512 => unsafe {
+            // SAFETY: an `Isa` of this kind exists only where detection found AVX2
+            // and FMA (`crate::simd`).
+            IsaKind::Avx2 | IsaKind::Avx512 => unsafe {
                 prepare_avx2(
                     self.inversion_below,
                     image,
@@ -189,10 +189,10 @@ impl PoissonSampler {
         // cosine normal to pixel i, its sine normal to pixel `pairs` + i.
         crate::math::ln_into_isa(isa, &s.x, &mut s.ln);
         crate::math::sin_cos_into_isa(isa, &s.theta, &mut s.sin, &mut s.cos);
-        match isa {
+        match isa.kind() {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above.
-            Isa::Avx2 | Isa::Avx512 => unsafe {
+            IsaKind::Avx2 | IsaKind::Avx512 => unsafe {
                 add_normals_avx2(image, &s.counts, read_noise, &mut s.ln, &s.sin, &s.cos)
             },
             _ => add_normals(image, &s.counts, read_noise, &mut s.ln, &s.sin, &s.cos),
@@ -675,11 +675,7 @@ mod tests {
 
     /// The instruction sets this CPU can run, baseline first.
     fn isas() -> Vec<Isa> {
-        let mut v = vec![Isa::Baseline];
-        if Isa::detect() != Isa::Baseline {
-            v.push(Isa::Avx2);
-        }
-        v
+        Isa::available()
     }
 
     /// `calls` read-outs of `means` (one stream), per pixel position the values in order.
