@@ -33,7 +33,7 @@ pub enum BenchCommand {
 #[derive(Args, Debug)]
 pub struct CameraArgs {
     /// The WFS stream to write (float32, slopes × 1; created if absent).
-    #[arg(long, value_name = "NAME")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
     wfs: String,
     /// A design file: its slope count.
     #[arg(long, value_name = "FILE.fits")]

@@ -9,6 +9,7 @@ use wtao::control::stability::{
 };
 use wtao::control::stability_map::{Axis, StabilityMap};
 use wtao::io::output::{check_writable, write_atomic};
+use wtao::io::same_file::check_distinct;
 
 use wtao::config::SystemConfig;
 use wtao::config::presets;
@@ -115,6 +116,7 @@ pub fn run(command: Command) -> Result<(), Failure> {
 
 /// Checks every output path before any work, so a bad path costs nothing.
 fn check_outputs(csv: &Path, plot_path: Option<&Path>) -> Result<(), Failure> {
+    check_distinct(&[], &[("--csv", Some(csv)), ("--plot", plot_path)])?;
     check_writable(csv, "--csv")?;
     if let Some(p) = plot_path {
         check_writable(p, "--plot")?;
@@ -375,6 +377,12 @@ pub(crate) fn load_system(system: &SystemArgs) -> Result<(SystemConfig, String),
 }
 
 fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<(), Failure> {
+    let plots = plot_modes.map(|d| ["tweeter", "woofer"].map(|m| d.join(format!("{m}_modes.png"))));
+    let [t, w] = plots.as_ref().map(|[t, w]| [Some(t.as_path()), Some(w.as_path())]).unwrap_or_default();
+    check_distinct(
+        &[("--config", system.config.as_deref())],
+        &[("--out", Some(out)), ("--plot-modes", t), ("--plot-modes", w)],
+    )?;
     check_writable(out, "--out")?;
     if let Some(dir) = plot_modes
         && !dir.is_dir()
@@ -579,6 +587,7 @@ fn modes(
     system: &SystemArgs,
     out: &Path,
 ) -> Result<(), Failure> {
+    check_distinct(&[("--config", system.config.as_deref())], &[("--out", Some(out))])?;
     check_writable(out, "--out")?;
     let (mut cfg, label) = load_system(system)?;
     if let Some(g) = grid {

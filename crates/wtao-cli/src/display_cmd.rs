@@ -5,6 +5,11 @@
 //! Endpoints: `GET /` (the page), `GET /assets/NAME`, `GET /api/info` (mode, geometry, frame
 //! count), `GET /api/update[?index=K]` (one [`Update`] and, live, the loop's status), `POST
 //! /api/ctl` (a `wtao ctl` request: open, close, gain, leak or zero; the loop's reply).
+//!
+//! Every request first passes [`wtao::live::web::Guard`] (Host, Origin, the run's secret for
+//! `/api/`, JSON bodies only); a request that acts on the loop is carried out only on its second
+//! `POST`, with the nonce of the confirmation the first one returned
+//! ([`wtao::live::web::Confirmations`]).
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -13,14 +18,19 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use axum::Router;
-use axum::extract::{Query, State};
-use axum::http::{StatusCode, header};
+use axum::body::Bytes;
+use axum::extract::{DefaultBodyLimit, Query, State};
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use clap::{Args, ValueEnum};
 use wtao::io::stream::shm_dir;
 use wtao::live::Status;
 use wtao::live::ctl::{Reply, Request, send, socket_path};
+use wtao::live::web::{
+    Confirmations, Guard, Head, MAX_BODY, Refusal, TOKEN_HEADER, acts, parse_ctl, question,
+};
 use wtao::live::display::{
     DisplayDesign, Frame, Geometry, LIVE_FRAMES, LiveStreams, Replay, Trace, Update,
 };
@@ -47,19 +57,19 @@ pub struct DisplayArgs {
     #[arg(long, value_name = "FILE.fits")]
     telemetry: Option<PathBuf>,
     /// Live: the loop's WFS stream (as `wtao run --wfs`).
-    #[arg(long, value_name = "NAME")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
     wfs: Option<String>,
     /// Live: the loop's tweeter command stream (as `wtao run --tweeter`).
-    #[arg(long, value_name = "NAME")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
     tweeter: Option<String>,
     /// Live: the loop's woofer command stream (as `wtao run --woofer`).
-    #[arg(long, value_name = "NAME")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
     woofer: Option<String>,
     /// Live: what the WFS stream carries (as `wtao run --input`).
     #[arg(long, value_enum, default_value = "slopes")]
     input: InputArg,
     /// Live: the loop's name (`wtao run --name`) for its state and the buttons.
-    #[arg(long, value_name = "NAME", default_value = "wtao")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name, default_value = "wtao")]
     name: String,
     /// Port on 127.0.0.1 (0: one the system picks; the URL is printed).
     #[arg(long, default_value_t = 0)]
@@ -130,6 +140,8 @@ struct App {
     design: Arc<DisplayDesign>,
     design_path: PathBuf,
     source: Source,
+    /// Confirmations issued to the page and not yet redeemed.
+    confirmations: Mutex<Confirmations>,
 }
 
 /// `GET /api/info`.
@@ -291,36 +303,96 @@ async fn update(State(app): State<Arc<App>>, Query(q): Query<UpdateQuery>) -> Re
     }
 }
 
-/// The requests the page's buttons may send.
-fn allowed(request: &Request) -> bool {
-    matches!(
-        request,
-        Request::Open
-            | Request::Close
-            | Request::Gain { .. }
-            | Request::Leak { .. }
-            | Request::Zero
-            | Request::Status
+fn refusal(r: Refusal) -> Response {
+    error(
+        StatusCode::from_u16(r.status).unwrap_or(StatusCode::BAD_REQUEST),
+        r.message,
     )
 }
 
-async fn ctl(State(app): State<Arc<App>>, body: String) -> Response {
+/// Checks every request against the display's [`Guard`] before it is served, and marks every
+/// reply as not to be framed, sniffed or referred (the URL holds the secret).
+async fn guarded(
+    State(guard): State<Arc<Guard>>,
+    request: axum::extract::Request,
+    next: Next,
+) -> Response {
+    let headers = request.headers();
+    // A header that is not text is kept as a value no rule accepts.
+    let get = |name: &str| {
+        headers
+            .get(name)
+            .map(|v| v.to_str().unwrap_or("\u{fffd}"))
+    };
+    let head = Head {
+        method: request.method().as_str(),
+        path: request.uri().path(),
+        host: get(header::HOST.as_str()),
+        authority: request.uri().authority().map(|a| a.as_str()),
+        origin: get(header::ORIGIN.as_str()),
+        fetch_site: get("sec-fetch-site"),
+        content_type: get(header::CONTENT_TYPE.as_str()),
+        token: get(TOKEN_HEADER),
+    };
+    if let Err(r) = guard.check(&head) {
+        return refusal(r);
+    }
+    let mut reply = next.run(request).await;
+    let h = reply.headers_mut();
+    h.insert(header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY"));
+    h.insert(
+        header::CONTENT_SECURITY_POLICY,
+        HeaderValue::from_static("frame-ancestors 'none'"),
+    );
+    h.insert(
+        header::X_CONTENT_TYPE_OPTIONS,
+        HeaderValue::from_static("nosniff"),
+    );
+    h.insert(
+        header::REFERRER_POLICY,
+        HeaderValue::from_static("no-referrer"),
+    );
+    reply
+}
+
+/// `POST /api/ctl`: a request that acts on the loop is answered first with a confirmation
+/// (`{"question", "nonce"}`) and carried out only when posted again with `"confirm": nonce`.
+async fn ctl(State(app): State<Arc<App>>, body: Bytes) -> Response {
     let Source::Live(live) = &app.source else {
         return error(
             StatusCode::BAD_REQUEST,
             "a replay has no loop to control: start wtao display without --telemetry",
         );
     };
-    let request: Request = match serde_json::from_str(&body) {
-        Ok(r) => r,
-        Err(e) => return error(StatusCode::BAD_REQUEST, format!("not a ctl request: {e}")),
+    let post = match parse_ctl(&body) {
+        Ok(p) => p,
+        Err(r) => return refusal(r),
     };
-    if !allowed(&request) {
-        return error(
-            StatusCode::BAD_REQUEST,
-            "the page sends open, close, gain, leak and zero only (use wtao ctl for the rest)",
-        );
+    if acts(&post.request) {
+        let mut pending = app
+            .confirmations
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        match &post.confirm {
+            None => {
+                return match pending.ask(&post.request) {
+                    Ok(nonce) => axum::Json(serde_json::json!({
+                        "ok": false,
+                        "question": question(&post.request),
+                        "nonce": nonce,
+                    }))
+                    .into_response(),
+                    Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
+                };
+            }
+            Some(nonce) => {
+                if let Err(r) = pending.redeem(nonce, &post.request) {
+                    return refusal(r);
+                }
+            }
+        }
     }
+    let request = post.request;
     let socket = live.socket.clone();
     let reply: Result<Reply, String> = tokio::task::spawn_blocking(move || {
         send(&socket, &request, Duration::from_secs(30)).map_err(|e| e.to_string())
@@ -338,15 +410,18 @@ async fn ctl(State(app): State<Arc<App>>, body: String) -> Response {
     }
 }
 
-/// The router over `app`.
-fn router(app: Arc<App>) -> Router {
+/// The router over `app`, every route behind `guard`; no CORS layer: no other origin reads a
+/// reply.
+fn router(app: Arc<App>, guard: Arc<Guard>) -> Router {
     Router::new()
         .route("/", get(index))
         .route("/assets/{name}", get(asset))
         .route("/api/info", get(info))
         .route("/api/update", get(update))
         .route("/api/ctl", post(ctl))
+        .layer(DefaultBodyLimit::max(MAX_BODY))
         .with_state(app)
+        .layer(axum::middleware::from_fn_with_state(guard, guarded))
 }
 
 /// Reads the streams as the loop writes them and hands the frames over, until `stop`.
@@ -480,6 +555,7 @@ fn build(args: &DisplayArgs, stop: &Arc<AtomicBool>) -> Result<App, Failure> {
         design,
         design_path: args.design.clone(),
         source,
+        confirmations: Mutex::new(Confirmations::default()),
     })
 }
 
@@ -532,10 +608,15 @@ pub fn display(args: &DisplayArgs) -> Result<(), Failure> {
                 args.name
             ),
         }
-        println!("wtao display: http://{addr}/");
+        let secret = wtao::live::web::random_secret()
+            .map_err(|e| Failure::Runtime(format!("no random secret from the kernel: {e}")))?;
+        let guard = Arc::new(Guard::new(addr.port(), secret));
+        // The secret is in the URL, as Jupyter prints it: only who reads this line (the
+        // operator's terminal) can drive the loop through the page.
+        println!("wtao display: http://{addr}/?token={}", guard.secret());
         use std::io::Write;
         let _ = std::io::stdout().flush();
-        axum::serve(listener, router(app))
+        axum::serve(listener, router(app, guard))
             .await
             .map_err(|e| Failure::Runtime(format!("the server stopped: {e}")))
     });

@@ -48,6 +48,24 @@ pub struct IdentifyArgs {
 }
 
 pub fn identify(args: &IdentifyArgs) -> Result<(), Failure> {
+    let plots: Vec<PathBuf> = args
+        .plots
+        .iter()
+        .flat_map(|d| wtao_cli::identify_plot::PLOT_FILES.map(|f| d.join(f)))
+        .collect();
+    let outputs: Vec<(&str, Option<&std::path::Path>)> = [("--out", args.out.as_deref())]
+        .into_iter()
+        .chain(plots.iter().map(|p| ("--plots", Some(p.as_path()))))
+        .collect();
+    wtao::io::same_file::check_distinct(
+        &[
+            ("TELEMETRY", Some(&args.telemetry)),
+            ("--design", args.design.as_deref()),
+            ("--config", args.config.as_deref()),
+            ("--apply", args.apply.as_deref()),
+        ],
+        &outputs,
+    )?;
     if let Some(dir) = &args.plots
         && !dir.is_dir()
     {

@@ -14,9 +14,12 @@ use crate::plot::{
 
 const MODEL: RGBColor = RGBColor(120, 120, 120);
 
+/// The files [`identify_plots`] writes into its folder.
+pub const PLOT_FILES: [&str; 4] = ["transfer.png", "pol_psd.png", "gains.png", "plant.png"];
+
 /// Writes `transfer.png`, `pol_psd.png`, `gains.png` and `plant.png` into `dir`; returns their paths.
 pub fn identify_plots(dir: &Path, id: &Identification) -> Result<Vec<PathBuf>, Failure> {
-    let paths: Vec<PathBuf> = ["transfer.png", "pol_psd.png", "gains.png", "plant.png"]
+    let paths: Vec<PathBuf> = PLOT_FILES
         .iter()
         .map(|n| dir.join(n))
         .collect();

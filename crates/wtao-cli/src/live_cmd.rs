@@ -41,14 +41,14 @@ pub struct RunArgs {
     #[arg(long, value_name = "FILE.fits")]
     design: PathBuf,
     /// WFS stream to read (in $MILK_SHM_DIR, else /milk/shm, else /tmp).
-    #[arg(long, value_name = "NAME")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
     wfs: String,
     /// Tweeter command stream to write (float32 map over its actuator lattice, µm of surface;
     /// created if absent).
-    #[arg(long, value_name = "NAME")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
     tweeter: String,
     /// Woofer command stream to write (as the tweeter's, over the woofer's lattice).
-    #[arg(long, value_name = "NAME")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
     woofer: String,
     /// What the WFS stream carries.
     #[arg(long, value_enum, default_value = "slopes")]
@@ -80,7 +80,7 @@ pub struct RunArgs {
     #[arg(long, value_enum, default_value = "spin")]
     wait: WaitArg,
     /// The loop's name for `wtao ctl --name` (its socket is <stream dir>/NAME.ctl.sock).
-    #[arg(long, value_name = "NAME", default_value = "wtao")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name, default_value = "wtao")]
     name: String,
     /// Guard: fraction of either mirror's actuators clipped that counts a frame as diverging, in
     /// (0, 1].
@@ -123,6 +123,15 @@ pub fn stop_flag() -> Arc<AtomicBool> {
 }
 
 pub fn run(args: &RunArgs) -> Result<(), Failure> {
+    wtao::io::same_file::check_distinct(
+        &[
+            ("--design", Some(&args.design)),
+            ("--reference", args.reference.as_deref()),
+            ("--dark", args.dark.as_deref()),
+            ("--flat", args.flat.as_deref()),
+        ],
+        &[("--telemetry", args.telemetry.as_deref())],
+    )?;
     let design = RtDesign::read(&args.design)?;
     if let Some(p) = &args.telemetry {
         wtao::io::output::check_writable(p, "--telemetry")?;
@@ -265,7 +274,7 @@ fn status_text(s: &Status) -> String {
 #[derive(Args, Debug, Clone)]
 pub struct CtlArgs {
     /// The loop's name (`wtao run --name`).
-    #[arg(long, value_name = "NAME", default_value = "wtao", global = true)]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name, default_value = "wtao", global = true)]
     name: String,
     /// Print the reply as JSON.
     #[arg(long, global = true)]

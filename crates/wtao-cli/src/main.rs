@@ -341,6 +341,14 @@ pub(crate) fn frames(s: &str) -> Result<usize, String> {
     count(s, 1)
 }
 
+/// A stream or loop name (`--wfs`, `--tweeter`, `--woofer`, `--name`): the library's one rule,
+/// [`wtao::io::stream::check_name`].
+pub(crate) fn stream_name(s: &str) -> Result<String, String> {
+    wtao::io::stream::check_name("name", s)
+        .map(|()| s.to_string())
+        .map_err(|_| wtao::io::stream::NAME_RULE.to_string())
+}
+
 fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,

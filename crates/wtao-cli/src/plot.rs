@@ -8,7 +8,7 @@ use plotters::style::FontStyle;
 use wtao::control::response::{self, Disturbance, Frame, FrequencyPoint};
 use wtao::control::stability::LoopParams;
 use wtao::control::stability_map::StabilityMap;
-use wtao::io::output::{commit_temp, discard_temp, temp_path};
+use wtao::io::output::Temp;
 use wtao::modes::ModeBasis;
 use wtao::optics::pupil::Pupil;
 
@@ -116,18 +116,20 @@ pub(crate) fn render(
     size: (u32, u32),
     draw: impl FnOnce(&Area) -> DrawResult,
 ) -> Result<(), Failure> {
-    let tmp = temp_path(path);
+    // Made exclusively (never through a planted link); removed when dropped unless committed.
+    let (tmp, file) = Temp::beside(path, "")?;
+    drop(file);
     let result = (|| -> DrawResult {
-        let root = BitMapBackend::new(&tmp, size).into_drawing_area();
+        let root = BitMapBackend::new(tmp.path(), size).into_drawing_area();
         root.fill(&WHITE)?;
         draw(&root)?;
         root.present()?;
         Ok(())
     })();
     match result {
-        Ok(()) => commit_temp(path).map_err(Failure::from),
+        Ok(()) => tmp.commit().map_err(Failure::from),
         Err(e) => {
-            discard_temp(path);
+            drop(tmp);
             Err(Failure::Runtime(format!(
                 "{}: could not draw the plot: {e}",
                 path.display()

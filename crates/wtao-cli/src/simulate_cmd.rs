@@ -1,6 +1,6 @@
 //! `wtao simulate` and `wtao phase-screen`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -78,13 +78,13 @@ pub struct SimulateArgs {
     #[arg(long, requires_all = ["wfs", "tweeter", "woofer"])]
     live: bool,
     /// With --live: the WFS stream to write (float32 slopes; created if absent).
-    #[arg(long, value_name = "NAME", requires = "live")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name, requires = "live")]
     wfs: Option<String>,
     /// With --live: the tweeter command stream to read.
-    #[arg(long, value_name = "NAME", requires = "live")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name, requires = "live")]
     tweeter: Option<String>,
     /// With --live: the woofer command stream to read.
-    #[arg(long, value_name = "NAME", requires = "live")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name, requires = "live")]
     woofer: Option<String>,
     /// With --live: free-running at this frame rate (Hz) instead of in lockstep.
     #[arg(long, value_name = "HZ", requires = "live", value_parser = crate::rate)]
@@ -154,7 +154,27 @@ impl SimulateArgs {
     }
 }
 
+/// The files a one-strategy report folder holds (`--aot` may not take one of their names).
+const REPORT_FILES: [&str; 9] = [
+    "summary.json",
+    "frames.csv",
+    "telemetry.fits",
+    "residual.png",
+    "psf.png",
+    "stroke.png",
+    "fighting.png",
+    "shared_psd.png",
+    "commands.png",
+];
+
 pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
+    let report: Vec<PathBuf> = REPORT_FILES.iter().map(|f| args.out.join(f)).collect();
+    let outputs: Vec<(&str, Option<&Path>)> = report
+        .iter()
+        .map(|p| ("--out", Some(p.as_path())))
+        .chain([("--aot", args.aot.as_deref())])
+        .collect();
+    wtao::io::same_file::check_distinct(&[("--config", args.system.config.as_deref())], &outputs)?;
     let (cfg, label) = load_system(&args.system)?;
     let plan = Plan::new(cfg, &args.overrides(), "the command line")?;
     if let (Some(path), true) = (&args.aot, plan.strategies.len() > 1) {

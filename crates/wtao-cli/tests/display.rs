@@ -89,21 +89,35 @@ fn start_display(dir: &Path, args: &[&str]) -> (Process, String) {
     (Process(child), url)
 }
 
-/// A one-shot HTTP/1.1 request; the status code and the body.
+/// `127.0.0.1:PORT` and the secret of the URL `wtao display` printed.
+fn host_and_token(url: &str) -> (String, String) {
+    let rest = url.trim_start_matches("http://");
+    let (host, query) = rest.split_once("/?token=").expect("a URL with its token");
+    (host.to_string(), query.to_string())
+}
+
+/// A one-shot HTTP/1.1 request as the page sends it (its Host, the run's secret, a JSON body);
+/// the status code and the body.
 fn http(url: &str, method: &str, path: &str, body: &str) -> (u16, String) {
-    let host = url
-        .trim_start_matches("http://")
-        .trim_end_matches('/')
-        .to_string();
+    let (host, token) = host_and_token(url);
+    raw(
+        url,
+        &format!(
+            "{method} {path} HTTP/1.1\r\nHost: {host}\r\nX-Wtao-Token: {token}\r\nContent-Type: \
+             application/json\r\nContent-Length: {}\r\n\r\n{body}",
+            body.len()
+        ),
+    )
+}
+
+/// Sends `head_and_body` (a request without `Connection: close`, which is added) to the display
+/// of `url`; the status code and the body.
+fn raw(url: &str, head_and_body: &str) -> (u16, String) {
+    let (host, _) = host_and_token(url);
     let mut s = TcpStream::connect(&host).unwrap();
     s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
-    write!(
-        s,
-        "{method} {path} HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\nContent-Type: \
-         application/json\r\nContent-Length: {}\r\n\r\n{body}",
-        body.len()
-    )
-    .unwrap();
+    let text = head_and_body.replacen("\r\n", "\r\nConnection: close\r\n", 1);
+    s.write_all(text.as_bytes()).unwrap();
     let mut reply = String::new();
     s.read_to_string(&mut reply).unwrap();
     let code = reply[9..12].parse().unwrap();
@@ -424,6 +438,19 @@ impl Browser {
         }
     }
 
+    /// The text of the confirmation dialog, once it shows (the page asks the server for its
+    /// question first).
+    async fn alert(&self) -> String {
+        let deadline = Instant::now() + Duration::from_secs(60);
+        loop {
+            match self.c().get_alert_text().await {
+                Ok(t) => return t,
+                Err(e) => assert!(Instant::now() < deadline, "no confirmation dialog: {e}"),
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
     /// Saves a screenshot as `name` (a PNG) and returns its path.
     async fn screenshot(&self, name: &str) -> PathBuf {
         let png = self.c().screenshot().await.unwrap();
@@ -470,7 +497,7 @@ fn display_page_replays_a_simulation_in_a_browser() {
     let residual = residuals(&report);
     runtime().block_on(async {
         let b = Browser::start().await;
-        b.c().goto(&format!("{url}?index=240")).await.unwrap();
+        b.c().goto(&format!("{url}&index=240")).await.unwrap();
         let frame = rows[240].0;
         b.wait_until(
             "frame 240",
@@ -522,7 +549,7 @@ fn display_page_replays_a_simulation_in_a_browser() {
             &format!("Number(document.body.dataset.rendered) > {frame}"),
         )
         .await;
-        b.c().goto(&format!("{url}?index=299")).await.unwrap();
+        b.c().goto(&format!("{url}&index=299")).await.unwrap();
         b.wait_until(
             "the last frame",
             &format!("document.body.dataset.rendered === '{}'", rows[299].0),
@@ -684,7 +711,7 @@ fn display_page_shows_a_live_loop_and_drives_it() {
                 .click()
                 .await
                 .unwrap();
-            let question = b.c().get_alert_text().await.unwrap();
+            let question = b.alert().await;
             assert!(
                 question.contains(&format!("Set the gain to {g}")),
                 "{question}"
@@ -722,6 +749,7 @@ fn display_page_shows_a_live_loop_and_drives_it() {
             .click()
             .await
             .unwrap();
+        b.alert().await;
         b.c().accept_alert().await.unwrap();
         b.wait_until(
             "the open loop",
@@ -736,6 +764,7 @@ fn display_page_shows_a_live_loop_and_drives_it() {
             .click()
             .await
             .unwrap();
+        b.alert().await;
         b.c().accept_alert().await.unwrap();
         b.wait_until(
             "the closed loop",
@@ -758,4 +787,150 @@ fn display_page_shows_a_live_loop_and_drives_it() {
         b.screenshot("display-live.png").await;
         b.close().await;
     });
+}
+
+/// The attacks of issue 24 (class 1) on a live loop, through a real HTTP client: a foreign page
+/// (cross-origin, form or text body, no secret), DNS rebinding (a foreign Host), a script with
+/// the secret that skips the confirmation or forges it. The loop stays closed through all of
+/// them; the page's own two-step request opens it.
+#[test]
+fn display_acts_only_for_its_own_page_with_the_secret_and_a_confirmation() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let design = d.join("design.fits");
+    ok(wtao_in(d)
+        .args(["design", "--config", SMALL, "--out"])
+        .arg(&design));
+    let _loop = start_loop(d, &design);
+    let slopes = RtDesign::read(&design).unwrap().matrices.recon.ncols();
+    let _wfs = Stream::create(d, "wfs", &[slopes, 1], wtao::io::stream::Datatype::F32).unwrap();
+    let (_display, url) = start_display(
+        d,
+        &[
+            "--design",
+            design.to_str().unwrap(),
+            "--wfs",
+            "wfs",
+            "--tweeter",
+            "dmt",
+            "--woofer",
+            "dmw",
+        ],
+    );
+    let (host, token) = host_and_token(&url);
+    assert_eq!(token.len(), 32, "{url}");
+    let open = r#"{"cmd":"open"}"#;
+    let post = |headers: &str, body: &str| {
+        raw(
+            &url,
+            &format!(
+                "POST /api/ctl HTTP/1.1\r\n{headers}Content-Length: {}\r\n\r\n{body}",
+                body.len()
+            ),
+        )
+    };
+    let attacks = [
+        // A foreign page's simple requests: no preflight, no secret.
+        (
+            format!(
+                "Host: {host}\r\nOrigin: http://evil.example\r\nContent-Type: text/plain\r\n"
+            ),
+            open.to_string(),
+            403,
+        ),
+        (
+            format!("Host: {host}\r\nContent-Type: application/x-www-form-urlencoded\r\n"),
+            "cmd=open".into(),
+            401,
+        ),
+        (
+            format!("Host: {host}\r\nContent-Type: application/json\r\n"),
+            open.into(),
+            401,
+        ),
+        // DNS rebinding: the attacker's name in Host, even with the secret.
+        (
+            format!(
+                "Host: evil.example:{}\r\nX-Wtao-Token: {token}\r\nContent-Type: \
+                 application/json\r\n",
+                host.rsplit(':').next().unwrap()
+            ),
+            open.into(),
+            421,
+        ),
+        // The secret but a text body.
+        (
+            format!("Host: {host}\r\nX-Wtao-Token: {token}\r\nContent-Type: text/plain\r\n"),
+            open.into(),
+            415,
+        ),
+        // The secret and JSON but a forged confirmation.
+        (
+            format!(
+                "Host: {host}\r\nX-Wtao-Token: {token}\r\nContent-Type: application/json\r\n"
+            ),
+            r#"{"cmd":"open","confirm":"00000000000000000000000000000000"}"#.into(),
+            403,
+        ),
+    ];
+    for (headers, body, code) in &attacks {
+        let (got, reply) = post(headers, body);
+        assert_eq!(got, *code, "{headers}{body}: {reply}");
+        assert!(!reply.contains("\"ok\":true"), "{reply}");
+        assert_eq!(status(d)["closed"], true, "{headers}{body} opened the loop");
+    }
+    // Reads need the secret and the right Host too; the page itself only the Host.
+    let get = |path: &str, headers: &str| {
+        raw(&url, &format!("GET {path} HTTP/1.1\r\n{headers}\r\n")).0
+    };
+    assert_eq!(get("/api/info", &format!("Host: {host}\r\n")), 401);
+    assert_eq!(get("/api/update", &format!("Host: {host}\r\n")), 401);
+    assert_eq!(
+        get("/api/info", &format!("Host: evil.example\r\nX-Wtao-Token: {token}\r\n")),
+        421
+    );
+    assert_eq!(get("/", "Host: evil.example\r\n"), 421);
+    assert_eq!(get("/", &format!("Host: {host}\r\n")), 200);
+    // No CORS: a preflight gets no Access-Control header (and no route).
+    let (host2, _) = host_and_token(&url);
+    let mut s = TcpStream::connect(&host2).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    write!(
+        s,
+        "OPTIONS /api/ctl HTTP/1.1\r\nHost: {host}\r\nOrigin: http://{host}\r\nConnection: \
+         close\r\nAccess-Control-Request-Method: POST\r\n\r\n"
+    )
+    .unwrap();
+    let mut reply = String::new();
+    s.read_to_string(&mut reply).unwrap();
+    assert!(
+        !reply.to_ascii_lowercase().contains("access-control-allow"),
+        "{reply}"
+    );
+
+    // The page's own request: asked, confirmed with the nonce once; the nonce is then spent.
+    let (code, body) = http(&url, "POST", "/api/ctl", open);
+    assert_eq!(code, 200, "{body}");
+    let first: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(first["ok"], false);
+    assert!(first["question"].as_str().unwrap().contains("Open the loop"));
+    assert_eq!(status(d)["closed"], true, "asking alone opened the loop");
+    let nonce = first["nonce"].as_str().unwrap();
+    let wrong = format!(r#"{{"cmd":"zero","confirm":"{nonce}"}}"#);
+    assert_eq!(http(&url, "POST", "/api/ctl", &wrong).0, 403);
+    let confirmed = format!(r#"{{"cmd":"open","confirm":"{nonce}"}}"#);
+    let (code, body) = http(&url, "POST", "/api/ctl", &confirmed);
+    assert_eq!(code, 200, "{body}");
+    assert!(body.contains("\"ok\":true"), "{body}");
+    assert_eq!(status(d)["closed"], false);
+    let close = r#"{"cmd":"close"}"#;
+    let first: serde_json::Value =
+        serde_json::from_str(&http(&url, "POST", "/api/ctl", close).1).unwrap();
+    let reused = format!(
+        r#"{{"cmd":"close","confirm":"{}"}}"#,
+        first["nonce"].as_str().unwrap()
+    );
+    assert_eq!(http(&url, "POST", "/api/ctl", &reused).0, 200);
+    assert_eq!(http(&url, "POST", "/api/ctl", &reused).0, 403);
+    assert_eq!(status(d)["closed"], true);
 }

@@ -6,6 +6,10 @@ const $ = (id) => document.getElementById(id);
 const TWEETER = "#4fa3ff", WOOFER = "#ff8a5b", RESIDUAL = "#e6e9ee", SLOPE = "#b78cff";
 const PERIOD_MS = 50;            // at most 20 updates per second
 const params = new URLSearchParams(location.search);
+// The run's secret, printed in the URL by `wtao display`: every /api/ request carries it.
+const TOKEN = params.get("token") || "";
+const api = (path, options = {}) =>
+  fetch(path, { ...options, headers: { ...(options.headers || {}), "X-Wtao-Token": TOKEN } });
 
 let info = null;                  // /api/info
 let index = 0;                    // replay: the row shown
@@ -283,7 +287,7 @@ async function tick() {
       $("slider").value = String(index);
       url += `?index=${index}`;
     }
-    const r = await fetch(url, { cache: "no-store" });
+    const r = await api(url, { cache: "no-store" });
     const body = await r.json();
     if (!r.ok) {
       $("health").textContent = body.error || `HTTP ${r.status}`;
@@ -303,15 +307,22 @@ function setPlaying(p) {
   $("btn-play").textContent = p ? "Pause" : "Play";
 }
 
-async function ctl(request, question) {
-  if (!window.confirm(question)) return;
+// A request that acts on the loop takes two POSTs: the server answers the first with its
+// question and a single-use nonce; the operator confirms; the second carries the nonce.
+async function ctl(request) {
   const msg = $("ctl-message");
-  msg.className = ""; msg.textContent = "asking the loop…";
+  const post = (body) => api("/api/ctl", {
+    method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body),
+  });
   try {
-    const r = await fetch("/api/ctl", {
-      method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(request),
-    });
-    const body = await r.json();
+    let r = await post(request);
+    let body = await r.json();
+    if (r.ok && body.nonce) {
+      if (!window.confirm(body.question)) return;
+      msg.className = ""; msg.textContent = "asking the loop…";
+      r = await post({ ...request, confirm: body.nonce });
+      body = await r.json();
+    }
     if (r.ok && body.ok) {
       msg.className = "ok"; msg.textContent = body.message;
     } else {
@@ -326,15 +337,12 @@ async function ctl(request, question) {
 function wire() {
   if (info.mode === "live") {
     $("controls-live").hidden = false;
-    $("btn-open").onclick = () => ctl({ cmd: "open" }, "Open the loop? The mirrors hold their commands.");
-    $("btn-close").onclick = () => ctl({ cmd: "close" }, "Close the loop?");
-    $("btn-zero").onclick = () => ctl({ cmd: "zero" }, "Flatten both mirrors (the controller's state to zero)?");
+    $("btn-open").onclick = () => ctl({ cmd: "open" });
+    $("btn-close").onclick = () => ctl({ cmd: "close" });
+    $("btn-zero").onclick = () => ctl({ cmd: "zero" });
     $("btn-gain").onclick = () => {
       const g = Number($("gain-input").value), w = $("gain-woofer-input").value;
-      const woofer = w === "" ? null : Number(w);
-      ctl({ cmd: "gain", tweeter: g, woofer },
-        `Set the gain to ${g}${woofer === null ? " on both mirrors" : `, woofer ${woofer}`}? ` +
-        "The loop checks its stability first and refuses an unstable gain.");
+      ctl({ cmd: "gain", tweeter: g, woofer: w === "" ? null : Number(w) });
     };
   } else {
     $("controls-replay").hidden = false;
@@ -353,7 +361,7 @@ function wire() {
 }
 
 async function main() {
-  const r = await fetch("/api/info");
+  const r = await api("/api/info");
   info = await r.json();
   $("source").textContent = (info.mode === "replay" ? "replay of " : "live: ") + info.source +
     ` · design ${info.design}`;

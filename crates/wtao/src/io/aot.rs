@@ -54,7 +54,7 @@ use crate::atmosphere::{AtmosphereConfig, REFERENCE_WAVELENGTH};
 use crate::control::law::{FoldedLaw, Gains, Strategy};
 use crate::design::Design;
 pub use crate::design::MAX_INFLUENCE_CUBE;
-use crate::io::output::{temp_path, write_atomic};
+use crate::io::output::write_atomic;
 use crate::io::telemetry::{Record, RecordLayout, TelemetrySink};
 use crate::sensing::diffractive::{Centroid, Lenslets};
 use crate::{Error, Result};
@@ -218,7 +218,8 @@ impl AotSystem {
 #[derive(Debug)]
 pub struct AotSink {
     path: PathBuf,
-    spool_path: PathBuf,
+    /// The records until `finish` (an exclusive temporary file, removed when dropped).
+    spool_file: Option<crate::io::output::Temp>,
     system: AotSystem,
     spool: Option<BufWriter<File>>,
     layout: RecordLayout,
@@ -231,11 +232,9 @@ impl AotSink {
     /// A sink that will write `path` (its folder must exist) for `system`.
     pub fn new(path: &Path, system: AotSystem) -> Result<AotSink> {
         crate::io::output::check_writable(path, "AOT file")?;
-        let mut spool_path = temp_path(path).into_os_string();
-        spool_path.push(".spool");
         Ok(AotSink {
             path: path.to_path_buf(),
-            spool_path: spool_path.into(),
+            spool_file: None,
             system,
             spool: None,
             layout: RecordLayout {
@@ -280,7 +279,8 @@ impl TelemetrySink for AotSink {
         self.start = SystemTime::now()
             .duration_since(UNIX_EPOCH)
             .map_or(0.0, |d| d.as_secs_f64());
-        let f = File::create(&self.spool_path).map_err(|e| self.io(e))?;
+        let (spool, f) = crate::io::output::Temp::beside(&self.path, ".spool")?;
+        self.spool_file = Some(spool);
         self.spool = Some(BufWriter::with_capacity(1 << 20, f));
         Ok(())
     }
@@ -309,24 +309,18 @@ impl TelemetrySink for AotSink {
             .map_err(|e| self.io(e.into_error()))?
             .sync_all()
             .map_err(|e| self.io(e))?;
-        let out = write_aot(
+        let Some(spool) = self.spool_file.take() else {
+            return Ok(());
+        };
+        // The spool is removed when `spool` is dropped, written or not.
+        write_aot(
             &self.path,
-            &self.spool_path,
+            spool.path(),
             &self.system,
             self.layout,
             self.rows,
             self.start,
-        );
-        let _ = std::fs::remove_file(&self.spool_path);
-        out
-    }
-}
-
-impl Drop for AotSink {
-    fn drop(&mut self) {
-        if self.spool.take().is_some() {
-            let _ = std::fs::remove_file(&self.spool_path);
-        }
+        )
     }
 }
 

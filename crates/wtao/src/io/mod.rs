@@ -9,5 +9,6 @@
 pub mod aot;
 pub mod fits;
 pub mod output;
+pub mod same_file;
 pub mod stream;
 pub mod telemetry;

@@ -1,8 +1,12 @@
 //! Output files that are never half-written and never replace what they should write through.
 //!
-//! - A regular file (or a new name) is written to a temporary name beside it and renamed over it
-//!   only when complete ([`write_atomic`], or [`temp_path`] then [`commit_temp`]). Behind a symbolic
-//!   link, the file the link points to is the one replaced; the link stays.
+//! - A regular file (or a new name) is written to a temporary file beside it and renamed over it
+//!   only when complete ([`write_atomic`], or [`Temp::beside`] then [`Temp::commit`]). Behind a
+//!   symbolic link, the file the link points to is the one replaced; the link stays.
+//! - Every temporary file is created exclusively (`O_CREAT | O_EXCL`, mode 0600, a random name
+//!   `.tmp-PID-RANDOM-NAME`, by the `tempfile` crate), so a link planted at a predictable name is
+//!   never followed; the ones a killed run left beside the target (its process gone, owned by
+//!   this user, a regular file) are removed when the next temporary of that target is made.
 //! - A device, a FIFO or a `/dev/stdout`-style link to one is written *through*: the output is
 //!   still made whole in a temporary file first (in the system's temporary folder), then copied
 //!   into the device, which is never replaced.
@@ -28,7 +32,7 @@ enum Target {
 }
 
 /// Follows `path` to what a write would reach. Errors are for the caller to name.
-fn target(path: &Path) -> std::result::Result<Target, String> {
+fn target_of(path: &Path) -> std::result::Result<Target, String> {
     match fs::metadata(path) {
         Ok(m) if m.is_dir() => Err("is a folder; give a file name".into()),
         Ok(m) if m.is_file() => fs::canonicalize(path)
@@ -67,7 +71,7 @@ fn dangling(path: &Path) -> std::result::Result<PathBuf, String> {
 /// `flag` names the option or key that gave the path, for the error message.
 pub fn check_writable(path: &Path, flag: &str) -> Result<()> {
     let refuse = |why: String| Error::invalid(flag, path.display(), why);
-    match target(path).map_err(refuse)? {
+    match target_of(path).map_err(refuse)? {
         Target::Regular(file) => {
             let parent = parent_dir(&file);
             if !parent.is_dir() {
@@ -76,14 +80,16 @@ pub fn check_writable(path: &Path, flag: &str) -> Result<()> {
                     parent.display()
                 )));
             }
-            let probe = temp_name(&file);
-            fs::File::create(&probe).map_err(|e| {
-                refuse(format!(
-                    "cannot write in the folder {}: {e}",
-                    parent.display()
-                ))
-            })?;
-            let _ = fs::remove_file(&probe);
+            // An exclusive probe with a random name, removed when dropped.
+            tempfile::Builder::new()
+                .prefix(".tmp-probe-")
+                .tempfile_in(parent)
+                .map_err(|e| {
+                    refuse(format!(
+                        "cannot write in the folder {}: {e}",
+                        parent.display()
+                    ))
+                })?;
         }
         Target::Special(device) => {
             // A FIFO may get its reader later; opening it now could block, so only devices
@@ -110,7 +116,7 @@ pub fn check_space(
     value: impl std::fmt::Display,
 ) -> Result<()> {
     use std::os::unix::ffi::OsStrExt;
-    let dir = match target(path) {
+    let dir = match target_of(path) {
         Ok(Target::Regular(file)) => parent_dir(&file).to_path_buf(),
         _ => return Ok(()),
     };
@@ -153,66 +159,140 @@ pub fn write_atomic<F>(path: &Path, fill: F) -> Result<()>
 where
     F: FnOnce(&mut dyn Write) -> io::Result<()>,
 {
-    let tmp = temp_path(path);
+    let (tmp, file) = Temp::beside(path, "")?;
     let result = (|| {
-        let file = fs::File::create(&tmp)?;
         let mut w = BufWriter::new(file);
         fill(&mut w)?;
         let file = w.into_inner().map_err(|e| e.into_error())?;
         file.sync_all()
     })();
     match result {
-        Ok(()) => commit_temp(path),
-        Err(source) => {
-            discard_temp(path);
-            Err(Error::Io {
-                path: path.to_path_buf(),
+        Ok(()) => tmp.commit(),
+        Err(source) => Err(Error::Io {
+            path: path.to_path_buf(),
+            source,
+        }),
+    }
+}
+
+/// A temporary file for an output (see the [module documentation](self)): made exclusively,
+/// removed when dropped unless [`Temp::commit`] put it in place.
+#[derive(Debug)]
+pub struct Temp {
+    path: PathBuf,
+    target: PathBuf,
+    committed: bool,
+}
+
+impl Temp {
+    /// A new temporary file for the output `target` (named `.tmp-PID-RANDOM-NAME` then `suffix`):
+    /// beside the file a write reaches, or in the system's temporary folder for a device. Stale
+    /// temporaries of `target` are removed first.
+    pub fn beside(target: &Path, suffix: &str) -> Result<(Temp, fs::File)> {
+        let name = file_name(target);
+        let dir = match target_of(target) {
+            Ok(Target::Regular(file)) => parent_dir(&file).to_path_buf(),
+            // A device, or a path that cannot be written (the commit then fails, naming it).
+            _ => std::env::temp_dir(),
+        };
+        remove_stale_temps(&dir, &name);
+        let made = tempfile::Builder::new()
+            .prefix(&format!(".tmp-{}-", std::process::id()))
+            // The extension stays last so writers that pick a format from it (PNG, FITS) work.
+            .suffix(&format!("-{name}{suffix}"))
+            .rand_bytes(8)
+            .tempfile_in(&dir)
+            .map_err(|source| Error::Io {
+                path: dir.join(format!(".tmp-*-{name}{suffix}")),
                 source,
-            })
+            })?;
+        let (file, path) = made.keep().map_err(|e| Error::Io {
+            path: e.file.path().to_path_buf(),
+            source: e.error,
+        })?;
+        let temp = Temp {
+            path,
+            target: target.to_path_buf(),
+            committed: false,
+        };
+        Ok((temp, file))
+    }
+
+    /// The temporary file, for writers that need a path.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Puts the finished temporary file in place: renamed over a regular file, copied into a
+    /// device. The temporary file is gone afterwards either way.
+    pub fn commit(mut self) -> Result<()> {
+        let io_err = |source| Error::Io {
+            path: self.target.clone(),
+            source,
+        };
+        let result = match target_of(&self.target) {
+            Ok(Target::Regular(file)) => fs::rename(&self.path, file),
+            Ok(Target::Special(device)) => (|| {
+                let mut from = fs::File::open(&self.path)?;
+                let mut to = fs::OpenOptions::new().write(true).open(device)?;
+                io::copy(&mut from, &mut to)?;
+                to.flush()
+            })(),
+            Err(why) => Err(io::Error::other(why)),
+        };
+        if result.is_ok() {
+            self.committed = true;
+        }
+        result.map_err(io_err)
+    }
+}
+
+impl Drop for Temp {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = fs::remove_file(&self.path);
         }
     }
 }
 
-/// The temporary file to write `path`'s content to, for writers that need a path rather than a
-/// stream; call [`commit_temp`] when done or [`discard_temp`] on failure.
-pub fn temp_path(path: &Path) -> PathBuf {
-    match target(path) {
-        Ok(Target::Regular(file)) => temp_name(&file),
-        // A device, or a path that cannot be written (the commit then fails, naming it).
-        _ => std::env::temp_dir().join(format!(
-            ".wtao-{}-{:016x}-{}",
-            std::process::id(),
-            fnv(path.as_os_str().as_encoded_bytes()),
-            file_name(path)
-        )),
+/// Removes from `dir` the temporaries of the output `name` (`.tmp-PID-…-NAME`, `….spool`, and the
+/// older `.tmp-PID-NAME`) that a killed run left: only regular files of this user whose process
+/// is gone; a link is never followed (it is not a regular file to `lstat`).
+fn remove_stale_temps(dir: &Path, name: &str) {
+    use std::os::unix::fs::MetadataExt;
+    let Ok(entries) = fs::read_dir(dir) else {
+        return;
+    };
+    // SAFETY: geteuid has no preconditions.
+    let me = unsafe { libc::geteuid() };
+    for e in entries.flatten() {
+        let file = e.file_name().to_string_lossy().into_owned();
+        let Some(rest) = file.strip_prefix(".tmp-") else {
+            continue;
+        };
+        let Some((pid, rest)) = rest.split_once('-') else {
+            continue;
+        };
+        let rest = rest.strip_suffix(".spool").unwrap_or(rest);
+        let ours = rest == name || rest.ends_with(&format!("-{name}"));
+        let Ok(pid) = pid.parse::<libc::pid_t>() else {
+            continue;
+        };
+        let safe = ours
+            && pid > 0
+            && process_gone(pid)
+            && fs::symlink_metadata(e.path()).is_ok_and(|m| m.is_file() && m.uid() == me);
+        if safe {
+            let _ = fs::remove_file(e.path());
+        }
     }
 }
 
-/// Puts the finished temporary file of `path` ([`temp_path`]) in place: renamed over a regular
-/// file, copied into a device. The temporary file is gone afterwards either way.
-pub fn commit_temp(path: &Path) -> Result<()> {
-    let tmp = temp_path(path);
-    let io_err = |source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    };
-    let result = match target(path) {
-        Ok(Target::Regular(file)) => fs::rename(&tmp, file),
-        Ok(Target::Special(device)) => (|| {
-            let mut from = fs::File::open(&tmp)?;
-            let mut to = fs::OpenOptions::new().write(true).open(device)?;
-            io::copy(&mut from, &mut to)?;
-            to.flush()
-        })(),
-        Err(why) => Err(io::Error::other(why)),
-    };
-    let _ = fs::remove_file(&tmp);
-    result.map_err(io_err)
-}
-
-/// Removes the temporary file made for `path` by [`temp_path`], if any.
-pub fn discard_temp(path: &Path) {
-    let _ = fs::remove_file(temp_path(path));
+/// Whether no process `pid` exists.
+fn process_gone(pid: libc::pid_t) -> bool {
+    // SAFETY: signal 0 only asks whether the process exists.
+    unsafe { libc::kill(pid, 0) == -1 }
+        && io::Error::last_os_error().raw_os_error() == Some(libc::ESRCH)
 }
 
 fn parent_dir(path: &Path) -> &Path {
@@ -226,18 +306,6 @@ fn file_name(path: &Path) -> String {
     path.file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default()
-}
-
-fn temp_name(path: &Path) -> PathBuf {
-    // The extension stays last so writers that pick a format from it (PNG, FITS) still work.
-    parent_dir(path).join(format!(".tmp-{}-{}", std::process::id(), file_name(path)))
-}
-
-/// FNV-1a, to give each device's temporary file its own name.
-fn fnv(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
-        (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3)
-    })
 }
 
 /// A report folder replaced whole or not at all: its files are written into a hidden folder
@@ -442,10 +510,7 @@ fn remove_stale(parent: &Path, name: &str) {
         else {
             continue;
         };
-        // SAFETY: signal 0 only asks whether the process exists.
-        let gone = unsafe { libc::kill(pid, 0) } == -1
-            && io::Error::last_os_error().raw_os_error() == Some(libc::ESRCH);
-        if gone {
+        if process_gone(pid) {
             let _ = fs::remove_dir_all(e.path());
         }
     }

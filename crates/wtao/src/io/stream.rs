@@ -366,24 +366,68 @@ fn io_error(path: &Path, source: std::io::Error) -> Error {
     }
 }
 
-fn check_name(name: &str) -> Result<()> {
+/// What a stream or loop name may be, in words (for [`check_name`]'s errors).
+pub const NAME_RULE: &str = "must be 1 to 79 characters of letters, digits, '_', '-' or '.', not \
+                             starting with '.' and without '..' (no '/', no NUL: a name stays \
+                             inside the stream folder)";
+
+/// The one rule for every stream and loop name (`--wfs`, `--tweeter`, `--woofer`, `--name`, …):
+/// 1 to [`MAX_NAME`] characters of ASCII letters, digits, `_`, `-` and `.`, not starting with
+/// `.` and holding no `..`, so that `NAME.im.shm` and `NAME.ctl.sock` are files of the stream
+/// folder itself. `flag` names the option in the error.
+pub fn check_name(flag: &str, name: &str) -> Result<()> {
     let ok = !name.is_empty()
         && name.len() <= MAX_NAME
         && name
             .chars()
             .all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c))
-        && !name.starts_with('.');
+        && !name.starts_with('.')
+        && !name.contains("..");
     if ok {
         Ok(())
     } else {
-        Err(Error::invalid(
-            "stream name",
-            format!("{name:?}"),
-            format!(
-                "must be 1 to {MAX_NAME} characters of letters, digits, '_', '-' or '.', not \
-                 starting with '.'"
-            ),
-        ))
+        Err(Error::invalid(flag, format!("{name:?}"), NAME_RULE))
+    }
+}
+
+/// Where [`Stream::create`] makes the file of stream `name` (at `path`): `path` itself, unless
+/// it is a symbolic link to an existing stream, which is then replaced where it lies. A link to
+/// anything else (or to nothing) is refused: following it would create or replace a file outside
+/// the stream folder.
+fn creation_target(name: &str, path: &Path) -> Result<PathBuf> {
+    match std::fs::symlink_metadata(path) {
+        Ok(m) if m.file_type().is_symlink() => {
+            let refuse = |why: &str| {
+                Error::invalid(
+                    format!("stream {name}"),
+                    path.display(),
+                    format!(
+                        "is a symbolic link {why}; wtao creates a stream only as a new file or \
+                         over an existing stream: remove the link or point it at a stream"
+                    ),
+                )
+            };
+            let real = std::fs::canonicalize(path).map_err(|_| refuse("to nothing"))?;
+            let (Some(parent), Some(file)) = (real.parent(), real.file_name()) else {
+                return Err(refuse("to a folder"));
+            };
+            let target_name = file
+                .to_str()
+                .and_then(|f| f.strip_suffix(".im.shm"))
+                .ok_or_else(|| refuse("to a file that is not NAME.im.shm"))?;
+            let is_stream = std::fs::symlink_metadata(&real).is_ok_and(|m| m.is_file())
+                && Stream::open(parent, target_name).is_ok();
+            if !is_stream {
+                return Err(refuse("to a file that is not an ImageStreamIO stream"));
+            }
+            Ok(real)
+        }
+        Ok(m) if !m.is_file() => Err(Error::invalid(
+            format!("stream {name}"),
+            path.display(),
+            "is not a regular file (a folder, socket or device): remove it or give another name",
+        )),
+        _ => Ok(path.to_path_buf()),
     }
 }
 
@@ -406,11 +450,16 @@ pub fn stream_clock_ns() -> u64 {
 
 impl Stream {
     /// Creates stream `name` in `dir` with axes `size` (1 to 3 of them, x first) of `datatype`,
-    /// replacing any file of that name, with [`SEMAPHORES`] semaphores, no keywords and no
-    /// circular buffer; cnt0 = 0 and the data zero. The version is written last. A name that is
-    /// a symbolic link stays one: the file it points to is replaced.
+    /// replacing any stream of that name, with [`SEMAPHORES`] semaphores, no keywords and no
+    /// circular buffer; cnt0 = 0 and the data zero. The version is written last.
+    ///
+    /// The file is made with `O_CREAT | O_EXCL | O_NOFOLLOW`, mode 0660 (the owner and the
+    /// bench's group attach; no other user can write it), so no link is ever followed to create
+    /// a file. A name that is a symbolic link to an existing stream (CACAO's `aol0_dmC` →
+    /// `dm00disp03`) stays one and that stream is replaced where it lies; a link to anything
+    /// else, or to nothing, is refused, naming it.
     pub fn create(dir: &Path, name: &str, size: &[usize], datatype: Datatype) -> Result<Stream> {
-        check_name(name)?;
+        check_name("stream name", name)?;
         if !(1..=3).contains(&size.len()) || size.iter().any(|&n| n == 0 || n > u32::MAX as usize) {
             return Err(Error::invalid(
                 format!("stream {name} size"),
@@ -434,33 +483,29 @@ impl Stream {
         let layout =
             Layout::new(bytes, 0, SEMAPHORES, PROC_TRACES, None, 0).ok_or_else(too_large)?;
         let path = stream_path(dir, name);
-        // A name that is a symbolic link (to a hugepage mount, say) keeps its link: the file is
-        // replaced where the link points.
-        let target = match std::fs::symlink_metadata(&path) {
-            Ok(m) if m.file_type().is_symlink() => {
-                let to = std::fs::read_link(&path).map_err(|e| io_error(&path, e))?;
-                dir.join(to)
-            }
-            _ => path.clone(),
-        };
+        let target = creation_target(name, &path)?;
         let open = || {
             OpenOptions::new()
                 .read(true)
                 .write(true)
                 .create_new(true)
-                .mode(0o666)
+                .custom_flags(libc::O_NOFOLLOW)
+                .mode(0o660)
                 .open(&target)
         };
         let file = match open() {
             Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                // What is there was checked to be a stream (or a stale regular file): replaced,
+                // as ImageStreamIO's createIm unlinks and retries. A link planted meanwhile is
+                // removed, never followed.
                 std::fs::remove_file(&target).map_err(|e| io_error(&target, e))?;
                 open()
             }
             r => r,
         }
         .map_err(|e| io_error(&target, e))?;
-        // 0666 whatever the umask, as ImageStreamIO creates it, so other users' processes attach.
-        let _ = file.set_permissions(std::fs::Permissions::from_mode(0o666));
+        // 0660 whatever the umask: the bench's group attaches, no other user writes.
+        let _ = file.set_permissions(std::fs::Permissions::from_mode(0o660));
         file.set_len(layout.total as u64)
             .map_err(|e| io_error(&path, e))?;
         let inode = file.metadata().map_err(|e| io_error(&path, e))?.ino();
@@ -515,7 +560,7 @@ impl Stream {
 
     /// Opens stream `name` in `dir`, checking its version, location, layout and size.
     pub fn open(dir: &Path, name: &str) -> Result<Stream> {
-        check_name(name)?;
+        check_name("stream name", name)?;
         let path = stream_path(dir, name);
         let file = OpenOptions::new()
             .read(true)
@@ -1201,13 +1246,18 @@ mod tests {
     }
 
     #[test]
-    fn a_stream_name_that_is_a_link_stays_one() {
+    fn a_stream_name_that_is_a_link_to_a_stream_stays_one() {
         let dir = tempfile::tempdir().unwrap();
         let elsewhere = tempfile::tempdir().unwrap();
         let target = elsewhere.path().join("wfs.im.shm");
         let link = stream_path(dir.path(), "wfs");
         std::os::unix::fs::symlink(&target, &link).unwrap();
-        // Dangling at first, then pointing at the stream; created twice, the link stays.
+        // Dangling: refused, nothing made where it points.
+        let e = Stream::create(dir.path(), "wfs", &[2], Datatype::F32).unwrap_err();
+        assert!(e.to_string().contains("link to nothing"), "{e}");
+        assert!(!target.exists());
+        // To an existing stream: replaced where it lies, twice; the link stays.
+        drop(Stream::create(elsewhere.path(), "wfs", &[2], Datatype::F32).unwrap());
         for k in 0..2 {
             let mut w = Stream::create(dir.path(), "wfs", &[2], Datatype::F32).unwrap();
             w.write(&[k as f32, 1.0]).unwrap();
@@ -1222,6 +1272,34 @@ mod tests {
             let mut out = [0f32; 2];
             assert_eq!(r.read(&mut out).unwrap(), Some(1));
             assert_eq!(out, [k as f32, 1.0]);
+        }
+    }
+
+    #[test]
+    fn a_link_to_another_file_is_refused_and_streams_are_not_world_writable() {
+        let dir = tempfile::tempdir().unwrap();
+        let victim = dir.path().join("victim.txt");
+        std::fs::write(&victim, "keep").unwrap();
+        let link = stream_path(dir.path(), "dm");
+        std::os::unix::fs::symlink(&victim, &link).unwrap();
+        let e = Stream::open_or_create(dir.path(), "dm", &[4], Datatype::F32).unwrap_err();
+        assert!(e.to_string().contains("stream dm"), "{e}");
+        let e = Stream::create(dir.path(), "dm", &[4], Datatype::F32).unwrap_err();
+        assert!(e.to_string().contains("not an ImageStreamIO stream"), "{e}");
+        assert_eq!(std::fs::read_to_string(&victim).unwrap(), "keep");
+        let s = Stream::create(dir.path(), "fresh", &[4], Datatype::F32).unwrap();
+        let mode = std::fs::metadata(s.path()).unwrap().permissions().mode();
+        assert_eq!(mode & 0o777, 0o660, "{mode:o}");
+    }
+
+    #[test]
+    fn names_that_leave_the_stream_folder_are_refused_naming_the_flag() {
+        for bad in ["", "..", "../x", "a/b", "a\0b", ".hidden", "a..b", &"x".repeat(80)] {
+            let e = check_name("--wfs", bad).unwrap_err().to_string();
+            assert!(e.starts_with("--wfs = "), "{bad:?}: {e}");
+        }
+        for good in ["wfs", "dm00disp03", "aol0_dmC", "a.b-c", &"x".repeat(79)] {
+            check_name("--wfs", good).unwrap();
         }
     }
 }

@@ -335,7 +335,8 @@ pub const BINARY_MAGIC: &[u8; 8] = b"WTAOTLM1";
 #[derive(Debug)]
 pub struct BinarySink {
     path: PathBuf,
-    tmp: PathBuf,
+    /// The temporary file being written (removed when dropped, unless committed).
+    tmp: Option<crate::io::output::Temp>,
     out: Option<BufWriter<File>>,
     scratch: Vec<u8>,
 }
@@ -346,7 +347,7 @@ impl BinarySink {
         crate::io::output::check_writable(path, "telemetry file")?;
         Ok(BinarySink {
             path: path.to_path_buf(),
-            tmp: crate::io::output::temp_path(path),
+            tmp: None,
             out: None,
             scratch: Vec::new(),
         })
@@ -362,7 +363,8 @@ impl BinarySink {
 
 impl TelemetrySink for BinarySink {
     fn begin(&mut self, layout: &RecordLayout) -> Result<()> {
-        let file = File::create(&self.tmp).map_err(|e| self.io(e))?;
+        let (tmp, file) = crate::io::output::Temp::beside(&self.path, "")?;
+        self.tmp = Some(tmp);
         let mut w = BufWriter::with_capacity(1 << 20, file);
         let mut head = BINARY_MAGIC.to_vec();
         for n in [layout.slopes, layout.tweeter, layout.woofer] {
@@ -393,19 +395,14 @@ impl TelemetrySink for BinarySink {
         if let Some(w) = self.out.take() {
             let file = w.into_inner().map_err(|e| self.io(e.into_error()))?;
             file.sync_all().map_err(|e| self.io(e))?;
-            crate::io::output::commit_temp(&self.path)?;
+            if let Some(t) = self.tmp.take() {
+                t.commit()?;
+            }
         }
         Ok(())
     }
 }
 
-impl Drop for BinarySink {
-    fn drop(&mut self) {
-        if self.out.is_some() {
-            let _ = std::fs::remove_file(&self.tmp);
-        }
-    }
-}
 
 /// Reads a [`BinarySink`] file, calling `f` for each record in order; returns the layout. A
 /// wrong magic or a truncated record is an error naming the file.
@@ -504,7 +501,8 @@ const FITS_ROW_HEAD: usize = 20;
 #[derive(Debug)]
 pub struct FitsSink {
     path: PathBuf,
-    tmp: PathBuf,
+    /// The temporary file being written (removed when dropped, unless committed).
+    tmp: Option<crate::io::output::Temp>,
     out: Option<BufWriter<File>>,
     layout: RecordLayout,
     /// Where the table's header starts, to rewrite it at `finish`.
@@ -519,7 +517,7 @@ impl FitsSink {
         crate::io::output::check_writable(path, "telemetry file")?;
         Ok(FitsSink {
             path: path.to_path_buf(),
-            tmp: crate::io::output::temp_path(path),
+            tmp: None,
             out: None,
             layout: RecordLayout {
                 slopes: 0,
@@ -643,7 +641,8 @@ impl TelemetrySink for FitsSink {
         .collect::<Result<_>>()?;
         let head = fitsio_pure::header::serialize_header(&primary).map_err(|e| self.fits(e))?;
         let table = self.table_header(0, 0)?;
-        let file = File::create(&self.tmp).map_err(|e| self.io(e))?;
+        let (tmp, file) = crate::io::output::Temp::beside(&self.path, "")?;
+        self.tmp = Some(tmp);
         let mut w = BufWriter::with_capacity(1 << 20, file);
         w.write_all(&head).map_err(|e| self.io(e))?;
         w.write_all(&table).map_err(|e| self.io(e))?;
@@ -687,22 +686,15 @@ impl TelemetrySink for FitsSink {
                 .and_then(|_| file.write_all(&header))
                 .and_then(|_| file.sync_all())
                 .map_err(|e| self.io(e))?;
-            crate::io::output::commit_temp(&self.path)
+            self.tmp.take().map_or(Ok(()), crate::io::output::Temp::commit)
         })();
         if result.is_err() {
-            let _ = std::fs::remove_file(&self.tmp);
+            self.tmp = None;
         }
         result
     }
 }
 
-impl Drop for FitsSink {
-    fn drop(&mut self) {
-        if self.out.is_some() {
-            let _ = std::fs::remove_file(&self.tmp);
-        }
-    }
-}
 
 /// What [`read_fits`] found besides the records.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -968,7 +960,12 @@ mod tests {
         assert_eq!(next, frames, "rows counted in the file");
         let bytes = std::fs::metadata(&path).unwrap().len();
         assert_eq!(bytes % 2880, 0, "whole FITS blocks");
-        assert!(!crate::io::output::temp_path(&path).exists());
+        let left: Vec<_> = std::fs::read_dir(path.parent().unwrap())
+            .unwrap()
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with(".tmp-"))
+            .collect();
+        assert!(left.is_empty(), "temporary files left: {left:?}");
     }
 
     /// A sink that blocks every write until the test opens the gate: a disk that has stopped.

@@ -9,21 +9,33 @@
 //! ← {"ok":true,"message":"gain 0.3, woofer 0.3 (closed-loop spectral radius 0.8412)","status":{…}}
 //! ```
 //!
-//! The socket's thread serves one request at a time and never blocks the loop: requests reach
-//! the loop thread through a channel that it reads between frames (and while it waits for
-//! frames), so they take effect on a frame boundary. A gain or leak change is checked for
-//! closed-loop stability and folded into a new controller on the socket's thread; the loop then
-//! swaps it in between two frames, keeping its state (no bump). An unstable one is refused with
-//! the spectral radius that says so.
+//! Each client is served on its own thread (at most [`MAX_CLIENTS`] at once; more are told the
+//! loop is busy), so no client delays another's `status` or `stop`; none blocks the loop:
+//! requests reach the loop thread through a channel that it reads between frames (and while it
+//! waits for frames), so they take effect on a frame boundary. A gain or leak change is checked
+//! for closed-loop stability and folded into a new controller on the client's thread; the loop
+//! then swaps it in between two frames, keeping its state (no bump). An unstable one is refused
+//! with the spectral radius that says so.
+//!
+//! **Bounds** (issue 24, class 6): a client has [`REQUEST_DEADLINE`] to send its whole request
+//! line of at most [`MAX_LINE`] bytes, else it is disconnected; a `reference` asks for 1 to
+//! [`MAX_REFERENCE_FRAMES`] frames ([`parse_request`]); [`send`] buffers at most [`MAX_REPLY`]
+//! bytes of reply.
+//!
+//! **Who may ask.** The socket is made 0600, and a client whose process runs as another user
+//! than the loop's (root excepted) is refused (its `SO_PEERCRED` uid); the loop removes its
+//! socket when it ends only if the path still holds the socket it made.
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::{BufRead, BufReader, Read, Write};
+use std::os::fd::AsRawFd;
+use std::os::unix::fs::{FileTypeExt, MetadataExt, PermissionsExt};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc::{Receiver, Sender, channel};
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use super::Status;
 use crate::control::law::Gains;
@@ -94,9 +106,42 @@ impl Reply {
     }
 }
 
-/// The socket of loop `name` in the stream directory `dir`.
+/// Longest request line a client may send, its newline included (a request is under 100 bytes).
+pub const MAX_LINE: usize = 4096;
+/// Longest reply [`send`] buffers (a status is about 1 KiB).
+pub const MAX_REPLY: usize = 1 << 16;
+/// Most frames one `reference` request may average (100 s at 1 kHz).
+pub const MAX_REFERENCE_FRAMES: usize = 100_000;
+/// Clients served at once; one more is answered that the loop is busy.
+pub const MAX_CLIENTS: usize = 16;
+/// How long a client has to send its whole request line.
+pub const REQUEST_DEADLINE: Duration = Duration::from_millis(500);
+
+/// The socket of loop `name` in the stream directory `dir` (`name` is checked by
+/// [`crate::io::stream::check_name`] where it is given).
 pub fn socket_path(dir: &Path, name: &str) -> PathBuf {
     dir.join(format!("{name}.ctl.sock"))
+}
+
+/// One request line (at most [`MAX_LINE`] bytes, JSON, trailing newline optional), with its
+/// counts in bounds: a `reference` of 1 to [`MAX_REFERENCE_FRAMES`] frames.
+pub fn parse_request(line: &[u8]) -> std::result::Result<Request, String> {
+    if line.len() > MAX_LINE {
+        return Err(format!(
+            "a request line of {} bytes or more: at most {MAX_LINE}",
+            line.len()
+        ));
+    }
+    let request: Request =
+        serde_json::from_slice(line).map_err(|e| format!("not a wtao ctl request: {e}"))?;
+    if let Request::Reference { frames } = request {
+        if !(1..=MAX_REFERENCE_FRAMES).contains(&frames) {
+            return Err(format!(
+                "reference frames = {frames}: must be 1 to {MAX_REFERENCE_FRAMES}"
+            ));
+        }
+    }
+    Ok(request)
 }
 
 /// Sends `request` to the loop at `socket` and waits up to `timeout` for its reply.
@@ -113,10 +158,18 @@ pub fn send(socket: &Path, request: &Request, timeout: Duration) -> Result<Reply
         ),
     })?;
     s.set_read_timeout(Some(timeout)).map_err(io)?;
+    s.set_write_timeout(Some(timeout)).map_err(io)?;
     let line = serde_json::to_string(request).map_err(|e| Error::Thread(e.to_string()))?;
     writeln!(s, "{line}").map_err(io)?;
     let mut reply = String::new();
-    BufReader::new(s).read_line(&mut reply).map_err(io)?;
+    BufReader::new(s.take(MAX_REPLY as u64))
+        .read_line(&mut reply)
+        .map_err(io)?;
+    if !reply.ends_with('\n') && reply.len() >= MAX_REPLY {
+        return Err(Error::Thread(format!(
+            "the loop's reply is longer than {MAX_REPLY} bytes: not a wtao ctl reply"
+        )));
+    }
     serde_json::from_str(&reply).map_err(|e| {
         Error::Thread(format!(
             "the loop's reply {reply:?} is not a wtao ctl reply: {e}"
@@ -137,7 +190,7 @@ pub(super) struct Message {
     pub reply: Sender<Reply>,
 }
 
-/// The socket's thread: owns what a re-tune needs.
+/// What a re-tune needs; shared by the clients' threads (a re-tune holds it while it builds).
 pub(super) struct Server {
     pub design: RtDesign,
     pub strokes: Strokes,
@@ -147,8 +200,77 @@ pub(super) struct Server {
     pub patience: Duration,
 }
 
+/// The uid of the process at the other end of `conn` (`SO_PEERCRED`).
+fn peer_uid(conn: &UnixStream) -> Option<u32> {
+    // SAFETY: ucred is plain data; zero is a valid value.
+    let mut cred: libc::ucred = unsafe { std::mem::zeroed() };
+    let mut len = std::mem::size_of::<libc::ucred>() as libc::socklen_t;
+    // SAFETY: getsockopt writes at most `len` bytes into `cred`, a live local.
+    let r = unsafe {
+        libc::getsockopt(
+            conn.as_raw_fd(),
+            libc::SOL_SOCKET,
+            libc::SO_PEERCRED,
+            (&mut cred as *mut libc::ucred).cast(),
+            &mut len,
+        )
+    };
+    (r == 0).then_some(cred.uid)
+}
+
+/// Whether a client of uid `uid` may drive this loop: the loop's own user, or root.
+fn may_drive(uid: Option<u32>) -> bool {
+    // SAFETY: geteuid has no preconditions.
+    let own = unsafe { libc::geteuid() };
+    uid.is_some_and(|u| u == own || u == 0)
+}
+
+/// Reads one request line from `conn` within [`REQUEST_DEADLINE`] and [`MAX_LINE`] bytes. `None`
+/// when the client is too slow or closes first.
+fn read_line(conn: &UnixStream) -> Option<Vec<u8>> {
+    let deadline = Instant::now() + REQUEST_DEADLINE;
+    let mut line = Vec::with_capacity(256);
+    let mut chunk = [0u8; 512];
+    loop {
+        let left = deadline.checked_duration_since(Instant::now())?;
+        conn.set_read_timeout(Some(left.max(Duration::from_millis(1))))
+            .ok()?;
+        let n = (&*conn).read(&mut chunk).ok()?;
+        if n == 0 {
+            return (!line.is_empty()).then_some(line);
+        }
+        let end = chunk[..n].iter().position(|&b| b == b'\n');
+        line.extend_from_slice(&chunk[..end.map_or(n, |e| e + 1)]);
+        if end.is_some() || line.len() > MAX_LINE {
+            return Some(line);
+        }
+    }
+}
+
+fn answer(conn: &UnixStream, reply: &Reply) {
+    let text = serde_json::to_string(reply).unwrap_or_default();
+    let _ = conn.set_write_timeout(Some(REQUEST_DEADLINE));
+    let _ = writeln!(&*conn, "{text}");
+}
+
+/// The socket this loop bound: removed at the end only if the path still holds it.
+struct Bound {
+    path: PathBuf,
+    id: (u64, u64),
+}
+
+impl Drop for Bound {
+    fn drop(&mut self) {
+        let ours = std::fs::symlink_metadata(&self.path).is_ok_and(|m| (m.dev(), m.ino()) == self.id);
+        if ours {
+            let _ = std::fs::remove_file(&self.path);
+        }
+    }
+}
+
 impl Server {
-    /// Binds `path` (removing a stale socket nobody listens on) and serves until `stop`.
+    /// Binds `path` (removing a stale socket nobody listens on; anything else there is refused)
+    /// and serves until `stop`.
     pub fn start(
         self,
         path: &Path,
@@ -159,7 +281,15 @@ impl Server {
             path: path.to_path_buf(),
             source: e,
         };
-        if path.exists() {
+        if let Ok(m) = std::fs::symlink_metadata(path) {
+            if !m.file_type().is_socket() {
+                return Err(Error::invalid(
+                    "--name",
+                    path.display(),
+                    "is not a socket (a file or link is there): remove it or give this loop \
+                     another name",
+                ));
+            }
             if UnixStream::connect(path).is_ok() {
                 return Err(Error::invalid(
                     "--name",
@@ -170,39 +300,85 @@ impl Server {
             std::fs::remove_file(path).map_err(io)?;
         }
         let listener = UnixListener::bind(path).map_err(io)?;
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600)).map_err(io)?;
+        let m = std::fs::symlink_metadata(path).map_err(io)?;
+        let bound = Bound {
+            path: path.to_path_buf(),
+            id: (m.dev(), m.ino()),
+        };
         listener.set_nonblocking(true).map_err(io)?;
-        let path = path.to_path_buf();
+        let patience = self.patience;
+        let shared = Arc::new(Mutex::new(self));
         std::thread::Builder::new()
             .name("wtao-ctl".into())
             .spawn(move || {
-                let mut server = self;
+                let _bound = bound;
+                let clients = Arc::new(AtomicUsize::new(0));
                 while !stop.load(Ordering::Relaxed) {
                     match listener.accept() {
-                        Ok((conn, _)) => server.serve(conn, &to_loop),
-                        Err(_) => std::thread::sleep(Duration::from_millis(20)),
+                        Ok((conn, _)) => accept(conn, &shared, &to_loop, &clients, patience),
+                        Err(_) => std::thread::sleep(Duration::from_millis(10)),
                     }
                 }
-                let _ = std::fs::remove_file(&path);
             })
             .map_err(|e| Error::Thread(format!("could not start the ctl socket's thread: {e}")))
     }
+}
 
-    fn serve(&mut self, conn: UnixStream, to_loop: &Sender<Message>) {
-        let _ = conn.set_nonblocking(false);
-        let _ = conn.set_read_timeout(Some(Duration::from_secs(5)));
-        let mut line = String::new();
-        let mut reader = BufReader::new(&conn);
-        if reader.read_line(&mut line).is_err() {
-            return;
-        }
-        let reply = match serde_json::from_str::<Request>(&line) {
-            Err(e) => Reply::refused(format!("not a wtao ctl request: {e}")),
-            Ok(req) => self.handle(req, to_loop),
-        };
-        let text = serde_json::to_string(&reply).unwrap_or_default();
-        let _ = writeln!(&conn, "{text}");
+/// Serves one client on a thread of its own, or refuses it (another user; too many clients).
+fn accept(
+    conn: UnixStream,
+    shared: &Arc<Mutex<Server>>,
+    to_loop: &Sender<Message>,
+    clients: &Arc<AtomicUsize>,
+    patience: Duration,
+) {
+    let _ = conn.set_nonblocking(false);
+    if !may_drive(peer_uid(&conn)) {
+        answer(
+            &conn,
+            &Reply::refused("refused: this loop takes requests from its own user only"),
+        );
+        return;
     }
+    if clients.fetch_add(1, Ordering::AcqRel) >= MAX_CLIENTS {
+        clients.fetch_sub(1, Ordering::AcqRel);
+        answer(
+            &conn,
+            &Reply::refused(format!("busy: {MAX_CLIENTS} clients are connected; try again")),
+        );
+        return;
+    }
+    let (shared, to_loop, done) = (shared.clone(), to_loop.clone(), clients.clone());
+    let spawned = std::thread::Builder::new()
+        .name("wtao-ctl-client".into())
+        .spawn(move || {
+            serve(&conn, &shared, &to_loop, patience);
+            done.fetch_sub(1, Ordering::AcqRel);
+        });
+    if spawned.is_err() {
+        clients.fetch_sub(1, Ordering::AcqRel);
+    }
+}
 
+/// One client's request and reply; only a re-tune takes the shared state, so a `status` or
+/// `stop` never waits for another client's re-tune.
+fn serve(conn: &UnixStream, shared: &Mutex<Server>, to_loop: &Sender<Message>, patience: Duration) {
+    let Some(line) = read_line(conn) else {
+        return;
+    };
+    let reply = match parse_request(&line) {
+        Err(e) => Reply::refused(e),
+        Ok(req @ (Request::Gain { .. } | Request::Leak { .. })) => shared
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .handle(req, to_loop),
+        Ok(req) => ask(Action::Request(req), to_loop, patience),
+    };
+    answer(conn, &reply);
+}
+
+impl Server {
     fn handle(&mut self, req: Request, to_loop: &Sender<Message>) -> Reply {
         let retune = match req {
             Request::Gain { tweeter, woofer } => Some(Gains {
@@ -218,7 +394,7 @@ impl Server {
             _ => None,
         };
         let Some(gains) = retune else {
-            return self.ask(Action::Request(req), to_loop, self.patience);
+            return ask(Action::Request(req), to_loop, self.patience);
         };
         let built = RtController::new(
             &self.design.matrices,
@@ -233,7 +409,7 @@ impl Server {
                     crate::rtc::Stability::Stable { radius } => format!("{radius:.6}"),
                     _ => "not analysed".into(),
                 };
-                let reply = self.ask(Action::Swap(Box::new(c)), to_loop, self.patience);
+                let reply = ask(Action::Swap(Box::new(c)), to_loop, self.patience);
                 if reply.ok {
                     self.gains = gains;
                     Reply {
@@ -252,14 +428,21 @@ impl Server {
             }
         }
     }
+}
 
-    fn ask(&self, action: Action, to_loop: &Sender<Message>, patience: Duration) -> Reply {
-        let (tx, rx): (Sender<Reply>, Receiver<Reply>) = channel();
-        if to_loop.send(Message { action, reply: tx }).is_err() {
-            return Reply::refused("the loop has stopped");
-        }
-        // A reference recording takes its frames: wait for them too.
-        rx.recv_timeout(patience + Duration::from_secs(60))
-            .unwrap_or_else(|_| Reply::refused("the loop did not answer"))
+/// Hands `action` to the loop thread and waits for its reply (the loop drops the reply's channel
+/// when it stops, which ends the wait at once).
+fn ask(action: Action, to_loop: &Sender<Message>, patience: Duration) -> Reply {
+    // A reference recording takes its frames: wait for them too.
+    let frames = match &action {
+        Action::Request(Request::Reference { frames }) => *frames as u32,
+        _ => 0,
+    };
+    let wait = patience.saturating_mul(frames.saturating_add(1)) + Duration::from_secs(60);
+    let (tx, rx): (Sender<Reply>, Receiver<Reply>) = channel();
+    if to_loop.send(Message { action, reply: tx }).is_err() {
+        return Reply::refused("the loop has stopped");
     }
+    rx.recv_timeout(wait)
+        .unwrap_or_else(|_| Reply::refused("the loop did not answer"))
 }

@@ -29,6 +29,7 @@ pub mod display;
 pub mod latency;
 pub mod pixels;
 pub mod realtime;
+pub mod web;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -742,6 +743,13 @@ impl LoopState {
                     "loop open: mirrors held".into()
                 }
                 Action::Request(Request::Close) => {
+                    // A recording in progress would keep the closed loop from stepping.
+                    if let Some(r) = self.recording.take() {
+                        self.reference.fill(0.0);
+                        let _ = r.reply.send(Reply::refused(
+                            "reference recording cancelled: the loop was closed",
+                        ));
+                    }
                     self.status.closed = true;
                     self.status.guard = None;
                     self.diverging = 0;
@@ -764,10 +772,17 @@ impl LoopState {
                             .send(Reply::refused("open the loop first (`wtao ctl open`)"));
                         continue;
                     }
-                    if frames == 0 {
+                    if !(1..=ctl::MAX_REFERENCE_FRAMES).contains(&frames) {
+                        let _ = msg.reply.send(Reply::refused(format!(
+                            "reference frames = {frames}: must be 1 to {}",
+                            ctl::MAX_REFERENCE_FRAMES
+                        )));
+                        continue;
+                    }
+                    if self.recording.is_some() {
                         let _ = msg
                             .reply
-                            .send(Reply::refused("reference frames must be >= 1"));
+                            .send(Reply::refused("a reference is being recorded already"));
                         continue;
                     }
                     self.reference.fill(0.0);
