@@ -1,7 +1,9 @@
 #!/usr/bin/env python3
-"""Hostile-but-realistic inputs to the `wtao` binary, by class (issue 12), each judged clean or not.
+"""Hostile-but-realistic inputs to the `wtao` binary, by class, each judged clean or not: classes
+1-6 of issue 12 (bad input), S1-S8 of issue 24 (a shared lab machine: security).
 
-    python3 bench/hostile.py [path/to/wtao] [--class=N]   # default: target/release/wtao
+    python3 bench/hostile.py [path/to/wtao] [--class=N ...]   # default: target/release/wtao
+    python3 bench/hostile.py target/release/wtao --class=S1 --class=S2   # issue 24's display, names
 
 A case is clean when wtao does what the class asks: a refusal exits 2 with one `error:` line that
 names the flag or key (and no panic); an output case leaves links, devices and the previous report
@@ -12,7 +14,7 @@ import json, os, shutil, signal, stat, subprocess, sys, tempfile, time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ARGS = [a for a in sys.argv[1:] if not a.startswith("--class=")]
-ONLY = {int(a.split("=")[1]) for a in sys.argv[1:] if a.startswith("--class=")}
+ONLY = {a.split("=")[1] for a in sys.argv[1:] if a.startswith("--class=")}
 WTAO = os.path.abspath(ARGS[0]) if ARGS else os.path.join(ROOT, "target/release/wtao")
 SMALL = os.path.join(ROOT, "crates/wtao-cli/tests/data/small.toml")
 TMP = tempfile.mkdtemp(prefix="wtao-hostile-")
@@ -398,12 +400,454 @@ def _():
     return refused(run("run", "--design", f"{TMP}/none.fits", *LIVE), "none.fits")
 
 
+# ---------- issue 24: a shared lab machine (classes S1-S8) ----------
+import socket
+
+
+def design_path():
+    design_file()
+    return os.path.join(TMP, "small-design.fits")
+
+
+class Live:
+    """`wtao run` on streams of its own folder (MILK_SHM_DIR), with a WFS stream written once by
+    `wtao bench camera`; optionally `wtao display` on it. Killed on exit."""
+
+    def __init__(self, name, display=False):
+        self.d = fresh(name)
+        self.env = dict(os.environ, MILK_SHM_DIR=self.d)
+        self.procs = []
+        self.name = "hl"
+        self.url = None
+        try:
+            self.start(display)
+        except BaseException:
+            self.__exit__()
+            raise
+
+    def start(self, display):
+        self.spawn("run", "--design", design_path(), "--wfs", "w", "--tweeter", "t", "--woofer", "x",
+                   "--name", self.name, "--wait", "semaphore")
+        self.wait_for(f"{self.d}/{self.name}.ctl.sock")
+        subprocess.run([WTAO, "bench", "camera", "--wfs", "w", "--design", design_path(), "--rate", "100",
+                        "--frames", "2"], env=self.env, cwd=TMP, capture_output=True, timeout=60)
+        if display:
+            p = self.spawn("display", "--design", design_path(), "--wfs", "w", "--tweeter", "t", "--woofer",
+                           "x", "--name", self.name, stdout=subprocess.PIPE)
+            line = p.stdout.readline().decode()
+            self.url = line.split("wtao display: ", 1)[1].strip()
+            self.port = int(self.url.split(":")[2].split("/")[0])
+            self.token = self.url.split("token=", 1)[1] if "token=" in self.url else ""
+
+    def spawn(self, *args, stdout=subprocess.DEVNULL):
+        p = subprocess.Popen([WTAO, *args], env=self.env, cwd=TMP, stdout=stdout, stderr=subprocess.DEVNULL)
+        self.procs.append(p)
+        return p
+
+    def wait_for(self, path, seconds=60):
+        end = time.time() + seconds
+        while not os.path.exists(path):
+            if time.time() > end:
+                raise RuntimeError(f"{path} never appeared")
+            time.sleep(0.05)
+
+    def ctl(self, *args, timeout=30):
+        p = subprocess.run([WTAO, "ctl", "--name", self.name, *args, "--json"], env=self.env, cwd=TMP,
+                           capture_output=True, text=True, timeout=timeout)
+        return json.loads(p.stdout) if p.stdout.strip() else {"ok": False, "message": p.stderr}
+
+    def closed(self):
+        return self.ctl("status")["status"]["closed"]
+
+    def http(self, head, body=""):
+        s = socket.create_connection(("127.0.0.1", self.port), timeout=30)
+        s.sendall((head + f"Content-Length: {len(body)}\r\nConnection: close\r\n\r\n"
+                   + body).encode())
+        reply = b""
+        while True:
+            b = s.recv(65536)
+            if not b:
+                break
+            reply += b
+        s.close()
+        text = reply.decode(errors="replace")
+        return int(text[9:12]), text
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        for p in reversed(self.procs):
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        return False
+
+
+def attack_stays_closed(head, body):
+    with Live("disp", display=True) as l:
+        host = f"127.0.0.1:{l.port}"
+        code, text = l.http(head.format(host=host, port=l.port, token=l.token), body)
+        return code >= 400 and '"ok":true' not in text and l.closed()
+
+
+# S1. The display acts only for its own page, with the run's secret and a confirmation.
+@case("S1", "a cross-origin text/plain POST does not open the loop")
+def _():
+    return attack_stays_closed("POST /api/ctl HTTP/1.1\r\nHost: {host}\r\nOrigin: http://evil.example\r\n"
+                               "Content-Type: text/plain\r\n", '{"cmd":"open"}')
+
+@case("S1", "a cross-origin form POST does not open the loop")
+def _():
+    return attack_stays_closed("POST /api/ctl HTTP/1.1\r\nHost: {host}\r\nOrigin: http://evil.example\r\n"
+                               "Content-Type: application/x-www-form-urlencoded\r\n", 'cmd=open')
+
+@case("S1", "a JSON POST without the run's secret does not open the loop")
+def _():
+    return attack_stays_closed("POST /api/ctl HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n",
+                               '{"cmd":"open"}')
+
+@case("S1", "DNS rebinding: a POST naming a foreign Host does not open the loop")
+def _():
+    return attack_stays_closed("POST /api/ctl HTTP/1.1\r\nHost: evil.example:{port}\r\nX-Wtao-Token: {token}\r\n"
+                               "Content-Type: application/json\r\n", '{"cmd":"open"}')
+
+@case("S1", "a POST with the secret but no server-side confirmation does not open the loop")
+def _():
+    with Live("disp", display=True) as l:
+        head = (f"POST /api/ctl HTTP/1.1\r\nHost: 127.0.0.1:{l.port}\r\nX-Wtao-Token: {l.token}\r\n"
+                "Content-Type: application/json\r\n")
+        code, text = l.http(head, '{"cmd":"open"}')
+        return '"ok":true' not in text and l.closed()
+
+@case("S1", "DNS rebinding: GET /api/info and / for a foreign Host are refused")
+def _():
+    with Live("disp", display=True) as l:
+        a = l.http(f"GET /api/info HTTP/1.1\r\nHost: evil.example:{l.port}\r\nX-Wtao-Token: {l.token}\r\n")[0]
+        b = l.http(f"GET / HTTP/1.1\r\nHost: evil.example:{l.port}\r\n")[0]
+        return a >= 400 and b >= 400
+
+@case("S1", "no CORS: a preflight gets no Access-Control-Allow header")
+def _():
+    with Live("disp", display=True) as l:
+        code, text = l.http(f"OPTIONS /api/ctl HTTP/1.1\r\nHost: 127.0.0.1:{l.port}\r\nOrigin: http://evil.example\r\n"
+                            "Access-Control-Request-Method: POST\r\n")
+        return "access-control-allow" not in text.lower()
+
+@case("S1", "the printed URL carries a per-run secret of 128 bits or more")
+def _():
+    with Live("disp", display=True) as l:
+        return len(l.token) >= 32
+
+
+# S2. Stream and loop names stay inside the stream folder; links are not followed to create.
+def live_args(**names):
+    a = {"wfs": "hw", "tweeter": "ht", "woofer": "hx", "name": "hn"}
+    a.update(names)
+    return ["--design", design_path()] + [x for k, v in a.items() for x in (f"--{k}", v)] + [
+        "--frames", "1", "--timeout-ms", "10"]
+
+def in_shm(name):
+    d = fresh(name)
+    return d, dict(os.environ, MILK_SHM_DIR=d)
+
+@case("S2", "run --name ../x is refused naming --name")
+def _():
+    d, env = in_shm("n1")
+    return refused(run("run", *live_args(name="../x"), env=env, timeout=10), "--name")
+
+@case("S2", "run --wfs '' is refused naming --wfs")
+def _():
+    d, env = in_shm("n2")
+    return refused(run("run", *live_args(wfs=""), env=env, timeout=10), "--wfs")
+
+@case("S2", "run --tweeter a/b is refused naming --tweeter")
+def _():
+    d, env = in_shm("n3")
+    return refused(run("run", *live_args(tweeter="a/b"), env=env, timeout=10), "--tweeter")
+
+@case("S2", "run --woofer of 300 characters is refused naming --woofer")
+def _():
+    d, env = in_shm("n4")
+    return refused(run("run", *live_args(woofer="x" * 300), env=env, timeout=10), "--woofer")
+
+@case("S2", "ctl --name ../x is refused naming --name")
+def _():
+    d, env = in_shm("n5")
+    return refused(run("ctl", "--name", "../x", "status", env=env, timeout=10), "--name")
+
+@case("S2", "display --wfs ../w is refused naming --wfs")
+def _():
+    d, env = in_shm("n6")
+    return refused(run("display", "--design", design_path(), "--wfs", "../w", "--tweeter", "t", "--woofer", "x",
+                       env=env, timeout=10), "--wfs")
+
+@case("S2", "simulate --live --woofer x/../y is refused naming --woofer")
+def _():
+    d, env = in_shm("n7")
+    return refused(run("simulate", "--config", SMALL, "--frames", "5", "--live", "--wfs", "w", "--tweeter", "t",
+                       "--woofer", "x/../y", "--out", f"{d}/r", env=env, timeout=10), "--woofer")
+
+@case("S2", "a dangling link at a mirror stream's name creates nothing where it points")
+def _():
+    d, env = in_shm("n8")
+    far = fresh("n8-far")
+    os.symlink(f"{far}/planted.im.shm", f"{d}/ht.im.shm")
+    run("run", *live_args(), env=env, timeout=10)
+    return not os.path.exists(f"{far}/planted.im.shm")
+
+@case("S2", "a link at a mirror stream's name to another file leaves that file as it was")
+def _():
+    d, env = in_shm("n9")
+    victim = os.path.join(fresh("n9-far"), "victim.txt")
+    open(victim, "w").write("keep")
+    os.symlink(victim, f"{d}/hx.im.shm")
+    r = run("run", *live_args(), env=env, timeout=10)
+    return open(victim).read() == "keep" and r[0] == 2
+
+@case("S2", "mirror streams are created not world-writable")
+def _():
+    d, env = in_shm("n10")
+    p = subprocess.Popen([WTAO, "run", *live_args()[:-4]], env=env, cwd=TMP, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    try:
+        end = time.time() + 60
+        while not os.path.exists(f"{d}/hx.im.shm") and time.time() < end:
+            time.sleep(0.05)
+        time.sleep(0.2)
+        return all(os.stat(f"{d}/{n}.im.shm").st_mode & 0o002 == 0 for n in ("ht", "hx"))
+    finally:
+        p.terminate()
+        p.wait(timeout=20)
+
+
+# S3. Temporary files: exclusive, never through a planted link; stale ones cleaned.
+def next_pids(n=400):
+    last = int(open("/proc/sys/kernel/ns_last_pid").read())
+    return range(last + 1, last + 1 + n)
+
+def dead_pid():
+    p = subprocess.Popen(["true"])
+    p.wait()
+    return p.pid
+
+@case("S3", "links planted at the predictable .tmp-PID-NAME beside an output are not followed")
+def _():
+    d = fresh("t1")
+    victim = f"{d}/victim.txt"
+    open(victim, "w").write("keep")
+    for pid in next_pids():
+        os.symlink(victim, f"{d}/.tmp-{pid}-out.csv")
+    rc, _, _ = run(*STEP, "--csv", f"{d}/out.csv")
+    return rc == 0 and open(victim).read() == "keep"
+
+@case("S3", "links planted at a device output's temporary name are not followed")
+def _():
+    d = fresh("t2")
+    victim = f"{d}/victim.txt"
+    open(victim, "w").write("keep")
+    h = 0xcbf29ce484222325
+    for b in b"/dev/null":
+        h = ((h ^ b) * 0x100000001b3) & 0xFFFFFFFFFFFFFFFF
+    for pid in next_pids():
+        os.symlink(victim, f"{d}/.wtao-{pid}-{h:016x}-null")
+    rc, _, _ = run(*STEP, "--csv", "/dev/null", env=dict(os.environ, TMPDIR=d))
+    return rc == 0 and open(victim).read() == "keep"
+
+@case("S3", "a temporary left by a killed run is removed by the next write")
+def _():
+    d = fresh("t3")
+    stale = f"{d}/.tmp-{dead_pid()}-out.csv"
+    open(stale, "w").write("half")
+    rc, _, _ = run(*STEP, "--csv", f"{d}/out.csv")
+    return rc == 0 and not os.path.exists(stale)
+
+@case("S3", "a temporary of a live process is left alone")
+def _():
+    d = fresh("t4")
+    live = f"{d}/.tmp-{os.getpid()}-out.csv"
+    open(live, "w").write("mine")
+    rc, _, _ = run(*STEP, "--csv", f"{d}/out.csv")
+    return rc == 0 and os.path.exists(live)
+
+@case("S3", "a stale AOT spool of a killed run is removed by the next one")
+def _():
+    d = fresh("t5")
+    stale = f"{d}/.tmp-{dead_pid()}-run.aot.fits.spool"
+    open(stale, "w").write("x" * 1000)
+    rc, _, _ = run("simulate", "--config", SMALL, "--frames", "30", "--threads", "1", "--out", f"{d}/r",
+                   "--aot", f"{d}/run.aot.fits", timeout=300)
+    return rc == 0 and not os.path.exists(stale)
+
+
+# S4. An output is never the same file as an input or another output of the command.
+@case("S4", "design --out onto its own --config is refused, the config kept")
+def _():
+    d = fresh("s1")
+    shutil.copy(SMALL, f"{d}/c.toml")
+    before = open(f"{d}/c.toml").read()
+    return refused(run("design", "--config", f"{d}/c.toml", "--out", f"{d}/c.toml"), "--out") and \
+        open(f"{d}/c.toml").read() == before
+
+@case("S4", "design --out onto a hard link of its --config is refused")
+def _():
+    d = fresh("s2")
+    shutil.copy(SMALL, f"{d}/c.toml")
+    os.link(f"{d}/c.toml", f"{d}/h.fits")
+    return refused(run("design", "--config", f"{d}/c.toml", "--out", f"{d}/h.fits"), "--out")
+
+@case("S4", "design --out through a symlink to its --config is refused")
+def _():
+    d = fresh("s3")
+    shutil.copy(SMALL, f"{d}/c.toml")
+    os.symlink("c.toml", f"{d}/l.fits")
+    return refused(run("design", "--config", f"{d}/c.toml", "--out", f"{d}/l.fits"), "--out")
+
+@case("S4", "run --telemetry onto its --design is refused before any work")
+def _():
+    d, env = in_shm("s4")
+    shutil.copy(design_path(), f"{d}/d.fits")
+    args = live_args()
+    args[1] = f"{d}/d.fits"
+    return refused(run("run", *args, "--telemetry", f"{d}/./d.fits", env=env, timeout=20), "--telemetry")
+
+@case("S4", "identify --out onto its telemetry is refused")
+def _():
+    d = fresh("s5")
+    run("simulate", "--config", SMALL, "--frames", "50", "--threads", "1", "--out", f"{d}/r", timeout=300)
+    t = f"{d}/r/telemetry.fits"
+    before = open(t, "rb").read()
+    r = run("identify", t, "--config", SMALL, "--apply", design_path(), "--out", t, timeout=300)
+    return refused(r, "--out") and open(t, "rb").read() == before
+
+@case("S4", "simulate --aot onto the report's telemetry.fits is refused")
+def _():
+    d = fresh("s6")
+    return refused(run("simulate", "--config", SMALL, "--frames", "20", "--out", f"{d}/r", "--aot",
+                       f"{d}/r/telemetry.fits", timeout=120), "--aot")
+
+@case("S4", "simulate --aot onto the report's summary.json is refused")
+def _():
+    d = fresh("s7")
+    return refused(run("simulate", "--config", SMALL, "--frames", "20", "--out", f"{d}/r", "--aot",
+                       f"{d}/r/summary.json", timeout=120), "--aot")
+
+@case("S4", "step-response --plot onto its own --csv is refused")
+def _():
+    d = fresh("s8")
+    return refused(run(*STEP, "--csv", f"{d}/a.png", "--plot", f"{d}/a.png"), "--plot")
+
+
+# S6. The ctl socket: no client delays status or stop; sizes and counts bounded.
+def sock(l):
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.connect(f"{l.d}/{l.name}.ctl.sock")
+    return s
+
+def timed_status(l):
+    t = time.time()
+    ok = l.ctl("status", timeout=30).get("ok")
+    return ok, time.time() - t
+
+@case("S6", "status is answered within 1 s while 5 idle clients are connected")
+def _():
+    with Live("c1") as l:
+        idle = [sock(l) for _ in range(5)]
+        time.sleep(0.1)
+        ok, dt = timed_status(l)
+        for s in idle:
+            s.close()
+        return ok and dt < 1.0
+
+@case("S6", "stop is answered within 1 s while a client dribbles a byte every 0.3 s")
+def _():
+    with Live("c2") as l:
+        s = sock(l)
+        import threading
+        def dribble():
+            try:
+                for _ in range(40):
+                    s.send(b" ")
+                    time.sleep(0.3)
+            except OSError:
+                pass
+        threading.Thread(target=dribble, daemon=True).start()
+        time.sleep(0.5)
+        t = time.time()
+        ok = l.ctl("stop", timeout=30).get("ok")
+        return ok and time.time() - t < 1.0
+
+@case("S6", "a 64 MB request line is cut off and the loop answers status after it")
+def _():
+    with Live("c3") as l:
+        s = sock(l)
+        try:
+            s.settimeout(10)
+            for _ in range(64):
+                s.sendall(b"x" * (1 << 20))
+        except OSError:
+            pass
+        s.close()
+        ok, dt = timed_status(l)
+        return ok and dt < 1.0
+
+@case("S6", "a reference of 10^12 frames is refused and the loop stays responsive")
+def _():
+    with Live("c4") as l:
+        l.ctl("open")
+        s = sock(l)
+        s.settimeout(10)
+        s.sendall(b'{"cmd":"reference","frames":1000000000000}\n')
+        try:
+            reply = json.loads(s.makefile().readline())
+        except (OSError, ValueError):
+            reply = {"ok": True}
+        ok, dt = timed_status(l)
+        return reply.get("ok") is False and ok and dt < 1.0
+
+@case("S6", "closing the loop during a long reference recording is not frozen")
+def _():
+    with Live("c5") as l:
+        l.ctl("open")
+        s = sock(l)
+        s.sendall(b'{"cmd":"reference","frames":100000}\n')
+        time.sleep(0.3)
+        closed = l.ctl("close", timeout=10).get("ok")
+        st = l.ctl("status")["status"]
+        return closed and st["closed"]
+
+@case("S6", "wtao ctl does not buffer a 256 MB reply without end")
+def _():
+    d, env = in_shm("c6")
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    srv.bind(f"{d}/fake.ctl.sock")
+    srv.listen(1)
+    import threading
+    def serve():
+        c, _ = srv.accept()
+        try:
+            c.recv(4096)
+            for _ in range(256):
+                c.sendall(b"x" * (1 << 20))
+        except OSError:
+            pass
+        c.close()
+    threading.Thread(target=serve, daemon=True).start()
+    p = subprocess.Popen([WTAO, "ctl", "--name", "fake", "status"], env=env, cwd=TMP,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(p.pid, 0)
+    srv.close()
+    return os.waitstatus_to_exitcode(status) != 0 and usage.ru_maxrss < 64 * 1024
+
+
 def main():
     if not os.path.exists(WTAO):
         sys.exit(f"no wtao binary at {WTAO}: build it with cargo build --release -p wtao-cli")
     tally = {}
     for cls, name, f in CASES:
-        if ONLY and cls not in ONLY:
+        if ONLY and str(cls) not in ONLY:
             continue
         try:
             ok = f()
@@ -418,8 +862,8 @@ def main():
         t[1] += bool(ok)
         print(f"  {'clean' if ok else 'NOT  '} {cls}  {name}", flush=True)
     print("\nclass  cases  clean")
-    for cls in sorted(tally):
-        print(f"  {cls}     {tally[cls][0]:>3}    {tally[cls][1]:>3}")
+    for cls in sorted(tally, key=str):
+        print(f"  {cls!s:<4}   {tally[cls][0]:>3}    {tally[cls][1]:>3}")
     shutil.rmtree(TMP, ignore_errors=True)
 
 

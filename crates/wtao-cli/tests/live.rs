@@ -471,3 +471,86 @@ fn soak_a_million_frames_with_faults() {
         "memory grew from {early} kB to {late} kB"
     );
 }
+
+/// Issue 24, class 6: idle, slow and huge clients of the ctl socket delay no one; a huge count
+/// and a huge line are refused; the loop stops promptly with them still connected.
+#[test]
+fn ctl_answers_status_and_stop_while_idle_slow_and_huge_clients_are_connected() {
+    use std::io::{BufRead, BufReader, Write};
+    use std::os::unix::net::UnixStream;
+    let dir = tempfile::tempdir().unwrap();
+    let l = Loop::start(dir.path(), &[]);
+    let sock = dir.path().join("wtao.ctl.sock");
+    let idle: Vec<UnixStream> = (0..5)
+        .map(|_| UnixStream::connect(&sock).unwrap())
+        .collect();
+    let mut slow = UnixStream::connect(&sock).unwrap();
+    let dribble = std::thread::spawn(move || {
+        for _ in 0..20 {
+            if slow.write_all(b" ").is_err() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(300));
+        }
+    });
+    let mut huge = UnixStream::connect(&sock).unwrap();
+    let flood = std::thread::spawn(move || {
+        let chunk = vec![b'x'; 1 << 20];
+        for _ in 0..64 {
+            if huge.write_all(&chunk).is_err() {
+                break;
+            }
+        }
+        let mut reply = String::new();
+        let _ = BufReader::new(&huge).read_line(&mut reply);
+        reply
+    });
+    std::thread::sleep(Duration::from_millis(200));
+    // Generous bounds for a loaded 2-core machine (the rule is 1 s; a `wtao ctl` process starts
+    // in each).
+    let t = Instant::now();
+    assert_eq!(l.status()["closed"], true);
+    assert!(t.elapsed() < Duration::from_secs(3), "{:?}", t.elapsed());
+    let reply = flood.join().unwrap();
+    assert!(
+        reply.is_empty() || reply.contains("at most 4096"),
+        "{reply}"
+    );
+    // A reference of 10^12 frames is refused at once.
+    let mut c = UnixStream::connect(&sock).unwrap();
+    c.write_all(b"{\"cmd\":\"reference\",\"frames\":1000000000000}\n")
+        .unwrap();
+    let mut reply = String::new();
+    BufReader::new(&c).read_line(&mut reply).unwrap();
+    assert!(
+        reply.contains("\"ok\":false") && reply.contains("must be 1 to 100000"),
+        "{reply}"
+    );
+    let t = Instant::now();
+    l.stop();
+    assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
+    drop(idle);
+    dribble.join().unwrap();
+}
+
+/// Issue 24, class 6: closing the loop during a long reference recording cancels it, so a loop
+/// that says it is closed steps again.
+#[test]
+fn closing_during_a_reference_recording_cancels_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let l = Loop::start(dir.path(), &[]);
+    assert!(l.ctl(&["open"]).status.success());
+    let recorder = wtao_in(dir.path())
+        .args(["ctl", "reference", "--frames", "100000"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(l.ctl(&["close"]).status.success());
+    let o = recorder.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("cancelled"), "{}", stderr(&o));
+    assert_eq!(l.status()["closed"], true);
+    l.stop();
+}

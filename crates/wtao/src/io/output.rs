@@ -291,8 +291,8 @@ fn remove_stale_temps(dir: &Path, name: &str) {
 /// Whether no process `pid` exists.
 fn process_gone(pid: libc::pid_t) -> bool {
     // SAFETY: signal 0 only asks whether the process exists.
-    unsafe { libc::kill(pid, 0) == -1 }
-        && io::Error::last_os_error().raw_os_error() == Some(libc::ESRCH)
+    let failed = unsafe { libc::kill(pid, 0) } == -1;
+    failed && io::Error::last_os_error().raw_os_error() == Some(libc::ESRCH)
 }
 
 fn parent_dir(path: &Path) -> &Path {

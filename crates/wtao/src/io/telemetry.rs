@@ -675,7 +675,8 @@ impl TelemetrySink for FitsSink {
         let Some(w) = self.out.take() else {
             return Ok(());
         };
-        let result = (|| {
+        let tmp = self.tmp.take();
+        (|| {
             let mut file = w.into_inner().map_err(|e| self.io(e.into_error()))?;
             let data = self.rows * (FITS_ROW_HEAD + 4 * self.layout.values()) as u64;
             let pad = (2880 - data % 2880) % 2880;
@@ -686,12 +687,9 @@ impl TelemetrySink for FitsSink {
                 .and_then(|_| file.write_all(&header))
                 .and_then(|_| file.sync_all())
                 .map_err(|e| self.io(e))?;
-            self.tmp.take().map_or(Ok(()), crate::io::output::Temp::commit)
-        })();
-        if result.is_err() {
-            self.tmp = None;
-        }
-        result
+            // Dropped unless committed: a failed finish leaves no temporary file.
+            tmp.map_or(Ok(()), crate::io::output::Temp::commit)
+        })()
     }
 }
 

@@ -446,3 +446,57 @@ fn ask(action: Action, to_loop: &Sender<Message>, patience: Duration) -> Reply {
     rx.recv_timeout(wait)
         .unwrap_or_else(|_| Reply::refused("the loop did not answer"))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn requests_are_bounded_in_size_and_counts() {
+        assert_eq!(parse_request(b"{\"cmd\":\"stop\"}\n"), Ok(Request::Stop));
+        let e = parse_request(&[b' '; MAX_LINE + 1]).unwrap_err();
+        assert!(e.contains("at most 4096"), "{e}");
+        for frames in [0u64, MAX_REFERENCE_FRAMES as u64 + 1, 1_000_000_000_000] {
+            let line = format!("{{\"cmd\":\"reference\",\"frames\":{frames}}}");
+            let e = parse_request(line.as_bytes()).unwrap_err();
+            assert!(e.contains("must be 1 to 100000"), "{frames}: {e}");
+        }
+        assert!(parse_request(b"{\"cmd\":\"gain\",\"tweeter\":1e999}").is_err());
+        assert!(parse_request(b"\xff\xfe").is_err());
+    }
+
+    #[test]
+    fn the_client_buffers_a_bounded_reply() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("fake.ctl.sock");
+        let listener = UnixListener::bind(&path).unwrap();
+        let server = std::thread::spawn(move || {
+            let (mut c, _) = listener.accept().unwrap();
+            let mut line = String::new();
+            BufReader::new(&c).read_line(&mut line).unwrap();
+            // Far more than a reply, without a newline, until the client hangs up.
+            let chunk = vec![b'x'; 1 << 16];
+            for _ in 0..256 {
+                if c.write_all(&chunk).is_err() {
+                    break;
+                }
+            }
+        });
+        let e = send(&path, &Request::Status, Duration::from_secs(30))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("longer than"), "{e}");
+        server.join().unwrap();
+    }
+
+    #[test]
+    fn a_slow_client_is_cut_off_at_the_deadline() {
+        let (a, mut b) = UnixStream::pair().unwrap();
+        b.write_all(b"{\"cmd\":").unwrap();
+        let t = Instant::now();
+        assert_eq!(read_line(&a), None);
+        assert!(t.elapsed() < REQUEST_DEADLINE * 10);
+        b.write_all(b"\"stop\"}\nrest").unwrap();
+        assert_eq!(read_line(&a).as_deref(), Some(&b"\"stop\"}\n"[..]));
+    }
+}
