@@ -382,3 +382,163 @@ fn a_designs_own_influence_cube_reads_back_as_a_measured_influence() {
         "the measured cube gives the model's H_t"
     );
 }
+
+// ---------- issue 24: a shared lab machine ----------
+
+/// Issue 24, class 2: every stream and loop name flag refuses a name that would leave the stream
+/// folder (or wait forever), exit 2 naming the flag, and nothing is made outside the folder.
+#[test]
+fn stream_and_loop_names_that_leave_the_stream_folder_are_refused_naming_the_flag() {
+    let root = tempfile::tempdir().unwrap();
+    let shm = root.path().join("shm");
+    std::fs::create_dir(&shm).unwrap();
+    let long = "x".repeat(300);
+    let live = |wfs: &str, tweeter: &str, woofer: &str, name: &str| {
+        let mut v = vec!["run", "--design", "none.fits", "--wfs", wfs, "--tweeter", tweeter];
+        v.extend(["--woofer", woofer, "--name", name, "--frames", "1"]);
+        v.into_iter().map(String::from).collect::<Vec<_>>()
+    };
+    let cases: Vec<(Vec<String>, &str)> = vec![
+        (live("w", "t", "x", "../x"), "--name"),
+        (live("", "t", "x", "n"), "--wfs"),
+        (live("w", "a/b", "x", "n"), "--tweeter"),
+        (live("w", "t", &long, "n"), "--woofer"),
+        (live("w", "t", "x", "a..b"), "--name"),
+        (
+            ["ctl", "--name", "../x", "status"].map(String::from).to_vec(),
+            "--name",
+        ),
+        (
+            [
+                "display", "--design", "d.fits", "--wfs", "..", "--tweeter", "t", "--woofer", "x",
+            ]
+            .map(String::from)
+            .to_vec(),
+            "--wfs",
+        ),
+        (
+            [
+                "simulate", "--live", "--wfs", "w", "--tweeter", "/etc/t", "--woofer", "x",
+            ]
+            .map(String::from)
+            .to_vec(),
+            "--tweeter",
+        ),
+        (
+            ["bench", "camera", "--wfs", ".w", "--design", "d.fits", "--rate", "10"]
+                .map(String::from)
+                .to_vec(),
+            "--wfs",
+        ),
+    ];
+    for (args, flag) in cases {
+        let o = wtao_in(&shm).args(&args).output().unwrap();
+        assert_refused(&o, &[flag]);
+    }
+    let outside: Vec<_> = std::fs::read_dir(root.path()).unwrap().flatten().collect();
+    assert_eq!(outside.len(), 1, "{outside:?}");
+}
+
+/// The PIDs the next processes will likely get.
+fn next_pids(n: u32) -> std::ops::Range<u32> {
+    let last: u32 = std::fs::read_to_string("/proc/sys/kernel/ns_last_pid")
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap();
+    last + 1..last + 1 + n
+}
+
+/// Issue 24, class 3: links planted at the temporary names earlier versions used (`.tmp-PID-NAME`
+/// beside the output) are never followed; a killed run's temporaries are removed, a live one's
+/// kept.
+#[test]
+fn temporaries_never_follow_planted_links_and_stale_ones_are_removed() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let victim = d.join("victim.txt");
+    std::fs::write(&victim, "keep").unwrap();
+    for pid in next_pids(300) {
+        std::os::unix::fs::symlink(&victim, d.join(format!(".tmp-{pid}-out.csv"))).unwrap();
+    }
+    let dead = {
+        let mut c = std::process::Command::new("true").spawn().unwrap();
+        c.wait().unwrap();
+        c.id()
+    };
+    let stale = d.join(format!(".tmp-{dead}-out.csv"));
+    let _ = std::fs::remove_file(&stale);
+    std::fs::write(&stale, "half").unwrap();
+    let alive = d.join(format!(".tmp-{}-out.csv", std::process::id()));
+    let _ = std::fs::remove_file(&alive);
+    std::fs::write(&alive, "mine").unwrap();
+    let o = wtao(&[&STEP[..], &["--csv", p(&d.join("out.csv"))]].concat());
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(std::fs::read_to_string(&victim).unwrap(), "keep");
+    assert!(!stale.exists(), "a killed run's temporary stayed");
+    assert!(alive.exists(), "a live process's temporary was removed");
+    let leftovers = std::fs::read_dir(d)
+        .unwrap()
+        .flatten()
+        .filter(|e| {
+            let n = e.file_name().to_string_lossy().into_owned();
+            n.starts_with(".tmp-") && !e.file_type().unwrap().is_symlink() && e.path() != alive
+        })
+        .count();
+    assert_eq!(leftovers, 0);
+}
+
+/// Issue 24, class 4: an output that is an input of the same command, or another of its
+/// outputs, by name, hard link or symbolic link, is refused before any work.
+#[test]
+fn outputs_that_are_inputs_or_other_outputs_are_refused_before_any_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let cfg = d.join("c.toml");
+    std::fs::copy(small(), &cfg).unwrap();
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let hard = d.join("hard.fits");
+    std::fs::hard_link(&cfg, &hard).unwrap();
+    let soft = d.join("soft.fits");
+    std::os::unix::fs::symlink("c.toml", &soft).unwrap();
+    for out in [&cfg, &hard, &soft] {
+        let o = wtao(&["design", "--config", p(&cfg), "--out", p(out)]);
+        assert_refused(&o, &["--out", "--config"]);
+    }
+    assert_eq!(std::fs::read_to_string(&cfg).unwrap(), text);
+    let png = d.join("a.png");
+    assert_refused(
+        &wtao(&[&STEP[..], &["--csv", p(&png), "--plot", p(&png)]].concat()),
+        &["--plot", "--csv"],
+    );
+    let report = d.join("r");
+    for name in ["telemetry.fits", "summary.json"] {
+        let aot = report.join(".").join(name);
+        let o = wtao(&[
+            "simulate", "--config", p(&cfg), "--frames", "5", "--out", p(&report), "--aot",
+            p(&aot),
+        ]);
+        assert_refused(&o, &["--aot", name]);
+        assert!(!report.exists());
+    }
+    // run's telemetry onto its design, identify's tuned design onto its telemetry: refused
+    // before either file is read.
+    let o = wtao_in(d)
+        .args(["run", "--design", p(&hard), "--wfs", "w", "--tweeter", "t"])
+        .args(["--woofer", "x", "--telemetry", p(&cfg)])
+        .output()
+        .unwrap();
+    assert_refused(&o, &["--telemetry", "--design"]);
+    let o = wtao(&[
+        "identify",
+        p(&soft),
+        "--config",
+        p(&cfg),
+        "--apply",
+        p(&hard),
+        "--out",
+        p(&cfg),
+    ]);
+    assert_refused(&o, &["--out"]);
+    assert_eq!(std::fs::read_to_string(&cfg).unwrap(), text);
+}

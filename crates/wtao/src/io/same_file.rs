@@ -29,40 +29,41 @@ fn place(path: &Path) -> PathBuf {
     } else {
         std::env::current_dir().unwrap_or_default().join(path)
     };
-    let mut base = absolute.clone();
-    let mut rest = Vec::new();
-    let real = loop {
-        if let Ok(r) = fs::canonicalize(&base) {
-            break r;
-        }
-        match (base.file_name().map(|n| n.to_os_string()), base.parent()) {
-            (Some(name), Some(parent)) => {
-                rest.push(name);
-                base = parent.to_path_buf();
-            }
-            _ => break base,
-        }
-    };
-    let mut out = real;
-    for c in rest.iter().rev() {
-        match Path::new(c).components().next() {
-            Some(Component::ParentDir) => {
+    let parts: Vec<Component> = absolute.components().collect();
+    let (mut out, rest) = (1..=parts.len())
+        .rev()
+        .find_map(|k| {
+            let prefix: PathBuf = parts[..k].iter().collect();
+            fs::canonicalize(prefix).ok().map(|r| (r, &parts[k..]))
+        })
+        .unwrap_or_else(|| (PathBuf::from("/"), &parts[..]));
+    for c in rest {
+        match c {
+            Component::ParentDir => {
                 out.pop();
             }
-            Some(Component::CurDir) | None => {}
-            _ => out.push(c),
+            Component::Normal(name) => out.push(name),
+            _ => {}
         }
     }
     out
 }
 
-/// The identity of `path`, or `None` for a device or FIFO (written through, never replaced).
+/// The identity of `path`, or `None` for a device or FIFO (written through, never replaced). A
+/// path the kernel cannot resolve (`new/../x`) is resolved by [`place`] first.
 fn identity(path: &Path) -> Option<Identity> {
-    match fs::metadata(path) {
-        Ok(m) if m.is_file() || m.is_dir() => Some(Identity::Inode(m.dev(), m.ino())),
-        Ok(_) => None,
-        Err(_) => Some(Identity::Place(place(path))),
-    }
+    let resolved;
+    let meta = match fs::metadata(path) {
+        Ok(m) => m,
+        Err(_) => {
+            resolved = place(path);
+            match fs::metadata(&resolved) {
+                Ok(m) => m,
+                Err(_) => return Some(Identity::Place(resolved)),
+            }
+        }
+    };
+    (meta.is_file() || meta.is_dir()).then(|| Identity::Inode(meta.dev(), meta.ino()))
 }
 
 /// Refuses, before any work, an output of `outputs` that is the same file as an input of

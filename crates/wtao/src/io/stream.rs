@@ -1285,7 +1285,7 @@ mod tests {
         let e = Stream::open_or_create(dir.path(), "dm", &[4], Datatype::F32).unwrap_err();
         assert!(e.to_string().contains("stream dm"), "{e}");
         let e = Stream::create(dir.path(), "dm", &[4], Datatype::F32).unwrap_err();
-        assert!(e.to_string().contains("not an ImageStreamIO stream"), "{e}");
+        assert!(e.to_string().contains("is a symbolic link to a file"), "{e}");
         assert_eq!(std::fs::read_to_string(&victim).unwrap(), "keep");
         let s = Stream::create(dir.path(), "fresh", &[4], Datatype::F32).unwrap();
         let mode = std::fs::metadata(s.path()).unwrap().permissions().mode();
