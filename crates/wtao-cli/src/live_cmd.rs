@@ -238,7 +238,7 @@ fn status_text(s: &Status) -> String {
     let l = &s.latency;
     let g = &s.gains;
     format!(
-        "loop {}{}: {} frames, {} missed, {} rejected, {} repeated, {} time-outs; clipped actuator-frames: \
+        "loop {}{}: {} frames, {} missed, {} rejected ({} more left out of a reference), {} repeated, {} time-outs; clipped actuator-frames: \
          tweeter {}, woofer {}\n\
          gains: g_t {}, g_w {}, leaks γ_t {}, γ_w {}, α {}; reference slopes {}\n\
          latency (WFS write to both mirror writes): p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs, \
@@ -251,6 +251,7 @@ fn status_text(s: &Status) -> String {
         s.frames,
         s.missed,
         s.rejected,
+        s.reference_rejected,
         s.repeated,
         s.timeouts,
         s.tweeter_clipped,

@@ -554,3 +554,73 @@ fn closing_during_a_reference_recording_cancels_it() {
     assert_eq!(l.status()["closed"], true);
     l.stop();
 }
+
+/// Issue 24, class 7: a non-finite frame during a reference recording is left out and counted,
+/// so the reference stays finite and the closed loop steps on later frames.
+#[test]
+fn a_non_finite_frame_does_not_poison_a_reference_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let l = Loop::start(dir.path(), &[]);
+    let (mut w, n) = wfs(dir.path());
+    l.wait_attached();
+    assert!(l.ctl(&["open"]).status.success());
+    let recorder = wtao_in(dir.path())
+        .args(["ctl", "reference", "--frames", "3"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let mut frame = vec![1e-7f32; n];
+    for k in 0..4 {
+        frame[0] = 1e-7 * (k + 1) as f32;
+        frame[1] = if k == 1 { f32::NAN } else { 0.0 };
+        w.write(&frame).unwrap();
+        l.wait_frames(k as u64 + 1);
+    }
+    let o = recorder.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = l.status();
+    assert_eq!(s["reference_rejected"], 1, "{s}");
+    assert_eq!(s["reference"], true, "{s}");
+    assert!(l.ctl(&["close"]).status.success());
+    frame[0] = 3e-7;
+    frame[1] = 1e-8;
+    w.write(&frame).unwrap();
+    let s = l.wait_frames(5);
+    assert_eq!(s["rejected"], 0, "a poisoned reference rejects every frame: {s}");
+    l.stop();
+}
+
+/// Issue 24, class 5: a second loop on the same mirror streams is refused, naming the first's
+/// PID; the first goes on.
+#[test]
+fn a_second_loop_on_the_same_mirrors_is_refused_naming_the_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let l = Loop::start(dir.path(), &[]);
+    let first = l.child.as_ref().unwrap().id();
+    let o = wtao_in(dir.path())
+        .args(["run", "--design"])
+        .arg(dir.path().join("design.fits"))
+        .args(["--wfs", "wfs2", "--tweeter", "dmt", "--woofer", "dmw"])
+        .args(["--name", "second", "--wait", "semaphore"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(
+        err.contains("--tweeter") && err.contains(&format!("PID {first}")),
+        "{err}"
+    );
+    assert!(!dir.path().join("second.ctl.sock").exists());
+    let o = wtao_in(dir.path())
+        .args(["run", "--design"])
+        .arg(dir.path().join("design.fits"))
+        .args(["--wfs", "w3", "--tweeter", "t3", "--woofer", "t3", "--name", "third"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--woofer"), "{}", stderr(&o));
+    assert_eq!(l.status()["closed"], true);
+    l.stop();
+}

@@ -341,6 +341,8 @@ pub struct Stream {
     cb_size: usize,
     /// The semaphore this process waits on, claimed in semReadPID.
     claimed: Option<usize>,
+    /// The file holding this process's writer lock ([`Stream::claim_writer`]).
+    writer: Option<File>,
 }
 
 // SAFETY: the mapping is owned by the stream; shared fields are accessed through atomics or by
@@ -522,6 +524,7 @@ impl Stream {
             sem: SEMAPHORES,
             cb_size: 0,
             claimed: None,
+            writer: None,
         };
         s.put_bytes(md::NAME, name.as_bytes());
         s.put(md::NAXIS, size.len() as u8);
@@ -593,6 +596,7 @@ impl Stream {
             sem: 0,
             cb_size: 0,
             claimed: None,
+            writer: None,
         };
         let version = s.c_string(md::VERSION, 32);
         if version != VERSION {
@@ -970,6 +974,44 @@ impl Stream {
         self.release();
         *self = new;
         Ok(())
+    }
+
+    /// Takes this stream as the one wtao loop writing it: an advisory POSIX write lock on its file
+    /// (`fcntl(F_SETLK)`), held while the stream is open and dropped by the kernel when the
+    /// process ends, however it ends. A stream another process holds is refused, naming its PID,
+    /// so two loops cannot drive one mirror. (Other ImageStreamIO writers take no such lock; it
+    /// keeps wtao loops apart.) `flag` names the option that gave the stream.
+    pub fn claim_writer(&mut self, flag: &str) -> Result<()> {
+        let file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(&self.path)
+            .map_err(|e| io_error(&self.path, e))?;
+        // SAFETY: flock is plain data; zero is a valid value.
+        let mut lock: libc::flock = unsafe { std::mem::zeroed() };
+        lock.l_type = libc::F_WRLCK as libc::c_short;
+        lock.l_whence = libc::SEEK_SET as libc::c_short;
+        // SAFETY: fcntl on an open descriptor with a live flock (l_len 0: the whole file).
+        if unsafe { libc::fcntl(file.as_raw_fd(), libc::F_SETLK, &lock) } == 0 {
+            self.writer = Some(file);
+            return Ok(());
+        }
+        let e = std::io::Error::last_os_error();
+        if !matches!(e.raw_os_error(), Some(libc::EACCES) | Some(libc::EAGAIN)) {
+            return Err(io_error(&self.path, e));
+        }
+        // SAFETY: as above; F_GETLK fills `lock` with the holder's lock.
+        unsafe { libc::fcntl(file.as_raw_fd(), libc::F_GETLK, &mut lock) };
+        Err(Error::invalid(
+            flag,
+            &self.name,
+            format!(
+                "stream {} is written by another process (PID {}, a wtao run?): stop it, or give \
+                 this loop other mirror streams",
+                self.path.display(),
+                lock.l_pid
+            ),
+        ))
     }
 
     fn release(&mut self) {

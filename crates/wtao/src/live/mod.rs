@@ -179,6 +179,11 @@ pub struct Status {
     /// integrated twice, mirrors held.
     #[serde(default)]
     pub repeated: u64,
+    /// Frames left out of a reference recording because a slope was NaN, infinite or absurd
+    /// (|s| > `rtc::MAX_SLOPE`): one such frame would poison the reference and so every later
+    /// frame.
+    #[serde(default)]
+    pub reference_rejected: u64,
     /// Time-outs (no frame for the time-out).
     pub timeouts: u64,
     /// Copies read again because the writer was writing.
@@ -269,10 +274,14 @@ struct Output {
 }
 
 impl Output {
-    fn open(dir: &Path, name: &str, grid: ActuatorGrid) -> Result<Output> {
+    /// Opens (or creates) the mirror stream `name` and takes it as its one writer
+    /// ([`Stream::claim_writer`]); `flag` names the option.
+    fn open(dir: &Path, name: &str, flag: &str, grid: ActuatorGrid) -> Result<Output> {
         let n = grid.side;
+        let mut stream = Stream::open_or_create(dir, name, &[n, n], Datatype::F32)?;
+        stream.claim_writer(flag)?;
         Ok(Output {
-            stream: Stream::open_or_create(dir, name, &[n, n], Datatype::F32)?,
+            stream,
             map: vec![0.0; n * n],
             grid,
         })
@@ -311,8 +320,23 @@ pub fn run(
     rt_options.precision = options.precision;
     let mut controller = RtController::from_design(design, strokes.clone(), rt_options)?;
     let shape = controller.shape();
-    let mut tweeter = Output::open(&options.dir, &options.tweeter, grid_t)?;
-    let mut woofer = Output::open(&options.dir, &options.woofer, grid_w)?;
+    // Three different streams: a loop must not read what it writes, nor drive both mirrors
+    // through one stream (and its writer lock is one per stream).
+    for (flag, name, other_flag, other) in [
+        ("--tweeter", &options.tweeter, "--wfs", &options.wfs),
+        ("--woofer", &options.woofer, "--wfs", &options.wfs),
+        ("--woofer", &options.woofer, "--tweeter", &options.tweeter),
+    ] {
+        if name == other {
+            return Err(Error::invalid(
+                flag,
+                name,
+                format!("is also the {other_flag} stream: give each its own stream"),
+            ));
+        }
+    }
+    let mut tweeter = Output::open(&options.dir, &options.tweeter, "--tweeter", grid_t)?;
+    let mut woofer = Output::open(&options.dir, &options.woofer, "--woofer", grid_w)?;
     let mut camera = match &options.input {
         Input::Slopes => None,
         Input::Pixels(c) => {
@@ -637,6 +661,14 @@ impl LoopState {
         }
         self.previous.copy_from_slice(&self.slopes);
         if let Some(r) = self.recording.as_mut() {
+            let poisoned = self
+                .slopes
+                .iter()
+                .any(|s| !s.is_finite() || s.abs() > crate::rtc::MAX_SLOPE);
+            if poisoned {
+                self.status.reference_rejected += 1;
+                return Ok(FLAG_REJECTED);
+            }
             for (acc, &s) in self.reference.iter_mut().zip(&self.slopes) {
                 *acc += s;
             }
