@@ -740,6 +740,33 @@ def _():
     return refused(run(*STEP, "--csv", f"{d}/a.png", "--plot", f"{d}/a.png"), "--plot")
 
 
+# S5. Other processes do not confuse the loop: its mirrors and its socket are its own.
+@case("S5", "a second loop on the same mirror streams is refused naming the first's PID")
+def _():
+    with Live("o1") as l:
+        r = subprocess.run([WTAO, "run", "--design", design_path(), "--wfs", "w2", "--tweeter", "t",
+                            "--woofer", "x", "--name", "other", "--wait", "semaphore"], env=l.env, cwd=TMP,
+                           capture_output=True, text=True, timeout=20)
+        return refused((r.returncode, r.stdout, r.stderr), "--tweeter", f"PID {l.procs[0].pid}") and l.closed()
+
+@case("S5", "one loop's exit leaves another loop's socket in place")
+def _():
+    with Live("o2") as l:
+        os.remove(f"{l.d}/{l.name}.ctl.sock")
+        b = l.spawn("run", "--design", design_path(), "--wfs", "w2", "--tweeter", "t2", "--woofer", "x2",
+                    "--name", l.name, "--wait", "semaphore")
+        l.wait_for(f"{l.d}/{l.name}.ctl.sock")
+        first = l.procs[0]
+        first.send_signal(signal.SIGTERM)
+        first.wait(timeout=20)
+        return os.path.exists(f"{l.d}/{l.name}.ctl.sock") and l.ctl("status").get("ok") is True
+
+@case("S5", "--woofer the same stream as --tweeter is refused")
+def _():
+    d, env = in_shm("o3")
+    return refused(run("run", *live_args(woofer="ht"), env=env, timeout=10), "--woofer")
+
+
 # S6. The ctl socket: no client delays status or stop; sizes and counts bounded.
 def sock(l):
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -836,10 +863,21 @@ def _():
         c.close()
     threading.Thread(target=serve, daemon=True).start()
     p = subprocess.Popen([WTAO, "ctl", "--name", "fake", "status"], env=env, cwd=TMP,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(p.pid, 0)
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    peak_kb, end = 0, time.time() + 60
+    while p.poll() is None and time.time() < end:
+        try:
+            hwm = [l for l in open(f"/proc/{p.pid}/status") if l.startswith("VmHWM")]
+            peak_kb = max(peak_kb, int(hwm[0].split()[1])) if hwm else peak_kb
+        except OSError:
+            pass
+        time.sleep(0.01)
+    timely = p.poll() is not None
+    if not timely:
+        p.kill()
+        p.wait()
     srv.close()
-    return os.waitstatus_to_exitcode(status) != 0 and usage.ru_maxrss < 64 * 1024
+    return timely and p.returncode != 0 and peak_kb < 64 * 1024
 
 
 def main():

@@ -378,10 +378,17 @@ pub(crate) fn load_system(system: &SystemArgs) -> Result<(SystemConfig, String),
 
 fn design(system: &SystemArgs, out: &Path, plot_modes: Option<&Path>) -> Result<(), Failure> {
     let plots = plot_modes.map(|d| ["tweeter", "woofer"].map(|m| d.join(format!("{m}_modes.png"))));
-    let [t, w] = plots.as_ref().map(|[t, w]| [Some(t.as_path()), Some(w.as_path())]).unwrap_or_default();
+    let [t, w] = plots
+        .as_ref()
+        .map(|[t, w]| [Some(t.as_path()), Some(w.as_path())])
+        .unwrap_or_default();
     check_distinct(
         &[("--config", system.config.as_deref())],
-        &[("--out", Some(out)), ("--plot-modes", t), ("--plot-modes", w)],
+        &[
+            ("--out", Some(out)),
+            ("--plot-modes", t),
+            ("--plot-modes", w),
+        ],
     )?;
     check_writable(out, "--out")?;
     if let Some(dir) = plot_modes
@@ -587,7 +594,10 @@ fn modes(
     system: &SystemArgs,
     out: &Path,
 ) -> Result<(), Failure> {
-    check_distinct(&[("--config", system.config.as_deref())], &[("--out", Some(out))])?;
+    check_distinct(
+        &[("--config", system.config.as_deref())],
+        &[("--out", Some(out))],
+    )?;
     check_writable(out, "--out")?;
     let (mut cfg, label) = load_system(system)?;
     if let Some(g) = grid {

@@ -28,11 +28,11 @@ use clap::{Args, ValueEnum};
 use wtao::io::stream::shm_dir;
 use wtao::live::Status;
 use wtao::live::ctl::{Reply, Request, send, socket_path};
-use wtao::live::web::{
-    Confirmations, Guard, Head, MAX_BODY, Refusal, TOKEN_HEADER, acts, parse_ctl, question,
-};
 use wtao::live::display::{
     DisplayDesign, Frame, Geometry, LIVE_FRAMES, LiveStreams, Replay, Trace, Update,
+};
+use wtao::live::web::{
+    Confirmations, Guard, Head, MAX_BODY, Refusal, TOKEN_HEADER, acts, parse_ctl, question,
 };
 
 use crate::Failure;
@@ -319,11 +319,7 @@ async fn guarded(
 ) -> Response {
     let headers = request.headers();
     // A header that is not text is kept as a value no rule accepts.
-    let get = |name: &str| {
-        headers
-            .get(name)
-            .map(|v| v.to_str().unwrap_or("\u{fffd}"))
-    };
+    let get = |name: &str| headers.get(name).map(|v| v.to_str().unwrap_or("\u{fffd}"));
     let head = Head {
         method: request.method().as_str(),
         path: request.uri().path(),
@@ -369,10 +365,7 @@ async fn ctl(State(app): State<Arc<App>>, body: Bytes) -> Response {
         Err(r) => return refusal(r),
     };
     if acts(&post.request) {
-        let mut pending = app
-            .confirmations
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
+        let mut pending = app.confirmations.lock().unwrap_or_else(|e| e.into_inner());
         match &post.confirm {
             None => {
                 return match pending.ask(&post.request) {

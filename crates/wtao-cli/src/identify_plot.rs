@@ -19,10 +19,7 @@ pub const PLOT_FILES: [&str; 4] = ["transfer.png", "pol_psd.png", "gains.png", "
 
 /// Writes `transfer.png`, `pol_psd.png`, `gains.png` and `plant.png` into `dir`; returns their paths.
 pub fn identify_plots(dir: &Path, id: &Identification) -> Result<Vec<PathBuf>, Failure> {
-    let paths: Vec<PathBuf> = PLOT_FILES
-        .iter()
-        .map(|n| dir.join(n))
-        .collect();
+    let paths: Vec<PathBuf> = PLOT_FILES.iter().map(|n| dir.join(n)).collect();
     transfer(&paths[0], id)?;
     pol_psd(&paths[1], id)?;
     gains(&paths[2], id)?;

@@ -832,9 +832,7 @@ fn display_acts_only_for_its_own_page_with_the_secret_and_a_confirmation() {
     let attacks = [
         // A foreign page's simple requests: no preflight, no secret.
         (
-            format!(
-                "Host: {host}\r\nOrigin: http://evil.example\r\nContent-Type: text/plain\r\n"
-            ),
+            format!("Host: {host}\r\nOrigin: http://evil.example\r\nContent-Type: text/plain\r\n"),
             open.to_string(),
             403,
         ),
@@ -866,9 +864,7 @@ fn display_acts_only_for_its_own_page_with_the_secret_and_a_confirmation() {
         ),
         // The secret and JSON but a forged confirmation.
         (
-            format!(
-                "Host: {host}\r\nX-Wtao-Token: {token}\r\nContent-Type: application/json\r\n"
-            ),
+            format!("Host: {host}\r\nX-Wtao-Token: {token}\r\nContent-Type: application/json\r\n"),
             r#"{"cmd":"open","confirm":"00000000000000000000000000000000"}"#.into(),
             403,
         ),
@@ -880,13 +876,15 @@ fn display_acts_only_for_its_own_page_with_the_secret_and_a_confirmation() {
         assert_eq!(status(d)["closed"], true, "{headers}{body} opened the loop");
     }
     // Reads need the secret and the right Host too; the page itself only the Host.
-    let get = |path: &str, headers: &str| {
-        raw(&url, &format!("GET {path} HTTP/1.1\r\n{headers}\r\n")).0
-    };
+    let get =
+        |path: &str, headers: &str| raw(&url, &format!("GET {path} HTTP/1.1\r\n{headers}\r\n")).0;
     assert_eq!(get("/api/info", &format!("Host: {host}\r\n")), 401);
     assert_eq!(get("/api/update", &format!("Host: {host}\r\n")), 401);
     assert_eq!(
-        get("/api/info", &format!("Host: evil.example\r\nX-Wtao-Token: {token}\r\n")),
+        get(
+            "/api/info",
+            &format!("Host: evil.example\r\nX-Wtao-Token: {token}\r\n")
+        ),
         421
     );
     assert_eq!(get("/", "Host: evil.example\r\n"), 421);
@@ -913,7 +911,12 @@ fn display_acts_only_for_its_own_page_with_the_secret_and_a_confirmation() {
     assert_eq!(code, 200, "{body}");
     let first: serde_json::Value = serde_json::from_str(&body).unwrap();
     assert_eq!(first["ok"], false);
-    assert!(first["question"].as_str().unwrap().contains("Open the loop"));
+    assert!(
+        first["question"]
+            .as_str()
+            .unwrap()
+            .contains("Open the loop")
+    );
     assert_eq!(status(d)["closed"], true, "asking alone opened the loop");
     let nonce = first["nonce"].as_str().unwrap();
     let wrong = format!(r#"{{"cmd":"zero","confirm":"{nonce}"}}"#);

@@ -588,7 +588,10 @@ fn a_non_finite_frame_does_not_poison_a_reference_recording() {
     frame[1] = 1e-8;
     w.write(&frame).unwrap();
     let s = l.wait_frames(5);
-    assert_eq!(s["rejected"], 0, "a poisoned reference rejects every frame: {s}");
+    assert_eq!(
+        s["rejected"], 0,
+        "a poisoned reference rejects every frame: {s}"
+    );
     l.stop();
 }
 
@@ -616,7 +619,16 @@ fn a_second_loop_on_the_same_mirrors_is_refused_naming_the_first() {
     let o = wtao_in(dir.path())
         .args(["run", "--design"])
         .arg(dir.path().join("design.fits"))
-        .args(["--wfs", "w3", "--tweeter", "t3", "--woofer", "t3", "--name", "third"])
+        .args([
+            "--wfs",
+            "w3",
+            "--tweeter",
+            "t3",
+            "--woofer",
+            "t3",
+            "--name",
+            "third",
+        ])
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));

@@ -394,7 +394,15 @@ fn stream_and_loop_names_that_leave_the_stream_folder_are_refused_naming_the_fla
     std::fs::create_dir(&shm).unwrap();
     let long = "x".repeat(300);
     let live = |wfs: &str, tweeter: &str, woofer: &str, name: &str| {
-        let mut v = vec!["run", "--design", "none.fits", "--wfs", wfs, "--tweeter", tweeter];
+        let mut v = vec![
+            "run",
+            "--design",
+            "none.fits",
+            "--wfs",
+            wfs,
+            "--tweeter",
+            tweeter,
+        ];
         v.extend(["--woofer", woofer, "--name", name, "--frames", "1"]);
         v.into_iter().map(String::from).collect::<Vec<_>>()
     };
@@ -405,12 +413,22 @@ fn stream_and_loop_names_that_leave_the_stream_folder_are_refused_naming_the_fla
         (live("w", "t", &long, "n"), "--woofer"),
         (live("w", "t", "x", "a..b"), "--name"),
         (
-            ["ctl", "--name", "../x", "status"].map(String::from).to_vec(),
+            ["ctl", "--name", "../x", "status"]
+                .map(String::from)
+                .to_vec(),
             "--name",
         ),
         (
             [
-                "display", "--design", "d.fits", "--wfs", "..", "--tweeter", "t", "--woofer", "x",
+                "display",
+                "--design",
+                "d.fits",
+                "--wfs",
+                "..",
+                "--tweeter",
+                "t",
+                "--woofer",
+                "x",
             ]
             .map(String::from)
             .to_vec(),
@@ -418,16 +436,25 @@ fn stream_and_loop_names_that_leave_the_stream_folder_are_refused_naming_the_fla
         ),
         (
             [
-                "simulate", "--live", "--wfs", "w", "--tweeter", "/etc/t", "--woofer", "x",
+                "simulate",
+                "--live",
+                "--wfs",
+                "w",
+                "--tweeter",
+                "/etc/t",
+                "--woofer",
+                "x",
             ]
             .map(String::from)
             .to_vec(),
             "--tweeter",
         ),
         (
-            ["bench", "camera", "--wfs", ".w", "--design", "d.fits", "--rate", "10"]
-                .map(String::from)
-                .to_vec(),
+            [
+                "bench", "camera", "--wfs", ".w", "--design", "d.fits", "--rate", "10",
+            ]
+            .map(String::from)
+            .to_vec(),
             "--wfs",
         ),
     ];
@@ -515,7 +542,14 @@ fn outputs_that_are_inputs_or_other_outputs_are_refused_before_any_work() {
     for name in ["telemetry.fits", "summary.json"] {
         let aot = report.join(".").join(name);
         let o = wtao(&[
-            "simulate", "--config", p(&cfg), "--frames", "5", "--out", p(&report), "--aot",
+            "simulate",
+            "--config",
+            p(&cfg),
+            "--frames",
+            "5",
+            "--out",
+            p(&report),
+            "--aot",
             p(&aot),
         ]);
         assert_refused(&o, &["--aot", name]);

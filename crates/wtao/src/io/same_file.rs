@@ -160,7 +160,10 @@ mod tests {
         )
         .unwrap_err()
         .to_string();
-        assert!(e.starts_with("--aot = ") && e.contains("output --out"), "{e}");
+        assert!(
+            e.starts_with("--aot = ") && e.contains("output --out"),
+            "{e}"
+        );
         check_distinct(
             &[],
             &[

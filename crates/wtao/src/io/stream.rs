@@ -1327,7 +1327,10 @@ mod tests {
         let e = Stream::open_or_create(dir.path(), "dm", &[4], Datatype::F32).unwrap_err();
         assert!(e.to_string().contains("stream dm"), "{e}");
         let e = Stream::create(dir.path(), "dm", &[4], Datatype::F32).unwrap_err();
-        assert!(e.to_string().contains("is a symbolic link to a file"), "{e}");
+        assert!(
+            e.to_string().contains("is a symbolic link to a file"),
+            "{e}"
+        );
         assert_eq!(std::fs::read_to_string(&victim).unwrap(), "keep");
         let s = Stream::create(dir.path(), "fresh", &[4], Datatype::F32).unwrap();
         let mode = std::fs::metadata(s.path()).unwrap().permissions().mode();
@@ -1336,7 +1339,16 @@ mod tests {
 
     #[test]
     fn names_that_leave_the_stream_folder_are_refused_naming_the_flag() {
-        for bad in ["", "..", "../x", "a/b", "a\0b", ".hidden", "a..b", &"x".repeat(80)] {
+        for bad in [
+            "",
+            "..",
+            "../x",
+            "a/b",
+            "a\0b",
+            ".hidden",
+            "a..b",
+            &"x".repeat(80),
+        ] {
             let e = check_name("--wfs", bad).unwrap_err().to_string();
             assert!(e.starts_with("--wfs = "), "{bad:?}: {e}");
         }

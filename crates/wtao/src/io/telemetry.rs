@@ -403,7 +403,6 @@ impl TelemetrySink for BinarySink {
     }
 }
 
-
 /// Reads a [`BinarySink`] file, calling `f` for each record in order; returns the layout. A
 /// wrong magic or a truncated record is an error naming the file.
 pub fn read_binary(path: &Path, mut f: impl FnMut(Record<'_>)) -> Result<RecordLayout> {
@@ -692,7 +691,6 @@ impl TelemetrySink for FitsSink {
         })()
     }
 }
-
 
 /// What [`read_fits`] found besides the records.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -261,7 +261,8 @@ struct Bound {
 
 impl Drop for Bound {
     fn drop(&mut self) {
-        let ours = std::fs::symlink_metadata(&self.path).is_ok_and(|m| (m.dev(), m.ino()) == self.id);
+        let ours =
+            std::fs::symlink_metadata(&self.path).is_ok_and(|m| (m.dev(), m.ino()) == self.id);
         if ours {
             let _ = std::fs::remove_file(&self.path);
         }
@@ -345,7 +346,9 @@ fn accept(
         clients.fetch_sub(1, Ordering::AcqRel);
         answer(
             &conn,
-            &Reply::refused(format!("busy: {MAX_CLIENTS} clients are connected; try again")),
+            &Reply::refused(format!(
+                "busy: {MAX_CLIENTS} clients are connected; try again"
+            )),
         );
         return;
     }

@@ -78,11 +78,7 @@ pub fn random_secret() -> std::io::Result<String> {
     while filled < bytes.len() {
         // SAFETY: writes at most the remaining length into the array, from `filled` on.
         let n = unsafe {
-            libc::getrandom(
-                bytes[filled..].as_mut_ptr().cast(),
-                bytes.len() - filled,
-                0,
-            )
+            libc::getrandom(bytes[filled..].as_mut_ptr().cast(), bytes.len() - filled, 0)
         };
         if n < 0 {
             let e = std::io::Error::last_os_error();
@@ -209,8 +205,8 @@ pub fn parse_ctl(body: &[u8]) -> Result<CtlPost, Refusal> {
             format!("a body of {} bytes: at most {MAX_BODY}", body.len()),
         ));
     }
-    let post: CtlPost = serde_json::from_slice(body)
-        .map_err(|e| refuse(400, format!("not a ctl request: {e}")))?;
+    let post: CtlPost =
+        serde_json::from_slice(body).map_err(|e| refuse(400, format!("not a ctl request: {e}")))?;
     let allowed = matches!(
         post.request,
         Request::Open
@@ -440,6 +436,9 @@ mod tests {
         ] {
             assert_eq!(parse_ctl(bad).unwrap_err().status, 400);
         }
-        assert_eq!(parse_ctl(&vec![b' '; MAX_BODY + 1]).unwrap_err().status, 413);
+        assert_eq!(
+            parse_ctl(&vec![b' '; MAX_BODY + 1]).unwrap_err().status,
+            413
+        );
     }
 }
