@@ -636,3 +636,35 @@ fn a_second_loop_on_the_same_mirrors_is_refused_naming_the_first() {
     assert_eq!(l.status()["closed"], true);
     l.stop();
 }
+
+/// Issue 24, class 5: another process cutting a mirror stream's file short does not kill the
+/// loop by SIGBUS: it stops with its summary, readable telemetry, and its socket removed.
+#[test]
+fn a_mirror_stream_cut_short_stops_the_loop_with_its_summary() {
+    let dir = tempfile::tempdir().unwrap();
+    let telemetry = dir.path().join("t.fits");
+    let mut l = Loop::start(dir.path(), &["--telemetry", telemetry.to_str().unwrap()]);
+    let (mut w, n) = wfs(dir.path());
+    l.wait_attached();
+    w.write(&vec![1e-7f32; n]).unwrap();
+    l.wait_frames(1);
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(dir.path().join("dmw.im.shm"))
+        .unwrap()
+        .set_len(0)
+        .unwrap();
+    let mut frame = vec![1e-7f32; n];
+    frame[0] = 2e-7;
+    w.write(&frame).unwrap();
+    let out = l.child.take().unwrap().wait_with_output().unwrap();
+    let err = l.stderr();
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("dmw") && err.contains("cut short"), "{err}");
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(summary["frames"].as_u64().unwrap() >= 1, "{summary}");
+    let mut rows = 0;
+    wtao::io::telemetry::read_fits(&telemetry, |_| rows += 1).unwrap();
+    assert!(rows >= 1);
+    assert!(!dir.path().join("wtao.ctl.sock").exists());
+}

@@ -8,6 +8,7 @@
 
 pub mod aot;
 pub mod fits;
+mod mapping_guard;
 pub mod output;
 pub mod same_file;
 pub mod stream;

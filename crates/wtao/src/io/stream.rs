@@ -289,10 +289,12 @@ impl Layout {
     }
 }
 
-/// A shared-memory mapping of a whole stream file.
+/// A shared-memory mapping of a whole stream file, guarded against the file being cut short
+/// ([`crate::io::mapping_guard`]).
 struct Mapping {
     ptr: *mut u8,
     len: usize,
+    guard: Option<usize>,
 }
 
 impl Mapping {
@@ -314,12 +316,16 @@ impl Mapping {
         Ok(Mapping {
             ptr: ptr.cast(),
             len,
+            guard: crate::io::mapping_guard::register(ptr.cast(), len),
         })
     }
 }
 
 impl Drop for Mapping {
     fn drop(&mut self) {
+        if let Some(k) = self.guard {
+            crate::io::mapping_guard::unregister(k);
+        }
         // SAFETY: the mapping was made by `new` with this length and is unmapped once.
         unsafe {
             libc::munmap(self.ptr.cast(), self.len);
@@ -694,6 +700,14 @@ impl Stream {
             ));
         }
         Ok(s)
+    }
+
+    /// Whether another process cut the stream's file short while it was mapped: the pages past
+    /// the cut now read zero (no `SIGBUS`), and the stream must not be used any more.
+    pub fn truncated(&self) -> bool {
+        self.map
+            .guard
+            .is_some_and(crate::io::mapping_guard::faulted)
     }
 
     /// The stream's name.
@@ -1335,6 +1349,28 @@ mod tests {
         let s = Stream::create(dir.path(), "fresh", &[4], Datatype::F32).unwrap();
         let mode = std::fs::metadata(s.path()).unwrap().permissions().mode();
         assert_eq!(mode & 0o777, 0o660, "{mode:o}");
+    }
+
+    #[test]
+    fn a_file_cut_short_by_another_process_reads_zero_instead_of_killing_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut w = Stream::create(dir.path(), "cut", &[4096], Datatype::F32).unwrap();
+        w.write(&[1.0f32; 4096]).unwrap();
+        let r = Stream::open(dir.path(), "cut").unwrap();
+        assert!(!r.truncated());
+        std::fs::OpenOptions::new()
+            .write(true)
+            .open(r.path())
+            .unwrap()
+            .set_len(0)
+            .unwrap();
+        // Without the guard this read is a SIGBUS.
+        let mut out = [0f32; 4096];
+        let _ = r.read(&mut out);
+        assert!(r.truncated());
+        assert_eq!(r.cnt0(), 0);
+        w.write(&[2.0f32; 4096]).unwrap();
+        assert!(w.truncated());
     }
 
     #[test]

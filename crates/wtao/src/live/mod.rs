@@ -508,9 +508,26 @@ pub fn run(
     let mut since_frame = Instant::now();
     let mut in_timeout = false;
     let mut refused_reopen = false;
+    // A stream cut short by another process reads zero from then on: stop with the summary.
+    let cut = |wfs: &Stream, tweeter: &Output, woofer: &Output| {
+        [wfs, &tweeter.stream, &woofer.stream]
+            .into_iter()
+            .find(|s| s.truncated())
+            .map(|s| {
+                format!(
+                    "stream {} ({}) was cut short by another process: loop stopped, mirrors held",
+                    s.name(),
+                    s.path().display()
+                )
+            })
+    };
     let result = (|| -> Result<()> {
         while !stop.load(Ordering::Relaxed) && !state.stop_requested {
             if options.frames.is_some_and(|n| state.status.frames >= n) {
+                break;
+            }
+            if let Some(why) = cut(&wfs, &tweeter, &woofer) {
+                events(Event::Degraded(why));
                 break;
             }
             state.serve(
@@ -566,6 +583,9 @@ pub fn run(
                 }
             }
             let Some(cnt0) = got else { continue };
+            if wfs.truncated() {
+                continue;
+            }
             if let Some(c) = camera.as_mut() {
                 c.measure(&mut state.slopes)?;
             }
