@@ -761,6 +761,30 @@ def _():
         first.wait(timeout=20)
         return os.path.exists(f"{l.d}/{l.name}.ctl.sock") and l.ctl("status").get("ok") is True
 
+@case("S5", "a mirror stream truncated by another process stops the loop with its summary, no SIGBUS")
+def _():
+    with Live("o4") as l:
+        os.truncate(f"{l.d}/x.im.shm", 0)
+        subprocess.run([WTAO, "bench", "camera", "--wfs", "w", "--design", design_path(), "--rate", "100",
+                        "--frames", "5"], env=l.env, cwd=TMP, capture_output=True, timeout=60)
+        first = l.procs[0]
+        try:
+            rc = first.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            return False
+        return rc == 0 and not os.path.exists(f"{l.d}/{l.name}.ctl.sock")
+
+@case("S5", "a WFS stream truncated by another process stops the loop with its summary, no SIGBUS")
+def _():
+    with Live("o5") as l:
+        os.truncate(f"{l.d}/w.im.shm", 0)
+        first = l.procs[0]
+        try:
+            rc = first.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            return False
+        return rc == 0
+
 @case("S5", "--woofer the same stream as --tweeter is refused")
 def _():
     d, env = in_shm("o3")

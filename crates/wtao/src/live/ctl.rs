@@ -134,12 +134,12 @@ pub fn parse_request(line: &[u8]) -> std::result::Result<Request, String> {
     }
     let request: Request =
         serde_json::from_slice(line).map_err(|e| format!("not a wtao ctl request: {e}"))?;
-    if let Request::Reference { frames } = request {
-        if !(1..=MAX_REFERENCE_FRAMES).contains(&frames) {
-            return Err(format!(
-                "reference frames = {frames}: must be 1 to {MAX_REFERENCE_FRAMES}"
-            ));
-        }
+    if let Request::Reference { frames } = request
+        && !(1..=MAX_REFERENCE_FRAMES).contains(&frames)
+    {
+        return Err(format!(
+            "reference frames = {frames}: must be 1 to {MAX_REFERENCE_FRAMES}"
+        ));
     }
     Ok(request)
 }
