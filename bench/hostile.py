@@ -431,6 +431,11 @@ class Live:
         self.wait_for(f"{self.d}/{self.name}.ctl.sock")
         subprocess.run([WTAO, "bench", "camera", "--wfs", "w", "--design", design_path(), "--rate", "100",
                         "--frames", "2"], env=self.env, cwd=TMP, capture_output=True, timeout=60)
+        end = time.time() + 60
+        while not self.ctl("status").get("status", {}).get("attached"):
+            if time.time() > end:
+                raise RuntimeError("the loop never attached its WFS stream")
+            time.sleep(0.05)
         if display:
             p = self.spawn("display", "--design", design_path(), "--wfs", "w", "--tweeter", "t", "--woofer",
                            "x", "--name", self.name, stdout=subprocess.PIPE)
