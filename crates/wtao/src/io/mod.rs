@@ -10,6 +10,8 @@
 pub mod aot;
 pub mod design_file;
 pub mod fits;
+mod mapping_guard;
 pub mod output;
+pub mod same_file;
 pub mod stream;
 pub mod telemetry;

@@ -289,10 +289,12 @@ impl Layout {
     }
 }
 
-/// A shared-memory mapping of a whole stream file.
+/// A shared-memory mapping of a whole stream file, guarded against the file being cut short
+/// ([`crate::io::mapping_guard`]).
 struct Mapping {
     ptr: *mut u8,
     len: usize,
+    guard: Option<usize>,
 }
 
 impl Mapping {
@@ -314,12 +316,16 @@ impl Mapping {
         Ok(Mapping {
             ptr: ptr.cast(),
             len,
+            guard: crate::io::mapping_guard::register(ptr.cast(), len),
         })
     }
 }
 
 impl Drop for Mapping {
     fn drop(&mut self) {
+        if let Some(k) = self.guard {
+            crate::io::mapping_guard::unregister(k);
+        }
         // SAFETY: the mapping was made by `new` with this length and is unmapped once.
         unsafe {
             libc::munmap(self.ptr.cast(), self.len);
@@ -341,6 +347,8 @@ pub struct Stream {
     cb_size: usize,
     /// The semaphore this process waits on, claimed in semReadPID.
     claimed: Option<usize>,
+    /// The file holding this process's writer lock ([`Stream::claim_writer`]).
+    writer: Option<File>,
 }
 
 // SAFETY: the mapping is owned by the stream; shared fields are accessed through atomics or by
@@ -366,24 +374,68 @@ fn io_error(path: &Path, source: std::io::Error) -> Error {
     }
 }
 
-fn check_name(name: &str) -> Result<()> {
+/// What a stream or loop name may be, in words (for [`check_name`]'s errors).
+pub const NAME_RULE: &str = "must be 1 to 79 characters of letters, digits, '_', '-' or '.', not \
+                             starting with '.' and without '..' (no '/', no NUL: a name stays \
+                             inside the stream folder)";
+
+/// The one rule for every stream and loop name (`--wfs`, `--tweeter`, `--woofer`, `--name`, …):
+/// 1 to [`MAX_NAME`] characters of ASCII letters, digits, `_`, `-` and `.`, not starting with
+/// `.` and holding no `..`, so that `NAME.im.shm` and `NAME.ctl.sock` are files of the stream
+/// folder itself. `flag` names the option in the error.
+pub fn check_name(flag: &str, name: &str) -> Result<()> {
     let ok = !name.is_empty()
         && name.len() <= MAX_NAME
         && name
             .chars()
             .all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c))
-        && !name.starts_with('.');
+        && !name.starts_with('.')
+        && !name.contains("..");
     if ok {
         Ok(())
     } else {
-        Err(Error::invalid(
-            "stream name",
-            format!("{name:?}"),
-            format!(
-                "must be 1 to {MAX_NAME} characters of letters, digits, '_', '-' or '.', not \
-                 starting with '.'"
-            ),
-        ))
+        Err(Error::invalid(flag, format!("{name:?}"), NAME_RULE))
+    }
+}
+
+/// Where [`Stream::create`] makes the file of stream `name` (at `path`): `path` itself, unless
+/// it is a symbolic link to an existing stream, which is then replaced where it lies. A link to
+/// anything else (or to nothing) is refused: following it would create or replace a file outside
+/// the stream folder.
+fn creation_target(name: &str, path: &Path) -> Result<PathBuf> {
+    match std::fs::symlink_metadata(path) {
+        Ok(m) if m.file_type().is_symlink() => {
+            let refuse = |why: &str| {
+                Error::invalid(
+                    format!("stream {name}"),
+                    path.display(),
+                    format!(
+                        "is a symbolic link {why}; wtao creates a stream only as a new file or \
+                         over an existing stream: remove the link or point it at a stream"
+                    ),
+                )
+            };
+            let real = std::fs::canonicalize(path).map_err(|_| refuse("to nothing"))?;
+            let (Some(parent), Some(file)) = (real.parent(), real.file_name()) else {
+                return Err(refuse("to a folder"));
+            };
+            let target_name = file
+                .to_str()
+                .and_then(|f| f.strip_suffix(".im.shm"))
+                .ok_or_else(|| refuse("to a file that is not NAME.im.shm"))?;
+            let is_stream = std::fs::symlink_metadata(&real).is_ok_and(|m| m.is_file())
+                && Stream::open(parent, target_name).is_ok();
+            if !is_stream {
+                return Err(refuse("to a file that is not an ImageStreamIO stream"));
+            }
+            Ok(real)
+        }
+        Ok(m) if !m.is_file() => Err(Error::invalid(
+            format!("stream {name}"),
+            path.display(),
+            "is not a regular file (a folder, socket or device): remove it or give another name",
+        )),
+        _ => Ok(path.to_path_buf()),
     }
 }
 
@@ -406,11 +458,16 @@ pub fn stream_clock_ns() -> u64 {
 
 impl Stream {
     /// Creates stream `name` in `dir` with axes `size` (1 to 3 of them, x first) of `datatype`,
-    /// replacing any file of that name, with [`SEMAPHORES`] semaphores, no keywords and no
-    /// circular buffer; cnt0 = 0 and the data zero. The version is written last. A name that is
-    /// a symbolic link stays one: the file it points to is replaced.
+    /// replacing any stream of that name, with [`SEMAPHORES`] semaphores, no keywords and no
+    /// circular buffer; cnt0 = 0 and the data zero. The version is written last.
+    ///
+    /// The file is made with `O_CREAT | O_EXCL | O_NOFOLLOW`, mode 0660 (the owner and the
+    /// bench's group attach; no other user can write it), so no link is ever followed to create
+    /// a file. A name that is a symbolic link to an existing stream (CACAO's `aol0_dmC` →
+    /// `dm00disp03`) stays one and that stream is replaced where it lies; a link to anything
+    /// else, or to nothing, is refused, naming it.
     pub fn create(dir: &Path, name: &str, size: &[usize], datatype: Datatype) -> Result<Stream> {
-        check_name(name)?;
+        check_name("stream name", name)?;
         if !(1..=3).contains(&size.len()) || size.iter().any(|&n| n == 0 || n > u32::MAX as usize) {
             return Err(Error::invalid(
                 format!("stream {name} size"),
@@ -434,33 +491,29 @@ impl Stream {
         let layout =
             Layout::new(bytes, 0, SEMAPHORES, PROC_TRACES, None, 0).ok_or_else(too_large)?;
         let path = stream_path(dir, name);
-        // A name that is a symbolic link (to a hugepage mount, say) keeps its link: the file is
-        // replaced where the link points.
-        let target = match std::fs::symlink_metadata(&path) {
-            Ok(m) if m.file_type().is_symlink() => {
-                let to = std::fs::read_link(&path).map_err(|e| io_error(&path, e))?;
-                dir.join(to)
-            }
-            _ => path.clone(),
-        };
+        let target = creation_target(name, &path)?;
         let open = || {
             OpenOptions::new()
                 .read(true)
                 .write(true)
                 .create_new(true)
-                .mode(0o666)
+                .custom_flags(libc::O_NOFOLLOW)
+                .mode(0o660)
                 .open(&target)
         };
         let file = match open() {
             Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                // What is there was checked to be a stream (or a stale regular file): replaced,
+                // as ImageStreamIO's createIm unlinks and retries. A link planted meanwhile is
+                // removed, never followed.
                 std::fs::remove_file(&target).map_err(|e| io_error(&target, e))?;
                 open()
             }
             r => r,
         }
         .map_err(|e| io_error(&target, e))?;
-        // 0666 whatever the umask, as ImageStreamIO creates it, so other users' processes attach.
-        let _ = file.set_permissions(std::fs::Permissions::from_mode(0o666));
+        // 0660 whatever the umask: the bench's group attaches, no other user writes.
+        let _ = file.set_permissions(std::fs::Permissions::from_mode(0o660));
         file.set_len(layout.total as u64)
             .map_err(|e| io_error(&path, e))?;
         let inode = file.metadata().map_err(|e| io_error(&path, e))?.ino();
@@ -477,6 +530,7 @@ impl Stream {
             sem: SEMAPHORES,
             cb_size: 0,
             claimed: None,
+            writer: None,
         };
         s.put_bytes(md::NAME, name.as_bytes());
         s.put(md::NAXIS, size.len() as u8);
@@ -515,7 +569,7 @@ impl Stream {
 
     /// Opens stream `name` in `dir`, checking its version, location, layout and size.
     pub fn open(dir: &Path, name: &str) -> Result<Stream> {
-        check_name(name)?;
+        check_name("stream name", name)?;
         let path = stream_path(dir, name);
         let file = OpenOptions::new()
             .read(true)
@@ -548,6 +602,7 @@ impl Stream {
             sem: 0,
             cb_size: 0,
             claimed: None,
+            writer: None,
         };
         let version = s.c_string(md::VERSION, 32);
         if version != VERSION {
@@ -645,6 +700,14 @@ impl Stream {
             ));
         }
         Ok(s)
+    }
+
+    /// Whether another process cut the stream's file short while it was mapped: the pages past
+    /// the cut now read zero (no `SIGBUS`), and the stream must not be used any more.
+    pub fn truncated(&self) -> bool {
+        self.map
+            .guard
+            .is_some_and(crate::io::mapping_guard::faulted)
     }
 
     /// The stream's name.
@@ -927,6 +990,44 @@ impl Stream {
         Ok(())
     }
 
+    /// Takes this stream as the one wtao loop writing it: an advisory POSIX write lock on its file
+    /// (`fcntl(F_SETLK)`), held while the stream is open and dropped by the kernel when the
+    /// process ends, however it ends. A stream another process holds is refused, naming its PID,
+    /// so two loops cannot drive one mirror. (Other ImageStreamIO writers take no such lock; it
+    /// keeps wtao loops apart.) `flag` names the option that gave the stream.
+    pub fn claim_writer(&mut self, flag: &str) -> Result<()> {
+        let file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(&self.path)
+            .map_err(|e| io_error(&self.path, e))?;
+        // SAFETY: flock is plain data; zero is a valid value.
+        let mut lock: libc::flock = unsafe { std::mem::zeroed() };
+        lock.l_type = libc::F_WRLCK as libc::c_short;
+        lock.l_whence = libc::SEEK_SET as libc::c_short;
+        // SAFETY: fcntl on an open descriptor with a live flock (l_len 0: the whole file).
+        if unsafe { libc::fcntl(file.as_raw_fd(), libc::F_SETLK, &lock) } == 0 {
+            self.writer = Some(file);
+            return Ok(());
+        }
+        let e = std::io::Error::last_os_error();
+        if !matches!(e.raw_os_error(), Some(libc::EACCES) | Some(libc::EAGAIN)) {
+            return Err(io_error(&self.path, e));
+        }
+        // SAFETY: as above; F_GETLK fills `lock` with the holder's lock.
+        unsafe { libc::fcntl(file.as_raw_fd(), libc::F_GETLK, &mut lock) };
+        Err(Error::invalid(
+            flag,
+            &self.name,
+            format!(
+                "stream {} is written by another process (PID {}, a wtao run?): stop it, or give \
+                 this loop other mirror streams",
+                self.path.display(),
+                lock.l_pid
+            ),
+        ))
+    }
+
     fn release(&mut self) {
         if let Some(i) = self.claimed.take() {
             let slot = self.pid_slot(self.layout.read_pid, i);
@@ -1035,193 +1136,5 @@ pub fn remove(dir: &Path, name: &str) -> Result<()> {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_layout_matches_the_c_library_byte_for_byte() {
-        // IMAGESTREAMIO.md, [run] with the C library: 288 float32, 10 semaphores.
-        let l = Layout::new(288 * 4, 0, 10, 10, None, 0).unwrap();
-        assert_eq!(
-            (l.data, l.sems, l.semlog, l.read_pid, l.write_pid, l.total),
-            (384, 1536, 1856, 1888, 1928, 2688)
-        );
-        assert_eq!(Layout::new(1152, 3, 10, 10, None, 0).unwrap().sems, 1920);
-        assert_eq!(Layout::new(1152, 3, 10, 10, None, 0).unwrap().total, 3072);
-        assert_eq!(Layout::new(1152, 4, 10, 10, None, 0).unwrap().total, 3200);
-        let cb = Layout::new(1152, 0, 10, 10, None, 4).unwrap();
-        assert_eq!((cb.cb_data, cb.total), (2880, 7488));
-        let cube = Layout::new(288 * 4 * 4, 0, 10, 10, Some(4), 0).unwrap();
-        assert_eq!(cube.total, 6304);
-    }
-
-    #[test]
-    fn a_created_stream_has_the_documented_header() {
-        let dir = tempfile::tempdir().unwrap();
-        let mut s = Stream::create(dir.path(), "wfs", &[288, 1], Datatype::F32).unwrap();
-        let bytes = std::fs::read(s.path()).unwrap();
-        assert_eq!(bytes.len(), 2688);
-        assert_eq!(&bytes[0..5], b"2.00\0");
-        assert_eq!(&bytes[32..36], b"wfs\0");
-        assert_eq!(bytes[112], 2); // naxis
-        assert_eq!(u32::from_le_bytes(bytes[116..120].try_into().unwrap()), 288);
-        assert_eq!(u32::from_le_bytes(bytes[120..124].try_into().unwrap()), 1);
-        assert_eq!(u32::from_le_bytes(bytes[124..128].try_into().unwrap()), 0);
-        assert_eq!(bytes[136], 9); // float32
-        assert_eq!(bytes[240] as i8, -1); // CPU
-        assert_eq!(u16::from_le_bytes(bytes[258..260].try_into().unwrap()), 10);
-        // glibc's pshared marker in each sem_t, and semReadPID = -1.
-        assert_eq!(
-            u32::from_le_bytes(bytes[1544..1548].try_into().unwrap()),
-            128
-        );
-        assert_eq!(
-            i32::from_le_bytes(bytes[1888..1892].try_into().unwrap()),
-            -1
-        );
-        let data: Vec<f32> = (0..288).map(|i| i as f32).collect();
-        assert_eq!(s.write(&data).unwrap(), 1);
-        let bytes = std::fs::read(s.path()).unwrap();
-        assert_eq!(u64::from_le_bytes(bytes[264..272].try_into().unwrap()), 1);
-        assert_eq!(f32::from_le_bytes(bytes[388..392].try_into().unwrap()), 1.0);
-    }
-
-    #[test]
-    fn every_type_round_trips_and_reads_as_f32() {
-        let dir = tempfile::tempdir().unwrap();
-        fn round<T: Element + PartialEq + std::fmt::Debug>(dir: &Path, v: [T; 3]) {
-            let name = format!("t{}", T::DATATYPE.code());
-            let mut w = Stream::create(dir, &name, &[3], T::DATATYPE).unwrap();
-            w.write(&v).unwrap();
-            let r = Stream::open(dir, &name).unwrap();
-            assert_eq!(r.datatype(), T::DATATYPE);
-            let mut out = [T::default(); 3];
-            assert_eq!(r.read(&mut out).unwrap(), Some(1));
-            assert_eq!(out, v);
-            let mut f = [0f32; 3];
-            r.read_f32(&mut f).unwrap();
-            assert_eq!(f, v.map(|x| x.to_f32()));
-        }
-        round::<u8>(dir.path(), [0, 7, 255]);
-        round::<i8>(dir.path(), [-128, 0, 127]);
-        round::<u16>(dir.path(), [0, 1000, 65535]);
-        round::<i16>(dir.path(), [-32768, 3, 32767]);
-        round::<u32>(dir.path(), [0, 1, u32::MAX]);
-        round::<i32>(dir.path(), [-5, 0, 5]);
-        round::<u64>(dir.path(), [0, 1, 1 << 40]);
-        round::<i64>(dir.path(), [-(1 << 40), 0, 9]);
-        round::<f32>(dir.path(), [-1.5, 0.0, 3.25]);
-        round::<f64>(dir.path(), [-1.5, 1e-300, 3.25]);
-    }
-
-    #[test]
-    fn wrong_versions_sizes_and_types_are_refused_by_name() {
-        let dir = tempfile::tempdir().unwrap();
-        let s = Stream::create(dir.path(), "cam", &[16, 16], Datatype::U16).unwrap();
-        let path = s.path().to_path_buf();
-        drop(s);
-        let good = std::fs::read(&path).unwrap();
-        let mut bad = good.clone();
-        bad[0..4].copy_from_slice(b"1.05");
-        std::fs::write(&path, &bad).unwrap();
-        let e = Stream::open(dir.path(), "cam").unwrap_err().to_string();
-        assert!(e.contains("stream cam") && e.contains("1.05"), "{e}");
-        std::fs::write(&path, &good[..good.len() - 8]).unwrap();
-        let e = Stream::open(dir.path(), "cam").unwrap_err().to_string();
-        assert!(e.contains("stream cam") && e.contains("bytes"), "{e}");
-        std::fs::write(&path, &good[..100]).unwrap();
-        assert!(Stream::open(dir.path(), "cam").is_err());
-        std::fs::write(&path, &good).unwrap();
-        let e = Stream::open_or_create(dir.path(), "cam", &[32, 32], Datatype::F32)
-            .unwrap_err()
-            .to_string();
-        assert!(
-            e.contains("stream cam") && e.contains("uint16 [16, 16]"),
-            "{e}"
-        );
-        let r = Stream::open(dir.path(), "cam").unwrap();
-        assert!(r.read(&mut [0f32; 256]).is_err());
-        assert!(Stream::create(dir.path(), "../x", &[1], Datatype::F32).is_err());
-    }
-
-    #[test]
-    fn semaphores_are_claimed_posted_and_released() {
-        let dir = tempfile::tempdir().unwrap();
-        let mut w = Stream::create(dir.path(), "s", &[4], Datatype::F32).unwrap();
-        let mut r = Stream::open(dir.path(), "s").unwrap();
-        assert_eq!(r.claim_semaphore(5).unwrap(), 5);
-        assert!(!r.wait(Duration::from_millis(5)).unwrap());
-        w.write(&[1.0f32; 4]).unwrap();
-        assert!(r.wait(Duration::from_millis(100)).unwrap());
-        // Posts are capped at 10.
-        for _ in 0..20 {
-            w.write(&[2.0f32; 4]).unwrap();
-        }
-        let mut n = 0;
-        while r.wait(Duration::ZERO).unwrap() {
-            n += 1;
-        }
-        assert_eq!(n, 10);
-        assert!(r.wait_spin(0, Duration::ZERO));
-        assert!(!r.wait_spin(r.cnt0(), Duration::from_millis(1)));
-        let (path, at) = (r.path().to_path_buf(), r.layout.read_pid + 4 * 5);
-        let pid = |bytes: &[u8]| i32::from_le_bytes(bytes[at..at + 4].try_into().unwrap());
-        assert_eq!(
-            pid(&std::fs::read(&path).unwrap()),
-            std::process::id() as i32
-        );
-        // A second reader of this process gets the same index; dropping releases it.
-        let mut again = Stream::open(dir.path(), "s").unwrap();
-        assert_eq!(again.claim_semaphore(0).unwrap(), 5);
-        drop(again);
-        drop(r);
-        assert_eq!(pid(&std::fs::read(&path).unwrap()), 0);
-    }
-
-    #[test]
-    fn a_recreated_stream_is_seen_and_reopened() {
-        let dir = tempfile::tempdir().unwrap();
-        let mut w = Stream::create(dir.path(), "c", &[2], Datatype::F32).unwrap();
-        w.write(&[1.0f32, 2.0]).unwrap();
-        let mut r = Stream::open(dir.path(), "c").unwrap();
-        assert!(!r.recreated());
-        drop(w);
-        let mut w = Stream::create(dir.path(), "c", &[2], Datatype::F32).unwrap();
-        assert!(r.recreated());
-        r.reopen().unwrap();
-        assert!(!r.recreated());
-        assert_eq!(r.cnt0(), 0);
-        w.write(&[3.0f32, 4.0]).unwrap();
-        let mut out = [0f32; 2];
-        assert_eq!(r.read(&mut out).unwrap(), Some(1));
-        assert_eq!(out, [3.0, 4.0]);
-        drop(w);
-        Stream::create(dir.path(), "c", &[3], Datatype::F32).unwrap();
-        assert!(r.reopen().is_err());
-    }
-
-    #[test]
-    fn a_stream_name_that_is_a_link_stays_one() {
-        let dir = tempfile::tempdir().unwrap();
-        let elsewhere = tempfile::tempdir().unwrap();
-        let target = elsewhere.path().join("wfs.im.shm");
-        let link = stream_path(dir.path(), "wfs");
-        std::os::unix::fs::symlink(&target, &link).unwrap();
-        // Dangling at first, then pointing at the stream; created twice, the link stays.
-        for k in 0..2 {
-            let mut w = Stream::create(dir.path(), "wfs", &[2], Datatype::F32).unwrap();
-            w.write(&[k as f32, 1.0]).unwrap();
-            assert!(
-                std::fs::symlink_metadata(&link)
-                    .unwrap()
-                    .file_type()
-                    .is_symlink()
-            );
-            assert!(target.is_file());
-            let r = Stream::open(dir.path(), "wfs").unwrap();
-            let mut out = [0f32; 2];
-            assert_eq!(r.read(&mut out).unwrap(), Some(1));
-            assert_eq!(out, [k as f32, 1.0]);
-        }
-    }
-}
+#[path = "stream_tests.rs"]
+mod tests;

@@ -29,6 +29,7 @@ pub mod display;
 pub mod latency;
 pub mod pixels;
 pub mod realtime;
+pub mod web;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -178,6 +179,11 @@ pub struct Status {
     /// integrated twice, mirrors held.
     #[serde(default)]
     pub repeated: u64,
+    /// Frames left out of a reference recording because a slope was NaN, infinite or absurd
+    /// (|s| > `rtc::MAX_SLOPE`): one such frame would poison the reference and so every later
+    /// frame.
+    #[serde(default)]
+    pub reference_rejected: u64,
     /// Time-outs (no frame for the time-out).
     pub timeouts: u64,
     /// Copies read again because the writer was writing.
@@ -268,10 +274,14 @@ struct Output {
 }
 
 impl Output {
-    fn open(dir: &Path, name: &str, grid: ActuatorGrid) -> Result<Output> {
+    /// Opens (or creates) the mirror stream `name` and takes it as its one writer
+    /// ([`Stream::claim_writer`]); `flag` names the option.
+    fn open(dir: &Path, name: &str, flag: &str, grid: ActuatorGrid) -> Result<Output> {
         let n = grid.side;
+        let mut stream = Stream::open_or_create(dir, name, &[n, n], Datatype::F32)?;
+        stream.claim_writer(flag)?;
         Ok(Output {
-            stream: Stream::open_or_create(dir, name, &[n, n], Datatype::F32)?,
+            stream,
             map: vec![0.0; n * n],
             grid,
         })
@@ -310,8 +320,23 @@ pub fn run(
     rt_options.precision = options.precision;
     let mut controller = RtController::from_design(design, strokes.clone(), rt_options)?;
     let shape = controller.shape();
-    let mut tweeter = Output::open(&options.dir, &options.tweeter, grid_t)?;
-    let mut woofer = Output::open(&options.dir, &options.woofer, grid_w)?;
+    // Three different streams: a loop must not read what it writes, nor drive both mirrors
+    // through one stream (and its writer lock is one per stream).
+    for (flag, name, other_flag, other) in [
+        ("--tweeter", &options.tweeter, "--wfs", &options.wfs),
+        ("--woofer", &options.woofer, "--wfs", &options.wfs),
+        ("--woofer", &options.woofer, "--tweeter", &options.tweeter),
+    ] {
+        if name == other {
+            return Err(Error::invalid(
+                flag,
+                name,
+                format!("is also the {other_flag} stream: give each its own stream"),
+            ));
+        }
+    }
+    let mut tweeter = Output::open(&options.dir, &options.tweeter, "--tweeter", grid_t)?;
+    let mut woofer = Output::open(&options.dir, &options.woofer, "--woofer", grid_w)?;
     let mut camera = match &options.input {
         Input::Slopes => None,
         Input::Pixels(c) => {
@@ -483,9 +508,26 @@ pub fn run(
     let mut since_frame = Instant::now();
     let mut in_timeout = false;
     let mut refused_reopen = false;
+    // A stream cut short by another process reads zero from then on: stop with the summary.
+    let cut = |wfs: &Stream, tweeter: &Output, woofer: &Output| {
+        [wfs, &tweeter.stream, &woofer.stream]
+            .into_iter()
+            .find(|s| s.truncated())
+            .map(|s| {
+                format!(
+                    "stream {} ({}) was cut short by another process: loop stopped, mirrors held",
+                    s.name(),
+                    s.path().display()
+                )
+            })
+    };
     let result = (|| -> Result<()> {
         while !stop.load(Ordering::Relaxed) && !state.stop_requested {
             if options.frames.is_some_and(|n| state.status.frames >= n) {
+                break;
+            }
+            if let Some(why) = cut(&wfs, &tweeter, &woofer) {
+                events(Event::Degraded(why));
                 break;
             }
             state.serve(
@@ -541,6 +583,9 @@ pub fn run(
                 }
             }
             let Some(cnt0) = got else { continue };
+            if wfs.truncated() {
+                continue;
+            }
             if let Some(c) = camera.as_mut() {
                 c.measure(&mut state.slopes)?;
             }
@@ -636,6 +681,14 @@ impl LoopState {
         }
         self.previous.copy_from_slice(&self.slopes);
         if let Some(r) = self.recording.as_mut() {
+            let poisoned = self
+                .slopes
+                .iter()
+                .any(|s| !s.is_finite() || s.abs() > crate::rtc::MAX_SLOPE);
+            if poisoned {
+                self.status.reference_rejected += 1;
+                return Ok(FLAG_REJECTED);
+            }
             for (acc, &s) in self.reference.iter_mut().zip(&self.slopes) {
                 *acc += s;
             }
@@ -742,6 +795,13 @@ impl LoopState {
                     "loop open: mirrors held".into()
                 }
                 Action::Request(Request::Close) => {
+                    // A recording in progress would keep the closed loop from stepping.
+                    if let Some(r) = self.recording.take() {
+                        self.reference.fill(0.0);
+                        let _ = r.reply.send(Reply::refused(
+                            "reference recording cancelled: the loop was closed",
+                        ));
+                    }
                     self.status.closed = true;
                     self.status.guard = None;
                     self.diverging = 0;
@@ -764,10 +824,17 @@ impl LoopState {
                             .send(Reply::refused("open the loop first (`wtao ctl open`)"));
                         continue;
                     }
-                    if frames == 0 {
+                    if !(1..=ctl::MAX_REFERENCE_FRAMES).contains(&frames) {
+                        let _ = msg.reply.send(Reply::refused(format!(
+                            "reference frames = {frames}: must be 1 to {}",
+                            ctl::MAX_REFERENCE_FRAMES
+                        )));
+                        continue;
+                    }
+                    if self.recording.is_some() {
                         let _ = msg
                             .reply
-                            .send(Reply::refused("reference frames must be >= 1"));
+                            .send(Reply::refused("a reference is being recorded already"));
                         continue;
                     }
                     self.reference.fill(0.0);
