@@ -302,6 +302,13 @@ pub enum CtlCommand {
         #[arg(long, value_parser = crate::gain)]
         woofer: Option<f64>,
     },
+    /// Per-mode gains from a FITS file (GAIN_MODES_T, GAIN_MODES_W: `wtao identify --apply`'s
+    /// design file), swapped in between frames; refused if unstable.
+    Gains {
+        /// The file.
+        #[arg(long, value_name = "FILE.fits")]
+        file: PathBuf,
+    },
     /// Set the leak (both mirrors, or the woofer's with --woofer); refused if unstable.
     Leak {
         /// Tweeter leak (and the woofer's unless --woofer), in [0, 1].
@@ -331,6 +338,11 @@ pub fn ctl(args: &CtlArgs) -> Result<(), Failure> {
         CtlCommand::Gain { gain, woofer } => Request::Gain {
             tweeter: gain,
             woofer,
+        },
+        CtlCommand::Gains { ref file } => Request::Gains {
+            // The loop runs in another folder: it gets the file's absolute path.
+            file: std::path::absolute(file)
+                .map_err(|e| Failure::Usage(format!("--file {}: {e}", file.display())))?,
         },
         CtlCommand::Leak { leak, woofer } => Request::Leak {
             tweeter: leak,

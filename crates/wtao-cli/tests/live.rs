@@ -355,6 +355,58 @@ fn ctl_changes_gains_and_refuses_an_unstable_one() {
     l.stop();
 }
 
+/// A copy of `design` whose per-mode gains are all `gain` (tweeter) and `gain` × 0.8 (woofer).
+fn with_modal_gains(design: &Path, out: &Path, gain: f64) {
+    let d = wtao::rtc::RtDesign::read(design).unwrap();
+    let dims = d.matrices.dims().unwrap();
+    let modal = wtao::control::law::ModalGains {
+        tweeter: (0..dims.tweeter_modes)
+            .map(|i| gain * (1.0 - 0.2 * (i % 3) as f64))
+            .collect(),
+        woofer: vec![0.8 * gain; dims.woofer_modes],
+    };
+    let retune = wtao::io::design_file::Retune {
+        gains: d.gains,
+        identified_beta: d.beta,
+        identified_delay: 1.0,
+        gain_before: d.gains.gain_tweeter,
+        modal_gains: Some(&modal),
+    };
+    wtao::io::design_file::write_retuned(design, out, &retune).unwrap();
+}
+
+#[test]
+fn ctl_swaps_per_mode_gains_from_a_file_and_refuses_unstable_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let l = Loop::start(dir.path(), &[]);
+    let design = dir.path().join("design.fits");
+    let (good, wild) = (dir.path().join("good.fits"), dir.path().join("wild.fits"));
+    with_modal_gains(&design, &good, 0.3);
+    with_modal_gains(&design, &wild, 3.9);
+    let o = l.ctl(&["gains", "--file", good.to_str().unwrap()]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        text.contains("per-mode gains") && text.contains("spectral radius"),
+        "{text}"
+    );
+    // Unstable, and a file without per-mode gains: refused, the loop unchanged.
+    for (file, needle) in [(&wild, "spectral radius"), (&design, "no per-mode gains")] {
+        let o = l.ctl(&["gains", "--file", file.to_str().unwrap()]);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{e}");
+        assert!(e.contains(needle), "{e}");
+    }
+    // A common gain now scales the swapped-in per-mode gains.
+    let o = l.ctl(&["gain", "0.2"]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success() && text.contains("per-mode gains scaled"),
+        "{text}"
+    );
+    l.stop();
+}
+
 #[test]
 fn camera_frames_in_lockstep_close_the_loop_as_the_in_process_diffractive_sensor_does() {
     let dir = tempfile::tempdir().unwrap();

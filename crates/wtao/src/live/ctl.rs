@@ -66,6 +66,13 @@ pub enum Request {
         /// Woofer leak γ_w.
         woofer: Option<f64>,
     },
+    /// New per-mode gains from a FITS file with `GAIN_MODES_T` and `GAIN_MODES_W` (a design
+    /// file of `wtao identify --apply`, say): swapped in between two frames after the design's
+    /// stability check, the common gains kept for `gain` to scale them by.
+    Gains {
+        /// The file, as the loop's process sees it (an absolute path).
+        file: PathBuf,
+    },
     /// Flatten both mirrors (the controller's state to zero).
     Zero,
     /// Record reference slopes over `frames` frames (loop open); subtracted from then on.
@@ -372,7 +379,7 @@ fn serve(conn: &UnixStream, shared: &Mutex<Server>, to_loop: &Sender<Message>, p
     };
     let reply = match parse_request(&line) {
         Err(e) => Reply::refused(e),
-        Ok(req @ (Request::Gain { .. } | Request::Leak { .. })) => shared
+        Ok(req @ (Request::Gain { .. } | Request::Leak { .. } | Request::Gains { .. })) => shared
             .lock()
             .unwrap_or_else(|e| e.into_inner())
             .handle(req, to_loop),
@@ -383,6 +390,9 @@ fn serve(conn: &UnixStream, shared: &Mutex<Server>, to_loop: &Sender<Message>, p
 
 impl Server {
     fn handle(&mut self, req: Request, to_loop: &Sender<Message>) -> Reply {
+        if let Request::Gains { file } = &req {
+            return self.swap_modal_gains(file, to_loop);
+        }
         let retune = match req {
             Request::Gain { tweeter, woofer } => Some(Gains {
                 gain_tweeter: tweeter,
@@ -445,6 +455,57 @@ impl Server {
                 }
             }
         }
+    }
+}
+
+impl Server {
+    /// `gains --file`: the per-mode gains of `file`, checked with the design's matrices, β and
+    /// delay at the current leaks and α, swapped in; refused (the loop unchanged) when the file
+    /// has none, they do not fit the design's modes, or the loop would be unstable.
+    fn swap_modal_gains(&mut self, file: &Path, to_loop: &Sender<Message>) -> Reply {
+        let modal = match crate::io::design_file::read_modal_gains(file) {
+            Ok(Some(g)) => g,
+            Ok(None) => {
+                return Reply::refused(format!(
+                    "refused: {} has no per-mode gains (GAIN_MODES_T, GAIN_MODES_W)",
+                    file.display()
+                ));
+            }
+            Err(e) => return Reply::refused(format!("refused: {e}")),
+        };
+        let built = RtController::with_modal_gains(
+            &self.design.matrices,
+            self.gains,
+            Some(&modal),
+            self.strokes.clone(),
+            self.options,
+        );
+        let c = match built {
+            Ok(c) => c,
+            Err(e) => return Reply::refused(format!("refused: {e}")),
+        };
+        let radius = match c.stability() {
+            crate::rtc::Stability::Stable { radius } => format!("{radius:.6}"),
+            _ => "not analysed".into(),
+        };
+        let reply = ask(Action::Swap(Box::new(c)), to_loop, self.patience);
+        if !reply.ok {
+            return reply;
+        }
+        let range = |v: &[f64]| {
+            let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+            format!("{lo:.3} to {:.3}", v.iter().copied().fold(0.0, f64::max))
+        };
+        let message = format!(
+            "per-mode gains of {}: tweeter {}, woofer {} (closed-loop spectral radius {radius})",
+            file.display(),
+            range(&modal.tweeter),
+            range(&modal.woofer)
+        );
+        // A later `gain` scales these, relative to the common gains they came in with.
+        self.design.modal_gains = Some(modal);
+        self.design.gains = self.gains;
+        Reply { message, ..reply }
     }
 }
 

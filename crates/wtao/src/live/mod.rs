@@ -846,9 +846,9 @@ impl LoopState {
                     });
                     continue;
                 }
-                Action::Request(Request::Gain { .. } | Request::Leak { .. }) => {
-                    "handled by the socket's thread".into()
-                }
+                Action::Request(
+                    Request::Gain { .. } | Request::Leak { .. } | Request::Gains { .. },
+                ) => "handled by the socket's thread".into(),
             };
             self.refresh(controller, telemetry.as_ref());
             if reply != "status" {
