@@ -68,6 +68,7 @@ pub fn run(command: Command) -> Result<(), Failure> {
         Command::Simulate(args) => crate::simulate_cmd::simulate(&args),
         Command::Run(args) => crate::live_cmd::run(&args),
         Command::Ctl(args) => crate::live_cmd::ctl(&args),
+        Command::Calibrate(args) => crate::calibrate_cmd::calibrate(&args),
         Command::Identify(args) => crate::identify_cmd::identify(&args),
         Command::Display(args) => crate::display_cmd::display(&args),
         Command::PhaseScreen(args) => crate::simulate_cmd::phase_screen(&args),

@@ -1,6 +1,7 @@
 //! The `wtao` command: parses, prints and plots; all physics and control live in the `wtao` library.
 
 mod bench_cmd;
+mod calibrate_cmd;
 mod commands;
 mod display_cmd;
 mod identify_cmd;
@@ -103,6 +104,9 @@ enum Command {
     Run(live_cmd::RunArgs),
     /// Talk to a running `wtao run`: status, open, close, gain, leak, zero, reference, stop.
     Ctl(live_cmd::CtlArgs),
+    /// Measure the bench a design drives through its streams (push-pull pokes of modes,
+    /// actuators or Hadamard patterns): H_T, H_W, reference slopes, noise, dead actuators.
+    Calibrate(Box<calibrate_cmd::CalibrateArgs>),
     /// Identify the loop from its telemetry (woofer lag, delay, transfer functions, noise) and
     /// suggest the gains that minimise the residual (Gendron & Léna 1994).
     Identify(Box<identify_cmd::IdentifyArgs>),
@@ -356,7 +360,8 @@ fn main() -> ExitCode {
     plot::register_font();
     if !matches!(
         cli.command,
-        TopCommand::Core(Command::Run(_) | Command::Display(_)) | TopCommand::Bench(_)
+        TopCommand::Core(Command::Run(_) | Command::Display(_) | Command::Calibrate(_))
+            | TopCommand::Bench(_)
     ) {
         wtao::io::output::end_quietly_on_closed_pipe();
     }

@@ -60,6 +60,15 @@ pub struct SimulateArgs {
     /// `wtao run --precision` would deploy it.
     #[arg(long, value_name = "f32|f16|i16|bf16")]
     precision: Option<String>,
+    /// A bench unlike its model: the simulated MIRROR (tweeter or woofer) shifted by DX, DY of its
+    /// actuator pitches, rotated ROT degrees and scaled MAG (1: none) about the pupil centre; the
+    /// controller keeps the design (repeatable, once per mirror).
+    #[arg(long, value_name = "MIRROR:DX:DY:ROT:MAG", allow_hyphen_values = true)]
+    misregister: Vec<String>,
+    /// Dead actuators of the simulated MIRROR (indices i, j, …): they give no surface; the
+    /// controller keeps the design (repeatable).
+    #[arg(long, value_name = "MIRROR:i,j,…")]
+    dead: Vec<String>,
     /// Report folder (PNG plots, telemetry FITS, frames CSV, summary JSON).
     #[arg(long, value_name = "DIR", default_value = "wtao-report")]
     out: PathBuf,
@@ -150,6 +159,8 @@ impl SimulateArgs {
             gamma: self.gamma,
             burst: self.burst.clone(),
             precision: self.precision.clone(),
+            misregister: self.misregister.clone(),
+            dead: self.dead.clone(),
         }
     }
 }

@@ -441,6 +441,7 @@ fn simulate<'py>(
         gamma,
         burst,
         precision,
+        ..Default::default()
     };
     let plan = Plan::new(cfg, &overrides, "simulate()").map_err(err)?;
     let staged = out

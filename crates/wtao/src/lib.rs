@@ -20,6 +20,7 @@
 //! - [`math`]: the small linear-algebra helpers the others share.
 
 pub mod atmosphere;
+pub mod calibrate;
 pub mod config;
 pub mod control;
 pub mod design;

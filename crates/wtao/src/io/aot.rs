@@ -549,7 +549,7 @@ fn write_image(
 }
 
 /// ISO 8601 UTC, no zone, of Unix seconds `t`.
-fn iso_utc(t: f64) -> String {
+pub(crate) fn iso_utc(t: f64) -> String {
     let secs = t.floor() as i64;
     let micros = ((t - secs as f64) * 1e6).round().min(999_999.0) as i64;
     let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));

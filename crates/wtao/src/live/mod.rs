@@ -260,27 +260,198 @@ pub fn read_reference(path: &Path) -> Result<Vec<f32>> {
     Ok(image.data.iter().map(|&v| v as f32).collect())
 }
 
-/// One mirror's output stream and its lattice.
-struct Output {
+/// One mirror's command stream as a loop writes it: a float32 map over the mirror's actuator
+/// lattice, in micrometres of surface (0 at sites without an actuator); created if absent,
+/// refused (naming it) if present with another shape.
+pub(crate) struct MirrorOutput {
     stream: Stream,
     grid: ActuatorGrid,
     map: Vec<f32>,
 }
 
-impl Output {
-    fn open(dir: &Path, name: &str, grid: ActuatorGrid) -> Result<Output> {
+impl MirrorOutput {
+    pub(crate) fn open(dir: &Path, name: &str, grid: ActuatorGrid) -> Result<MirrorOutput> {
         let n = grid.side;
-        Ok(Output {
+        Ok(MirrorOutput {
             stream: Stream::open_or_create(dir, name, &[n, n], Datatype::F32)?,
             map: vec![0.0; n * n],
             grid,
         })
     }
 
-    fn write(&mut self, commands: &[f32]) -> Result<()> {
+    /// Writes `commands` (surface metres, actuator order).
+    pub(crate) fn write(&mut self, commands: &[f32]) -> Result<()> {
         self.grid.scatter(commands, UM_PER_M, &mut self.map);
         self.stream.write(&self.map)?;
         Ok(())
+    }
+}
+
+/// Waits for the WFS stream `name` to appear in `dir` and opens it. `poll` is called every
+/// 20 ms meanwhile (a loop serves its requests there), with the "waiting for stream" message
+/// the first time; it returns true to stop waiting (then `Ok(None)`).
+pub(crate) fn await_stream(
+    dir: &Path,
+    name: &str,
+    poll: &mut dyn FnMut(Option<String>) -> Result<bool>,
+) -> Result<Option<Stream>> {
+    let path = crate::io::stream::stream_path(dir, name);
+    let (mut said, mut appeared): (bool, Option<Instant>) = (false, None);
+    loop {
+        let message = (!said && !path.exists())
+            .then(|| format!("waiting for stream {name} ({})", path.display()));
+        said |= message.is_some();
+        if poll(message)? {
+            return Ok(None);
+        }
+        if path.exists() {
+            match Stream::open(dir, name) {
+                Ok(s) => return Ok(Some(s)),
+                // A stream being created has no version yet: give its writer a second.
+                Err(Error::Fits { .. })
+                    if appeared.get_or_insert_with(Instant::now).elapsed()
+                        < Duration::from_secs(1) => {}
+                Err(e) => return Err(e),
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// A camera's slopes against the design's `slopes`.
+pub(crate) fn check_input(input: &Input, slopes: usize) -> Result<()> {
+    match input {
+        Input::Pixels(c) if c.slopes() != slopes => Err(Error::shape(
+            "the design's camera (WFS_SUBAPS) against its reconstructor (slopes)",
+            slopes,
+            c.slopes(),
+        )),
+        _ => Ok(()),
+    }
+}
+
+/// The WFS stream as a loop takes its frames: float32 slopes in the design's order, or camera
+/// frames turned into slopes ([`pixels::Camera`]); each frame read whole (a torn copy is read
+/// again), cnt0 gaps counted as missed frames.
+pub(crate) struct WfsReader {
+    stream: Stream,
+    camera: Option<pixels::Camera>,
+    wait: Wait,
+    slopes: usize,
+    last: u64,
+}
+
+impl WfsReader {
+    /// Attaches `stream`, carrying `input` for a design of `slopes` slopes: its shape checked, a
+    /// semaphore claimed for [`Wait::Semaphore`]; frames are taken from the next one published.
+    pub(crate) fn attach(
+        mut stream: Stream,
+        input: &Input,
+        slopes: usize,
+        wait: Wait,
+    ) -> Result<WfsReader> {
+        check_input(input, slopes)?;
+        let camera = match input {
+            Input::Slopes => None,
+            Input::Pixels(c) => Some((**c).clone()),
+        };
+        if wait == Wait::Semaphore {
+            stream.claim_semaphore(PREFERRED_SEMAPHORE)?;
+        }
+        let reader = WfsReader {
+            last: stream.cnt0(),
+            stream,
+            camera,
+            wait,
+            slopes,
+        };
+        reader.check()?;
+        Ok(reader)
+    }
+
+    /// The stream's shape against the design's slopes or camera.
+    fn check(&self) -> Result<()> {
+        let s = &self.stream;
+        if let Some(w) = self.camera.as_ref().map(|c| c.width()) {
+            if s.size() != [w, w] {
+                return Err(Error::invalid(
+                    format!("stream {} (--wfs, --input pixels)", s.name()),
+                    format!("{} {:?}", s.datatype(), s.size()),
+                    format!("must be a {w} x {w} camera frame of the design's lenslet array"),
+                ));
+            }
+            Ok(())
+        } else if s.len() != self.slopes {
+            Err(Error::invalid(
+                format!("stream {} (--wfs)", s.name()),
+                format!("{} {:?} ({} elements)", s.datatype(), s.size(), s.len()),
+                format!(
+                    "must hold the design's {} slopes (x then y over the valid subapertures)",
+                    self.slopes
+                ),
+            ))
+        } else {
+            Ok(())
+        }
+    }
+
+    /// The stream.
+    pub(crate) fn stream(&self) -> &Stream {
+        &self.stream
+    }
+
+    /// Waits up to `slice` for a frame after the last one taken and reads it into `slopes`;
+    /// its cnt0, or `None` if none came (or every copy was torn by the writer). Torn copies
+    /// and missed frames are counted in `status`.
+    pub(crate) fn next(
+        &mut self,
+        slice: Duration,
+        slopes: &mut [f32],
+        status: &mut Status,
+    ) -> Result<Option<u64>> {
+        let posted = match self.wait {
+            Wait::Semaphore => self.stream.wait(slice)?,
+            Wait::Spin => self.stream.wait_spin(self.last, slice),
+        };
+        if !posted || self.stream.cnt0() == self.last {
+            return Ok(None);
+        }
+        let mut got = None;
+        for attempt in 0..4 {
+            let target = match self.camera.as_mut() {
+                Some(c) => c.frame_mut(),
+                None => &mut slopes[..],
+            };
+            got = self.stream.read_f32(target)?;
+            if got.is_some() {
+                break;
+            }
+            if attempt < 3 {
+                status.torn += 1;
+            }
+        }
+        let Some(cnt0) = got else { return Ok(None) };
+        if let Some(c) = self.camera.as_mut() {
+            c.measure(slopes)?;
+        }
+        if cnt0 > self.last + 1 {
+            status.missed += cnt0 - self.last - 1;
+        }
+        self.last = cnt0;
+        Ok(Some(cnt0))
+    }
+
+    /// After a time-out: if the stream's file was re-created, attaches the new one (its shape
+    /// checked, frames from its next one). `None`: not re-created.
+    pub(crate) fn reattach(&mut self, path: &Path) -> Option<Result<()>> {
+        if !(self.stream.recreated() && path.exists()) {
+            return None;
+        }
+        Some(self.stream.reopen().and_then(|()| {
+            self.check()?;
+            self.last = self.stream.cnt0();
+            Ok(())
+        }))
     }
 }
 
@@ -310,45 +481,9 @@ pub fn run(
     rt_options.precision = options.precision;
     let mut controller = RtController::from_design(design, strokes.clone(), rt_options)?;
     let shape = controller.shape();
-    let mut tweeter = Output::open(&options.dir, &options.tweeter, grid_t)?;
-    let mut woofer = Output::open(&options.dir, &options.woofer, grid_w)?;
-    let mut camera = match &options.input {
-        Input::Slopes => None,
-        Input::Pixels(c) => {
-            if c.slopes() != shape.slopes {
-                return Err(Error::shape(
-                    "the design's camera (WFS_SUBAPS) against its reconstructor (slopes)",
-                    shape.slopes,
-                    c.slopes(),
-                ));
-            }
-            Some(c.clone())
-        }
-    };
-    let width = camera.as_ref().map(|c| c.width());
-    let check_wfs = |s: &Stream| {
-        if let Some(w) = width {
-            if s.size() != [w, w] {
-                return Err(Error::invalid(
-                    format!("stream {} (--wfs, --input pixels)", s.name()),
-                    format!("{} {:?}", s.datatype(), s.size()),
-                    format!("must be a {w} x {w} camera frame of the design's lenslet array"),
-                ));
-            }
-            Ok(())
-        } else if s.len() != shape.slopes {
-            Err(Error::invalid(
-                format!("stream {} (--wfs)", s.name()),
-                format!("{} {:?} ({} elements)", s.datatype(), s.size(), s.len()),
-                format!(
-                    "must hold the design's {} slopes (x then y over the valid subapertures)",
-                    shape.slopes
-                ),
-            ))
-        } else {
-            Ok(())
-        }
-    };
+    check_input(&options.input, shape.slopes)?;
+    let mut tweeter = MirrorOutput::open(&options.dir, &options.tweeter, grid_t)?;
+    let mut woofer = MirrorOutput::open(&options.dir, &options.woofer, grid_w)?;
     let mut telemetry = match &options.telemetry {
         Some(path) => Some(Telemetry::start(
             RecordLayout {
@@ -404,41 +539,24 @@ pub fn run(
         state.reference.copy_from_slice(r);
         state.status.reference = true;
     }
-    let (mut said, mut appeared): (bool, Option<Instant>) = (false, None);
-    let opened = loop {
-        if stop.load(Ordering::Relaxed) || state.stop_requested {
-            break Ok(None);
+    let opened = await_stream(&options.dir, &options.wfs, &mut |waiting| {
+        if let Some(m) = waiting {
+            events(Event::WaitingForStream(m));
         }
-        if let Err(e) = state.serve(
+        if stop.load(Ordering::Relaxed) || state.stop_requested {
+            return Ok(true);
+        }
+        state.serve(
             &requests,
             &mut controller,
             &mut tweeter,
             &mut woofer,
             &telemetry,
             events,
-        ) {
-            break Err(e);
-        }
-        if wfs_path.exists() {
-            match Stream::open(&options.dir, &options.wfs) {
-                Ok(s) => break Ok(Some(s)),
-                // A stream being created has no version yet: give its writer a second.
-                Err(Error::Fits { .. })
-                    if appeared.get_or_insert_with(Instant::now).elapsed()
-                        < Duration::from_secs(1) => {}
-                Err(e) => break Err(e),
-            }
-        } else if !said {
-            events(Event::WaitingForStream(format!(
-                "waiting for stream {} ({})",
-                options.wfs,
-                wfs_path.display()
-            )));
-            said = true;
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    let mut wfs = match opened {
+        )?;
+        Ok(false)
+    });
+    let wfs = match opened {
         Ok(Some(w)) => w,
         stopped_or_failed => {
             socket_stop.store(true, Ordering::Relaxed);
@@ -454,11 +572,8 @@ pub fn run(
             });
         }
     };
-    check_wfs(&wfs)?;
+    let mut wfs = WfsReader::attach(wfs, &options.input, shape.slopes, options.wait)?;
     state.status.attached = true;
-    if options.wait == Wait::Semaphore {
-        wfs.claim_semaphore(PREFERRED_SEMAPHORE)?;
-    }
     // Threads spawned above keep every CPU; only the loop thread is pinned and raised.
     if let Some(cpu) = options.cpu {
         realtime::pin(cpu)?;
@@ -477,8 +592,8 @@ pub fn run(
             events(Event::Degraded(why));
         }
     }
-    // Frames published before the loop started are not this loop's: start from the current one.
-    let mut last = wfs.cnt0();
+    // Frames published before the loop started are not this loop's: the reader takes them
+    // from the current one.
     let slice = options.timeout.min(Duration::from_millis(50));
     let mut since_frame = Instant::now();
     let mut in_timeout = false;
@@ -496,64 +611,36 @@ pub fn run(
                 &telemetry,
                 events,
             )?;
-            let posted = match options.wait {
-                Wait::Semaphore => wfs.wait(slice)?,
-                Wait::Spin => wfs.wait_spin(last, slice),
-            };
-            let cnt0 = wfs.cnt0();
-            if !posted || cnt0 == last {
+            let Some(cnt0) = wfs.next(slice, &mut state.slopes, &mut state.status)? else {
                 if since_frame.elapsed() >= options.timeout && !in_timeout {
                     in_timeout = true;
                     state.status.timeouts += 1;
                     events(Event::Timeout(options.timeout));
                 }
-                if in_timeout && wfs.recreated() && wfs_path.exists() {
-                    match wfs.reopen().and_then(|()| check_wfs(&wfs)) {
-                        Ok(()) => {
-                            last = wfs.cnt0();
+                if in_timeout {
+                    match wfs.reattach(&wfs_path) {
+                        Some(Ok(())) => {
                             refused_reopen = false;
                             events(Event::Reattached(format!(
                                 "stream {} re-created: attached again",
-                                wfs.name()
+                                wfs.stream().name()
                             )));
                         }
-                        Err(e) if !refused_reopen => {
+                        Some(Err(e)) if !refused_reopen => {
                             refused_reopen = true;
                             events(Event::Degraded(format!("{e}; mirrors held")));
                         }
-                        Err(_) => {}
+                        _ => {}
                     }
                 }
                 continue;
-            }
-            let mut got = None;
-            for attempt in 0..4 {
-                let target = match camera.as_mut() {
-                    Some(c) => c.frame_mut(),
-                    None => &mut state.slopes[..],
-                };
-                got = wfs.read_f32(target)?;
-                if got.is_some() {
-                    break;
-                }
-                if attempt < 3 {
-                    state.status.torn += 1;
-                }
-            }
-            let Some(cnt0) = got else { continue };
-            if let Some(c) = camera.as_mut() {
-                c.measure(&mut state.slopes)?;
-            }
-            if cnt0 > last + 1 {
-                state.status.missed += cnt0 - last - 1;
-            }
-            last = cnt0;
+            };
             since_frame = Instant::now();
             if in_timeout {
                 in_timeout = false;
                 events(Event::Resumed);
             }
-            let t0 = wfs.write_time_ns();
+            let t0 = wfs.stream().write_time_ns();
             let t_step = Instant::now();
             let flags = state.frame(&mut controller, &options.guard, events)?;
             state.step.add(t_step.elapsed().as_nanos() as u64);
@@ -720,8 +807,8 @@ impl LoopState {
         &mut self,
         requests: &Receiver<Message>,
         controller: &mut RtController,
-        tweeter: &mut Output,
-        woofer: &mut Output,
+        tweeter: &mut MirrorOutput,
+        woofer: &mut MirrorOutput,
         telemetry: &Option<Telemetry>,
         events: &mut dyn FnMut(Event),
     ) -> Result<()> {

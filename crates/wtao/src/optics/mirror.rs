@@ -51,6 +51,7 @@ use faer::Mat;
 use faer::sparse::{SparseColMat, SymbolicSparseColMat};
 
 use crate::config::{Check, shape_text};
+pub use crate::optics::misregistration::Misregistration;
 use crate::optics::pupil::Pupil;
 use crate::rtc::kernel::Isa;
 use crate::{Error, Result};
@@ -215,6 +216,9 @@ pub struct Mirror {
     opd_influence: SparseColMat<usize, f64>,
     /// R_opd again by rows with u32 columns: what [`Mirror::opd`] runs every frame.
     rows: Rows,
+    /// The Gaussian's (coupling, cutoff), to build the mirror again elsewhere
+    /// ([`Mirror::on_bench`]); `None` for measured maps.
+    gaussian: Option<(f64, f64)>,
 }
 
 /// R_opd again by rows, for the per-frame surface: each row's non-zeros in chunks of four
@@ -408,13 +412,33 @@ impl Mirror {
                 "must be finite and > 0 surface metres",
             ));
         }
-        let columns = match influence {
-            Influence::Gaussian { coupling, cutoff } => {
-                gaussian_columns(pupil, &positions, pitch, coupling, cutoff)?
+        let (columns, gaussian) = match influence {
+            Influence::Gaussian { coupling, cutoff } => (
+                gaussian_columns(pupil, &positions, pitch, coupling, cutoff)?,
+                Some((coupling, cutoff)),
+            ),
+            Influence::Measured { maps, cutoff } => {
+                (measured_columns(pupil, n_act, maps, cutoff)?, None)
             }
-            Influence::Measured { maps, cutoff } => measured_columns(pupil, n_act, maps, cutoff)?,
         };
-        let opd_influence = columns.into_matrix(pupil.n_valid());
+        Mirror::assemble(
+            layout.clone(),
+            pitch,
+            positions,
+            stroke,
+            columns.into_matrix(pupil.n_valid()),
+            gaussian,
+        )
+    }
+
+    fn assemble(
+        layout: Layout,
+        pitch: f64,
+        positions: Vec<[f64; 2]>,
+        stroke: Vec<f64>,
+        opd_influence: SparseColMat<usize, f64>,
+        gaussian: Option<(f64, f64)>,
+    ) -> Result<Mirror> {
         if opd_influence.compute_nnz() > u32::MAX as usize {
             return Err(Error::invalid(
                 "influence matrix entries",
@@ -423,14 +447,75 @@ impl Mirror {
             ));
         }
         Ok(Mirror {
-            layout: layout.clone(),
+            layout,
             pitch,
             positions,
             stroke,
-            n_points: pupil.n_valid(),
+            n_points: opd_influence.nrows(),
             rows: Rows::new(&opd_influence),
             opd_influence,
+            gaussian,
         })
+    }
+
+    /// The mirror as a bench that is not its model holds it, on the same `pupil`: each
+    /// influence function centred on its actuator moved by `misregistration`
+    /// ([`Misregistration::apply`]) and, for a magnification m, m times as wide (the whole
+    /// mirror is imaged m times larger on the pupil); the actuators in `dead` give no surface
+    /// (their columns of R_opd are empty). The actuator numbering, the lattice
+    /// ([`ActuatorGrid::of`]) and the stroke stay the model's.
+    ///
+    /// Errors: a dead actuator out of range (named), and a misregistration of a mirror with
+    /// measured influence maps (they would have to be resampled, which this does not do).
+    pub fn on_bench(
+        &self,
+        pupil: &Pupil,
+        misregistration: &Misregistration,
+        dead: &[usize],
+    ) -> Result<Mirror> {
+        let n = self.n_actuators();
+        if let Some(&i) = dead.iter().find(|&&i| i >= n) {
+            return Err(Error::invalid(
+                "dead actuator",
+                i,
+                format!("is out of range: the mirror has {n} actuators (0 to {})", n - 1),
+            ));
+        }
+        if pupil.n_valid() != self.n_points {
+            return Err(Error::shape(
+                "pupil points of the mirror on the bench",
+                self.n_points,
+                pupil.n_valid(),
+            ));
+        }
+        let (positions, influence) = if misregistration.is_identity() {
+            (self.positions.clone(), self.opd_influence.clone())
+        } else {
+            let Some((coupling, cutoff)) = self.gaussian else {
+                return Err(Error::invalid(
+                    "misregistration",
+                    misregistration,
+                    "applies to Gaussian influence functions; this mirror's are measured maps",
+                ));
+            };
+            let positions = misregistration.apply(&self.positions, self.pitch);
+            let width = self.pitch * misregistration.magnification;
+            let columns = gaussian_columns(pupil, &positions, width, coupling, cutoff)?;
+            (positions, columns.into_matrix(pupil.n_valid()))
+        };
+        let influence = if dead.is_empty() {
+            influence
+        } else {
+            without_columns(&influence, dead)
+        };
+        Mirror::assemble(
+            self.layout.clone(),
+            self.pitch,
+            positions,
+            self.stroke.clone(),
+            influence,
+            self.gaussian,
+        )
     }
 
     /// Number of actuators (the length of a command vector).
@@ -524,6 +609,21 @@ impl Mirror {
         }
         Ok(())
     }
+}
+
+/// `m` with the columns in `dead` emptied.
+fn without_columns(m: &SparseColMat<usize, f64>, dead: &[usize]) -> SparseColMat<usize, f64> {
+    let (symbolic, val) = m.parts();
+    let (ptr, rows) = (symbolic.col_ptr(), symbolic.row_idx());
+    let mut cols = Columns::new(m.ncols());
+    for j in 0..m.ncols() {
+        if !dead.contains(&j) {
+            cols.row_idx.extend_from_slice(&rows[ptr[j]..ptr[j + 1]]);
+            cols.val.extend_from_slice(&val[ptr[j]..ptr[j + 1]]);
+        }
+        cols.end_column();
+    }
+    cols.into_matrix(m.nrows())
 }
 
 /// CSC parts of R_opd, assembled column by column with sorted rows.
@@ -695,12 +795,14 @@ pub struct ActuatorGrid {
 }
 
 impl ActuatorGrid {
-    /// The grid of a mirror: each actuator at the lattice site of its position.
+    /// The grid of a mirror: each actuator at the lattice site of its model position (the
+    /// layout's, also for a mirror [on a bench](Mirror::on_bench) that moved it).
     pub fn of(mirror: &Mirror) -> ActuatorGrid {
         let n = mirror.layout().side();
         let half = (n as f64 - 1.0) / 2.0;
         let mut sites = vec![-1; n * n];
-        for (k, p) in mirror.positions().iter().enumerate() {
+        let model = mirror.layout().positions(mirror.pitch()).unwrap_or_default();
+        for (k, p) in model.iter().enumerate() {
             let site = |c: f64| ((c / mirror.pitch() + half).round() as usize).min(n - 1);
             sites[site(p[1]) * n + site(p[0])] = k as i32;
         }

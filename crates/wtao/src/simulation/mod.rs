@@ -67,6 +67,8 @@ use crate::control::law::Strategy;
 use crate::control::plant::Plant;
 use crate::design::Design;
 use crate::math::mat_vec;
+use crate::optics::mirror::Mirror;
+use crate::optics::misregistration::{BenchFaults, MirrorFaults};
 use crate::optics::psf::Imager;
 use crate::rtc::RtController;
 use crate::sensing::diffractive::{DiffractiveShackHartmann, Lenslets, LensletsConfig};
@@ -523,6 +525,8 @@ pub struct Simulation<'d> {
     stats: FrameStats,
     /// Commands given by a [`Corrector`] (f32, surface metres), when one closes the loop.
     external: Option<(Vec<f32>, Vec<f32>)>,
+    /// The bench's own tweeter and woofer, when it is not its model ([`Simulation::with_faults`]).
+    bench: Option<Box<[Mirror; 2]>>,
 }
 
 /// What frame k's sensor gave, for a [`Corrector`].
@@ -660,7 +664,27 @@ impl<'d> Simulation<'d> {
             times: StageTimes::default(),
             stats: FrameStats::default(),
             external: None,
+            bench: None,
         })
+    }
+
+    /// The same run on a bench that is not its model: the simulated mirrors' surfaces are the
+    /// design's under `faults` ([`Mirror::on_bench`]: misregistered, dead actuators); the
+    /// controller, its strokes and the metrics keep the design.
+    pub fn with_faults(mut self, faults: &BenchFaults) -> Result<Simulation<'d>> {
+        self.bench = if faults.is_none() {
+            None
+        } else {
+            let d = self.design;
+            let on_bench = |m: &Mirror, f: &MirrorFaults| {
+                m.on_bench(&d.pupil, &f.misregistration, &f.dead)
+            };
+            Some(Box::new([
+                on_bench(&d.tweeter, &faults.tweeter)?,
+                on_bench(&d.woofer, &faults.woofer)?,
+            ]))
+        };
+        Ok(self)
     }
 
     /// Runs one frame, closed by the in-process controller, and returns what it measured.
@@ -673,6 +697,10 @@ impl<'d> Simulation<'d> {
     fn advance<'c>(&mut self, corrector: Option<&mut (dyn Corrector + 'c)>) -> Result<()> {
         let design = self.design;
         let pupil = &design.pupil;
+        let [tweeter_mirror, woofer_mirror] = match self.bench.as_deref() {
+            Some([t, w]) => [t, w],
+            None => [&design.tweeter, &design.woofer],
+        };
         let t = self.k as f64 * self.period;
         let mut clock = Instant::now();
         // e_k = d_k − R_t a_t − R_w ā_w (as applied during this frame). With more than one rayon
@@ -694,11 +722,9 @@ impl<'d> Simulation<'d> {
                 disturbance.iter_mut().for_each(|d| *d *= burst);
             }
             residual.copy_from_slice(disturbance);
-            design
-                .woofer
-                .add_opd(plant.applied_woofer(), -1.0, residual)
+            woofer_mirror.add_opd(plant.applied_woofer(), -1.0, residual)
         };
-        let mut tweeter = || design.tweeter.opd(plant.applied_tweeter(), surface);
+        let mut tweeter = || tweeter_mirror.opd(plant.applied_tweeter(), surface);
         let (a, b) = if self.options.threads > 1 {
             rayon::join(air_and_woofer, tweeter)
         } else {

@@ -15,6 +15,7 @@ use crate::control::config::LoopOverrides;
 use crate::control::law::Strategy;
 use crate::design::Design;
 use crate::io::aot::{AotSink, AotSystem};
+use crate::optics::misregistration::BenchFaults;
 use crate::io::telemetry::{
     FitsSink, RecordLayout, Tee, Telemetry, TelemetrySink, TelemetrySummary,
 };
@@ -54,6 +55,11 @@ pub struct Overrides {
     pub burst: Option<String>,
     /// Storage of the real-time controller's matrix: `f32` (default), `f16` or `bf16`.
     pub precision: Option<String>,
+    /// The simulated mirrors misregistered, `MIRROR:DX:DY:ROT:MAG` each
+    /// ([`crate::optics::misregistration::Misregistration::parse`]); the design keeps its model.
+    pub misregister: Vec<String>,
+    /// Dead actuators of the simulated mirrors, `MIRROR:i,j,…` each.
+    pub dead: Vec<String>,
 }
 
 impl Overrides {
@@ -119,6 +125,8 @@ pub struct Plan {
     pub burst: Option<crate::simulation::Burst>,
     /// Storage of the controller's matrix.
     pub precision: Precision,
+    /// What the simulated mirrors do differently from the design's (none by default).
+    pub faults: BenchFaults,
 }
 
 impl Plan {
@@ -166,7 +174,16 @@ impl Plan {
             .as_deref()
             .map(|t| crate::simulation::Burst::parse("burst", t, config.control.rate_hz))
             .transpose()?;
+        let faults = BenchFaults::parse(
+            &o.misregister,
+            &o.dead,
+            [
+                config.tweeter.actuator_count(),
+                config.woofer.actuator_count(),
+            ],
+        )?;
         Ok(Plan {
+            faults,
             burst,
             precision: match &o.precision {
                 Some(p) => p.parse()?,
@@ -301,6 +318,7 @@ pub fn run(
         .par_iter()
         .map(|&s| {
             Simulation::new(design, &plan.atmosphere, plan.options(s, lenslets))?
+                .with_faults(&plan.faults)?
                 .run(|_| flow(stop))
         })
         .collect::<Result<Vec<_>>>()?;
@@ -331,7 +349,7 @@ fn single(
     progress: &(dyn Fn(usize) + Sync),
     corrector: Option<&mut dyn Corrector>,
 ) -> Result<Runs> {
-    let sim = Simulation::new(design, &plan.atmosphere, o)?;
+    let sim = Simulation::new(design, &plan.atmosphere, o)?.with_faults(&plan.faults)?;
     let dims = design.matrices.dims()?;
     let layout = RecordLayout {
         slopes: dims.slopes,
