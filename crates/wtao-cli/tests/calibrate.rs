@@ -143,7 +143,7 @@ fn ctrl_c_during_a_calibration_leaves_both_mirrors_flat_and_no_file() {
     let design = design_file(dir.path());
     let out = dir.path().join("measured.fits");
     let _bench = Bench::start(dir.path(), &[]);
-    let mut child = calibrate(dir.path(), &design, &out, &["--name", "cal"])
+    let child = calibrate(dir.path(), &design, &out, &["--name", "cal"])
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
