@@ -74,6 +74,10 @@ pub struct CalibrateArgs {
     /// settling time, measured by a test poke and reported).
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(0..=100_000))]
     settle: Option<u32>,
+    /// With zonal or Hadamard pokes: report the actuators whose response (relative to the
+    /// model's) is below this fraction of the median, in (0, 1).
+    #[arg(long, value_name = "F", default_value_t = DEFAULT_DEAD_FRACTION, value_parser = crate::finite)]
+    dead_fraction: f64,
     /// The calibration's name for `wtao ctl --name` (status and stop while it runs).
     #[arg(long, value_name = "NAME", default_value = "wtao")]
     name: String,
@@ -115,7 +119,7 @@ pub fn calibrate(args: &CalibrateArgs) -> Result<(), Failure> {
         amplitude: [args.amplitude, args.amplitude_woofer.or(args.amplitude)],
         frames_per_poke: args.frames_per_poke as usize,
         settle: args.settle.map(|s| s as usize),
-        dead_fraction: DEFAULT_DEAD_FRACTION,
+        dead_fraction: args.dead_fraction,
         socket: Some(socket_path(&dir, &args.name)),
         dir,
         wfs: args.wfs.clone(),
@@ -125,6 +129,12 @@ pub fn calibrate(args: &CalibrateArgs) -> Result<(), Failure> {
     };
     // Refused before any stream is touched.
     let amplitude = wtao::calibrate::amplitudes(&target, &options)?;
+    if !(args.dead_fraction > 0.0 && args.dead_fraction < 1.0) {
+        return Err(Failure::Usage(format!(
+            "--dead-fraction = {} is not allowed: must be in (0, 1)",
+            args.dead_fraction
+        )));
+    }
     let stop = stop_flag();
     if !args.json {
         eprintln!(
@@ -200,12 +210,12 @@ pub fn calibrate(args: &CalibrateArgs) -> Result<(), Failure> {
             serde_json::to_string_pretty(&summary).unwrap_or_default()
         );
     } else {
-        print!("{}", text(&measurement, &args.out));
+        print!("{}", text(&measurement, args.dead_fraction, &args.out));
     }
     Ok(())
 }
 
-fn text(m: &Measurement, out: &std::path::Path) -> String {
+fn text(m: &Measurement, fraction: f64, out: &std::path::Path) -> String {
     let mut s = format!(
         "calibrated: {} frames in {:.1} s ({} missed), {} per sign, reference over {}; median slope noise {:.2e} rad\n",
         m.frames,
@@ -213,11 +223,7 @@ fn text(m: &Measurement, out: &std::path::Path) -> String {
         m.missed,
         m.frames_per_poke,
         m.reference_frames,
-        {
-            let mut v = m.noise.clone();
-            v.sort_by(f64::total_cmp);
-            v.get(v.len() / 2).copied().unwrap_or(0.0)
-        }
+        wtao::design::median_and_max(&m.noise).0
     );
     for (k, name) in MIRRORS.into_iter().enumerate() {
         let snr = &m.snr[k];
@@ -247,7 +253,7 @@ fn text(m: &Measurement, out: &std::path::Path) -> String {
             if d[k].is_empty() {
                 s += &format!(
                     "  {name}: no dead actuator (none below {:.0}% of the median)\n",
-                    100.0 * DEFAULT_DEAD_FRACTION
+                    100.0 * fraction
                 );
             } else {
                 let list: Vec<String> = d[k]
@@ -257,7 +263,7 @@ fn text(m: &Measurement, out: &std::path::Path) -> String {
                 s += &format!(
                     "  {name}: {} dead actuator(s), below {:.0}% of the median response: {}\n",
                     d[k].len(),
-                    100.0 * DEFAULT_DEAD_FRACTION,
+                    100.0 * fraction,
                     list.join(", ")
                 );
             }

@@ -356,6 +356,22 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             cfg.sensor.slope_noise_rad
         ),
     }
+    for (name, f) in [
+        ("tweeter", &plan.faults.tweeter),
+        ("woofer", &plan.faults.woofer),
+    ] {
+        if !f.is_none() {
+            println!(
+                "  bench unlike its model: simulated {name} {}{}",
+                f.misregistration,
+                if f.dead.is_empty() {
+                    String::new()
+                } else {
+                    format!(", dead actuators {:?}", f.dead)
+                }
+            );
+        }
+    }
     let p = &design.params;
     println!(
         "  loop: {} Hz, gain {}, leak {}, α = {}, β = {:.3}, delay {} frame(s); crossover {}",

@@ -33,7 +33,15 @@ impl Bench {
         let child = wtao_in(dir)
             .args(["simulate", "--config", SMALL, "--live"])
             .args(["--wfs", "wfs", "--tweeter", "dmt", "--woofer", "dmw"])
-            .args(["--r0", "1000", "--frames", "200000", "--threads", "1", "--json"])
+            .args([
+                "--r0",
+                "1000",
+                "--frames",
+                "200000",
+                "--threads",
+                "1",
+                "--json",
+            ])
             .arg("--out")
             .arg(dir.join("report"))
             .args(["--timeout-ms", "60000"])
@@ -58,7 +66,15 @@ fn calibrate(dir: &Path, design: &Path, out: &Path, extra: &[&str]) -> Command {
     c.arg("calibrate")
         .arg("--design")
         .arg(design)
-        .args(["--wfs", "wfs", "--tweeter", "dmt", "--woofer", "dmw", "--json"])
+        .args([
+            "--wfs",
+            "wfs",
+            "--tweeter",
+            "dmt",
+            "--woofer",
+            "dmw",
+            "--json",
+        ])
         .arg("--out")
         .arg(out)
         .args(["--frames-per-poke", "1"])
@@ -68,19 +84,29 @@ fn calibrate(dir: &Path, design: &Path, out: &Path, extra: &[&str]) -> Command {
 
 fn relative(a: &fits::Image, b: &fits::Image) -> f64 {
     assert_eq!(a.shape, b.shape, "{} against {}", a.name, b.name);
-    let d: f64 = a.data.iter().zip(&b.data).map(|(x, y)| (x - y).powi(2)).sum();
+    let d: f64 = a
+        .data
+        .iter()
+        .zip(&b.data)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum();
     let n: f64 = b.data.iter().map(|y| y * y).sum();
     (d / n).sqrt()
 }
 
 /// Calibrates the small system's bench (with `bench` flags) and returns the JSON summary, the
 /// design and the measurement.
-fn measure(bench: &[&str], extra: &[&str]) -> (serde_json::Value, PathBuf, PathBuf, tempfile::TempDir) {
+fn measure(
+    bench: &[&str],
+    extra: &[&str],
+) -> (serde_json::Value, PathBuf, PathBuf, tempfile::TempDir) {
     let dir = tempfile::tempdir().unwrap();
     let design = design_file(dir.path());
     let out = dir.path().join("measured.fits");
     let _bench = Bench::start(dir.path(), bench);
-    let o = calibrate(dir.path(), &design, &out, extra).output().unwrap();
+    let o = calibrate(dir.path(), &design, &out, extra)
+        .output()
+        .unwrap();
     let bench_err = std::fs::read_to_string(dir.path().join("bench.err")).unwrap_or_default();
     assert!(o.status.success(), "{}\nbench: {bench_err}", stderr(&o));
     (json(&o), design, out, dir)
@@ -102,8 +128,14 @@ fn a_matched_bench_gives_the_designs_interaction_matrices_and_a_design_reads_the
     }
     // The woofer (τ = 5 ms at 1 kHz) was waited for, the tweeter was not.
     assert!(summary["settle_measured"] == true, "{summary}");
-    assert!(summary["woofer"]["settle_frames"].as_u64().unwrap() > 20, "{summary}");
-    assert!(summary["tweeter"]["settle_frames"].as_u64().unwrap() < 3, "{summary}");
+    assert!(
+        summary["woofer"]["settle_frames"].as_u64().unwrap() > 20,
+        "{summary}"
+    );
+    assert!(
+        summary["tweeter"]["settle_frames"].as_u64().unwrap() < 3,
+        "{summary}"
+    );
     let reference = fits::read_image(&out, "REFERENCE").unwrap();
     assert_eq!(reference.shape.len(), 1);
     let noise = fits::read_image(&out, "NOISE").unwrap();
@@ -131,9 +163,16 @@ fn a_matched_bench_gives_the_designs_interaction_matrices_and_a_design_reads_the
 
 #[test]
 fn a_misregistered_bench_gives_an_interaction_matrix_unlike_the_model() {
-    let (summary, _, _, _dir) = measure(&["--misregister", "tweeter:0.5:0:2:1"], &["--settle", "40"]);
-    assert!(summary["tweeter"]["model_difference"].as_f64().unwrap() > 0.1, "{summary}");
-    assert!(summary["woofer"]["model_difference"].as_f64().unwrap() < 0.02, "{summary}");
+    let (summary, _, _, _dir) =
+        measure(&["--misregister", "tweeter:0.5:0:2:1"], &["--settle", "40"]);
+    assert!(
+        summary["tweeter"]["model_difference"].as_f64().unwrap() > 0.1,
+        "{summary}"
+    );
+    assert!(
+        summary["woofer"]["model_difference"].as_f64().unwrap() < 0.02,
+        "{summary}"
+    );
     assert!(summary["settle_measured"] == false, "{summary}");
 }
 
@@ -191,8 +230,14 @@ fn bad_flags_are_refused_naming_the_flag_and_what_is_allowed() {
         (&["--amplitude-woofer", "-1e-7"][..], "--amplitude-woofer"),
         (&["--basis", "fourier"][..], "fourier"),
         (&["--dark", "d.fits"][..], "--dark applies to camera frames"),
+        (
+            &["--dead-fraction", "2"][..],
+            "--dead-fraction = 2 is not allowed",
+        ),
     ] {
-        let o = calibrate(dir.path(), &design, &out, extra).output().unwrap();
+        let o = calibrate(dir.path(), &design, &out, extra)
+            .output()
+            .unwrap();
         assert_eq!(o.status.code(), Some(2), "{extra:?}: {}", stderr(&o));
         let e = stderr(&o);
         assert!(e.starts_with("error:") && e.lines().count() == 1, "{e}");
@@ -201,7 +246,10 @@ fn bad_flags_are_refused_naming_the_flag_and_what_is_allowed() {
     }
     for (extra, says) in [
         (&["--misregister", "tweeter:0.5:0:2"][..], "--misregister"),
-        (&["--dead", "woofer:25"][..], "actuator 25 is out of range: the woofer has 25"),
+        (
+            &["--dead", "woofer:25"][..],
+            "actuator 25 is out of range: the woofer has 25",
+        ),
     ] {
         let o = wtao_in(dir.path())
             .args(["simulate", "--config", SMALL, "--frames", "10"])

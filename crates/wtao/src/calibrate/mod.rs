@@ -56,8 +56,10 @@ pub const DEFAULT_STROKE_FRACTION: f64 = 0.05;
 /// … and at most the design's model poke ([`crate::sensing::calibration::DEFAULT_POKE_M`]).
 pub const DEFAULT_AMPLITUDE_M: f64 = crate::sensing::calibration::DEFAULT_POKE_M;
 
-/// An actuator responding below this fraction of the median is reported dead.
-pub const DEFAULT_DEAD_FRACTION: f64 = 0.25;
+/// An actuator responding below this fraction of the median is reported dead. On shaneao the
+/// actuators at the pupil's extreme edge respond at 0.12 of the median (relative to the model,
+/// [`patterns::dead_actuators`]) and dead ones at 1e-4: 0.05 tells them apart.
+pub const DEFAULT_DEAD_FRACTION: f64 = 0.05;
 
 /// The mirrors' names, tweeter first.
 pub const MIRRORS: [&str; 2] = ["tweeter", "woofer"];
@@ -103,10 +105,12 @@ impl Target {
                 "no actuator maps ACTMAP_T/ACTMAP_W: write the design again with `wtao design --out`",
             )
         })?;
-        let strokes = design
-            .strokes
-            .as_ref()
-            .ok_or_else(|| missing("PRIMARY", "no header keys STROKE_T and STROKE_W (surface m)"))?;
+        let strokes = design.strokes.as_ref().ok_or_else(|| {
+            missing(
+                "PRIMARY",
+                "no header keys STROKE_T and STROKE_W (surface m)",
+            )
+        })?;
         let least = |s: &[f64]| s.iter().copied().fold(f64::INFINITY, f64::min);
         let strokes = [least(&strokes.tweeter), least(&strokes.woofer)];
         let input = match pixels {
@@ -236,7 +240,10 @@ pub struct Measurement {
 /// The poke amplitudes of `options` on `target`, checked: finite, > 0, within each stroke.
 pub fn amplitudes(target: &Target, options: &Options) -> Result<[f64; 2]> {
     let mut out = [0.0; 2];
-    for (m, flag) in ["--amplitude", "--amplitude-woofer"].into_iter().enumerate() {
+    for (m, flag) in ["--amplitude", "--amplitude-woofer"]
+        .into_iter()
+        .enumerate()
+    {
         let a = options.amplitude[m].unwrap_or_else(|| target.default_amplitude(m));
         let stroke = target.strokes[m];
         if !(a.is_finite() && a > 0.0 && a <= stroke) {
@@ -369,7 +376,11 @@ fn measure(
             if since.elapsed() >= options.timeout {
                 return Err(Error::invalid(
                     "bench",
-                    format!("no frame on stream {} for {} ms", options.wfs, options.timeout.as_millis()),
+                    format!(
+                        "no frame on stream {} for {} ms",
+                        options.wfs,
+                        options.timeout.as_millis()
+                    ),
                     "must publish camera frames while the calibration runs (both mirrors are \
                      flat again; nothing was written)",
                 ));
@@ -386,7 +397,9 @@ fn measure(
         shared.frames.store(frames, Ordering::Relaxed);
         shared.missed.store(status.missed, Ordering::Relaxed);
         shared.cnt0.store(cnt0, Ordering::Relaxed);
-        if !settled && let (Some(total), Some(settle)) = (calibrator.total_frames(), calibrator.settle()) {
+        if !settled
+            && let (Some(total), Some(settle)) = (calibrator.total_frames(), calibrator.settle())
+        {
             settled = true;
             shared.total.store(total, Ordering::Relaxed);
             events(Event::Settled {
@@ -473,7 +486,10 @@ fn finish(
         reference_frames: c.reference_frames(),
         settle: c.settle().unwrap_or_default(),
         probes: c.probes(),
-        patterns: [c.mirrors()[0].patterns.count(), c.mirrors()[1].patterns.count()],
+        patterns: [
+            c.mirrors()[0].patterns.count(),
+            c.mirrors()[1].patterns.count(),
+        ],
         frames: c.frames(),
         missed,
         seconds,
@@ -527,13 +543,29 @@ impl Measurement {
         let mut keys = vec![
             Key::str("DESIGN", &name, "design file measured for"),
             Key::str("DSGNHASH", &self.design_hash, "FNV-1a of its A_T, A_W"),
-            Key::str("DATE", &crate::io::aot::iso_utc(now), "UTC of the measurement"),
+            Key::str(
+                "DATE",
+                &crate::io::aot::iso_utc(now),
+                "UTC of the measurement",
+            ),
             Key::str("BASIS", self.basis.name(), "patterns poked"),
-            Key::str("INPUT", if self.pixels { "pixels" } else { "slopes" }, "WFS stream"),
+            Key::str(
+                "INPUT",
+                if self.pixels { "pixels" } else { "slopes" },
+                "WFS stream",
+            ),
             Key::float("AMP_T", self.amplitude[0], "[m] tweeter poke, surface"),
             Key::float("AMP_W", self.amplitude[1], "[m] woofer poke, surface"),
-            Key::int("FRAMES", self.frames_per_poke as i64, "frames kept per sign"),
-            Key::int("REFFRAME", self.reference_frames as i64, "frames of REFERENCE"),
+            Key::int(
+                "FRAMES",
+                self.frames_per_poke as i64,
+                "frames kept per sign",
+            ),
+            Key::int(
+                "REFFRAME",
+                self.reference_frames as i64,
+                "frames of REFERENCE",
+            ),
             Key::int("NFRAMES", self.frames as i64, "frames taken"),
             Key::int("MISSED", self.missed as i64, "frames missed"),
             Key::int("SETTLE_T", self.settle[0] as i64, "frames skipped, tweeter"),
@@ -541,8 +573,16 @@ impl Measurement {
             Key::bool("SETTLEMS", self.probes.is_some(), "settling measured"),
         ];
         if let Some(p) = self.probes {
-            keys.push(Key::int("LATENCY", p[0].latency_frames as i64, "frames, tweeter"));
-            keys.push(Key::int("LATENC_W", p[1].latency_frames as i64, "frames, woofer"));
+            keys.push(Key::int(
+                "LATENCY",
+                p[0].latency_frames as i64,
+                "frames, tweeter",
+            ));
+            keys.push(Key::int(
+                "LATENC_W",
+                p[1].latency_frames as i64,
+                "frames, woofer",
+            ));
         }
         let mut hdus = vec![
             Hdu::matrix("H_T", self.h[0].as_ref(), "rad/m")
@@ -584,7 +624,7 @@ impl Measurement {
             frames_per_poke: self.frames_per_poke,
             reference_frames: self.reference_frames,
             settle_measured: self.probes.is_some(),
-            noise_median_rad: median(&self.noise),
+            noise_median_rad: crate::design::median_and_max(&self.noise).0,
             reference_rms_rad: (self.reference.iter().map(|r| r * r).sum::<f64>()
                 / self.reference.len().max(1) as f64)
                 .sqrt(),
@@ -604,16 +644,6 @@ impl Measurement {
                 }
             }),
         }
-    }
-}
-
-fn median(v: &[f64]) -> f64 {
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    match s.len() {
-        0 => 0.0,
-        n if n % 2 == 1 => s[n / 2],
-        n => (s[n / 2 - 1] + s[n / 2]) / 2.0,
     }
 }
 

@@ -21,6 +21,8 @@
 
 use faer::{Mat, MatRef};
 
+use crate::design::median_and_max;
+
 use crate::{Error, Result};
 
 /// Which patterns a calibration pokes; see the [module documentation](self).
@@ -42,7 +44,11 @@ impl Basis {
             "modes" => Ok(Basis::Modes),
             "zonal" => Ok(Basis::Zonal),
             "hadamard" => Ok(Basis::Hadamard),
-            _ => Err(Error::invalid(flag, text, "must be modes, zonal or hadamard")),
+            _ => Err(Error::invalid(
+                flag,
+                text,
+                "must be modes, zonal or hadamard",
+            )),
         }
     }
 
@@ -131,7 +137,10 @@ impl Patterns {
             Basis::Hadamard => {
                 let n = self.count as f64;
                 Some(Mat::from_fn(r.nrows(), self.actuators, |s, i| {
-                    (0..self.count).map(|k| r[(s, k)] * hadamard(i, k)).sum::<f64>() / n
+                    (0..self.count)
+                        .map(|k| r[(s, k)] * hadamard(i, k))
+                        .sum::<f64>()
+                        / n
                 }))
             }
         }
@@ -140,9 +149,9 @@ impl Patterns {
     /// W = P⁺ A (patterns × modes): H = R W.
     pub(crate) fn mode_weights(&self, a: MatRef<'_, f64>) -> Mat<f64> {
         match (&self.modal, self.basis) {
-            (Some((_, peaks)), _) => {
-                Mat::from_fn(peaks.len(), peaks.len(), |k, j| if k == j { peaks[j] } else { 0.0 })
-            }
+            (Some((_, peaks)), _) => Mat::from_fn(peaks.len(), peaks.len(), |k, j| {
+                if k == j { peaks[j] } else { 0.0 }
+            }),
             (None, Basis::Zonal) => a.to_owned(),
             (None, _) => {
                 let n = self.count as f64;
@@ -159,7 +168,7 @@ impl Patterns {
 
 /// Entry (i, k) of the Sylvester–Hadamard matrix: (−1)^popcount(i & k).
 fn hadamard(i: usize, k: usize) -> f64 {
-    if (i & k).count_ones() % 2 == 0 {
+    if (i & k).count_ones().is_multiple_of(2) {
         1.0
     } else {
         -1.0
@@ -169,7 +178,13 @@ fn hadamard(i: usize, k: usize) -> f64 {
 /// Mode j's SNR for responses of amplitude `a`, `frames` frames per sign, per-slope noise
 /// `sigma`: ‖H_j‖ a √(2N) / (‖W_j‖ ‖σ‖) (infinite without noise); see the
 /// [module documentation](self).
-pub(crate) fn mode_snr(h: MatRef<'_, f64>, w: MatRef<'_, f64>, a: f64, frames: usize, sigma: &[f64]) -> Vec<f64> {
+pub(crate) fn mode_snr(
+    h: MatRef<'_, f64>,
+    w: MatRef<'_, f64>,
+    a: f64,
+    frames: usize,
+    sigma: &[f64],
+) -> Vec<f64> {
     let noise = sigma.iter().map(|s| s * s).sum::<f64>().sqrt();
     (0..h.ncols())
         .map(|j| {
@@ -177,6 +192,11 @@ pub(crate) fn mode_snr(h: MatRef<'_, f64>, w: MatRef<'_, f64>, a: f64, frames: u
             signal / (w.col(j).norm_l2() * noise)
         })
         .collect()
+}
+
+/// The median of `v` (its upper middle value for an even count; 0 when empty).
+fn median(v: &[f64]) -> f64 {
+    median_and_max(v).0
 }
 
 /// An actuator whose response is below a fraction of the median.
@@ -205,7 +225,7 @@ pub(crate) fn dead_actuators(
     let predicted: Vec<f64> = (0..h_act.ncols())
         .map(|i| predicted_map.col(i).norm_l2())
         .collect();
-    let median_predicted = median(predicted.clone());
+    let median_predicted = median(&predicted);
     let judged: Vec<usize> = (0..h_act.ncols())
         .filter(|&i| predicted[i] > 1e-3 * median_predicted)
         .collect();
@@ -213,7 +233,7 @@ pub(crate) fn dead_actuators(
         .iter()
         .map(|&i| h_act.col(i).norm_l2() / predicted[i])
         .collect();
-    let median_ratio = median(ratio.clone());
+    let median_ratio = median(&ratio);
     Ok(judged
         .iter()
         .zip(&ratio)
@@ -225,27 +245,18 @@ pub(crate) fn dead_actuators(
         .collect())
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    if v.is_empty() {
-        return 0.0;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        (v[n / 2 - 1] + v[n / 2]) / 2.0
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     /// A random-looking H_act (slopes × actuators) and A (actuators × modes).
     fn system(slopes: usize, actuators: usize, modes: usize) -> (Mat<f64>, Mat<f64>) {
-        let h = Mat::from_fn(slopes, actuators, |s, i| ((s * 7 + i * 13) as f64 * 0.37).sin());
-        let a = Mat::from_fn(actuators, modes, |i, j| ((i * 3 + j * 11) as f64 * 0.71).cos());
+        let h = Mat::from_fn(slopes, actuators, |s, i| {
+            ((s * 7 + i * 13) as f64 * 0.37).sin()
+        });
+        let a = Mat::from_fn(actuators, modes, |i, j| {
+            ((i * 3 + j * 11) as f64 * 0.71).cos()
+        });
         (h, a)
     }
 
@@ -285,7 +296,13 @@ mod tests {
     #[test]
     fn a_silent_actuator_is_found_and_the_others_are_not() {
         let (mut h_act, _) = system(40, 12, 8);
-        let a = Mat::from_fn(12, 8, |i, j| if i == j { 1.0 } else { 0.1 * ((i + j) as f64).sin() });
+        let a = Mat::from_fn(12, 8, |i, j| {
+            if i == j {
+                1.0
+            } else {
+                0.1 * ((i + j) as f64).sin()
+            }
+        });
         let h_model = &h_act * &a;
         h_act.col_mut(3).fill(0.0);
         h_act.col_mut(7).iter_mut().for_each(|v| *v *= 0.05);
@@ -306,6 +323,11 @@ mod tests {
         let four = mode_snr(h.as_ref(), w.as_ref(), 1e-7, 4, &sigma);
         assert!((four[0] / one[0] - 2.0).abs() < 1e-12);
         assert!(mode_snr(h.as_ref(), w.as_ref(), 1e-7, 1, &[0.0; 20])[0].is_infinite());
-        assert!(Basis::parse("fourier", "--basis").unwrap_err().to_string().contains("modes, zonal or hadamard"));
+        assert!(
+            Basis::parse("fourier", "--basis")
+                .unwrap_err()
+                .to_string()
+                .contains("modes, zonal or hadamard")
+        );
     }
 }

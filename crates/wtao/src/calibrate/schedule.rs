@@ -40,7 +40,11 @@ enum Kind {
     /// Both mirrors flat: the reference slopes.
     Reference,
     /// Pattern k of mirror m at ±a.
-    Poke { mirror: usize, pattern: usize, sign: f64 },
+    Poke {
+        mirror: usize,
+        pattern: usize,
+        sign: f64,
+    },
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -217,7 +221,11 @@ impl Calibrator {
     /// hold flat).
     pub(crate) fn on_frame(&mut self, slopes: &[f32]) -> Result<bool> {
         if slopes.len() != self.slopes {
-            return Err(Error::shape("calibration frame slopes", self.slopes, slopes.len()));
+            return Err(Error::shape(
+                "calibration frame slopes",
+                self.slopes,
+                slopes.len(),
+            ));
         }
         if self.done() {
             return Ok(true);
@@ -228,7 +236,8 @@ impl Calibrator {
         self.in_phase += 1;
         match phase.kind {
             Kind::Flat | Kind::Probe(_) => {
-                self.series.push(slopes.iter().map(|&s| f64::from(s)).collect());
+                self.series
+                    .push(slopes.iter().map(|&s| f64::from(s)).collect());
             }
             _ if j >= phase.skip => {
                 // Welford's running mean and squared deviations.
@@ -309,7 +318,9 @@ impl Calibrator {
     }
 
     fn settle_from_probes(&self) -> Result<[usize; 2]> {
-        let p = self.probes.ok_or_else(|| Error::Numerical("no test poke".into()))?;
+        let p = self
+            .probes
+            .ok_or_else(|| Error::Numerical("no test poke".into()))?;
         Ok([p[0].settle_frames, p[1].settle_frames])
     }
 
@@ -398,7 +409,9 @@ impl Calibrator {
 pub(crate) fn first_mode(a: faer::MatRef<'_, f64>) -> Vec<f64> {
     let col: Vec<f64> = a.col(0).iter().copied().collect();
     let peak = col.iter().fold(0.0f64, |m, x| m.max(x.abs()));
-    col.iter().map(|v| if peak > 0.0 { v / peak } else { 0.0 }).collect()
+    col.iter()
+        .map(|v| if peak > 0.0 { v / peak } else { 0.0 })
+        .collect()
 }
 
 /// The latency and settling of one test poke from the flat series before it and its own;
@@ -438,8 +451,7 @@ fn probe(flat: &[Vec<f64>], poke: &[Vec<f64>]) -> Option<Probe> {
         .collect();
     let last = &p[p.len() - p.len() / 4..];
     let mean = last.iter().sum::<f64>() / last.len() as f64;
-    let spread =
-        (last.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / last.len() as f64).sqrt();
+    let spread = (last.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / last.len() as f64).sqrt();
     if spread > 0.1 {
         return None;
     }
@@ -480,8 +492,12 @@ mod tests {
                 *w = self.beta * *w + (1.0 - self.beta) * c;
             }
             for (s, o) in out.iter_mut().enumerate() {
-                let t: f64 = (0..applied[0].len()).map(|i| self.h[0][(s, i)] * applied[0][i]).sum();
-                let w: f64 = (0..self.woofer.len()).map(|i| self.h[1][(s, i)] * self.woofer[i]).sum();
+                let t: f64 = (0..applied[0].len())
+                    .map(|i| self.h[0][(s, i)] * applied[0][i])
+                    .sum();
+                let w: f64 = (0..self.woofer.len())
+                    .map(|i| self.h[1][(s, i)] * self.woofer[i])
+                    .sum();
                 *o = (t + w + 1e-3) as f32; // a static reference
             }
         }
@@ -494,7 +510,9 @@ mod tests {
             Mat::from_fn(10, 3, |s, i| ((s * 2 + i * 7) as f64 * 0.5).cos()),
         ];
         let a = [
-            Mat::from_fn(6, 4, |i, j| ((i + 2 * j) as f64).sin() + if i == j { 2.0 } else { 0.0 }),
+            Mat::from_fn(6, 4, |i, j| {
+                ((i + 2 * j) as f64).sin() + if i == j { 2.0 } else { 0.0 }
+            }),
             Mat::from_fn(3, 2, |i, j| if i == j { 1.0 } else { 0.3 }),
         ];
         let plan = |m: usize| MirrorPlan {
@@ -543,7 +561,11 @@ mod tests {
             assert!(err < 2e-3, "mirror {m}: {err}");
         }
         // The woofer's last test poke has decayed to its settling tolerance.
-        assert!(c.reference.iter().all(|&r| (r - 1e-3).abs() < 5e-5), "{:?}", c.reference);
+        assert!(
+            c.reference.iter().all(|&r| (r - 1e-3).abs() < 5e-5),
+            "{:?}",
+            c.reference
+        );
         assert!(c.commands().iter().all(|c| c.iter().all(|&v| v == 0.0)));
     }
 }

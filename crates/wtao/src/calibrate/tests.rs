@@ -18,7 +18,12 @@ struct Through<'c> {
 }
 
 impl Corrector for Through<'_> {
-    fn correct(&mut self, sensed: Sensed<'_>, tweeter: &mut [f32], woofer: &mut [f32]) -> Result<()> {
+    fn correct(
+        &mut self,
+        sensed: Sensed<'_>,
+        tweeter: &mut [f32],
+        woofer: &mut [f32],
+    ) -> Result<()> {
         let done = self.calibrator.on_frame(sensed.slopes)?;
         let [t, w] = self.calibrator.commands();
         tweeter.copy_from_slice(t);
@@ -36,7 +41,11 @@ fn target(design: &Design, dir: &Path) -> Target {
 
 /// Calibrates `design`'s bench (under `faults`) in process, with the atmosphere all but off
 /// (r0 = 1 km); the H_T and H_W measured.
-fn calibrate(design: &Design, faults: &BenchFaults, basis: Basis) -> (Target, [Mat<f64>; 2], Calibrator) {
+fn calibrate(
+    design: &Design,
+    faults: &BenchFaults,
+    basis: Basis,
+) -> (Target, [Mat<f64>; 2], Calibrator) {
     let dir = tempfile::tempdir().unwrap();
     let t = target(design, dir.path());
     let options = Options {
@@ -127,6 +136,18 @@ fn a_misregistered_bench_and_dead_actuators_are_seen() {
     let m = &t.design.matrices;
     assert!(relative(&h[0], &m.h_t) > 0.1, "{}", relative(&h[0], &m.h_t));
     assert!(relative(&h[1], &m.h_w) < 0.02);
+    // What was measured is the misregistered mirror's H = G R_bench A_T.
+    let bench = design
+        .tweeter
+        .on_bench(&design.pupil, &faults.tweeter.misregistration, &[])
+        .unwrap();
+    let want = crate::sensing::calibration::model_interaction_matrix(
+        &bench,
+        &design.sensor,
+        m.a_t.as_ref(),
+    )
+    .unwrap();
+    assert!(relative(&h[0], &want) < 0.02, "{}", relative(&h[0], &want));
     // Dead tweeter actuators inside the pupil, found by a Hadamard calibration.
     let dead = vec![41, 54, 66, 77, 90];
     let faults = BenchFaults {

@@ -478,7 +478,10 @@ impl Mirror {
             return Err(Error::invalid(
                 "dead actuator",
                 i,
-                format!("is out of range: the mirror has {n} actuators (0 to {})", n - 1),
+                format!(
+                    "is out of range: the mirror has {n} actuators (0 to {})",
+                    n - 1
+                ),
             ));
         }
         if pupil.n_valid() != self.n_points {
@@ -801,7 +804,10 @@ impl ActuatorGrid {
         let n = mirror.layout().side();
         let half = (n as f64 - 1.0) / 2.0;
         let mut sites = vec![-1; n * n];
-        let model = mirror.layout().positions(mirror.pitch()).unwrap_or_default();
+        let model = mirror
+            .layout()
+            .positions(mirror.pitch())
+            .unwrap_or_default();
         for (k, p) in model.iter().enumerate() {
             let site = |c: f64| ((c / mirror.pitch() + half).round() as usize).min(n - 1);
             sites[site(p[1]) * n + site(p[0])] = k as i32;

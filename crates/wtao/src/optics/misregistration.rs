@@ -297,14 +297,24 @@ mod tests {
             (vec!["tweeter:0:0:0:0"], vec![], "magnification"),
             (vec!["tweeter:0:0:400:1"], vec![], "rotation"),
             (vec!["tweeter:1e9:0:0:1"], vec![], "shifts"),
-            (vec!["tweeter:0:0:0:1", "tweeter:1:0:0:1"], vec![], "second time"),
-            (vec![], vec!["woofer:25"], "actuator 25 is out of range: the woofer has 25"),
+            (
+                vec!["tweeter:0:0:0:1", "tweeter:1:0:0:1"],
+                vec![],
+                "second time",
+            ),
+            (
+                vec![],
+                vec!["woofer:25"],
+                "actuator 25 is out of range: the woofer has 25",
+            ),
             (vec![], vec!["woofer"], "MIRROR:i,j"),
             (vec![], vec!["woofer:1,a"], "MIRROR:i,j"),
         ] {
             let m: Vec<String> = m.into_iter().map(String::from).collect();
             let d: Vec<String> = d.into_iter().map(String::from).collect();
-            let e = BenchFaults::parse(&m, &d, [144, 25]).unwrap_err().to_string();
+            let e = BenchFaults::parse(&m, &d, [144, 25])
+                .unwrap_err()
+                .to_string();
             assert!(e.contains(says) && e.starts_with("--"), "{e}");
         }
     }

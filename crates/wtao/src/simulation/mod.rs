@@ -676,9 +676,8 @@ impl<'d> Simulation<'d> {
             None
         } else {
             let d = self.design;
-            let on_bench = |m: &Mirror, f: &MirrorFaults| {
-                m.on_bench(&d.pupil, &f.misregistration, &f.dead)
-            };
+            let on_bench =
+                |m: &Mirror, f: &MirrorFaults| m.on_bench(&d.pupil, &f.misregistration, &f.dead);
             Some(Box::new([
                 on_bench(&d.tweeter, &faults.tweeter)?,
                 on_bench(&d.woofer, &faults.woofer)?,

@@ -15,10 +15,10 @@ use crate::control::config::LoopOverrides;
 use crate::control::law::Strategy;
 use crate::design::Design;
 use crate::io::aot::{AotSink, AotSystem};
-use crate::optics::misregistration::BenchFaults;
 use crate::io::telemetry::{
     FitsSink, RecordLayout, Tee, Telemetry, TelemetrySink, TelemetrySummary,
 };
+use crate::optics::misregistration::BenchFaults;
 use crate::rtc::kernel::Precision;
 use crate::sensing::diffractive::{Centroid, Lenslets};
 use crate::simulation::live::LiveBench;
