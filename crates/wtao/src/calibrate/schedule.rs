@@ -10,8 +10,9 @@
 //! poke minus b, frame j of the poke projects on the final response as
 //! p_j = ⟨s_j − b, r⟩ / ⟨r, r⟩. The latency is the first frame with p_j ≥ ½; the settling
 //! time the first frame from which every p_l stays within [`SETTLE_TOLERANCE`] of 1 (or four
-//! times the projection's own spread over the last quarter, if larger). A mirror that lags
-//! (the woofer's β) settles later than it starts to respond.
+//! times the projection's own spread over the last quarter, if larger), and the frames
+//! skipped after each change are that plus [`SETTLE_MARGIN`]. A mirror that lags (the
+//! woofer's β) settles later than it starts to respond.
 //!
 //! **Measurement.** Then: the reference (both mirrors flat, [`Calibrator::reference_frames`]
 //! frames kept after the settling), and for each mirror and pattern k, +a P_k then −a P_k, each
@@ -29,6 +30,12 @@ pub const PROBE_FRAMES: usize = 200;
 
 /// How close to its final response a test poke must stay to count as settled.
 pub const SETTLE_TOLERANCE: f64 = 1e-3;
+
+/// Frames skipped beyond the settling a test poke measured: a free-running bench whose
+/// controller answers late now and then applies a command one frame later than it did during
+/// the test poke (at 1 kHz on a loaded 2-core machine, 479 of 4841 frames were missed and a
+/// tweeter settled in 0 frames gave H_T 14% off without this frame).
+pub const SETTLE_MARGIN: usize = 1;
 
 /// What a phase does.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -321,7 +328,7 @@ impl Calibrator {
         let p = self
             .probes
             .ok_or_else(|| Error::Numerical("no test poke".into()))?;
-        Ok([p[0].settle_frames, p[1].settle_frames])
+        Ok([p[0].settle_frames, p[1].settle_frames].map(|f| f + SETTLE_MARGIN))
     }
 
     /// The measurement's phases, with the settling times `settle`.
@@ -337,14 +344,14 @@ impl Calibrator {
             keep: self.reference_frames,
         }];
         let mut previous: Option<usize> = None;
-        for m in 0..2 {
+        for (m, &own) in settle.iter().enumerate() {
             for k in 0..self.mirrors[m].patterns.count() {
                 for sign in [1.0, -1.0] {
-                    // After flat or the same mirror, only this mirror changes.
+                    // After flat or the same mirror only this mirror changes; after the other
+                    // mirror both do.
                     let skip = match previous {
                         Some(p) if p != m => both,
-                        None => settle[m],
-                        _ => settle[m],
+                        _ => own,
                     };
                     phases.push(Phase {
                         kind: Kind::Poke {

@@ -106,7 +106,7 @@ impl Misregistration {
                 format!("its shifts DX, DY must be within ±{MAX_SHIFT_PITCHES} actuator pitches"),
             ));
         }
-        if !(rotation_deg.abs() <= 180.0) {
+        if rotation_deg.is_nan() || rotation_deg.abs() > 180.0 {
             return Err(Error::invalid(
                 flag,
                 text,
