@@ -558,12 +558,13 @@ mod tests {
         // 0.8^(j+1) <= 1e-3 from j = 30 on, after the delay.
         assert_eq!(p[1].settle_frames, delay + 30, "{p:?}");
         assert_eq!(c.total_frames(), Some(c.frames()));
-        for m in 0..2 {
+        assert_eq!(c.settle(), Some([delay + 1, delay + 31]), "the margin");
+        for (m, want) in h.iter().enumerate() {
             let act = c.mirrors()[m]
                 .patterns
                 .actuator_responses(c.responses[m].as_ref())
                 .unwrap();
-            let err = (&act - &h[m]).norm_l2() / h[m].norm_l2();
+            let err = (&act - want).norm_l2() / want.norm_l2();
             // f32 slopes of a 1e-2 poke over a 1e-3 reference; the woofer settled to 1e-3.
             assert!(err < 2e-3, "mirror {m}: {err}");
         }
