@@ -1,6 +1,6 @@
 //! `wtao simulate` and `wtao phase-screen`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -56,6 +56,10 @@ pub struct SimulateArgs {
     /// says how many frames the loop took to recover and what clipped ("burst").
     #[arg(long, value_name = "R0:START:DURATION")]
     burst: Option<String>,
+    /// Per-mode gains: a FITS file with GAIN_MODES_T and GAIN_MODES_W (one gain per tweeter and
+    /// per woofer mode; `wtao identify --apply` writes them), run in place of the common gains.
+    #[arg(long, value_name = "FILE.fits")]
+    modal_gains: Option<PathBuf>,
     /// Storage of the real-time controller's matrix: f32, f16, i16 or bf16 (f32 accumulation), as
     /// `wtao run --precision` would deploy it.
     #[arg(long, value_name = "f32|f16|i16|bf16")]
@@ -87,13 +91,13 @@ pub struct SimulateArgs {
     #[arg(long, requires_all = ["wfs", "tweeter", "woofer"])]
     live: bool,
     /// With --live: the WFS stream to write (float32 slopes; created if absent).
-    #[arg(long, value_name = "NAME", requires = "live")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name, requires = "live")]
     wfs: Option<String>,
     /// With --live: the tweeter command stream to read.
-    #[arg(long, value_name = "NAME", requires = "live")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name, requires = "live")]
     tweeter: Option<String>,
     /// With --live: the woofer command stream to read.
-    #[arg(long, value_name = "NAME", requires = "live")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name, requires = "live")]
     woofer: Option<String>,
     /// With --live: free-running at this frame rate (Hz) instead of in lockstep.
     #[arg(long, value_name = "HZ", requires = "live", value_parser = crate::rate)]
@@ -161,11 +165,32 @@ impl SimulateArgs {
             precision: self.precision.clone(),
             misregister: self.misregister.clone(),
             dead: self.dead.clone(),
+            modal_gains: self.modal_gains.clone(),
         }
     }
 }
 
+/// The files a one-strategy report folder holds (`--aot` may not take one of their names).
+const REPORT_FILES: [&str; 9] = [
+    "summary.json",
+    "frames.csv",
+    "telemetry.fits",
+    "residual.png",
+    "psf.png",
+    "stroke.png",
+    "fighting.png",
+    "shared_psd.png",
+    "commands.png",
+];
+
 pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
+    let report: Vec<PathBuf> = REPORT_FILES.iter().map(|f| args.out.join(f)).collect();
+    let outputs: Vec<(&str, Option<&Path>)> = report
+        .iter()
+        .map(|p| ("--out", Some(p.as_path())))
+        .chain([("--aot", args.aot.as_deref())])
+        .collect();
+    wtao::io::same_file::check_distinct(&[("--config", args.system.config.as_deref())], &outputs)?;
     let (cfg, label) = load_system(&args.system)?;
     let plan = Plan::new(cfg, &args.overrides(), "the command line")?;
     if let (Some(path), true) = (&args.aot, plan.strategies.len() > 1) {
@@ -383,6 +408,17 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         p.delay,
         crossover.map_or("–".into(), |f| format!("{f:.1} Hz"))
     );
+    if let Some(g) = &design.modal_gains {
+        let range = |v: &[f64]| {
+            let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+            format!("{lo:.3} to {:.3}", v.iter().copied().fold(0.0, f64::max))
+        };
+        println!(
+            "  per-mode gains (in place of the common gains): tweeter {}, woofer {}",
+            range(&g.tweeter),
+            range(&g.woofer)
+        );
+    }
     print_table(&summaries);
     for s in &summaries {
         let t = &s.stage_us_per_frame;

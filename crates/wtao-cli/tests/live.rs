@@ -471,3 +471,200 @@ fn soak_a_million_frames_with_faults() {
         "memory grew from {early} kB to {late} kB"
     );
 }
+
+/// Issue 24, class 6: idle, slow and huge clients of the ctl socket delay no one; a huge count
+/// and a huge line are refused; the loop stops promptly with them still connected.
+#[test]
+fn ctl_answers_status_and_stop_while_idle_slow_and_huge_clients_are_connected() {
+    use std::io::{BufRead, BufReader, Write};
+    use std::os::unix::net::UnixStream;
+    let dir = tempfile::tempdir().unwrap();
+    let l = Loop::start(dir.path(), &[]);
+    let sock = dir.path().join("wtao.ctl.sock");
+    let idle: Vec<UnixStream> = (0..5)
+        .map(|_| UnixStream::connect(&sock).unwrap())
+        .collect();
+    let mut slow = UnixStream::connect(&sock).unwrap();
+    let dribble = std::thread::spawn(move || {
+        for _ in 0..20 {
+            if slow.write_all(b" ").is_err() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(300));
+        }
+    });
+    let mut huge = UnixStream::connect(&sock).unwrap();
+    let flood = std::thread::spawn(move || {
+        let chunk = vec![b'x'; 1 << 20];
+        for _ in 0..64 {
+            if huge.write_all(&chunk).is_err() {
+                break;
+            }
+        }
+        let mut reply = String::new();
+        let _ = BufReader::new(&huge).read_line(&mut reply);
+        reply
+    });
+    std::thread::sleep(Duration::from_millis(200));
+    // Generous bounds for a loaded 2-core machine (the rule is 1 s; a `wtao ctl` process starts
+    // in each).
+    let t = Instant::now();
+    assert_eq!(l.status()["closed"], true);
+    assert!(t.elapsed() < Duration::from_secs(3), "{:?}", t.elapsed());
+    let reply = flood.join().unwrap();
+    assert!(
+        reply.is_empty() || reply.contains("at most 4096"),
+        "{reply}"
+    );
+    // A reference of 10^12 frames is refused at once.
+    let mut c = UnixStream::connect(&sock).unwrap();
+    c.write_all(b"{\"cmd\":\"reference\",\"frames\":1000000000000}\n")
+        .unwrap();
+    let mut reply = String::new();
+    BufReader::new(&c).read_line(&mut reply).unwrap();
+    assert!(
+        reply.contains("\"ok\":false") && reply.contains("must be 1 to 100000"),
+        "{reply}"
+    );
+    let t = Instant::now();
+    l.stop();
+    assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
+    drop(idle);
+    dribble.join().unwrap();
+}
+
+/// Issue 24, class 6: closing the loop during a long reference recording cancels it, so a loop
+/// that says it is closed steps again.
+#[test]
+fn closing_during_a_reference_recording_cancels_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let l = Loop::start(dir.path(), &[]);
+    assert!(l.ctl(&["open"]).status.success());
+    let recorder = wtao_in(dir.path())
+        .args(["ctl", "reference", "--frames", "100000"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(l.ctl(&["close"]).status.success());
+    let o = recorder.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("cancelled"), "{}", stderr(&o));
+    assert_eq!(l.status()["closed"], true);
+    l.stop();
+}
+
+/// Issue 24, class 7: a non-finite frame during a reference recording is left out and counted,
+/// so the reference stays finite and the closed loop steps on later frames.
+#[test]
+fn a_non_finite_frame_does_not_poison_a_reference_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let l = Loop::start(dir.path(), &[]);
+    let (mut w, n) = wfs(dir.path());
+    l.wait_attached();
+    assert!(l.ctl(&["open"]).status.success());
+    let recorder = wtao_in(dir.path())
+        .args(["ctl", "reference", "--frames", "3"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let mut frame = vec![1e-7f32; n];
+    for k in 0..4 {
+        frame[0] = 1e-7 * (k + 1) as f32;
+        frame[1] = if k == 1 { f32::NAN } else { 0.0 };
+        w.write(&frame).unwrap();
+        l.wait_frames(k as u64 + 1);
+    }
+    let o = recorder.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = l.status();
+    assert_eq!(s["reference_rejected"], 1, "{s}");
+    assert_eq!(s["reference"], true, "{s}");
+    assert!(l.ctl(&["close"]).status.success());
+    frame[0] = 3e-7;
+    frame[1] = 1e-8;
+    w.write(&frame).unwrap();
+    let s = l.wait_frames(5);
+    assert_eq!(
+        s["rejected"], 0,
+        "a poisoned reference rejects every frame: {s}"
+    );
+    l.stop();
+}
+
+/// Issue 24, class 5: a second loop on the same mirror streams is refused, naming the first's
+/// PID; the first goes on.
+#[test]
+fn a_second_loop_on_the_same_mirrors_is_refused_naming_the_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let l = Loop::start(dir.path(), &[]);
+    let first = l.child.as_ref().unwrap().id();
+    let o = wtao_in(dir.path())
+        .args(["run", "--design"])
+        .arg(dir.path().join("design.fits"))
+        .args(["--wfs", "wfs2", "--tweeter", "dmt", "--woofer", "dmw"])
+        .args(["--name", "second", "--wait", "semaphore"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(
+        err.contains("--tweeter") && err.contains(&format!("PID {first}")),
+        "{err}"
+    );
+    assert!(!dir.path().join("second.ctl.sock").exists());
+    let o = wtao_in(dir.path())
+        .args(["run", "--design"])
+        .arg(dir.path().join("design.fits"))
+        .args([
+            "--wfs",
+            "w3",
+            "--tweeter",
+            "t3",
+            "--woofer",
+            "t3",
+            "--name",
+            "third",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--woofer"), "{}", stderr(&o));
+    assert_eq!(l.status()["closed"], true);
+    l.stop();
+}
+
+/// Issue 24, class 5: another process cutting a mirror stream's file short does not kill the
+/// loop by SIGBUS: it stops with its summary, readable telemetry, and its socket removed.
+#[test]
+fn a_mirror_stream_cut_short_stops_the_loop_with_its_summary() {
+    let dir = tempfile::tempdir().unwrap();
+    let telemetry = dir.path().join("t.fits");
+    let mut l = Loop::start(dir.path(), &["--telemetry", telemetry.to_str().unwrap()]);
+    let (mut w, n) = wfs(dir.path());
+    l.wait_attached();
+    w.write(&vec![1e-7f32; n]).unwrap();
+    l.wait_frames(1);
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(dir.path().join("dmw.im.shm"))
+        .unwrap()
+        .set_len(0)
+        .unwrap();
+    let mut frame = vec![1e-7f32; n];
+    frame[0] = 2e-7;
+    w.write(&frame).unwrap();
+    let out = l.child.take().unwrap().wait_with_output().unwrap();
+    let err = l.stderr();
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("dmw") && err.contains("cut short"), "{err}");
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(summary["frames"].as_u64().unwrap() >= 1, "{summary}");
+    let mut rows = 0;
+    wtao::io::telemetry::read_fits(&telemetry, |_| rows += 1).unwrap();
+    assert!(rows >= 1);
+    assert!(!dir.path().join("wtao.ctl.sock").exists());
+}

@@ -299,10 +299,11 @@ pub fn run(
         options.settle.map(|s| [s, s]),
     )?;
     crate::live::check_input(&target.input, slopes)?;
+    crate::live::distinct_streams(&options.wfs, &options.tweeter, &options.woofer)?;
     let [grid_t, grid_w] = target.grids.clone();
     let mut outputs = [
-        MirrorOutput::open(&options.dir, &options.tweeter, grid_t)?,
-        MirrorOutput::open(&options.dir, &options.woofer, grid_w)?,
+        MirrorOutput::open(&options.dir, &options.tweeter, "--tweeter", grid_t)?,
+        MirrorOutput::open(&options.dir, &options.woofer, "--woofer", grid_w)?,
     ];
     let shared = Arc::new(server::Shared::default());
     let socket = match &options.socket {
@@ -371,6 +372,14 @@ fn measure(
     loop {
         if stopped() {
             return Ok(None);
+        }
+        let [t, w] = &*outputs;
+        if let Some(why) = crate::live::cut_short([wfs.stream(), t.stream(), w.stream()]) {
+            return Err(Error::invalid(
+                "bench",
+                why.replace("loop stopped, mirrors held", "calibration stopped"),
+                "must keep its streams while the calibration runs",
+            ));
         }
         let Some(cnt0) = wfs.next(slice, &mut slopes, &mut status)? else {
             if since.elapsed() >= options.timeout {

@@ -29,6 +29,7 @@ pub mod display;
 pub mod latency;
 pub mod pixels;
 pub mod realtime;
+pub mod web;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -178,6 +179,11 @@ pub struct Status {
     /// integrated twice, mirrors held.
     #[serde(default)]
     pub repeated: u64,
+    /// Frames left out of a reference recording because a slope was NaN, infinite or absurd
+    /// (|s| > `rtc::MAX_SLOPE`): one such frame would poison the reference and so every later
+    /// frame.
+    #[serde(default)]
+    pub reference_rejected: u64,
     /// Time-outs (no frame for the time-out).
     pub timeouts: u64,
     /// Copies read again because the writer was writing.
@@ -270,13 +276,27 @@ pub(crate) struct MirrorOutput {
 }
 
 impl MirrorOutput {
-    pub(crate) fn open(dir: &Path, name: &str, grid: ActuatorGrid) -> Result<MirrorOutput> {
+    /// Opens (or creates) the mirror stream `name` and takes it as its one writer
+    /// ([`Stream::claim_writer`]); `flag` names the option.
+    pub(crate) fn open(
+        dir: &Path,
+        name: &str,
+        flag: &str,
+        grid: ActuatorGrid,
+    ) -> Result<MirrorOutput> {
         let n = grid.side;
+        let mut stream = Stream::open_or_create(dir, name, &[n, n], Datatype::F32)?;
+        stream.claim_writer(flag)?;
         Ok(MirrorOutput {
-            stream: Stream::open_or_create(dir, name, &[n, n], Datatype::F32)?,
+            stream,
             map: vec![0.0; n * n],
             grid,
         })
+    }
+
+    /// The stream.
+    pub(crate) fn stream(&self) -> &Stream {
+        &self.stream
     }
 
     /// Writes `commands` (surface metres, actuator order).
@@ -285,6 +305,37 @@ impl MirrorOutput {
         self.stream.write(&self.map)?;
         Ok(())
     }
+}
+
+/// What to say when one of `streams` was cut short by another process (it reads zero from
+/// then on), if one was.
+pub(crate) fn cut_short(streams: [&Stream; 3]) -> Option<String> {
+    streams.into_iter().find(|s| s.truncated()).map(|s| {
+        format!(
+            "stream {} ({}) was cut short by another process: loop stopped, mirrors held",
+            s.name(),
+            s.path().display()
+        )
+    })
+}
+
+/// Three different streams: a loop must not read what it writes, nor drive both mirrors
+/// through one stream (and its writer lock is one per stream).
+pub(crate) fn distinct_streams(wfs: &str, tweeter: &str, woofer: &str) -> Result<()> {
+    for (flag, name, other_flag, other) in [
+        ("--tweeter", tweeter, "--wfs", wfs),
+        ("--woofer", woofer, "--wfs", wfs),
+        ("--woofer", woofer, "--tweeter", tweeter),
+    ] {
+        if name == other {
+            return Err(Error::invalid(
+                flag,
+                name,
+                format!("is also the {other_flag} stream: give each its own stream"),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Waits for the WFS stream `name` to appear in `dir` and opens it. `poll` is called every
@@ -431,6 +482,10 @@ impl WfsReader {
             }
         }
         let Some(cnt0) = got else { return Ok(None) };
+        // A copy taken while the file was cut short (its mapping guarded) is no frame.
+        if self.stream.truncated() {
+            return Ok(None);
+        }
         if let Some(c) = self.camera.as_mut() {
             c.measure(slopes)?;
         }
@@ -482,8 +537,9 @@ pub fn run(
     let mut controller = RtController::from_design(design, strokes.clone(), rt_options)?;
     let shape = controller.shape();
     check_input(&options.input, shape.slopes)?;
-    let mut tweeter = MirrorOutput::open(&options.dir, &options.tweeter, grid_t)?;
-    let mut woofer = MirrorOutput::open(&options.dir, &options.woofer, grid_w)?;
+    distinct_streams(&options.wfs, &options.tweeter, &options.woofer)?;
+    let mut tweeter = MirrorOutput::open(&options.dir, &options.tweeter, "--tweeter", grid_t)?;
+    let mut woofer = MirrorOutput::open(&options.dir, &options.woofer, "--woofer", grid_w)?;
     let mut telemetry = match &options.telemetry {
         Some(path) => Some(Telemetry::start(
             RecordLayout {
@@ -601,6 +657,12 @@ pub fn run(
     let result = (|| -> Result<()> {
         while !stop.load(Ordering::Relaxed) && !state.stop_requested {
             if options.frames.is_some_and(|n| state.status.frames >= n) {
+                break;
+            }
+            // A stream cut short by another process reads zero from then on: stop with the
+            // summary.
+            if let Some(why) = cut_short([wfs.stream(), tweeter.stream(), woofer.stream()]) {
+                events(Event::Degraded(why));
                 break;
             }
             state.serve(
@@ -723,6 +785,14 @@ impl LoopState {
         }
         self.previous.copy_from_slice(&self.slopes);
         if let Some(r) = self.recording.as_mut() {
+            let poisoned = self
+                .slopes
+                .iter()
+                .any(|s| !s.is_finite() || s.abs() > crate::rtc::MAX_SLOPE);
+            if poisoned {
+                self.status.reference_rejected += 1;
+                return Ok(FLAG_REJECTED);
+            }
             for (acc, &s) in self.reference.iter_mut().zip(&self.slopes) {
                 *acc += s;
             }
@@ -829,6 +899,13 @@ impl LoopState {
                     "loop open: mirrors held".into()
                 }
                 Action::Request(Request::Close) => {
+                    // A recording in progress would keep the closed loop from stepping.
+                    if let Some(r) = self.recording.take() {
+                        self.reference.fill(0.0);
+                        let _ = r.reply.send(Reply::refused(
+                            "reference recording cancelled: the loop was closed",
+                        ));
+                    }
                     self.status.closed = true;
                     self.status.guard = None;
                     self.diverging = 0;
@@ -851,10 +928,17 @@ impl LoopState {
                             .send(Reply::refused("open the loop first (`wtao ctl open`)"));
                         continue;
                     }
-                    if frames == 0 {
+                    if !(1..=ctl::MAX_REFERENCE_FRAMES).contains(&frames) {
+                        let _ = msg.reply.send(Reply::refused(format!(
+                            "reference frames = {frames}: must be 1 to {}",
+                            ctl::MAX_REFERENCE_FRAMES
+                        )));
+                        continue;
+                    }
+                    if self.recording.is_some() {
                         let _ = msg
                             .reply
-                            .send(Reply::refused("reference frames must be >= 1"));
+                            .send(Reply::refused("a reference is being recorded already"));
                         continue;
                     }
                     self.reference.fill(0.0);
