@@ -34,13 +34,13 @@ pub struct CalibrateArgs {
     #[arg(long, value_name = "FILE.fits")]
     design: PathBuf,
     /// WFS stream to read (in $MILK_SHM_DIR, else /milk/shm, else /tmp).
-    #[arg(long, value_name = "NAME")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
     wfs: String,
     /// Tweeter command stream to write (created if absent).
-    #[arg(long, value_name = "NAME")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
     tweeter: String,
     /// Woofer command stream to write (created if absent).
-    #[arg(long, value_name = "NAME")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
     woofer: String,
     /// The measurement to write (FITS: H_T, H_W, REFERENCE, NOISE, and H_ACT_T, H_ACT_W for
     /// zonal and Hadamard pokes).
@@ -79,7 +79,7 @@ pub struct CalibrateArgs {
     #[arg(long, value_name = "F", default_value_t = DEFAULT_DEAD_FRACTION, value_parser = crate::finite)]
     dead_fraction: f64,
     /// The calibration's name for `wtao ctl --name` (status and stop while it runs).
-    #[arg(long, value_name = "NAME", default_value = "wtao")]
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name, default_value = "wtao")]
     name: String,
     /// No frame for this long once started: the calibration fails, mirrors flat (ms, 1 to 600000).
     #[arg(long, value_name = "T", default_value_t = 5000, value_parser = clap::value_parser!(u64).range(1..=600_000))]

@@ -1,9 +1,12 @@
 //! `wtao ctl` while a calibration runs: the loop's socket protocol ([`crate::live::ctl`]: one
 //! JSON [`Request`] line in, one [`Reply`] line out, at `<stream dir>/<name>.ctl.sock`), of
 //! which a calibration answers `status` (its progress) and `stop` (as SIGINT: both mirrors
-//! flat, nothing written); every other request is refused while it runs.
+//! flat, nothing written); every other request is refused while it runs. As the loop's socket,
+//! it is its owner's alone (mode 0600) and reads one line of at most
+//! [`crate::live::ctl::MAX_LINE`] bytes ([`crate::live::ctl::parse_request`]).
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::{BufRead, BufReader, Read, Write};
+use std::os::unix::fs::PermissionsExt;
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -12,7 +15,7 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use crate::live::Status;
-use crate::live::ctl::{Reply, Request};
+use crate::live::ctl::{MAX_LINE, Reply, Request, parse_request};
 use crate::{Error, Result};
 
 /// What the calibration shares with its socket's thread (atomics: the frame loop takes no lock).
@@ -91,6 +94,7 @@ pub(crate) fn start(path: &Path, shared: Arc<Shared>) -> Result<JoinHandle<()>> 
         std::fs::remove_file(path).map_err(io)?;
     }
     let listener = UnixListener::bind(path).map_err(io)?;
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600)).map_err(io)?;
     listener.set_nonblocking(true).map_err(io)?;
     let path: PathBuf = path.to_path_buf();
     std::thread::Builder::new()
@@ -110,14 +114,15 @@ pub(crate) fn start(path: &Path, shared: Arc<Shared>) -> Result<JoinHandle<()>> 
 fn serve(conn: &UnixStream, shared: &Shared) {
     let _ = conn.set_nonblocking(false);
     let _ = conn.set_read_timeout(Some(Duration::from_secs(5)));
-    let mut line = String::new();
-    if BufReader::new(conn).read_line(&mut line).is_err() {
+    let mut line = Vec::new();
+    let mut reader = BufReader::new(conn).take(MAX_LINE as u64 + 1);
+    if reader.read_until(b'\n', &mut line).is_err() {
         return;
     }
-    let reply = match serde_json::from_str::<Request>(&line) {
+    let reply = match parse_request(&line) {
         Err(e) => Reply {
             ok: false,
-            message: format!("not a wtao ctl request: {e}"),
+            message: e,
             status: None,
         },
         Ok(req) => shared.reply(req),
