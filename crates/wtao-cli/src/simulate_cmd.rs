@@ -64,6 +64,15 @@ pub struct SimulateArgs {
     /// `wtao run --precision` would deploy it.
     #[arg(long, value_name = "f32|f16|i16|bf16")]
     precision: Option<String>,
+    /// A bench unlike its model: the simulated MIRROR (tweeter or woofer) shifted by DX, DY of its
+    /// actuator pitches, rotated ROT degrees and scaled MAG (1: none) about the pupil centre; the
+    /// controller keeps the design (repeatable, once per mirror).
+    #[arg(long, value_name = "MIRROR:DX:DY:ROT:MAG", allow_hyphen_values = true)]
+    misregister: Vec<String>,
+    /// Dead actuators of the simulated MIRROR (indices i, j, …): they give no surface; the
+    /// controller keeps the design (repeatable).
+    #[arg(long, value_name = "MIRROR:i,j,…")]
+    dead: Vec<String>,
     /// Report folder (PNG plots, telemetry FITS, frames CSV, summary JSON).
     #[arg(long, value_name = "DIR", default_value = "wtao-report")]
     out: PathBuf,
@@ -154,6 +163,8 @@ impl SimulateArgs {
             gamma: self.gamma,
             burst: self.burst.clone(),
             precision: self.precision.clone(),
+            misregister: self.misregister.clone(),
+            dead: self.dead.clone(),
             modal_gains: self.modal_gains.clone(),
         }
     }
@@ -369,6 +380,22 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
             "  sensor: geometric Shack-Hartmann, {} rad slope noise",
             cfg.sensor.slope_noise_rad
         ),
+    }
+    for (name, f) in [
+        ("tweeter", &plan.faults.tweeter),
+        ("woofer", &plan.faults.woofer),
+    ] {
+        if !f.is_none() {
+            println!(
+                "  bench unlike its model: simulated {name} {}{}",
+                f.misregistration,
+                if f.dead.is_empty() {
+                    String::new()
+                } else {
+                    format!(", dead actuators {:?}", f.dead)
+                }
+            );
+        }
     }
     let p = &design.params;
     println!(

@@ -443,6 +443,7 @@ fn simulate<'py>(
         burst,
         precision,
         modal_gains,
+        ..Default::default()
     };
     let plan = Plan::new(cfg, &overrides, "simulate()").map_err(err)?;
     let staged = out

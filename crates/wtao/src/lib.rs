@@ -25,6 +25,7 @@
 #![deny(clippy::undocumented_unsafe_blocks)]
 
 pub mod atmosphere;
+pub mod calibrate;
 pub mod config;
 pub mod control;
 pub mod design;

@@ -18,6 +18,7 @@ use crate::io::aot::{AotSink, AotSystem};
 use crate::io::telemetry::{
     FitsSink, RecordLayout, Tee, Telemetry, TelemetrySink, TelemetrySummary,
 };
+use crate::optics::misregistration::BenchFaults;
 use crate::rtc::kernel::Precision;
 use crate::sensing::diffractive::{Centroid, Lenslets};
 use crate::simulation::live::LiveBench;
@@ -54,6 +55,11 @@ pub struct Overrides {
     pub burst: Option<String>,
     /// Storage of the real-time controller's matrix: `f32` (default), `f16` or `bf16`.
     pub precision: Option<String>,
+    /// The simulated mirrors misregistered, `MIRROR:DX:DY:ROT:MAG` each
+    /// ([`crate::optics::misregistration::Misregistration::parse`]); the design keeps its model.
+    pub misregister: Vec<String>,
+    /// Dead actuators of the simulated mirrors, `MIRROR:i,j,…` each.
+    pub dead: Vec<String>,
     /// A FITS file of per-mode gains (`[control].modal_gains`): `GAIN_MODES_T`, `GAIN_MODES_W`.
     pub modal_gains: Option<std::path::PathBuf>,
 }
@@ -121,6 +127,8 @@ pub struct Plan {
     pub burst: Option<crate::simulation::Burst>,
     /// Storage of the controller's matrix.
     pub precision: Precision,
+    /// What the simulated mirrors do differently from the design's (none by default).
+    pub faults: BenchFaults,
 }
 
 impl Plan {
@@ -178,7 +186,16 @@ impl Plan {
             .as_deref()
             .map(|t| crate::simulation::Burst::parse("burst", t, config.control.rate_hz))
             .transpose()?;
+        let faults = BenchFaults::parse(
+            &o.misregister,
+            &o.dead,
+            [
+                config.tweeter.actuator_count(),
+                config.woofer.actuator_count(),
+            ],
+        )?;
         Ok(Plan {
+            faults,
             burst,
             precision: match &o.precision {
                 Some(p) => p.parse()?,
@@ -313,6 +330,7 @@ pub fn run(
         .par_iter()
         .map(|&s| {
             Simulation::new(design, &plan.atmosphere, plan.options(s, lenslets))?
+                .with_faults(&plan.faults)?
                 .run(|_| flow(stop))
         })
         .collect::<Result<Vec<_>>>()?;
@@ -343,7 +361,7 @@ fn single(
     progress: &(dyn Fn(usize) + Sync),
     corrector: Option<&mut dyn Corrector>,
 ) -> Result<Runs> {
-    let sim = Simulation::new(design, &plan.atmosphere, o)?;
+    let sim = Simulation::new(design, &plan.atmosphere, o)?.with_faults(&plan.faults)?;
     let dims = design.matrices.dims()?;
     let layout = RecordLayout {
         slopes: dims.slopes,
