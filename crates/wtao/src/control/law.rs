@@ -783,35 +783,43 @@ mod tests {
         }
     }
 
-    #[test]
-    fn folded_law_matches_the_paper_equations_term_by_term_for_every_strategy() {
-        let m = system(12, 6, 3, 9, 5);
-        let gains = Gains {
+    /// The controller's tweeter, woofer and filter state against the reference's, to 1e-12.
+    fn assert_state(c: &Controller, [at, aw, v]: [&[f64]; 3], what: &str) {
+        let pairs = c.tweeter().iter().zip(at);
+        for (x, y) in pairs
+            .chain(c.woofer().iter().zip(aw))
+            .chain(c.filter().iter().zip(v))
+        {
+            assert!(
+                (x - y).abs() < 1e-12 * (1.0 + y.abs()),
+                "{what}: {x} vs {y}"
+            );
+        }
+    }
+
+    /// The tests' leaks and gains: every one different.
+    fn test_gains() -> Gains {
+        Gains {
             alpha: 0.8,
             gamma_tweeter: 0.97,
             gamma_woofer: 0.995,
             gain_tweeter: 0.4,
             gain_woofer: 0.3,
-        };
+        }
+    }
+
+    #[test]
+    fn folded_law_matches_the_paper_equations_term_by_term_for_every_strategy() {
+        let m = system(12, 6, 3, 9, 5);
+        let gains = test_gains();
         for strategy in Strategy::ALL {
             let mut c = Controller::with_strategy(&m, gains, strategy).unwrap();
             let (mut at, mut aw, mut v) = (vec![0.0; 9], vec![0.0; 5], vec![0.0; 3]);
             for k in 0..50 {
                 let s: Vec<f64> = random(12, 1, 100 + k).col(0).iter().copied().collect();
-                let out = c.step(&s).unwrap();
-                let (t, w) = (out.tweeter.to_vec(), out.woofer.to_vec());
+                c.step(&s).unwrap();
                 reference_step(&m, gains, strategy, &mut at, &mut aw, &mut v, &s);
-                for (x, y) in t
-                    .iter()
-                    .zip(&at)
-                    .chain(w.iter().zip(&aw))
-                    .chain(c.filter().iter().zip(&v))
-                {
-                    assert!(
-                        (x - y).abs() < 1e-12 * (1.0 + y.abs()),
-                        "{strategy}, frame {k}: {x} vs {y}"
-                    );
-                }
+                assert_state(&c, [&at, &aw, &v], &format!("{strategy}, frame {k}"));
             }
             if strategy == Strategy::OpenLoop {
                 assert!(c.tweeter().iter().chain(c.woofer()).all(|&x| x == 0.0));
@@ -862,13 +870,7 @@ mod tests {
     #[test]
     fn per_mode_gains_fold_into_the_equations_and_uniform_ones_are_the_scalar_law() {
         let m = system(12, 6, 3, 9, 5);
-        let gains = Gains {
-            alpha: 0.8,
-            gamma_tweeter: 0.97,
-            gamma_woofer: 0.995,
-            gain_tweeter: 0.4,
-            gain_woofer: 0.3,
-        };
+        let gains = test_gains();
         let modal = ModalGains {
             tweeter: vec![0.5, 0.1, 0.4, 0.0, 0.9, 0.25],
             woofer: vec![0.2, 0.35, 0.05],
@@ -881,20 +883,9 @@ mod tests {
         let (mut at, mut aw, mut v) = (vec![0.0; 9], vec![0.0; 5], vec![0.0; 3]);
         for k in 0..50 {
             let s: Vec<f64> = random(12, 1, 300 + k).col(0).iter().copied().collect();
-            let out = c.step(&s).unwrap();
-            let (t, w) = (out.tweeter.to_vec(), out.woofer.to_vec());
+            c.step(&s).unwrap();
             reference_step_modal(&m, gains, &modal, [&mut at, &mut aw, &mut v], &s);
-            for (x, y) in t
-                .iter()
-                .zip(&at)
-                .chain(w.iter().zip(&aw))
-                .chain(c.filter().iter().zip(&v))
-            {
-                assert!(
-                    (x - y).abs() < 1e-12 * (1.0 + y.abs()),
-                    "frame {k}: {x} vs {y}"
-                );
-            }
+            assert_state(&c, [&at, &aw, &v], &format!("frame {k}"));
         }
         // G_t = g_t I, G_w = g_w I: the scalar law's matrix, for every strategy.
         let uniform = ModalGains {

@@ -968,18 +968,19 @@ pub fn read_interaction_matrix(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    /// A small but complete set of design-shaped arrays: n_s = 6, n_t = 4, n_w = 2, n_at = 5, n_aw = 3, N = 4.
-    struct Design {
-        mats: Vec<(&'static str, Mat<f64>)>,
-        infl_t: Vec<f64>,
-        infl_w: Vec<f64>,
-        pupil: Vec<f64>,
+    /// A small but complete set of design-shaped arrays: n_s = 6, n_t = 4, n_w = 2, n_at = 5,
+    /// n_aw = 3, N = 4 (also the design file's tests' sample).
+    pub(crate) struct Design {
+        pub mats: Vec<(&'static str, Mat<f64>)>,
+        pub infl_t: Vec<f64>,
+        pub infl_w: Vec<f64>,
+        pub pupil: Vec<f64>,
     }
 
-    fn design() -> Design {
+    pub(crate) fn design() -> Design {
         let m = |r, c, s: f64| Mat::from_fn(r, c, |i, j| s + (i * 100 + j) as f64);
         Design {
             mats: vec![
@@ -998,7 +999,7 @@ mod tests {
         }
     }
 
-    fn hdus(d: &Design) -> Vec<Hdu<'_>> {
+    pub(crate) fn hdus(d: &Design) -> Vec<Hdu<'_>> {
         let mut v: Vec<Hdu<'_>> = d
             .mats
             .iter()

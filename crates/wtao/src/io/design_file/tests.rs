@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use faer::Mat;
 
 use super::*;
+use crate::io::fits::tests::{design, hdus};
 
 fn params() -> LoopParams {
     LoopParams {
@@ -19,45 +20,6 @@ fn params() -> LoopParams {
         delay: 1,
         rate_hz: 1000.0,
     }
-}
-
-/// A small but complete design: n_s = 6, n_t = 4, n_w = 2, n_at = 5, n_aw = 3, N = 4.
-struct Design {
-    mats: Vec<(&'static str, Mat<f64>)>,
-    infl_t: Vec<f64>,
-    infl_w: Vec<f64>,
-    pupil: Vec<f64>,
-}
-
-fn design() -> Design {
-    let m = |r, c, s: f64| Mat::from_fn(r, c, |i, j| s + (i * 100 + j) as f64);
-    Design {
-        mats: vec![
-            ("H_T", m(6, 4, 0.5)),
-            ("H_W", m(6, 2, 0.25)),
-            ("A_T", m(5, 4, 0.0)),
-            ("A_W", m(3, 2, 0.0)),
-            ("M_T", m(4, 4, 1.0)),
-            ("M_W", m(2, 2, 1.0)),
-            ("C_WT", m(2, 4, -1.0)),
-            ("RECON", m(4, 6, 0.125)),
-        ],
-        infl_t: (0..5 * 16).map(|k| k as f64 * 1e-3).collect(),
-        infl_w: (0..3 * 16).map(|k| -(k as f64)).collect(),
-        pupil: (0..16).map(|k| f64::from(k % 3 != 0)).collect(),
-    }
-}
-
-fn hdus(d: &Design) -> Vec<Hdu<'_>> {
-    let mut v: Vec<Hdu<'_>> = d
-        .mats
-        .iter()
-        .map(|(n, m)| Hdu::matrix(n, m.as_ref(), "rad/m").comment("test matrix"))
-        .collect();
-    v.push(Hdu::array("INFL_T", &[5, 4, 4], &d.infl_t, "m/m").unwrap());
-    v.push(Hdu::array("INFL_W", &[3, 4, 4], &d.infl_w, "m/m").unwrap());
-    v.push(Hdu::array("PUPIL", &[4, 4], &d.pupil, "1").unwrap());
-    v
 }
 
 #[test]
