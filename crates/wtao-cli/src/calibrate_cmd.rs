@@ -14,7 +14,7 @@ use wtao::io::stream::shm_dir;
 use wtao::live::ctl::socket_path;
 
 use crate::Failure;
-use crate::live_cmd::{InputArg, stop_flag};
+use crate::live_cmd::{BenchStreams, stop_flag};
 
 /// What is poked.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -33,28 +33,13 @@ pub struct CalibrateArgs {
     /// Design file written by `wtao design --out`: the modal basis and the model to compare.
     #[arg(long, value_name = "FILE.fits")]
     design: PathBuf,
-    /// WFS stream to read (in $MILK_SHM_DIR, else /milk/shm, else /tmp).
-    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
-    wfs: String,
-    /// Tweeter command stream to write (created if absent).
-    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
-    tweeter: String,
-    /// Woofer command stream to write (created if absent).
-    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
-    woofer: String,
+    /// The bench's streams.
+    #[command(flatten)]
+    streams: BenchStreams,
     /// The measurement to write (FITS: H_T, H_W, REFERENCE, NOISE, and H_ACT_T, H_ACT_W for
     /// zonal and Hadamard pokes).
     #[arg(long, value_name = "FILE.fits")]
     out: PathBuf,
-    /// What the WFS stream carries.
-    #[arg(long, value_enum, default_value = "slopes")]
-    input: InputArg,
-    /// With --input pixels: a dark frame (FITS image, the camera's shape) subtracted from each.
-    #[arg(long, value_name = "FILE.fits")]
-    dark: Option<PathBuf>,
-    /// With --input pixels: a flat field (FITS image, > 0) each dark-subtracted frame is divided by.
-    #[arg(long, value_name = "FILE.fits")]
-    flat: Option<PathBuf>,
     /// What is poked.
     #[arg(long, value_enum, default_value = "modes")]
     basis: BasisArg,
@@ -90,23 +75,18 @@ pub struct CalibrateArgs {
 }
 
 pub fn calibrate(args: &CalibrateArgs) -> Result<(), Failure> {
-    let pixels = match args.input {
-        InputArg::Slopes => {
-            if let Some(flag) = [("--dark", &args.dark), ("--flat", &args.flat)]
-                .into_iter()
-                .find_map(|(f, v)| v.is_some().then_some(f))
-            {
-                return Err(Failure::Usage(format!(
-                    "{flag} applies to camera frames: give --input pixels"
-                )));
-            }
-            None
-        }
-        InputArg::Pixels => Some(CameraFrames {
-            dark: args.dark.as_deref(),
-            flat: args.flat.as_deref(),
-        }),
-    };
+    let streams = &args.streams;
+    let pixels = streams
+        .camera_frames()?
+        .map(|[dark, flat]| CameraFrames { dark, flat });
+    wtao::io::same_file::check_distinct(
+        &[
+            ("--design", Some(&args.design)),
+            ("--dark", streams.dark.as_deref()),
+            ("--flat", streams.flat.as_deref()),
+        ],
+        &[("--out", Some(&args.out))],
+    )?;
     check_writable(&args.out, "--out")?;
     let target = Target::read(&args.design, pixels)?;
     let dir = shm_dir().to_path_buf();
@@ -122,9 +102,9 @@ pub fn calibrate(args: &CalibrateArgs) -> Result<(), Failure> {
         dead_fraction: args.dead_fraction,
         socket: Some(socket_path(&dir, &args.name)),
         dir,
-        wfs: args.wfs.clone(),
-        tweeter: args.tweeter.clone(),
-        woofer: args.woofer.clone(),
+        wfs: args.streams.wfs.clone(),
+        tweeter: args.streams.tweeter.clone(),
+        woofer: args.streams.woofer.clone(),
         timeout: Duration::from_millis(args.timeout_ms),
     };
     // Refused before any stream is touched.
@@ -142,9 +122,9 @@ pub fn calibrate(args: &CalibrateArgs) -> Result<(), Failure> {
              {:e} and {:e} m; ctl: --name {}); Ctrl-C stops",
             options.basis.name(),
             args.design.display(),
-            args.wfs,
-            args.tweeter,
-            args.woofer,
+            args.streams.wfs,
+            args.streams.tweeter,
+            args.streams.woofer,
             options.dir.display(),
             amplitude[0],
             amplitude[1],

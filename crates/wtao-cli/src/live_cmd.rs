@@ -1,6 +1,6 @@
 //! `wtao run` (the controller on a live bench) and `wtao ctl` (talking to it).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -34,31 +34,59 @@ pub enum WaitArg {
     Spin,
 }
 
+/// The bench's three streams and what its WFS stream carries: the flags `wtao run` and
+/// `wtao calibrate` share.
+#[derive(Args, Debug, Clone)]
+pub struct BenchStreams {
+    /// WFS stream to read (in $MILK_SHM_DIR, else /milk/shm, else /tmp).
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
+    pub wfs: String,
+    /// Tweeter command stream to write (float32 map over its actuator lattice, µm of surface;
+    /// created if absent).
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
+    pub tweeter: String,
+    /// Woofer command stream to write (as the tweeter's, over the woofer's lattice).
+    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
+    pub woofer: String,
+    /// What the WFS stream carries.
+    #[arg(long, value_enum, default_value = "slopes")]
+    pub input: InputArg,
+    /// With --input pixels: a dark frame (FITS image, the camera's shape) subtracted from each.
+    #[arg(long, value_name = "FILE.fits")]
+    pub dark: Option<PathBuf>,
+    /// With --input pixels: a flat field (FITS image, > 0) each dark-subtracted frame is divided by.
+    #[arg(long, value_name = "FILE.fits")]
+    pub flat: Option<PathBuf>,
+}
+
+impl BenchStreams {
+    /// The dark and flat frames of `--input pixels` (`None` for slopes); either given with slopes
+    /// is refused, naming it.
+    pub fn camera_frames(&self) -> Result<Option<[Option<&Path>; 2]>, Failure> {
+        match self.input {
+            InputArg::Pixels => Ok(Some([self.dark.as_deref(), self.flat.as_deref()])),
+            InputArg::Slopes => match [("--dark", &self.dark), ("--flat", &self.flat)]
+                .into_iter()
+                .find_map(|(f, v)| v.is_some().then_some(f))
+            {
+                Some(flag) => Err(Failure::Usage(format!(
+                    "{flag} applies to camera frames: give --input pixels"
+                ))),
+                None => Ok(None),
+            },
+        }
+    }
+}
+
 /// Flags of `wtao run`.
 #[derive(Args, Debug, Clone)]
 pub struct RunArgs {
     /// Design file written by `wtao design --out`.
     #[arg(long, value_name = "FILE.fits")]
     design: PathBuf,
-    /// WFS stream to read (in $MILK_SHM_DIR, else /milk/shm, else /tmp).
-    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
-    wfs: String,
-    /// Tweeter command stream to write (float32 map over its actuator lattice, µm of surface;
-    /// created if absent).
-    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
-    tweeter: String,
-    /// Woofer command stream to write (as the tweeter's, over the woofer's lattice).
-    #[arg(long, value_name = "NAME", value_parser = crate::stream_name)]
-    woofer: String,
-    /// What the WFS stream carries.
-    #[arg(long, value_enum, default_value = "slopes")]
-    input: InputArg,
-    /// With --input pixels: a dark frame (FITS image, the camera's shape) subtracted from each.
-    #[arg(long, value_name = "FILE.fits")]
-    dark: Option<PathBuf>,
-    /// With --input pixels: a flat field (FITS image, > 0) each dark-subtracted frame is divided by.
-    #[arg(long, value_name = "FILE.fits")]
-    flat: Option<PathBuf>,
+    /// The bench's streams.
+    #[command(flatten)]
+    streams: BenchStreams,
     /// Reference slopes (FITS image of the design's slope count) subtracted from every frame's;
     /// or record them with the loop open: `wtao ctl reference`.
     #[arg(long, value_name = "FILE.fits")]
@@ -127,8 +155,8 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
         &[
             ("--design", Some(&args.design)),
             ("--reference", args.reference.as_deref()),
-            ("--dark", args.dark.as_deref()),
-            ("--flat", args.flat.as_deref()),
+            ("--dark", args.streams.dark.as_deref()),
+            ("--flat", args.streams.flat.as_deref()),
         ],
         &[("--telemetry", args.telemetry.as_deref())],
     )?;
@@ -136,24 +164,14 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     if let Some(p) = &args.telemetry {
         wtao::io::output::check_writable(p, "--telemetry")?;
     }
-    let input = match args.input {
-        InputArg::Slopes => {
-            if let Some(flag) = [("--dark", &args.dark), ("--flat", &args.flat)]
-                .into_iter()
-                .find_map(|(f, v)| v.is_some().then_some(f))
-            {
-                return Err(Failure::Usage(format!(
-                    "{flag} applies to camera frames: give --input pixels"
-                )));
-            }
-            Input::Slopes
-        }
-        InputArg::Pixels => {
+    let input = match args.streams.camera_frames()? {
+        None => Input::Slopes,
+        Some([dark, flat]) => {
             let mut camera = Camera::from_design_file(&args.design)?;
-            if let Some(p) = &args.dark {
+            if let Some(p) = dark {
                 camera.load_calibration_frame(p, false, "--dark")?;
             }
-            if let Some(p) = &args.flat {
+            if let Some(p) = flat {
                 camera.load_calibration_frame(p, true, "--flat")?;
             }
             Input::Pixels(Box::new(camera))
@@ -170,9 +188,9 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
         reference,
         socket: Some(socket_path(&dir, &args.name)),
         dir,
-        wfs: args.wfs.clone(),
-        tweeter: args.tweeter.clone(),
-        woofer: args.woofer.clone(),
+        wfs: args.streams.wfs.clone(),
+        tweeter: args.streams.tweeter.clone(),
+        woofer: args.streams.woofer.clone(),
         frames: args.frames.map(|n| n as u64),
         timeout: Duration::from_millis(args.timeout_ms),
         wait: match args.wait {
@@ -193,9 +211,9 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     if !args.json {
         eprintln!(
             "wtao run: {} slopes -> tweeter {} and woofer {} in {} (ctl: --name {}); Ctrl-C stops",
-            args.wfs,
-            args.tweeter,
-            args.woofer,
+            args.streams.wfs,
+            args.streams.tweeter,
+            args.streams.woofer,
             options.dir.display(),
             args.name
         );
