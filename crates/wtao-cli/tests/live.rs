@@ -390,6 +390,19 @@ fn ctl_swaps_per_mode_gains_from_a_file_and_refuses_unstable_ones() {
         text.contains("per-mode gains") && text.contains("spectral radius"),
         "{text}"
     );
+    // The status (what the display shows) gives their range: 0.3 × (1, 0.8, 0.6), woofer 0.24.
+    let range = l.status()["gains"]["per_mode"].clone();
+    let got: Vec<f64> = range
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    let want = [0.18, 0.3, 0.24, 0.24];
+    assert!(
+        got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-9),
+        "{got:?}"
+    );
     // Unstable, and a file without per-mode gains: refused, the loop unchanged.
     for (file, needle) in [(&wild, "spectral radius"), (&design, "no per-mode gains")] {
         let o = l.ctl(&["gains", "--file", file.to_str().unwrap()]);

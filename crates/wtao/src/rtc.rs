@@ -247,6 +247,8 @@ pub struct RtController {
     counters: Counters,
     stability: Stability,
     gains: Gains,
+    /// The per-mode gains folded in, if any.
+    modal_gains: Option<ModalGains>,
     strokes: Strokes,
 }
 
@@ -351,7 +353,9 @@ impl RtController {
         let shape = Shape::of(law.dims());
         let stacked = law.stacked();
         let matrix = pack_stacked(&shape, options.precision, |i, j| stacked[(i, j)])?;
-        Self::from_packed(shape, matrix, law.gains(), strokes, options, stability)
+        let mut c = Self::from_packed(shape, matrix, law.gains(), strokes, options, stability)?;
+        c.modal_gains = law.modal_gains().cloned();
+        Ok(c)
     }
 
     /// A controller on a random stacked matrix of `shape` (entries uniform, scaled so y has the
@@ -455,6 +459,7 @@ impl RtController {
             counters: Counters::default(),
             stability,
             gains,
+            modal_gains: None,
             strokes,
         })
     }
@@ -571,6 +576,11 @@ impl RtController {
     /// The gains folded into the matrix.
     pub fn gains(&self) -> Gains {
         self.gains
+    }
+
+    /// The per-mode gains this controller runs in place of [`Self::gains`]' g_t and g_w, if any.
+    pub fn modal_gains(&self) -> Option<&ModalGains> {
+        self.modal_gains.as_ref()
     }
 
     /// The stroke limits.

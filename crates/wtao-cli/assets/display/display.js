@@ -217,6 +217,12 @@ function showState(u) {
   const gains = st ? st.gains : g.gains;
   $("gain").textContent = fmt(gains.gain, 3);
   $("gain-woofer").textContent = fmt(gains.gain_woofer, 3);
+  const pm = gains.per_mode;
+  $("per-mode-row").hidden = !pm;
+  if (pm) {
+    $("per-mode").textContent =
+      `tweeter ${fmt(pm[0], 3)}–${fmt(pm[1], 3)}, woofer ${fmt(pm[2], 3)}–${fmt(pm[3], 3)}`;
+  }
   $("leak").textContent = fmt(gains.leak, 4);
   $("leak-woofer").textContent = fmt(gains.leak_woofer, 4);
   $("alpha").textContent = fmt(gains.alpha, 3);

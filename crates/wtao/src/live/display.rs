@@ -161,7 +161,7 @@ impl DisplayDesign {
             shared_modes: woofer_pinv.nrows(),
             rate_hz,
             crossover_hz: design_crossover_hz(&params),
-            gains: d.gains.into(),
+            gains: GainsView::with_modal(d.gains, d.modal_gains.as_ref()),
             beta: d.beta,
             delay: d.delay,
         };

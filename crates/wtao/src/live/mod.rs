@@ -37,7 +37,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, TryRecvError, channel};
 use std::time::{Duration, Instant};
 
-use crate::control::law::Gains;
+use crate::control::law::{Gains, ModalGains};
 use crate::io::stream::{Datatype, Stream, stream_clock_ns};
 use crate::io::telemetry::{
     FLAG_REJECTED, FLAG_REPEATED, RecordLayout, Telemetry, TelemetrySummary,
@@ -225,6 +225,10 @@ pub struct GainsView {
     pub leak: f64,
     /// Woofer leak γ_w.
     pub leak_woofer: f64,
+    /// The per-mode gains' range, (tweeter min, max, woofer min, max), when the law runs them in
+    /// place of `gain` and `gain_woofer`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub per_mode: Option<[f64; 4]>,
 }
 
 impl From<Gains> for GainsView {
@@ -235,7 +239,30 @@ impl From<Gains> for GainsView {
             gain_woofer: g.gain_woofer,
             leak: g.gamma_tweeter,
             leak_woofer: g.gamma_woofer,
+            per_mode: None,
         }
+    }
+}
+
+impl GainsView {
+    /// `gains`, with the range of the per-mode gains `modal` where the law runs them.
+    pub fn with_modal(gains: Gains, modal: Option<&ModalGains>) -> GainsView {
+        let range = |v: &[f64]| {
+            let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+            [lo, v.iter().copied().fold(f64::NEG_INFINITY, f64::max)]
+        };
+        GainsView {
+            per_mode: modal.map(|m| {
+                let ([t0, t1], [w0, w1]) = (range(&m.tweeter), range(&m.woofer));
+                [t0, t1, w0, w1]
+            }),
+            ..gains.into()
+        }
+    }
+
+    /// What `controller` runs.
+    pub fn of(controller: &RtController) -> GainsView {
+        Self::with_modal(controller.gains(), controller.modal_gains())
     }
 }
 
@@ -571,7 +598,7 @@ pub fn run(
     let mut state = LoopState {
         status: Status {
             closed: true,
-            gains: controller.gains().into(),
+            gains: GainsView::of(&controller),
             ..Status::default()
         },
         latency: Histogram::new(),
@@ -864,7 +891,7 @@ impl LoopState {
         self.status.rejected = c.rejected;
         self.status.tweeter_clipped = c.tweeter_clipped;
         self.status.woofer_clipped = c.woofer_clipped;
-        self.status.gains = controller.gains().into();
+        self.status.gains = GainsView::of(controller);
         self.status.latency = self.latency.percentiles();
         self.status.step = self.step.percentiles();
         if let Some(t) = telemetry {
