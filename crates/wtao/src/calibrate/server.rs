@@ -5,7 +5,6 @@
 //! it is its owner's alone (mode 0600) and reads one line of at most
 //! [`crate::live::ctl::MAX_LINE`] bytes ([`crate::live::ctl::parse_request`]).
 
-use std::io::{BufRead, BufReader, Read, Write};
 use std::os::unix::fs::PermissionsExt;
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
@@ -15,7 +14,7 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use crate::live::Status;
-use crate::live::ctl::{MAX_LINE, Reply, Request, parse_request};
+use crate::live::ctl::{self, Reply, Request, parse_request};
 use crate::{Error, Result};
 
 /// What the calibration shares with its socket's thread (atomics: the frame loop takes no lock).
@@ -111,22 +110,19 @@ pub(crate) fn start(path: &Path, shared: Arc<Shared>) -> Result<JoinHandle<()>> 
         .map_err(|e| Error::Thread(format!("could not start the ctl socket's thread: {e}")))
 }
 
+/// One client, as the loop's socket serves it: its own user or root only, one bounded line
+/// within ctl's deadline (so no client holds a stop back by more than that), one reply.
 fn serve(conn: &UnixStream, shared: &Shared) {
     let _ = conn.set_nonblocking(false);
-    let _ = conn.set_read_timeout(Some(Duration::from_secs(5)));
-    let mut line = Vec::new();
-    let mut reader = BufReader::new(conn).take(MAX_LINE as u64 + 1);
-    if reader.read_until(b'\n', &mut line).is_err() {
+    if !ctl::authorised(conn) {
         return;
     }
+    let Some(line) = ctl::read_line(conn) else {
+        return;
+    };
     let reply = match parse_request(&line) {
-        Err(e) => Reply {
-            ok: false,
-            message: e,
-            status: None,
-        },
+        Err(e) => Reply::refused(e),
         Ok(req) => shared.reply(req),
     };
-    let text = serde_json::to_string(&reply).unwrap_or_default();
-    let _ = writeln!(&*conn, "{text}");
+    ctl::answer(conn, &reply);
 }

@@ -104,7 +104,7 @@ impl Reply {
         }
     }
 
-    pub(super) fn refused(message: impl Into<String>) -> Reply {
+    pub(crate) fn refused(message: impl Into<String>) -> Reply {
         Reply {
             ok: false,
             message: message.into(),
@@ -226,6 +226,19 @@ fn peer_uid(conn: &UnixStream) -> Option<u32> {
 }
 
 /// Whether a client of uid `uid` may drive this loop: the loop's own user, or root.
+/// Whether the client of `conn` may drive the loop (its own user or root); a refused one is told
+/// why. Every socket that drives mirrors (the loop's, `wtao calibrate`'s) asks this first.
+pub(crate) fn authorised(conn: &UnixStream) -> bool {
+    let ok = may_drive(peer_uid(conn));
+    if !ok {
+        answer(
+            conn,
+            &Reply::refused("refused: this loop takes requests from its own user only"),
+        );
+    }
+    ok
+}
+
 fn may_drive(uid: Option<u32>) -> bool {
     // SAFETY: geteuid has no preconditions.
     let own = unsafe { libc::geteuid() };
@@ -234,7 +247,7 @@ fn may_drive(uid: Option<u32>) -> bool {
 
 /// Reads one request line from `conn` within [`REQUEST_DEADLINE`] and [`MAX_LINE`] bytes. `None`
 /// when the client is too slow or closes first.
-fn read_line(conn: &UnixStream) -> Option<Vec<u8>> {
+pub(crate) fn read_line(conn: &UnixStream) -> Option<Vec<u8>> {
     let deadline = Instant::now() + REQUEST_DEADLINE;
     let mut line = Vec::with_capacity(256);
     let mut chunk = [0u8; 512];
@@ -254,7 +267,7 @@ fn read_line(conn: &UnixStream) -> Option<Vec<u8>> {
     }
 }
 
-fn answer(conn: &UnixStream, reply: &Reply) {
+pub(crate) fn answer(conn: &UnixStream, reply: &Reply) {
     let text = serde_json::to_string(reply).unwrap_or_default();
     let _ = conn.set_write_timeout(Some(REQUEST_DEADLINE));
     let _ = writeln!(&*conn, "{text}");
@@ -342,11 +355,7 @@ fn accept(
     patience: Duration,
 ) {
     let _ = conn.set_nonblocking(false);
-    if !may_drive(peer_uid(&conn)) {
-        answer(
-            &conn,
-            &Reply::refused("refused: this loop takes requests from its own user only"),
-        );
+    if !authorised(&conn) {
         return;
     }
     if clients.fetch_add(1, Ordering::AcqRel) >= MAX_CLIENTS {
