@@ -243,9 +243,8 @@ fn apply_gains(
     let a = identify::apply(apply, out, id, true)?;
     let what = match (&a.modal_gains, &a.modal_refused) {
         (Some(g), _) => format!(
-            "and per-mode gains {:.3} to {:.3} (GAIN_MODES_T, GAIN_MODES_W: the law runs them)",
-            g.tweeter.iter().copied().fold(f64::INFINITY, f64::min),
-            g.tweeter.iter().copied().fold(0.0, f64::max)
+            "and per-mode gains {} (GAIN_MODES_T, GAIN_MODES_W: the law runs them)",
+            g.describe()
         ),
         (None, Some(why)) => format!("only: the per-mode gains were refused ({why})"),
         (None, None) => "only".to_string(),

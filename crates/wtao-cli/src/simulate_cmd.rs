@@ -409,14 +409,9 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), Failure> {
         crossover.map_or("–".into(), |f| format!("{f:.1} Hz"))
     );
     if let Some(g) = &design.modal_gains {
-        let range = |v: &[f64]| {
-            let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
-            format!("{lo:.3} to {:.3}", v.iter().copied().fold(0.0, f64::max))
-        };
         println!(
-            "  per-mode gains (in place of the common gains): tweeter {}, woofer {}",
-            range(&g.tweeter),
-            range(&g.woofer)
+            "  per-mode gains (in place of the common gains): {}",
+            g.describe()
         );
     }
     print_table(&summaries);

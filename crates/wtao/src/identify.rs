@@ -341,8 +341,8 @@ pub fn apply(design: &Path, out: &Path, id: &Identification, modal: bool) -> Res
     let per_mode = id.modal_gains(gains, dims);
     let (modal_gains, radius, modal_refused) = match modal.then(|| check(Some(&per_mode))) {
         Some(Ok(radius)) => (Some(per_mode), radius, None),
-        other => {
-            let refused = other.map(|e| e.expect_err("not Ok").to_string());
+        refused => {
+            let refused = refused.and_then(|r| r.err()).map(|e| e.to_string());
             let radius = check(None).map_err(|e| {
                 Error::invalid(
                     "--apply",

@@ -123,6 +123,21 @@ impl ModalGains {
         Ok(())
     }
 
+    /// The smallest and largest gain of the tweeter's modes, then of the woofer's.
+    pub fn ranges(&self) -> [[f64; 2]; 2] {
+        let range = |v: &[f64]| {
+            let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+            [lo, v.iter().copied().fold(f64::NEG_INFINITY, f64::max)]
+        };
+        [range(&self.tweeter), range(&self.woofer)]
+    }
+
+    /// Their ranges in words: "tweeter 0.145 to 0.425, woofer 0.240 to 0.420".
+    pub fn describe(&self) -> String {
+        let [[t0, t1], [w0, w1]] = self.ranges();
+        format!("tweeter {t0:.3} to {t1:.3}, woofer {w0:.3} to {w1:.3}")
+    }
+
     /// The tweeter's gains times `tweeter` and the woofer's times `woofer` (a common gain change
     /// that keeps the modal shape, as `wtao ctl gain` makes one).
     pub fn scaled(&self, tweeter: f64, woofer: f64) -> ModalGains {
@@ -879,6 +894,11 @@ mod tests {
             FoldedLaw::with_modal_gains(&m, gains, Some(&modal), Strategy::WooferTweeter, Par::Seq)
                 .unwrap();
         assert_eq!(law.modal_gains(), Some(&modal));
+        assert_eq!(modal.ranges(), [[0.0, 0.9], [0.05, 0.35]]);
+        assert_eq!(
+            modal.describe(),
+            "tweeter 0.000 to 0.900, woofer 0.050 to 0.350"
+        );
         let mut c = Controller::from_law(law);
         let (mut at, mut aw, mut v) = (vec![0.0; 9], vec![0.0; 5], vec![0.0; 3]);
         for k in 0..50 {

@@ -501,15 +501,10 @@ impl Server {
         if !reply.ok {
             return reply;
         }
-        let range = |v: &[f64]| {
-            let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
-            format!("{lo:.3} to {:.3}", v.iter().copied().fold(0.0, f64::max))
-        };
         let message = format!(
-            "per-mode gains of {}: tweeter {}, woofer {} (closed-loop spectral radius {radius})",
+            "per-mode gains of {}: {} (closed-loop spectral radius {radius})",
             file.display(),
-            range(&modal.tweeter),
-            range(&modal.woofer)
+            modal.describe()
         );
         // A later `gain` scales these, relative to the common gains they came in with.
         self.design.modal_gains = Some(modal);

@@ -247,13 +247,9 @@ impl From<Gains> for GainsView {
 impl GainsView {
     /// `gains`, with the range of the per-mode gains `modal` where the law runs them.
     pub fn with_modal(gains: Gains, modal: Option<&ModalGains>) -> GainsView {
-        let range = |v: &[f64]| {
-            let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
-            [lo, v.iter().copied().fold(f64::NEG_INFINITY, f64::max)]
-        };
         GainsView {
             per_mode: modal.map(|m| {
-                let ([t0, t1], [w0, w1]) = (range(&m.tweeter), range(&m.woofer));
+                let [[t0, t1], [w0, w1]] = m.ranges();
                 [t0, t1, w0, w1]
             }),
             ..gains.into()
